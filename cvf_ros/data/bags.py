@@ -1,0 +1,296 @@
+"""Demonstrations from and to ROS 2 bags, with ``rosbags`` (pure Python, no ROS install needed).
+
+Two topic types carry demonstrations:
+
+- ``nav_msgs/msg/Path``: one message is one demonstration; its timing comes from
+  ``poses[i].header.stamp``.
+- ``geometry_msgs/msg/PoseStamped``: a stream of poses, split into demonstrations wherever the
+  header stamps jump by more than a gap (a pause between two recordings).
+
+Positions keep the bag's unit (metres for ROS data); times are seconds relative to the first pose
+of each demonstration, computed from integer nanoseconds so that epoch stamps lose no precision.
+Both storage formats of rosbag2 are read and written: ``mcap`` and ``sqlite3``. A bag is a
+directory with ``metadata.yaml``; a bare ``.mcap`` or ``.db3`` file can be read too.
+"""
+
+from pathlib import Path
+from typing import List, Optional, Sequence, Tuple
+
+from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+import numpy as np
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import get_typestore, Stores
+
+PATH_TYPE = 'nav_msgs/msg/Path'
+POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
+SUPPORTED_TYPES = (PATH_TYPE, POSE_TYPE)
+AXES = ('x', 'y', 'z')
+STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+DEFAULT_START_TIME = 1_700_000_000.0     # s since the epoch, for written stamps
+MIN_DEFAULT_GAP = 0.5                    # s
+GAP_PERIODS = 20.0                       # default gap, in median sampling periods
+
+_TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+class BagError(ValueError):
+    """A bag cannot be used: missing, unreadable, or without the requested topic."""
+
+
+def _check_dims(dims: Sequence[str]) -> Tuple[int, ...]:
+    if isinstance(dims, str):
+        dims = [d.strip() for d in dims.split(',')]
+    dims = list(dims)
+    if not dims:
+        raise ValueError(f'dims is empty: choose axes from {AXES}')
+    unknown = [d for d in dims if d not in AXES]
+    if unknown:
+        raise ValueError(f'unknown axes {unknown} in dims {dims}: choose from {AXES}')
+    if len(set(dims)) != len(dims):
+        raise ValueError(f'dims {dims} repeats an axis')
+    return tuple(AXES.index(d) for d in dims)
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _to_demo(points: np.ndarray, stamps_ns: np.ndarray, name: str,
+             rejected: List[str], demos: List[Demonstration]) -> None:
+    """Validate one candidate demonstration; keep it or record why it was skipped."""
+    if len(stamps_ns):
+        times = (stamps_ns - stamps_ns[0]).astype(float) * 1e-9
+    else:
+        times = np.zeros(0)
+    try:
+        demos.append(validate_demonstration(Demonstration(points, times, None, name)))
+    except ValueError as error:
+        rejected.append(str(error))
+
+
+def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', 'z'),
+                            gap: Optional[float] = None
+                            ) -> Tuple[List[Demonstration], List[str]]:
+    """Read the demonstrations recorded on one topic of a bag.
+
+    Args:
+        path: the bag directory (or a bare ``.mcap`` / ``.db3`` file).
+        topic: a ``nav_msgs/msg/Path`` or ``geometry_msgs/msg/PoseStamped`` topic in the bag.
+        dims: the position axes to keep, by name, from ``'x'``, ``'y'``, ``'z'`` (a list, or a
+            comma-separated string such as ``'x,y'``).
+        gap: PoseStamped streams only: a jump between consecutive header stamps larger than
+            this many seconds starts a new demonstration. Default: the larger of 0.5 s and 20
+            times the median sampling period.
+
+    Returns:
+        ``(demos, rejected)``: the valid demonstrations in bag order, each with positions
+        ``(T, len(dims))`` in the bag's unit and times ``(T,)`` in seconds from its first pose,
+        named ``f'{topic}[{k}]'``; and one message per skipped demonstration explaining why
+        (non-finite values, fewer than 3 poses, stamps that do not strictly increase).
+
+    Raises:
+        BagError: the path does not exist, the bag cannot be read, the topic is not in it (the
+            message lists the topics there) or has another message type.
+        ValueError: ``dims`` or ``gap`` is invalid.
+    """
+    axes = _check_dims(dims)
+    if gap is not None:
+        gap = float(gap)
+        if not np.isfinite(gap) or gap <= 0:
+            raise ValueError(f'gap must be a positive number of seconds, got {gap}')
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'bag not found: {path}')
+    try:
+        with Reader(path) as reader:
+            topics = reader.topics
+            if topic not in topics:
+                listing = ', '.join(f'{name} ({info.msgtype})'
+                                    for name, info in sorted(topics.items())) or 'none'
+                raise BagError(f'topic {topic!r} is not in bag {path}; topics there: {listing}')
+            msgtype = topics[topic].msgtype
+            if msgtype not in SUPPORTED_TYPES:
+                raise BagError(f'topic {topic!r} in bag {path} has type {msgtype}; expected '
+                               f'{" or ".join(SUPPORTED_TYPES)}')
+            connections = [c for c in reader.connections if c.topic == topic]
+            messages = [_TYPESTORE.deserialize_cdr(raw, c.msgtype)
+                        for c, _, raw in reader.messages(connections=connections)]
+    except BagError:
+        raise
+    except Exception as error:     # rosbags, sqlite3, mcap and yaml all raise their own types
+        raise BagError(f'cannot read bag {path}: {type(error).__name__}: {error}') from None
+    demos: List[Demonstration] = []
+    rejected: List[str] = []
+    if msgtype == PATH_TYPE:
+        for k, message in enumerate(messages):
+            points, stamps = _poses_to_arrays(list(message.poses), axes)
+            _to_demo(points, stamps, f'{topic}[{k}]', rejected, demos)
+        return demos, rejected
+    points, stamps = _poses_to_arrays(messages, axes)
+    for k, (start, stop) in enumerate(_split_at_gaps(stamps, gap)):
+        _to_demo(points[start:stop], stamps[start:stop], f'{topic}[{k}]', rejected, demos)
+    return demos, rejected
+
+
+def _poses_to_arrays(poses, axes: Tuple[int, ...]) -> Tuple[np.ndarray, np.ndarray]:
+    """(P, len(axes)) positions and (P,) integer nanosecond stamps of PoseStamped messages."""
+    points = np.array([[(p.pose.position.x, p.pose.position.y, p.pose.position.z)[a]
+                        for a in axes] for p in poses], dtype=float).reshape(-1, len(axes))
+    stamps = np.array([_stamp_ns(p.header.stamp) for p in poses], dtype=np.int64)
+    return points, stamps
+
+
+def _split_at_gaps(stamps_ns: np.ndarray, gap: Optional[float]) -> List[Tuple[int, int]]:
+    """[start, stop) index ranges of a pose stream, cut where a stamp jumps by more than gap."""
+    if len(stamps_ns) == 0:
+        return []
+    steps = np.diff(stamps_ns).astype(float) * 1e-9
+    if gap is None:
+        positive = steps[steps > 0]
+        period = float(np.median(positive)) if positive.size else 0.0
+        gap = max(MIN_DEFAULT_GAP, GAP_PERIODS * period)
+    cuts = np.flatnonzero(steps > gap) + 1
+    bounds = np.concatenate([[0], cuts, [len(stamps_ns)]])
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+# --- writing -----------------------------------------------------------------------------------
+
+
+def _make_pose(point: np.ndarray, axes: Tuple[int, ...], stamp_ns: int, frame_id: str):
+    types = _TYPESTORE.types
+    xyz = [0.0, 0.0, 0.0]
+    for value, axis in zip(point, axes):
+        xyz[axis] = float(value)
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    header = types['std_msgs/msg/Header'](
+        stamp=types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec),
+        frame_id=frame_id)
+    pose = types['geometry_msgs/msg/Pose'](
+        position=types['geometry_msgs/msg/Point'](x=xyz[0], y=xyz[1], z=xyz[2]),
+        orientation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0))
+    return types[POSE_TYPE](header=header, pose=pose)
+
+
+def _prepare(path, demos, dims, storage: str):
+    axes = _check_dims(dims)
+    if storage not in STORAGES:
+        raise ValueError(f'unknown storage {storage!r}: choose from {sorted(STORAGES)}')
+    if isinstance(demos, Demonstration):
+        demos = [demos]
+    demos = [validate_demonstration(d, i) for i, d in enumerate(demos)]
+    if not demos:
+        raise ValueError('no demonstrations to write')
+    for i, demo in enumerate(demos):
+        if demo.n_dims != len(axes):
+            raise ValueError(f'demonstration {i} has {demo.n_dims} dimensions but dims '
+                             f'{list(dims)} names {len(axes)}')
+    path = Path(path)
+    if path.exists():
+        raise BagError(f'{path} exists already; rosbag2 bags are written to a new directory')
+    return path, axes, demos
+
+
+def _relative_ns(demo: Demonstration) -> np.ndarray:
+    return np.round((demo.times - demo.times[0]) * 1e9).astype(np.int64)
+
+
+def _write(path: Path, topic: str, msgtype: str, storage: str, stamped_messages) -> None:
+    try:
+        with Writer(path, version=9, storage_plugin=STORAGES[storage]) as writer:
+            connection = writer.add_connection(topic, msgtype, typestore=_TYPESTORE)
+            for stamp_ns, message in stamped_messages:
+                writer.write(connection, int(stamp_ns),
+                             bytes(_TYPESTORE.serialize_cdr(message, msgtype)))
+    except Exception as error:
+        raise BagError(f'cannot write bag {path}: {type(error).__name__}: {error}') from None
+
+
+def write_path_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
+                   frame_id: str = 'world', storage: str = 'mcap',
+                   start_time: float = DEFAULT_START_TIME, gap_s: float = 1.0) -> Path:
+    """Write demonstrations to a new bag, one ``nav_msgs/msg/Path`` message per demonstration.
+
+    Args:
+        path: the bag directory to create (it must not exist).
+        topic: the topic name, e.g. ``'/demonstrations'``.
+        demos: Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
+            ``n == len(dims)``, times ``(T,)`` in s.
+        dims: the axis each position column is written to; the other axes are 0.
+        frame_id: the header frame of the path and of every pose.
+        storage: ``'mcap'`` or ``'sqlite3'``.
+        start_time: stamp of the first pose of the first demonstration, s since the epoch.
+        gap_s: s between the end of one demonstration and the start of the next.
+
+    Returns:
+        The bag path. Pose stamps are ``start_time`` + offset + the demonstration's own times
+        (relative to its first sample); each Path is stamped, and written, at its last pose.
+
+    Raises:
+        ValueError: invalid demonstrations, dims or storage. BagError: the path exists.
+    """
+    path, axes, demos = _prepare(path, demos, dims, storage)
+    types = _TYPESTORE.types
+
+    def messages():
+        offset = int(round(start_time * 1e9))
+        for demo in demos:
+            stamps = offset + _relative_ns(demo)
+            poses = [_make_pose(p, axes, s, frame_id) for p, s in zip(demo.positions, stamps)]
+            header = types['std_msgs/msg/Header'](stamp=poses[-1].header.stamp,
+                                                  frame_id=frame_id)
+            yield stamps[-1], types[PATH_TYPE](header=header, poses=poses)
+            offset = int(stamps[-1]) + int(round(gap_s * 1e9))
+
+    _write(path, topic, PATH_TYPE, storage, messages())
+    return path
+
+
+def write_pose_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
+                   frame_id: str = 'world', storage: str = 'mcap', gap_s: float = 2.0,
+                   start_time: float = DEFAULT_START_TIME) -> Path:
+    """Write demonstrations to a new bag as one ``geometry_msgs/msg/PoseStamped`` stream.
+
+    Args:
+        path: the bag directory to create (it must not exist).
+        topic: the topic name, e.g. ``'/pose'``.
+        demos: Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
+            ``n == len(dims)``, times ``(T,)`` in s.
+        dims: the axis each position column is written to; the other axes are 0.
+        frame_id: the header frame of every pose.
+        storage: ``'mcap'`` or ``'sqlite3'``.
+        gap_s: s of silence between consecutive demonstrations; keep it above the reader's
+            gap (by default max(0.5 s, 20 sampling periods)) so they are split again.
+        start_time: stamp of the first pose, s since the epoch.
+
+    Returns:
+        The bag path. Each pose is written at its header stamp.
+
+    Raises:
+        ValueError: invalid demonstrations, dims, storage or gap_s. BagError: the path exists.
+    """
+    if not np.isfinite(gap_s) or gap_s <= 0:
+        raise ValueError(f'gap_s must be a positive number of seconds, got {gap_s}')
+    path, axes, demos = _prepare(path, demos, dims, storage)
+
+    def messages():
+        offset = int(round(start_time * 1e9))
+        for demo in demos:
+            stamps = offset + _relative_ns(demo)
+            for point, stamp in zip(demo.positions, stamps):
+                yield stamp, _make_pose(point, axes, stamp, frame_id)
+            offset = int(stamps[-1]) + int(round(gap_s * 1e9))
+
+    _write(path, topic, POSE_TYPE, storage, messages())
+    return path
+
+
+def write_demonstrations_bag(path, demos, topic: str = '/demonstrations',
+                             dims: Sequence[str] = ('x', 'y', 'z'), frame_id: str = 'world',
+                             storage: str = 'mcap') -> Path:
+    """Persist demonstrations as a Path bag (see :func:`write_path_bag`), e.g. for the trainer.
+
+    The default topic and dims match what ``read_bag_demonstrations(path, '/demonstrations')``
+    reads back.
+    """
+    return write_path_bag(path, topic, demos, dims=dims, frame_id=frame_id, storage=storage)
