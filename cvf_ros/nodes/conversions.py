@@ -1,0 +1,239 @@
+"""
+Pure conversions between ROS messages and numpy arrays, with validation.
+
+Every function here either returns clean float arrays or raises ValueError with a reason a
+user can act on (which pose, which axis, what was wrong). Nodes catch the ValueError and log a
+throttled warning, so one bad message never stops a node.
+
+``dims`` is a sequence of axis names out of ``('x', 'y', 'z')``, e.g. ``('x', 'y')``: it says
+which Cartesian axes of a pose the learned field lives on. Positions are in metres (or whatever
+length unit the publisher uses), times in seconds, velocities in that unit per second.
+"""
+
+import math
+from typing import Optional, Sequence, Tuple
+
+from builtin_interfaces.msg import Time
+from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from nav_msgs.msg import Path
+import numpy as np
+
+AXES = ('x', 'y', 'z')
+
+# Quaternions much shorter than unit length are garbage (typically an unset orientation).
+MIN_QUATERNION_NORM = 1e-3
+
+
+def check_dims(dims: Sequence[str]) -> Tuple[int, ...]:
+    """
+    Validate axis names and return their indices into ``(x, y, z)``.
+
+    :param dims: non-empty sequence of distinct names from ``('x', 'y', 'z')``.
+    :returns: tuple of ints, e.g. ``('x', 'z') -> (0, 2)``.
+    """
+    dims = [str(d) for d in dims]
+    if not dims:
+        raise ValueError('dims is empty: name at least one axis out of x, y, z')
+    bad = [d for d in dims if d not in AXES]
+    if bad:
+        raise ValueError(f'dims {dims}: unknown axis {bad[0]!r}, expected names out of x, y, z')
+    if len(set(dims)) != len(dims):
+        raise ValueError(f'dims {dims}: an axis is named twice')
+    return tuple(AXES.index(d) for d in dims)
+
+
+def stamp_to_seconds(stamp: Time) -> float:
+    """Convert a builtin_interfaces/Time to seconds (float)."""
+    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+def seconds_to_stamp(seconds: float) -> Time:
+    """Convert seconds (float, >= 0) to a builtin_interfaces/Time."""
+    if not math.isfinite(seconds) or seconds < 0.0:
+        raise ValueError(f'time {seconds} s is not a valid stamp (finite and >= 0 needed)')
+    sec = int(math.floor(seconds))
+    nanosec = min(int(round((seconds - sec) * 1e9)), 999_999_999)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def point_to_array(point) -> np.ndarray:
+    """Convert a geometry_msgs Point or Vector3 to a (3,) array (not validated)."""
+    return np.array([point.x, point.y, point.z], dtype=float)
+
+
+def _check_frame(frame: str, expected: str, what: str) -> None:
+    # An empty expected frame means 'accept any'; an empty message frame cannot be checked.
+    if expected and frame != expected:
+        raise ValueError(f'{what} is in frame {frame!r}, expected {expected!r}')
+
+
+def _check_pose(pose, what: str) -> np.ndarray:
+    """Return the (3,) position of a geometry_msgs/Pose after checking it and its orientation."""
+    position = point_to_array(pose.position)
+    if not np.isfinite(position).all():
+        raise ValueError(f'{what} has a non-finite position {position.tolist()}')
+    q = pose.orientation
+    quaternion = np.array([q.x, q.y, q.z, q.w], dtype=float)
+    if not np.isfinite(quaternion).all():
+        raise ValueError(f'{what} has a non-finite orientation {quaternion.tolist()}')
+    if np.linalg.norm(quaternion) < MIN_QUATERNION_NORM:
+        raise ValueError(f'{what} has a zero-norm orientation quaternion (unset orientation? '
+                         'use w = 1 for identity)')
+    return position
+
+
+def pose_to_position(msg: PoseStamped, expected_frame: str = '') -> np.ndarray:
+    """
+    Convert a PoseStamped to its full (3,) position [x, y, z], validated.
+
+    :param msg: the pose.
+    :param expected_frame: required ``header.frame_id``; '' accepts any frame.
+    """
+    _check_frame(msg.header.frame_id, expected_frame, 'pose')
+    return _check_pose(msg.pose, 'pose')
+
+
+def pose_to_vector(msg: PoseStamped, dims: Sequence[str], expected_frame: str = '') -> np.ndarray:
+    """Convert a PoseStamped to its (n,) position on ``dims``, validated like pose_to_position."""
+    index = check_dims(dims)
+    return pose_to_position(msg, expected_frame)[list(index)]
+
+
+def path_to_arrays(msg: Path, dims: Sequence[str],
+                   expected_frame: str = '') -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Convert a nav_msgs/Path to (positions (T, n), times (T,) seconds).
+
+    Times come from ``poses[i].header.stamp``. A pose with an empty frame inherits the path's
+    frame; any other frame must equal it (and ``expected_frame`` if given). Time ordering and
+    sample counts are checked later by ``validate_demonstration``.
+    """
+    index = list(check_dims(dims))
+    frame = msg.header.frame_id
+    _check_frame(frame, expected_frame, 'path')
+    if not msg.poses:
+        raise ValueError('path has no poses')
+    positions = np.empty((len(msg.poses), len(index)))
+    times = np.empty(len(msg.poses))
+    for i, pose in enumerate(msg.poses):
+        pose_frame = pose.header.frame_id
+        if pose_frame and pose_frame != frame:
+            raise ValueError(f'pose {i} is in frame {pose_frame!r}, the path in {frame!r}')
+        positions[i] = _check_pose(pose.pose, f'pose {i}')[index]
+        times[i] = stamp_to_seconds(pose.header.stamp)
+    if not np.any(times != times[0]):
+        raise ValueError('path poses all carry the same timestamp: poses[i].header.stamp must '
+                         'give the timing of the demonstration')
+    return positions, times
+
+
+def path_to_demonstration(msg: Path, dims: Sequence[str], expected_frame: str = '',
+                          name: str = ''):
+    """Convert a nav_msgs/Path to a validated Demonstration (positions on ``dims``, times s)."""
+    positions, times = path_to_arrays(msg, dims, expected_frame)
+    return validate_demonstration(Demonstration(positions, times, name=name))
+
+
+def velocity_to_twist(velocity: np.ndarray, dims: Sequence[str], stamp: Time,
+                      frame_id: str) -> TwistStamped:
+    """Convert an (n,) velocity on ``dims`` to a TwistStamped (other axes, angular: zero)."""
+    index = check_dims(dims)
+    velocity = np.asarray(velocity, dtype=float).reshape(-1)
+    if velocity.shape[0] != len(index):
+        raise ValueError(f'velocity has {velocity.shape[0]} components, dims {list(dims)}')
+    if not np.isfinite(velocity).all():
+        raise ValueError(f'velocity {velocity.tolist()} is not finite')
+    msg = TwistStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    full = [0.0, 0.0, 0.0]
+    for i, value in zip(index, velocity):
+        full[i] = float(value)
+    msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z = full
+    return msg
+
+
+def twist_to_velocity(msg: TwistStamped, expected_frame: str = '') -> np.ndarray:
+    """
+    Convert a TwistStamped to its (3,) linear velocity, validated (finite, frame).
+
+    The angular part is ignored (the simulated end effector only translates) but still has to
+    be finite, since a NaN anywhere means the sender is broken.
+    """
+    if msg.header.frame_id:
+        _check_frame(msg.header.frame_id, expected_frame, 'twist')
+    linear = point_to_array(msg.twist.linear)
+    angular = point_to_array(msg.twist.angular)
+    if not (np.isfinite(linear).all() and np.isfinite(angular).all()):
+        raise ValueError(f'twist is not finite (linear {linear.tolist()}, '
+                         f'angular {angular.tolist()})')
+    return linear
+
+
+def rollout_to_path(points: np.ndarray, dims: Sequence[str], stamp: Time, frame_id: str,
+                    base: Optional[np.ndarray] = None, dt: float = 0.0) -> Path:
+    """
+    Convert an (N, n) rollout on ``dims`` to a nav_msgs/Path.
+
+    :param points: (N, n) positions along the rollout.
+    :param dims: the axes of ``points``.
+    :param stamp: header stamp of the path and of pose 0.
+    :param frame_id: frame of the path.
+    :param base: (3,) position giving the axes not in ``dims`` (default zeros).
+    :param dt: seconds between consecutive points; pose i is stamped ``stamp + i dt``.
+    """
+    index = list(check_dims(dims))
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != len(index):
+        raise ValueError(f'rollout has shape {points.shape}, expected (N, {len(index)})')
+    if not np.isfinite(points).all():
+        raise ValueError('rollout is not finite')
+    full = np.zeros((points.shape[0], 3))
+    if base is not None:
+        full[:] = np.asarray(base, dtype=float).reshape(3)
+    full[:, index] = points
+    start = stamp_to_seconds(stamp)
+    msg = Path()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    for i, (x, y, z) in enumerate(full):
+        pose = PoseStamped()
+        pose.header.stamp = seconds_to_stamp(start + i * dt) if dt > 0.0 else stamp
+        pose.header.frame_id = frame_id
+        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = x, y, z
+        pose.pose.orientation.w = 1.0
+        msg.poses.append(pose)
+    return msg
+
+
+def demonstration_to_path(positions: np.ndarray, times: np.ndarray, dims: Sequence[str],
+                          frame_id: str, base: Optional[np.ndarray] = None) -> Path:
+    """
+    Convert (T, n) positions at (T,) times (seconds) to a nav_msgs/Path, one stamp per pose.
+
+    The inverse of :func:`path_to_arrays`; used to send demonstrations to the trainer.
+    """
+    index = list(check_dims(dims))
+    positions = np.asarray(positions, dtype=float)
+    times = np.asarray(times, dtype=float).reshape(-1)
+    if positions.ndim != 2 or positions.shape[1] != len(index):
+        raise ValueError(f'positions have shape {positions.shape}, expected (T, {len(index)})')
+    if times.shape[0] != positions.shape[0]:
+        raise ValueError(f'{positions.shape[0]} positions but {times.shape[0]} times')
+    full = np.zeros((positions.shape[0], 3))
+    if base is not None:
+        full[:] = np.asarray(base, dtype=float).reshape(3)
+    full[:, index] = positions
+    msg = Path()
+    msg.header.frame_id = frame_id
+    for (x, y, z), t in zip(full, times):
+        pose = PoseStamped()
+        pose.header.stamp = seconds_to_stamp(float(t))
+        pose.header.frame_id = frame_id
+        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = x, y, z
+        pose.pose.orientation.w = 1.0
+        msg.poses.append(pose)
+    if msg.poses:
+        msg.header.stamp = msg.poses[0].header.stamp
+    return msg

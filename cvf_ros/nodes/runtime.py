@@ -1,0 +1,41 @@
+"""Start-up and clean shut-down shared by the node executables."""
+
+import sys
+from typing import Callable, Optional
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+
+def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None) -> int:
+    """
+    Create a node, spin it until SIGINT/SIGTERM, tear it down; return the exit code.
+
+    :param make_node: ``() -> Node``; may raise SystemExit(code) for invalid parameters.
+    :param make_executor: ``() -> Executor``, default a SingleThreadedExecutor.
+    :param args: ROS command-line arguments, default ``sys.argv``.
+    :returns: 0 after a requested shut-down, the SystemExit code of a refused start-up.
+    """
+    rclpy.init(args=sys.argv if args is None else args)
+    node = None
+    code = 0
+    try:
+        node = make_node()
+        executor = make_executor() if make_executor is not None else SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            executor.spin()
+        finally:
+            executor.shutdown(timeout_sec=1.0)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # the normal way to stop a node
+    except SystemExit as stop:
+        code = stop.code if isinstance(stop.code, int) else 1
+    finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

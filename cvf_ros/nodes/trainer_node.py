@@ -1,0 +1,364 @@
+"""
+cvf_trainer: collects demonstrations and learns a contracting vector field from them.
+
+Demonstrations come from the bags in ``bag_paths`` (read at start-up), from ``demonstrations``
+(nav_msgs/Path, one message = one demonstration, timed by ``poses[i].header.stamp``) and from
+``pose`` (geometry_msgs/PoseStamped) recorded between ``~/start_recording`` and
+``~/stop_recording``. Each one is validated on arrival; a bad one is rejected with its reason
+(logged, and listed in the next ``~/retrain`` answer) and the good ones are kept.
+
+``~/retrain`` fits a field on every demonstration held. It runs in its own callback group on a
+multi-threaded executor, so the node keeps taking demonstrations and answering the other services
+meanwhile; a second ``~/retrain`` while one runs is answered at once with "busy". On success the
+model is written atomically to ``model_path`` and its bytes are published on ``model``
+(reliable, transient local, depth 1, so late subscribers get it); on failure the answer gives the
+reason and the previous model stays.
+"""
+
+import array
+import os
+import tempfile
+import threading
+import time
+from typing import List, Optional
+
+from cvf_ros.data.bags import read_bag_demonstrations
+from cvf_ros.learning.cone_program import SolverError
+from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.nodes.conversions import (check_dims, path_to_demonstration, pose_to_vector,
+                                       stamp_to_seconds)
+from cvf_ros.nodes.params import declare_or_exit, Spec
+from cvf_ros.nodes.runtime import run
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+import numpy as np
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
+                       ReliabilityPolicy)
+from std_msgs.msg import UInt8MultiArray
+from std_srvs.srv import Trigger
+
+KERNELS = ('auto', 'curl_free', 'gaussian_separable')
+
+# Rejection reasons listed in full in a ~/retrain answer; the rest are only counted.
+MAX_REASONS_IN_ANSWER = 3
+
+
+def _check_dims(value, _pending):
+    try:
+        check_dims(value)
+    except ValueError as error:
+        return str(error)
+    return None
+
+
+PARAMETERS = (
+    Spec('bag_paths', [], 'rosbag2 bags (directories or .mcap/.db3 files) whose demonstrations '
+         'are loaded at start-up.', item_type=str, read_only=True),
+    Spec('bag_topic', '/demonstrations', 'Topic read from the bags: nav_msgs/msg/Path (one '
+         'demonstration per message) or geometry_msgs/msg/PoseStamped (split at time gaps).',
+         read_only=True),
+    Spec('dims', ['x', 'y', 'z'], 'Axes of the poses the field is learned on (names out of x, '
+         'y, z); saved in the model so the policy can check it.', item_type=str,
+         read_only=True, check=_check_dims),
+    Spec('frame_id', '', 'Frame demonstrations must be in; empty: the first demonstration '
+         'received sets it. Saved in the model.', read_only=True),
+    Spec('model_path', '', 'Where the model file is written (atomically) after each retrain; '
+         'empty: only published on the model topic.'),
+    Spec('kernel', 'auto', 'Matrix-valued kernel: curl_free (a gradient field), '
+         'gaussian_separable, or auto (chosen by held-out validation).', choices=KERNELS),
+    Spec('n_features', 200, 'Number of random Fourier features.', minimum=1, maximum=100000),
+    Spec('bandwidth', 0.0, 'Kernel bandwidth in units of the RMS distance of the demonstrations '
+         'to the goal; 0 = chosen from the data.', minimum=0.0),
+    Spec('regularization', -1.0, 'Ridge weight relative to the mean squared demonstrated '
+         'velocity; negative = chosen from the data (0 is no regularisation).'),
+    Spec('tau', 0.5, 'Contraction rate in units of 1 / (mean demonstration duration).',
+         minimum=0.0),
+    Spec('n_contraction_points', 250, 'Points where the contraction constraint is imposed; 0 = '
+         'plain regression.', minimum=0, maximum=100000),
+    Spec('seed', 0, 'Seed of the random features and contraction points; -1 = random.',
+         minimum=-1),
+    Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
+         read_only=True),
+)
+
+
+def write_atomically(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same directory and os.replace."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix='.' + os.path.basename(path) + '.', suffix='.tmp',
+                               dir=directory)
+    try:
+        with os.fdopen(fd, 'wb') as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        # Readers (a policy's ~/reload) see the old file or the new one, never a partial one.
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _one_line(text) -> str:
+    return ' '.join(str(text).split())
+
+
+class TrainerNode(Node):
+    """Holds demonstrations, learns fields on ~/retrain, publishes them; see module docstring."""
+
+    def __init__(self):
+        super().__init__('cvf_trainer')
+        self.params = declare_or_exit(self, PARAMETERS)
+        self._dims = list(self.params['dims'])
+        self._lock = threading.Lock()            # guards the fields below
+        self._demos: List[Demonstration] = []
+        self._rejected: List[str] = []           # reasons since the last retrain answer
+        self._frame = self.params['frame_id']
+        self._received = 0                       # Path messages seen, for names
+        self._recorded = 0                       # recordings kept, for names
+        self._recording: Optional[list] = None   # [(t s, (n,) position)] while recording
+        self._recording_frame = ''
+        self._retraining = threading.Lock()      # held while a fit runs
+        self._field = None
+
+        model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._model_pub = self.create_publisher(UInt8MultiArray, 'model', model_qos)
+        self.create_subscription(Path, 'demonstrations', self._on_path, 50)
+        self.create_subscription(PoseStamped, 'pose', self._on_pose, qos_profile_sensor_data)
+        self.create_service(Trigger, '~/start_recording', self._on_start_recording)
+        self.create_service(Trigger, '~/stop_recording', self._on_stop_recording)
+        self.create_service(Trigger, '~/clear_demonstrations', self._on_clear)
+        # Reentrant, so a second call can be answered "busy" while the first one fits.
+        self._retrain_group = ReentrantCallbackGroup()
+        self.create_service(Trigger, '~/retrain', self._on_retrain,
+                            callback_group=self._retrain_group)
+
+        self._publish_saved_model()
+        self._load_bags()
+        self._start_timer = None
+        if self.params['train_on_start']:
+            self._start_timer = self.create_timer(0.1, self._train_on_start,
+                                                  callback_group=self._retrain_group)
+        self.get_logger().info(f'holding {len(self._demos)} demonstrations on {self._dims}; '
+                               'call ~/retrain to learn a field')
+
+    # -- start-up ------------------------------------------------------------------------------
+
+    def _publish_saved_model(self) -> None:
+        """Re-publish the model already at model_path, so policies get it after a restart."""
+        path = self.params['model_path']
+        if not path or not os.path.exists(path):
+            return
+        try:
+            field = ContractingVectorField.load(path)
+        except Exception as error:
+            self.get_logger().warn(f'not publishing the existing {path}: {error}')
+            return
+        self._field = field
+        self._publish(field.to_bytes())
+        self.get_logger().info(f'published the existing model {path}')
+
+    def _load_bags(self) -> None:
+        for path in self.params['bag_paths']:
+            try:
+                demos, rejected = read_bag_demonstrations(path, self.params['bag_topic'],
+                                                          dims=self._dims)
+            except ValueError as error:   # BagError, bad dims
+                self._reject(f'bag {path}', error)
+                continue
+            for reason in rejected:
+                self._reject(f'bag {path}', reason)
+            with self._lock:
+                self._demos.extend(demos)
+            self.get_logger().info(f'loaded {len(demos)} demonstrations from {path} '
+                                   f'({len(rejected)} rejected)')
+
+    def _train_on_start(self) -> None:
+        self._start_timer.cancel()
+        ok, message = self._guarded_retrain()
+        (self.get_logger().info if ok else self.get_logger().error)(
+            f'retrain on start: {message}')
+
+    # -- demonstrations ------------------------------------------------------------------------
+
+    def _reject(self, what: str, reason) -> None:
+        message = _one_line(f'{what}: {reason}')
+        with self._lock:
+            self._rejected.append(message)
+        self.get_logger().warn(f'rejected {message}')
+
+    def _keep(self, demo: Demonstration, frame: str) -> int:
+        with self._lock:
+            if frame and not self._frame:
+                self._frame = frame
+            self._demos.append(demo)
+            count = len(self._demos)
+        self.get_logger().info(f'kept {demo.name}: {demo.n_samples} samples over '
+                               f'{demo.duration:.3g} s ({count} held)')
+        return count
+
+    def _on_path(self, msg: Path) -> None:
+        name = f'demonstrations[{self._received}]'
+        self._received += 1
+        try:
+            demo = path_to_demonstration(msg, self._dims, self._frame, name=name)
+        except ValueError as error:
+            self._reject(name, error)
+            return
+        self._keep(demo, msg.header.frame_id)
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        samples = self._recording
+        if samples is None:
+            return
+        try:
+            position = pose_to_vector(msg, self._dims, self._recording_frame or self._frame)
+        except ValueError as error:
+            self.get_logger().warn(f'recording: ignoring pose: {error}',
+                                   throttle_duration_sec=2.0)
+            return
+        stamp = stamp_to_seconds(msg.header.stamp)
+        if stamp == 0.0:   # an unstamped pose: its arrival time is the best timing there is
+            stamp = self.get_clock().now().nanoseconds * 1e-9
+        if samples and stamp <= samples[-1][0]:
+            self.get_logger().warn('recording: ignoring a pose whose stamp does not increase',
+                                   throttle_duration_sec=2.0)
+            return
+        if not samples:
+            self._recording_frame = msg.header.frame_id
+        samples.append((stamp, position))
+
+    def _on_start_recording(self, _request, response):
+        if self._recording is not None:
+            response.success = False
+            response.message = f'already recording ({len(self._recording)} poses so far)'
+            return response
+        self._recording_frame = ''
+        self._recording = []
+        response.success = True
+        response.message = f'recording pose on {self._dims}'
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_stop_recording(self, _request, response):
+        samples, self._recording = self._recording, None
+        if samples is None:
+            response.success, response.message = False, 'not recording'
+            return response
+        name = f'recording[{self._recorded}]'
+        try:
+            if not samples:
+                raise ValueError('no valid pose arrived while recording')
+            times = np.array([t for t, _ in samples])
+            positions = np.array([p for _, p in samples])
+            demo = validate_demonstration(
+                Demonstration(positions, times - times[0], name=name))
+        except ValueError as error:
+            self._reject(name, error)
+            response.success, response.message = False, _one_line(f'{name} rejected: {error}')
+            return response
+        self._recorded += 1
+        count = self._keep(demo, self._recording_frame)
+        response.success = True
+        response.message = (f'kept {name}: {demo.n_samples} poses over {demo.duration:.3g} s; '
+                            f'{count} demonstrations held')
+        return response
+
+    def _on_clear(self, _request, response):
+        with self._lock:
+            count = len(self._demos)
+            self._demos = []
+            self._rejected = []
+            self._frame = self.params['frame_id']
+        response.success = True
+        response.message = f'forgot {count} demonstrations'
+        self.get_logger().info(response.message)
+        return response
+
+    # -- training ------------------------------------------------------------------------------
+
+    def _on_retrain(self, _request, response):
+        response.success, response.message = self._guarded_retrain()
+        return response
+
+    def _guarded_retrain(self):
+        if not self._retraining.acquire(blocking=False):
+            return False, 'busy: a retrain is already running'
+        try:
+            return self._retrain()
+        except Exception as error:  # never let a fit take the node down
+            return False, _one_line(f'retrain failed unexpectedly: {type(error).__name__}: '
+                                    f'{error}; previous model kept')
+        finally:
+            self._retraining.release()
+
+    def _settings(self) -> dict:
+        p = self.params
+        return {
+            'kernel': p['kernel'], 'n_features': p['n_features'],
+            'bandwidth': p['bandwidth'] if p['bandwidth'] > 0.0 else None,
+            'regularization': p['regularization'] if p['regularization'] >= 0.0 else None,
+            'tau': p['tau'], 'n_contraction_points': p['n_contraction_points'],
+            'seed': p['seed'] if p['seed'] >= 0 else None,
+        }
+
+    def _retrain(self):
+        """Fit on a snapshot of the demonstrations; return (success, one-line message)."""
+        with self._lock:
+            demos = list(self._demos)
+            rejected, self._rejected = self._rejected, []
+            frame = self._frame
+        notes = ''
+        if rejected:
+            notes = f'; rejected {len(rejected)}: ' + ' | '.join(rejected[:MAX_REASONS_IN_ANSWER])
+            if len(rejected) > MAX_REASONS_IN_ANSWER:
+                notes += f' | and {len(rejected) - MAX_REASONS_IN_ANSWER} more'
+        kept = 'previous model kept' if self._field is not None else 'no model yet'
+        if not demos:
+            return False, f'no demonstrations held; {kept}{notes}'
+        settings = self._settings()
+        self.get_logger().info(f'fitting on {len(demos)} demonstrations with {settings}')
+        started = time.monotonic()
+        try:
+            field = ContractingVectorField(progress=self.get_logger().info, **settings)
+            field.fit(demos)
+        except (ValueError, SolverError) as error:
+            return False, _one_line(f'fit failed: {error}; {kept}{notes}')
+        field.annotations['dims'] = list(self._dims)
+        field.annotations['frame_id'] = frame
+        data = field.to_bytes()
+        saved = ''
+        path = self.params['model_path']
+        if path:
+            try:
+                write_atomically(path, data)
+            except OSError as error:
+                return False, _one_line(f'fitted, but cannot write {path}: {error}; {kept}')
+            saved = f', saved to {path}'
+        self._field = field
+        self._publish(data)
+        elapsed = time.monotonic() - started
+        return True, _one_line(f'{field.summary()}; fitted in {elapsed:.2f} s{saved}, '
+                               f'published {len(data)} bytes on model{notes}')
+
+    def _publish(self, data: bytes) -> None:
+        msg = UInt8MultiArray()
+        msg.data = array.array('B', data)
+        self._model_pub.publish(msg)
+
+
+def main(args=None) -> int:
+    """Run the cvf_trainer node until shut down."""
+    return run(TrainerNode, make_executor=lambda: MultiThreadedExecutor(num_threads=4),
+               args=args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
