@@ -1,0 +1,165 @@
+"""Demonstrations: validated positions and timestamps, and the velocities estimated from them.
+
+A demonstration is what a robot is shown once: positions ``(T, n)`` in any length unit, at
+strictly increasing times ``(T,)`` in seconds. Recorded poses carry no velocities, so they are
+estimated here by local quadratic fits over the real timestamps (robust to sampling jitter and to
+measurement noise, unlike finite differences).
+"""
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+MIN_SAMPLES = 3
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """One demonstrated motion.
+
+    Attributes:
+        positions: (T, n) positions, any length unit (the field is learned scale-free).
+        times: (T,) strictly increasing timestamps, seconds.
+        velocities: optional (T, n) measured velocities, length unit per second; estimated
+            from positions and times when None.
+        name: a label used in error messages and summaries.
+    """
+
+    positions: np.ndarray
+    times: np.ndarray
+    velocities: Optional[np.ndarray] = None
+    name: str = ''
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def n_dims(self) -> int:
+        return int(self.positions.shape[1])
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1] - self.times[0])
+
+    def velocity_estimate(self) -> np.ndarray:
+        """(T, n) velocities: the measured ones if given, else estimated from positions."""
+        if self.velocities is not None:
+            return self.velocities
+        return estimate_velocities(self.positions, self.times)
+
+
+def _label(index: int, name: str) -> str:
+    return f'demonstration {index}' + (f' ({name})' if name else '')
+
+
+def validate_demonstration(demo, index: int = 0) -> Demonstration:
+    """Return ``demo`` as a checked :class:`Demonstration` with float arrays.
+
+    Accepts a Demonstration or a ``(positions, times)`` / ``(positions, times, velocities)``
+    tuple. Raises ValueError naming the demonstration and the sample that is wrong.
+    """
+    if isinstance(demo, Demonstration):
+        positions, times, velocities, name = demo.positions, demo.times, demo.velocities, demo.name
+    elif isinstance(demo, (tuple, list)) and len(demo) in (2, 3):
+        positions, times = demo[0], demo[1]
+        velocities = demo[2] if len(demo) == 3 else None
+        name = ''
+    else:
+        raise ValueError(f'{_label(index, "")}: expected a Demonstration or a (positions, times) '
+                         f'pair, got {type(demo).__name__}')
+    label = _label(index, name)
+    try:
+        positions = np.array(positions, dtype=float)
+        times = np.array(times, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f'{label}: positions and times must be numeric arrays ({error})') from None
+    if positions.ndim == 1:
+        positions = positions[:, None]
+    if positions.ndim != 2:
+        raise ValueError(f'{label}: positions must have shape (T, n), got {positions.shape}')
+    n_samples = positions.shape[0]
+    if positions.shape[1] < 1:
+        raise ValueError(f'{label}: positions have no dimensions')
+    if n_samples < MIN_SAMPLES:
+        raise ValueError(f'{label}: has {n_samples} samples, at least {MIN_SAMPLES} are needed')
+    if times.shape[0] != n_samples:
+        raise ValueError(f'{label}: {n_samples} positions but {times.shape[0]} timestamps')
+    _check_finite(positions, label, 'position')
+    _check_finite(times, label, 'timestamp')
+    steps = np.diff(times)
+    bad = np.flatnonzero(steps <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise ValueError(f'{label}, sample {i}: timestamps must be strictly increasing '
+                         f'(t[{i}] = {times[i]:.9g} <= t[{i - 1}] = {times[i - 1]:.9g})')
+    if velocities is not None:
+        velocities = np.array(velocities, dtype=float)
+        if velocities.ndim == 1:
+            velocities = velocities[:, None]
+        if velocities.shape != positions.shape:
+            raise ValueError(f'{label}: velocities have shape {velocities.shape}, positions '
+                             f'{positions.shape}')
+        _check_finite(velocities, label, 'velocity')
+    return Demonstration(positions, times, velocities, name)
+
+
+def _check_finite(values: np.ndarray, label: str, what: str) -> None:
+    finite = np.isfinite(values)
+    if not finite.all():
+        flat = np.flatnonzero(~finite.reshape(values.shape[0], -1).all(axis=1))
+        i = int(flat[0])
+        raise ValueError(f'{label}, sample {i}: {what} is not finite ({values[i]})')
+
+
+def validate_demonstrations(demos: Sequence) -> list:
+    """Validate a list of demonstrations of one common dimension; return Demonstration objects."""
+    if isinstance(demos, (Demonstration, np.ndarray)):
+        raise ValueError('expected a list of demonstrations, got a single '
+                         f'{type(demos).__name__}')
+    try:
+        demos = list(demos)
+    except TypeError:
+        raise ValueError(f'expected a list of demonstrations, got {type(demos).__name__}') from None
+    if not demos:
+        raise ValueError('no demonstrations given: at least one is needed')
+    checked = [validate_demonstration(d, i) for i, d in enumerate(demos)]
+    n = checked[0].n_dims
+    for i, demo in enumerate(checked):
+        if demo.n_dims != n:
+            raise ValueError(f'{_label(i, demo.name)}: has {demo.n_dims} dimensions, '
+                             f'demonstration 0 has {n}')
+    return checked
+
+
+def estimate_velocities(positions: np.ndarray, times: np.ndarray,
+                        half_window: Optional[int] = None) -> np.ndarray:
+    """Velocities by a local quadratic least-squares fit around each sample.
+
+    Args:
+        positions: (T, n) positions.
+        times: (T,) strictly increasing times, seconds.
+        half_window: samples on each side of the fit window; default scales with T
+            (between 2 and 15), which smooths noise without flattening the motion.
+
+    Returns:
+        (T, n) velocities, position unit per second. The fit uses the real timestamps, so
+        irregular sampling (jitter, dropped messages) does not bias the estimate.
+    """
+    positions = np.asarray(positions, dtype=float)
+    times = np.asarray(times, dtype=float)
+    n_samples = positions.shape[0]
+    if half_window is None:
+        half_window = int(np.clip(n_samples // 100, 2, 15))
+    width = min(2 * half_window + 1, n_samples)
+    # Windows are shifted (not clipped) at the ends so each keeps `width` distinct samples.
+    starts = np.clip(np.arange(n_samples) - width // 2, 0, n_samples - width)
+    idx = starts[:, None] + np.arange(width)[None, :]
+    scale = max(float(times[-1] - times[0]), 1e-12)
+    dt = (times[idx] - times[:, None]) / scale                    # (T, w), dimensionless
+    basis = np.stack([np.ones_like(dt), dt, dt * dt], axis=2)     # (T, w, 3)
+    normal = np.einsum('twi,twj->tij', basis, basis)              # (T, 3, 3)
+    rhs = np.einsum('twi,twn->tin', basis, positions[idx])        # (T, 3, n)
+    coef = np.linalg.solve(normal + 1e-12 * np.eye(3), rhs)
+    return coef[:, 1, :] / scale

@@ -1,0 +1,468 @@
+"""``ContractingVectorField``: the estimator, scikit-learn style.
+
+Learning happens in normalised coordinates so that no setting depends on units::
+
+    x~ = (x - goal) / length_scale        t~ = t / time_scale
+    f(x) = (length_scale / time_scale) f~(x~)
+
+``length_scale`` is the RMS distance of the demonstration samples to the goal and ``time_scale``
+the mean demonstration duration. ``bandwidth`` is therefore in units of ``length_scale`` and
+``tau`` in units of ``1 / time_scale``; the same defaults work for LASA in millimetres and the
+same motion in metres. The field is learned relative to the goal, so moving the goal
+(``with_goal``) translates it.
+"""
+
+import copy
+import json
+import time
+from typing import Optional
+
+import numpy as np
+
+from cvf_ros.learning import model_file
+from cvf_ros.learning.cone_program import (ContractionProblem, SOLVED, SolverError,
+                                           solve_closed_form, solve_cvxpy, solve_scs)
+from cvf_ros.learning.demonstrations import validate_demonstrations
+from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
+
+SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
+DEFAULT_TAU = 0.5
+
+
+class ContractingVectorField:
+    """A vector field ``x' = f(x)`` learned from demonstrations, vanishing at the goal and
+    contracting (symmetric Jacobian <= -tau I) at the constraint points.
+
+    Args:
+        kernel: 'curl_free' (a gradient flow, f = -grad V), 'gaussian_separable', or 'auto'
+            (chosen by held-out validation).
+        n_features: parameters D of the field (curl-free: D frequencies; Gaussian separable:
+            D / n frequencies, each with an n-vector of weights).
+        bandwidth: kernel bandwidth in units of the demonstrations' RMS distance to the goal;
+            None = chosen by held-out validation.
+        regularization: lambda of ``lambda |theta|^2``, relative to the mean squared
+            demonstrated velocity; None = chosen by held-out validation.
+        tau: contraction rate in units of 1 / (mean demonstration duration).
+        n_contraction_points: points where the LMI is imposed; 0 = plain regression.
+        seed: seed of the random features and of the contraction point sample.
+        slack_penalty: weight of the mean LMI slack; <= 0 makes the LMIs hard constraints.
+        solver: 'scs' (direct SCS, default), 'clarabel' or 'cvxpy-scs' (through cvxpy).
+        solver_eps: SCS absolute and relative tolerance.
+        max_iters: SCS iteration cap.
+        progress: optional callable(str) told about long steps (selection, solve).
+
+    Attributes set by ``fit``: ``kernel_``, ``bandwidth_``, ``regularization_``, ``tau_``,
+    ``goal_`` (n,), ``equilibria_`` (k, n) user units, ``length_scale_``, ``time_scale_``,
+    ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``fit_report_`` (dict).
+    ``annotations`` is a free dict of JSON-able extras (e.g. ``dims``, ``frame_id``) that is
+    saved with the model.
+    """
+
+    def __init__(self, kernel: str = 'auto', n_features: int = 200,
+                 bandwidth: Optional[float] = None, regularization: Optional[float] = None,
+                 tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
+                 slack_penalty: float = 1e2, solver: str = 'scs', solver_eps: float = 1e-4,
+                 max_iters: int = 20000, progress=None):
+        self.kernel = kernel
+        self.n_features = n_features
+        self.bandwidth = bandwidth
+        self.regularization = regularization
+        self.tau = tau
+        self.n_contraction_points = n_contraction_points
+        self.seed = seed
+        self.slack_penalty = slack_penalty
+        self.solver = solver
+        self.solver_eps = solver_eps
+        self.max_iters = max_iters
+        self.progress = progress
+        self.annotations = {}
+
+    # -- settings ------------------------------------------------------------------------------
+
+    def get_params(self) -> dict:
+        """The constructor settings (scikit-learn convention)."""
+        return {name: getattr(self, name) for name in (
+            'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
+            'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
+            'max_iters')}
+
+    def _check_settings(self) -> None:
+        if self.kernel not in KERNELS + ('auto',):
+            raise ValueError(f'kernel must be one of {KERNELS + ("auto",)}, got {self.kernel!r}')
+        if int(self.n_features) < 1:
+            raise ValueError(f'n_features must be >= 1, got {self.n_features}')
+        if self.bandwidth is not None and not (np.isfinite(self.bandwidth)
+                                               and self.bandwidth > 0):
+            raise ValueError(f'bandwidth must be > 0, got {self.bandwidth}')
+        if self.regularization is not None and not (np.isfinite(self.regularization)
+                                                    and self.regularization >= 0):
+            raise ValueError(f'regularization must be >= 0, got {self.regularization}')
+        if not (np.isfinite(self.tau) and self.tau >= 0):
+            raise ValueError(f'tau must be >= 0, got {self.tau}')
+        if int(self.n_contraction_points) < 0:
+            raise ValueError('n_contraction_points must be >= 0, got '
+                             f'{self.n_contraction_points}')
+        if self.solver not in SOLVERS:
+            raise ValueError(f'solver must be one of {SOLVERS}, got {self.solver!r}')
+
+    def _say(self, message: str) -> None:
+        if self.progress is not None:
+            self.progress(message)
+
+    # -- fitting -------------------------------------------------------------------------------
+
+    def fit(self, demonstrations, goal=None, equilibria=None) -> 'ContractingVectorField':
+        """Learn the field.
+
+        Args:
+            demonstrations: list of Demonstration or (positions (T, n), times (T,)) pairs.
+            goal: (n,) attractor in user units; default the mean of the demonstrations' ends.
+            equilibria: optional (k, n) further points where the field must vanish.
+
+        Returns:
+            self.
+        """
+        self._check_settings()
+        start = time.perf_counter()
+        demos = validate_demonstrations(demonstrations)
+        n = demos[0].n_dims
+        goal = self._check_point(np.mean([d.positions[-1] for d in demos], axis=0)
+                                 if goal is None else goal, n, 'goal')
+        extra = (np.zeros((0, n)) if equilibria is None
+                 else self._check_points(equilibria, n, 'equilibria'))
+        data = NormalisedData.from_demonstrations(demos, goal)
+        eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
+        rng = np.random.default_rng(self.seed)
+        points = data.contraction_points(int(self.n_contraction_points), rng)
+
+        selection = None
+        kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization
+        if kernel == 'auto' or bandwidth is None or reg is None:
+            from cvf_ros.learning.selection import select_hyperparameters
+            self._say('selecting kernel, bandwidth and regularization by held-out rollouts')
+            selection = select_hyperparameters(self, data, eq, points)
+            kernel, bandwidth, reg = (selection['kernel'], selection['bandwidth'],
+                                      selection['regularization'])
+        self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '
+                  f'lambda={reg:.3g}, tau={self.tau:.3g}, {len(points)} contraction points')
+        fit = fit_normalised(data, eq, points, kernel, self.n_features, bandwidth, reg,
+                             self.tau, self.seed, self.slack_penalty, self.solver,
+                             self.solver_eps, self.max_iters)
+        if fit['result'].status not in SOLVED:
+            raise SolverError(f'solver {fit["result"].solver} failed: status '
+                              f'{fit["result"].status}', fit['result'].status)
+        self.kernel_, self.bandwidth_, self.regularization_ = kernel, float(bandwidth), float(reg)
+        self.tau_ = float(self.tau)
+        self.n_dims_ = n
+        self.goal_ = goal
+        self.equilibria_ = goal + eq * data.length_scale
+        self.length_scale_, self.time_scale_ = data.length_scale, data.time_scale
+        self.omega_, self.phase_ = fit['omega'], fit['phase']
+        self.theta_ = fit['theta']
+        self._warm = fit['result'].warm
+        self.fit_report_ = fit['report']
+        self.fit_report_.update(n_demonstrations=len(demos), n_samples=data.n_samples,
+                                training_time=time.perf_counter() - start,
+                                selection=selection)
+        self._compile()
+        return self
+
+    @staticmethod
+    def _check_point(point, n: int, what: str) -> np.ndarray:
+        try:
+            point = np.asarray(point, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f'{what} must be a numeric vector') from None
+        if point.shape != (n,):
+            raise ValueError(f'{what} has dimension {point.size}, the demonstrations have {n}')
+        if not np.all(np.isfinite(point)):
+            raise ValueError(f'{what} is not finite: {point}')
+        return point
+
+    @staticmethod
+    def _check_points(points, n: int, what: str) -> np.ndarray:
+        try:
+            points = np.atleast_2d(np.asarray(points, dtype=float))
+        except (TypeError, ValueError):
+            raise ValueError(f'{what} must be a numeric (k, n) array') from None
+        if points.ndim != 2 or points.shape[1] != n:
+            raise ValueError(f'{what} have shape {points.shape}, expected (k, {n})')
+        if not np.all(np.isfinite(points)):
+            raise ValueError(f'{what} are not finite')
+        return points
+
+    # -- evaluation ----------------------------------------------------------------------------
+
+    def _compile(self) -> None:
+        """Fold normalisation, goal and parameters into the arrays the hot path uses."""
+        fmap = RandomFeatureMap(self.kernel_, self.omega_, self.phase_)
+        self._in = self.omega_ / self.length_scale_                       # (D, n)
+        self._bias = self.phase_ - self._in @ self.goal_                  # (D,)
+        self._out = fmap.output_weights(self.theta_) * (self.length_scale_ / self.time_scale_)
+        self._curl_free = self.kernel_ == 'curl_free'
+
+    def _require_fitted(self) -> None:
+        if not hasattr(self, 'theta_'):
+            raise RuntimeError('this ContractingVectorField is not fitted: call fit() or load()')
+
+    def _as_states(self, x) -> tuple:
+        x = np.asarray(x, dtype=float)
+        single = x.ndim == 1
+        x2 = x[None, :] if single else x
+        if x2.ndim != 2 or x2.shape[1] != self.n_dims_:
+            raise ValueError(f'states must have shape ({self.n_dims_},) or (N, {self.n_dims_}),'
+                             f' got {x.shape}')
+        return x2, single
+
+    def __call__(self, x) -> np.ndarray:
+        """Velocity at ``x``: (n,) -> (n,) or (N, n) -> (N, n), user units per second."""
+        self._require_fitted()
+        x2, single = self._as_states(x)
+        z = x2 @ self._in.T + self._bias
+        v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        return v[0] if single else v
+
+    def jacobian(self, x) -> np.ndarray:
+        """Jacobian ``df/dx`` at ``x``: (n, n) or (N, n, n), 1/second."""
+        self._require_fitted()
+        x2, single = self._as_states(x)
+        z = x2 @ self._in.T + self._bias
+        d = np.cos(z) if self._curl_free else -np.sin(z)                   # act'(z), (N, D)
+        J = np.einsum('nd,da,db->nab', d, self._out, self._in)
+        return J[0] if single else J
+
+    def potential(self, x) -> np.ndarray:
+        """Curl-free only: V with f = -grad V and V(goal) = 0; () or (N,), units^2/second."""
+        self._require_fitted()
+        if not self._curl_free:
+            raise ValueError('potential() exists only for the curl_free kernel, this field is '
+                             f'{self.kernel_}')
+        x2, single = self._as_states(x)
+        z = x2 @ self._in.T + self._bias
+        weights = (np.sqrt(2.0 / self.omega_.shape[0]) * self.theta_
+                   * self.length_scale_ ** 2 / self.time_scale_)
+        v = (np.cos(z) - np.cos(self.phase_)) @ weights
+        return v[0] if single else v
+
+    def with_goal(self, goal) -> 'ContractingVectorField':
+        """A copy of this field translated so that its attractor is at ``goal``."""
+        self._require_fitted()
+        goal = self._check_point(goal, self.n_dims_, 'goal')
+        moved = copy.copy(self)
+        moved.equilibria_ = self.equilibria_ - self.goal_ + goal
+        moved.goal_ = goal
+        moved.annotations = dict(self.annotations)
+        moved._compile()
+        return moved
+
+    def summary(self) -> str:
+        """One line: data, kernel, settings chosen, fit error, solve time, solver status."""
+        self._require_fitted()
+        r = self.fit_report_
+        return (f'{r.get("n_demonstrations", "?")} demos, {r.get("n_samples", "?")} samples, '
+                f'{self.kernel_} D={self.omega_.shape[0]}, bandwidth={self.bandwidth_:.3g}, '
+                f'lambda={self.regularization_:.3g}, tau={self.tau_:.3g}, '
+                f'fit error {r.get("fit_error", float("nan")):.3f}, '
+                f'solve {r.get("solve_time", float("nan")):.2f} s, '
+                f'status {r.get("solver_status", "?")}, max slack '
+                f'{r.get("max_slack", 0.0):.2g}')
+
+    # -- persistence ---------------------------------------------------------------------------
+
+    def to_bytes(self) -> bytes:
+        """The model file's bytes (pickle-free npz, see ``model_file``)."""
+        self._require_fitted()
+        metadata = {
+            'settings': _jsonable(self.get_params()),
+            'kernel': self.kernel_, 'bandwidth': self.bandwidth_,
+            'regularization': self.regularization_, 'tau': self.tau_,
+            'n_dims': self.n_dims_, 'length_scale': self.length_scale_,
+            'time_scale': self.time_scale_,
+            'fit_report': _jsonable(self.fit_report_),
+            'annotations': _jsonable(self.annotations),
+        }
+        arrays = {'omega': self.omega_, 'phase': self.phase_, 'theta': self.theta_,
+                  'goal': self.goal_, 'equilibria': (self.equilibria_ - self.goal_)
+                  / self.length_scale_}
+        return model_file.encode(arrays, metadata)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> 'ContractingVectorField':
+        """Rebuild a field from ``to_bytes()`` output; ModelFileError if unusable."""
+        arrays, meta = model_file.decode(data)
+        try:
+            settings = {k: v for k, v in meta['settings'].items()
+                        if k in cls().get_params()}
+            field = cls(**settings)
+            field.kernel_ = str(meta['kernel'])
+            field.bandwidth_ = float(meta['bandwidth'])
+            field.regularization_ = float(meta['regularization'])
+            field.tau_ = float(meta['tau'])
+            field.n_dims_ = int(meta['n_dims'])
+            field.length_scale_ = float(meta['length_scale'])
+            field.time_scale_ = float(meta['time_scale'])
+            field.fit_report_ = dict(meta.get('fit_report') or {})
+            field.annotations = dict(meta.get('annotations') or {})
+        except (KeyError, TypeError, ValueError, AttributeError) as error:
+            raise model_file.ModelFileError(f'model metadata is incomplete: {error}') from None
+        field.omega_, field.phase_, field.theta_ = (arrays['omega'], arrays['phase'],
+                                                    arrays['theta'])
+        field.goal_ = arrays['goal']
+        n, D = field.n_dims_, field.omega_.shape[0]
+        expected_params = D if field.kernel_ == 'curl_free' else D * n
+        if (field.kernel_ not in KERNELS or field.omega_.shape != (D, n)
+                or field.phase_.shape != (D,) or field.theta_.shape != (expected_params,)
+                or field.goal_.shape != (n,) or arrays['equilibria'].shape[1:] != (n,)
+                or not field.length_scale_ > 0 or not field.time_scale_ > 0):
+            raise model_file.ModelFileError('model arrays are inconsistent with its metadata '
+                                            f'(kernel {field.kernel_}, n={n}, D={D})')
+        field.equilibria_ = field.goal_ + arrays['equilibria'] * field.length_scale_
+        field._compile()
+        return field
+
+    def save(self, path: str) -> None:
+        """Write the model file atomically (temp file + rename)."""
+        model_file.write_atomically(path, self.to_bytes())
+
+    @classmethod
+    def load(cls, path: str) -> 'ContractingVectorField':
+        """Read a model file written by ``save``; ModelFileError if missing or unusable."""
+        return cls.from_bytes(model_file.read(path))
+
+
+def _jsonable(value):
+    """Round-trip through JSON, turning numpy scalars/arrays into plain Python values."""
+    return json.loads(json.dumps(value, default=_json_default))
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
+
+
+def scalar_features(kernel: str, n_features: int, n_dims: int) -> int:
+    """Number of frequencies: D for curl-free; D / n for separable, so both have D parameters."""
+    return int(n_features) if kernel == 'curl_free' else max(1, int(n_features) // n_dims)
+
+
+class NormalisedData:
+    """Demonstration samples in normalised, goal-relative coordinates.
+
+    Attributes:
+        positions: (N, n) all samples, ``(x - goal) / length_scale``.
+        velocities: (N, n) in normalised units per normalised time.
+        demo_slices: list of slices of each demonstration in the arrays above.
+        times: list of (T_i,) normalised times, starting at 0.
+    """
+
+    def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
+                 time_scale):
+        self.positions = positions
+        self.velocities = velocities
+        self.demo_slices = demo_slices
+        self.times = times
+        self.goal = goal
+        self.length_scale = length_scale
+        self.time_scale = time_scale
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def n_demos(self) -> int:
+        return len(self.demo_slices)
+
+    @classmethod
+    def from_demonstrations(cls, demos, goal) -> 'NormalisedData':
+        positions = np.vstack([d.positions for d in demos])
+        length_scale = float(np.sqrt(np.mean(np.sum((positions - goal) ** 2, axis=1))))
+        if not length_scale > 1e-12 * max(1.0, float(np.max(np.abs(goal)))):
+            raise ValueError('the demonstrations do not move away from the goal: '
+                             'nothing to learn')
+        time_scale = float(np.mean([d.duration for d in demos]))
+        velocities = np.vstack([d.velocity_estimate() for d in demos])
+        slices, start = [], 0
+        for d in demos:
+            slices.append(slice(start, start + d.n_samples))
+            start += d.n_samples
+        times = [(d.times - d.times[0]) / time_scale for d in demos]
+        return cls((positions - goal) / length_scale,
+                   velocities * (time_scale / length_scale), slices, times, goal,
+                   length_scale, time_scale)
+
+    def subset(self, keep) -> 'NormalisedData':
+        """The same normalisation restricted to the demonstrations indexed by ``keep``."""
+        slices, start = [], 0
+        pos, vel = [], []
+        for i in keep:
+            s = self.demo_slices[i]
+            pos.append(self.positions[s])
+            vel.append(self.velocities[s])
+            slices.append(slice(start, start + s.stop - s.start))
+            start += s.stop - s.start
+        return NormalisedData(np.vstack(pos), np.vstack(vel), slices,
+                              [self.times[i] for i in keep], self.goal, self.length_scale,
+                              self.time_scale)
+
+    def contraction_points(self, count: int, rng) -> np.ndarray:
+        """(m, n) points where the LMIs are imposed: a uniform sample of the demonstrations."""
+        if count <= 0:
+            return np.zeros((0, self.positions.shape[1]))
+        idx = rng.choice(self.n_samples, size=min(count, self.n_samples), replace=False)
+        return self.positions[np.sort(idx)]
+
+
+def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
+                   regularization, tau, seed, slack_penalty=1e2, solver='scs', eps=1e-4,
+                   max_iters=20000, warm=None) -> dict:
+    """One fit with fixed settings in normalised coordinates.
+
+    Returns a dict with ``omega``, ``phase``, ``theta`` (full parameters), ``result``
+    (SolveResult) and ``report`` (JSON-able numbers for the fit report).
+    """
+    n = data.positions.shape[1]
+    omega, phase = sample_frequencies(n, scalar_features(kernel, n_features, n), bandwidth, seed)
+    fmap = RandomFeatureMap(kernel, omega, phase)
+    basis = fmap.equilibrium_basis(equilibria)                          # (p, r)
+    G, h, yy = fmap.normal_equations(data.positions, data.velocities)
+    yy = max(yy, 1e-300)
+    quadratic = basis.T @ G @ basis / yy + regularization * np.eye(basis.shape[1])
+    linear = -2.0 * (basis.T @ h) / yy
+    if len(points):
+        jac = fmap.jacobian_design(points)                               # (m, n, n, p)
+        sym = 0.5 * (jac + jac.transpose(0, 2, 1, 3))
+        sym_q = sym @ basis                                              # (m, n, n, r)
+    else:
+        sym_q = np.zeros((0, n, n, basis.shape[1]))
+    problem = ContractionProblem(quadratic, linear, sym_q, float(tau), float(slack_penalty))
+    if len(points) == 0:
+        result = solve_closed_form(problem)
+    elif solver == 'scs':
+        result = solve_scs(problem, eps=eps, max_iters=max_iters, warm=warm)
+    elif solver == 'clarabel':
+        result = solve_cvxpy(problem, solver='CLARABEL')
+    else:
+        result = solve_cvxpy(problem, solver='SCS', eps=eps)
+    theta = basis @ result.q
+    residual = data.velocities - np.einsum('nap,p->na', fmap.design(data.positions), theta) \
+        if data.n_samples * fmap.n_params * n < 5e7 else None
+    fit_error = (float(np.sqrt(np.sum(residual ** 2) / yy)) if residual is not None
+                 else float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / yy)))
+    max_eig = float('nan')
+    if len(points):
+        eig = np.linalg.eigvalsh(np.einsum('mabr,r->mab', sym_q, result.q))
+        max_eig = float(eig.max())
+    report = {
+        'kernel': kernel, 'bandwidth': float(bandwidth), 'regularization': float(regularization),
+        'tau': float(tau), 'n_features': int(n_features), 'n_contraction_points': len(points),
+        'solver': result.solver, 'solver_status': result.status,
+        'solver_iterations': result.iterations, 'solve_time': result.solve_time,
+        'primal_residual': result.primal_residual, 'dual_residual': result.dual_residual,
+        'fit_error': fit_error, 'max_slack': float(result.slack.max()) if result.slack.size
+        else 0.0, 'max_constraint_eigenvalue': max_eig,
+    }
+    return {'omega': omega, 'phase': phase, 'theta': theta, 'result': result, 'report': report}

@@ -1,0 +1,116 @@
+"""The model file: a pickle-free ``.npz`` of arrays plus JSON metadata, with a format version.
+
+``numpy.load(path, allow_pickle=False)`` reads it, so a file from another machine cannot run
+code when loaded. Layout (format version 1):
+
+- ``format_version``: int64 scalar;
+- ``metadata``: a 0-d unicode array holding a JSON object (training settings, the fit report,
+  the normalisation and free-form annotations such as ``dims`` and ``frame_id``);
+- one array per learned quantity, listed with its expected dimensions in ``ARRAYS``.
+"""
+
+import io
+import json
+import os
+import tempfile
+import zipfile
+
+import numpy as np
+
+FORMAT_VERSION = 1
+MAGIC = 'cvf_ros.ContractingVectorField'
+
+# name -> number of dimensions; shapes are cross-checked against the metadata on load.
+ARRAYS = {
+    'omega': 2,          # (D, n) frequencies, normalised coordinates
+    'phase': 1,          # (D,)
+    'theta': 1,          # (n_params,) full parameter vector
+    'goal': 1,           # (n,) attractor, user units
+    'equilibria': 2,     # (k, n) equilibria relative to the goal, normalised coordinates
+}
+
+
+class ModelFileError(ValueError):
+    """A model file or blob that cannot be used: corrupt, truncated, or of another version."""
+
+
+def encode(arrays: dict, metadata: dict) -> bytes:
+    """Serialise arrays and metadata to the bytes of a model file."""
+    payload = {name: np.ascontiguousarray(arrays[name], dtype=float) for name in ARRAYS}
+    meta = dict(metadata, magic=MAGIC)
+    buffer = io.BytesIO()
+    np.savez(buffer, format_version=np.int64(FORMAT_VERSION),
+             metadata=np.array(json.dumps(meta, sort_keys=True)), **payload)
+    return buffer.getvalue()
+
+
+def decode(data: bytes) -> tuple:
+    """Parse model-file bytes into ``(arrays, metadata)``; raise ModelFileError if unusable."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ModelFileError(f'model data must be bytes, got {type(data).__name__}')
+    data = bytes(data)
+    if not data:
+        raise ModelFileError('model data is empty')
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+            names = set(archive.files)
+            if 'format_version' not in names or 'metadata' not in names:
+                raise ModelFileError('not a cvf_ros model file (no format_version/metadata)')
+            version = int(archive['format_version'])
+            if version != FORMAT_VERSION:
+                raise ModelFileError(f'model file format version {version} is not supported '
+                                     f'(this cvf_ros reads version {FORMAT_VERSION})')
+            metadata = json.loads(str(archive['metadata']))
+            missing = [name for name in ARRAYS if name not in names]
+            if missing:
+                raise ModelFileError(f'model file lacks arrays {missing}')
+            arrays = {name: np.array(archive[name]) for name in ARRAYS}
+    except ModelFileError:
+        raise
+    except (zipfile.BadZipFile, ValueError, KeyError, OSError, EOFError, TypeError,
+            json.JSONDecodeError) as error:
+        raise ModelFileError(f'corrupt or truncated model data: {error}') from None
+    if not isinstance(metadata, dict) or metadata.get('magic') != MAGIC:
+        raise ModelFileError('not a cvf_ros model file (bad metadata)')
+    for name, ndim in ARRAYS.items():
+        value = arrays[name]
+        if value.ndim != ndim or value.dtype.kind != 'f':
+            raise ModelFileError(f'model array {name!r} has shape {value.shape} and dtype '
+                                 f'{value.dtype}, expected {ndim} dimensions of floats')
+        if not np.all(np.isfinite(value)):
+            raise ModelFileError(f'model array {name!r} holds non-finite values')
+    return arrays, metadata
+
+
+def write_atomically(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` so readers see the old file or the new one, never a part."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix='.' + os.path.basename(path) + '.', dir=directory)
+    try:
+        with os.fdopen(fd, 'wb') as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    dir_fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def read(path: str) -> bytes:
+    """Bytes of the model file at ``path``, with a clear error if it is missing."""
+    try:
+        with open(path, 'rb') as handle:
+            return handle.read()
+    except FileNotFoundError:
+        raise ModelFileError(f'no model file at {path}') from None
+    except OSError as error:
+        raise ModelFileError(f'cannot read model file {path}: {error}') from None

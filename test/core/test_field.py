@@ -1,0 +1,195 @@
+"""The estimator: vanishing at the goal, contraction, gradient flow, persistence, bad input."""
+
+import io
+
+import numpy as np
+import pytest
+
+from conftest import curved_demos
+from cvf_ros import ContractingVectorField, Demonstration
+from cvf_ros.learning.model_file import ModelFileError
+
+FIXED = {'bandwidth': 0.3, 'regularization': 1e-4, 'n_features': 80,
+         'n_contraction_points': 60}
+
+
+@pytest.fixture(scope='module', params=['curl_free', 'gaussian_separable'])
+def fitted(request):
+    demos = curved_demos()
+    return ContractingVectorField(kernel=request.param, tau=0.5, **FIXED).fit(demos), demos
+
+
+def test_fit_returns_self_and_reports(fitted):
+    field, demos = fitted
+    assert isinstance(field, ContractingVectorField)
+    report = field.fit_report_
+    assert report['solver_status'] in ('solved', 'solved_inaccurate')
+    assert report['n_demonstrations'] == 3 and report['n_samples'] == 600
+    assert field.omega_.shape[1] == 2 and field.theta_.ndim == 1
+    assert 'status solved' in field.summary()
+
+
+def test_field_is_exactly_zero_at_the_goal(fitted):
+    field, demos = fitted
+    assert np.linalg.norm(field(field.goal_)) < 1e-9
+    moved = field.with_goal(field.goal_ + np.array([3.0, -2.0]))
+    assert np.linalg.norm(moved(moved.goal_)) < 1e-9
+    # A moved goal translates the field.
+    x = np.array([0.4, 0.2])
+    np.testing.assert_allclose(moved(x + [3.0, -2.0]), field(x), atol=1e-12)
+
+
+def test_contraction_holds_at_the_constraint_points(fitted):
+    field, _ = fitted
+    # The LMI is imposed on the normalised field; the reported eigenvalue is in those units.
+    assert field.fit_report_['max_constraint_eigenvalue'] <= -field.tau_ + 1e-2
+    assert field.fit_report_['max_slack'] < 1e-2
+
+
+def test_batch_and_single_evaluation_agree_and_jacobian_is_exact(fitted):
+    field, demos = fitted
+    X = demos[0].positions[::20]
+    V = field(X)
+    assert V.shape == X.shape
+    np.testing.assert_allclose(V[3], field(X[3]))
+    J = field.jacobian(X)
+    assert J.shape == (len(X), 2, 2)
+    eps = 1e-6
+    for b in range(2):
+        step = np.zeros(2)
+        step[b] = eps
+        numeric = (field(X + step) - field(X - step)) / (2 * eps)
+        np.testing.assert_allclose(J[:, :, b], numeric, atol=1e-6)
+
+
+def test_curl_free_field_is_minus_gradient_of_its_potential():
+    demos = curved_demos(n_dims=3, seed=2)
+    field = ContractingVectorField(kernel='curl_free', tau=0.5, **FIXED).fit(demos)
+    rng = np.random.default_rng(0)
+    X = rng.normal(scale=0.5, size=(10, 3))
+    eps = 1e-6
+    grad = np.stack([(field.potential(X + eps * e) - field.potential(X - eps * e)) / (2 * eps)
+                     for e in np.eye(3)], axis=1)
+    np.testing.assert_allclose(field(X), -grad, atol=1e-6)
+    assert abs(field.potential(field.goal_)) < 1e-12
+    J = field.jacobian(X)
+    np.testing.assert_allclose(J, J.transpose(0, 2, 1), atol=1e-12)
+
+
+def test_potential_refused_for_separable_kernel():
+    field = ContractingVectorField(kernel='gaussian_separable', **FIXED).fit(curved_demos())
+    with pytest.raises(ValueError, match='curl_free'):
+        field.potential(np.zeros(2))
+
+
+@pytest.mark.parametrize('points,rtol', [(0, 1e-9), (60, 1e-2)])
+def test_units_do_not_matter(points, rtol):
+    # Exact for the closed-form fit; up to the solver's tolerance with the cone program.
+    settings = dict(FIXED, n_contraction_points=points)
+    mm = ContractingVectorField(kernel='curl_free', **settings).fit(curved_demos(scale=1000.0))
+    m = ContractingVectorField(kernel='curl_free', **settings).fit(curved_demos(scale=1.0))
+    x = np.array([0.5, 0.3])
+    np.testing.assert_allclose(mm(1000.0 * x) / 1000.0, m(x), rtol=rtol)
+
+
+def test_save_load_and_bytes_round_trip_bit_for_bit(fitted, tmp_path):
+    field, demos = fitted
+    field.annotations['dims'] = ['x', 'y']
+    path = tmp_path / 'model.npz'
+    field.save(str(path))
+    loaded = ContractingVectorField.load(str(path))
+    blob = field.to_bytes()
+    again = ContractingVectorField.from_bytes(blob)
+    X = demos[1].positions
+    for other in (loaded, again):
+        assert np.array_equal(other(X), field(X))
+        assert np.array_equal(other.jacobian(X), field.jacobian(X))
+        assert np.array_equal(other.theta_, field.theta_)
+        assert other.annotations == {'dims': ['x', 'y']}
+        assert other.kernel_ == field.kernel_
+    assert again.to_bytes() == blob
+    # Readable with numpy alone and without pickle.
+    with np.load(str(path), allow_pickle=False) as archive:
+        assert int(archive['format_version']) == 1
+
+
+def test_corrupt_truncated_and_foreign_model_files_are_refused(fitted, tmp_path):
+    field, _ = fitted
+    blob = field.to_bytes()
+    for bad, match in [(b'', 'empty'), (blob[: len(blob) // 2], 'corrupt|truncated'),
+                       (b'not a zip at all' * 10, 'corrupt|truncated'),
+                       (bytes(reversed(blob)), 'corrupt|truncated')]:
+        with pytest.raises(ModelFileError, match=match):
+            ContractingVectorField.from_bytes(bad)
+    buffer = io.BytesIO()
+    with np.load(io.BytesIO(blob), allow_pickle=False) as archive:
+        arrays = {k: archive[k] for k in archive.files}
+    arrays['format_version'] = np.int64(99)
+    np.savez(buffer, **arrays)
+    with pytest.raises(ModelFileError, match='version 99'):
+        ContractingVectorField.from_bytes(buffer.getvalue())
+    with pytest.raises(ModelFileError, match='no model file'):
+        ContractingVectorField.load(str(tmp_path / 'missing.npz'))
+
+
+def test_plain_regression_has_no_constraints():
+    field = ContractingVectorField(kernel='curl_free', **dict(FIXED, n_contraction_points=0))
+    field.fit(curved_demos())
+    assert field.fit_report_['solver_status'] == 'closed_form'
+    assert np.linalg.norm(field(field.goal_)) < 1e-9
+
+
+def test_hyperparameters_are_selected_when_not_given():
+    field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
+    selection = field.fit_report_['selection']
+    assert selection['folds'] == 3
+    assert len(selection['scores']) >= 4
+    best = min(s['score'] for s in selection['scores'])
+    assert field.bandwidth_ in [s['bandwidth'] for s in selection['scores']
+                                if s['score'] == best]
+
+
+def demo(pos, t):
+    return Demonstration(np.asarray(pos, dtype=float), np.asarray(t, dtype=float))
+
+
+GOOD = curved_demos(n_demos=1)[0]
+
+
+@pytest.mark.parametrize('demos,match', [
+    ([], 'no demonstrations'),
+    ([demo([[0, 0], [1, 1]], [0, 1])], 'demonstration 0: has 2 samples'),
+    ([GOOD, demo([[0, 0], [np.nan, 1], [2, 2]], [0, 1, 2])],
+     'demonstration 1, sample 1: position is not finite'),
+    ([demo([[0, 0], [1, np.inf], [2, 2]], [0, 1, 2])], 'sample 1: position is not finite'),
+    ([demo([[0, 0], [1, 1], [2, 2]], [0, 1, 1])], 'sample 2: timestamps must be strictly'),
+    ([demo([[0, 0], [1, 1], [2, 2]], [0, 2, 1])], 'sample 2: timestamps must be strictly'),
+    ([GOOD, demo(np.ones((5, 3)), np.arange(5))], 'demonstration 1: has 3 dimensions'),
+    ([demo(np.ones((5, 2)), np.arange(4))], '5 positions but 4 timestamps'),
+    ([(np.ones((5, 2)), [0, 1, 2, 3, np.nan])], 'sample 4: timestamp is not finite'),
+    (['text'], 'expected a Demonstration'),
+])
+def test_bad_demonstrations_raise_clear_errors(demos, match):
+    with pytest.raises(ValueError, match=match):
+        ContractingVectorField(**FIXED).fit(demos)
+
+
+def test_bad_settings_and_goal_raise_clear_errors():
+    with pytest.raises(ValueError, match='bandwidth must be > 0'):
+        ContractingVectorField(bandwidth=0.0).fit([GOOD])
+    with pytest.raises(ValueError, match='bandwidth must be > 0'):
+        ContractingVectorField(bandwidth=-1.0).fit([GOOD])
+    with pytest.raises(ValueError, match='goal has dimension 3'):
+        ContractingVectorField(**FIXED).fit([GOOD], goal=[0, 0, 0])
+    with pytest.raises(ValueError, match=r'equilibria have shape \(1, 3\)'):
+        ContractingVectorField(**FIXED).fit([GOOD], equilibria=[[0, 0, 0]])
+    with pytest.raises(ValueError, match='kernel must be one of'):
+        ContractingVectorField(kernel='poly').fit([GOOD])
+    with pytest.raises(ValueError, match='do not move'):
+        ContractingVectorField(**FIXED).fit([demo(np.zeros((4, 2)), np.arange(4))])
+
+
+def test_state_of_wrong_shape_is_refused(fitted):
+    field, _ = fitted
+    with pytest.raises(ValueError, match=r'states must have shape \(2,\)'):
+        field(np.zeros(3))
