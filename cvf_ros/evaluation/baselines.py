@@ -1,0 +1,204 @@
+"""The DMP baseline of the paper's comparison, with ``movement_primitives``.
+
+As in the paper: one dynamical movement primitive is trained on the average of the training
+demonstrations. Each demonstration is resampled to a common phase (``S`` samples evenly spaced
+over its own duration, ``S`` = the median sample count), the resampled positions are averaged,
+and the average is given the mean training duration. For every start, the DMP's start is set to
+that start and its goal to the goal; it then runs open loop, time-indexed, with the library's
+own stepper (``DMP.step``, RK4) every ``dt`` = the average's sampling period. It is not a vector
+field, so it is rolled out here rather than with solve_ivp, and the same metric functions
+(:mod:`cvf_ros.evaluation.metrics`) score it.
+"""
+
+from dataclasses import dataclass
+import time
+from typing import Callable, Optional
+
+from cvf_ros.evaluation.metrics import evaluate_system
+from cvf_ros.evaluation.rollout import check_goal, check_horizon, Rollout
+from cvf_ros.learning.demonstrations import validate_demonstrations
+from movement_primitives.dmp import DMP
+import numpy as np
+
+DEFAULT_N_WEIGHTS = 10
+
+
+@dataclass(frozen=True)
+class DMPFit:
+    """A DMP trained on an average demonstration.
+
+    Attributes:
+        dmp: the trained ``movement_primitives.dmp.DMP``.
+        times: (S,) s, the average's time base, from 0 to the mean training duration.
+        average: (S, n) the averaged training positions, demo unit.
+        training_time: wall-clock s for resampling, averaging and imitation.
+    """
+
+    dmp: DMP
+    times: np.ndarray
+    average: np.ndarray
+    training_time: float
+
+
+def average_demonstration(demos, n_samples: Optional[int] = None):
+    """Resample demonstrations to a common phase and average them.
+
+    Args:
+        demos: validated demonstrations of one dimension n.
+        n_samples: samples of the common base; default the median sample count.
+
+    Returns:
+        ``(times (S,), positions (S, n))``: times from 0 to the mean duration, s.
+    """
+    if n_samples is None:
+        n_samples = int(np.median([d.n_samples for d in demos]))
+    if n_samples < 3:
+        raise ValueError(f'n_samples must be >= 3, got {n_samples}')
+    phase = np.linspace(0.0, 1.0, n_samples)
+    resampled = []
+    for demo in demos:
+        t = demo.times - demo.times[0]
+        at = phase * demo.duration
+        resampled.append(np.stack([np.interp(at, t, demo.positions[:, k])
+                                   for k in range(demo.n_dims)], axis=1))
+    return phase * float(np.mean([d.duration for d in demos])), np.mean(resampled, axis=0)
+
+
+def fit_dmp(train_demos, goal=None, n_weights_per_dim: int = DEFAULT_N_WEIGHTS,
+            n_samples: Optional[int] = None) -> DMPFit:
+    """Train one DMP on the average of the training demonstrations.
+
+    Args:
+        train_demos: Demonstration objects or (positions, times) pairs, one dimension n.
+        goal: (n,) goal the DMP is configured to; default the average's last point.
+        n_weights_per_dim: radial basis functions per dimension of the forcing term (the
+            library's default 10: more weights make ``movement_primitives``' DMP swing away
+            after its execution time, where the normalised basis hands the forcing term to the
+            last, largest weight).
+        n_samples: samples of the average; default the median sample count.
+
+    Returns:
+        A :class:`DMPFit`.
+    """
+    demos = validate_demonstrations(train_demos)
+    if int(n_weights_per_dim) < 2:
+        raise ValueError(f'n_weights_per_dim must be >= 2, got {n_weights_per_dim}')
+    n = demos[0].n_dims
+    goal, _ = check_goal(goal, None, n)
+    tic = time.perf_counter()
+    times, average = average_demonstration(demos, n_samples)
+    dmp = DMP(n, execution_time=float(times[-1]), dt=float(times[1] - times[0]),
+              n_weights_per_dim=int(n_weights_per_dim))
+    dmp.imitate(times, average)
+    dmp.configure(goal_y=average[-1].copy() if goal is None else goal.copy())
+    return DMPFit(dmp, times, average, time.perf_counter() - tic)
+
+
+class DMPSystem:
+    """A trained DMP as a system the metrics can roll out (see ``metrics.FieldSystem``).
+
+    Args:
+        dmp: a trained ``movement_primitives.dmp.DMP``; its goal is the attractor.
+        dt: s between executor steps; default the DMP's ``dt_``.
+    """
+
+    def __init__(self, dmp: DMP, dt: Optional[float] = None):
+        self.dmp = dmp
+        self.dt = float(dmp.dt_ if dt is None else dt)
+        if not np.isfinite(self.dt) or self.dt <= 0:
+            raise ValueError(f'dt must be a positive number of seconds, got {dt}')
+
+    def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None) -> Rollout:
+        """Run the DMP open loop from ``start`` (n,) for ``duration`` s.
+
+        Args:
+            start: (n,) start position; the DMP starts at rest there.
+            duration: s to run.
+            t_eval: optional (K,) times in [0, duration] s to report (linear interpolation
+                between executor steps); default every step.
+            goal, goal_radius: when given, stop when ``|y - goal| < goal_radius``; the entry
+                time and point are interpolated linearly between the two steps around it.
+
+        Returns:
+            A Rollout with positions and the DMP's own velocities.
+        """
+        start = np.array(start, dtype=float).reshape(-1)
+        n = self.dmp.n_dims
+        if start.shape != (n,) or not np.all(np.isfinite(start)):
+            raise ValueError(f'start must be a finite ({n},) vector, got {start}')
+        duration, t_eval = check_horizon(duration, t_eval)
+        goal, goal_radius = check_goal(goal, goal_radius, n)
+        dmp = self.dmp
+        dmp.dt_ = self.dt
+        dmp.configure(start_y=start.copy(), start_yd=np.zeros(n), start_ydd=np.zeros(n))
+        dmp.reset()
+        n_steps = int(np.ceil(duration / self.dt - 1e-9))
+        times = [0.0]
+        ys, yds = [start.copy()], [np.zeros(n)]
+        reached, time_to_goal = False, float('nan')
+        if goal_radius is not None and np.linalg.norm(start - goal) < goal_radius:
+            reached, time_to_goal = True, 0.0
+            n_steps = 0
+        y, yd = start.copy(), np.zeros(n)
+        for k in range(1, n_steps + 1):
+            y, yd = dmp.step(y, yd)
+            t = min(k * self.dt, duration)
+            if goal_radius is not None:
+                dist = np.linalg.norm(y - goal)
+                if dist < goal_radius:
+                    before = np.linalg.norm(ys[-1] - goal)
+                    frac = (before - goal_radius) / max(before - dist, 1e-300)
+                    time_to_goal = times[-1] + frac * (t - times[-1])
+                    times.append(time_to_goal)
+                    ys.append(ys[-1] + frac * (y - ys[-1]))
+                    yds.append(yds[-1] + frac * (yd - yds[-1]))
+                    reached = True
+                    break
+            times.append(t)
+            ys.append(y)
+            yds.append(yd)
+        times, ys, yds = np.array(times), np.array(ys), np.array(yds)
+        if t_eval is not None:
+            keep = t_eval[t_eval <= times[-1]]
+            out_y = _interp(keep, times, ys)
+            out_yd = _interp(keep, times, yds)
+            if reached and (keep.size == 0 or keep[-1] < time_to_goal):
+                keep = np.append(keep, time_to_goal)
+                out_y = np.vstack([out_y, ys[-1:]])
+                out_yd = np.vstack([out_yd, yds[-1:]])
+            times, ys, yds = keep, out_y, out_yd
+        finite = bool(np.all(np.isfinite(ys)))
+        return Rollout(times, ys, reached, time_to_goal, finite,
+                       'goal reached' if reached else 'horizon reached', yds)
+
+    def velocities(self, result: Rollout) -> np.ndarray:
+        """(K, n) the DMP's velocities along a rollout it produced."""
+        return result.velocities
+
+
+def _interp(at: np.ndarray, times: np.ndarray, values: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(at, times, values[:, k]) for k in range(values.shape[1])],
+                    axis=1).reshape(len(at), values.shape[1])
+
+
+def evaluate_dmp(train_demos, test_demos, goal, goal_radius: float = 1.0, grid_size: int = 4,
+                 progress: Optional[Callable[[str], None]] = None,
+                 n_weights_per_dim: int = DEFAULT_N_WEIGHTS) -> dict:
+    """Train the DMP baseline and score it with the paper's metrics.
+
+    Args:
+        train_demos: the training demonstrations (the DMP learns their average).
+        test_demos: the held-out demonstrations.
+        goal: (n,) goal, demo unit; the DMP's goal for every start.
+        goal_radius, grid_size, progress: as :func:`metrics.evaluate_system`.
+        n_weights_per_dim: forcing term basis functions per dimension.
+
+    Returns:
+        The metrics dict (keys ``metrics.METRIC_KEYS``) plus ``TrainingTime`` (s): the wall-clock
+        time of :func:`fit_dmp`.
+    """
+    fit = fit_dmp(train_demos, goal, n_weights_per_dim)
+    result = evaluate_system(DMPSystem(fit.dmp), train_demos, test_demos, goal, goal_radius,
+                             grid_size, progress)
+    result['TrainingTime'] = fit.training_time
+    return result
