@@ -25,6 +25,12 @@ import scipy.sparse as sp
 SOLVED = ('solved', 'solved_inaccurate', 'optimal', 'optimal_inaccurate', 'closed_form')
 
 
+def is_solved(status: str) -> bool:
+    """True for an optimal or usable inaccurate solution (SCS: 'solved (inaccurate - ...)')."""
+    status = str(status).lower()
+    return status in SOLVED or status.startswith('solved')
+
+
 class SolverError(RuntimeError):
     """The cone program could not be solved; the message carries the solver's status."""
 
@@ -49,7 +55,7 @@ class ContractionProblem:
     linear: np.ndarray
     sym_jacobians: np.ndarray
     tau: float
-    slack_penalty: float = 1e2
+    slack_penalty: float = 10.0
 
     @property
     def n_params(self) -> int:

@@ -20,13 +20,13 @@ from typing import Optional
 import numpy as np
 
 from cvf_ros.learning import model_file
-from cvf_ros.learning.cone_program import (ContractionProblem, SOLVED, SolverError,
+from cvf_ros.learning.cone_program import (ContractionProblem, is_solved, SolverError,
                                            solve_closed_form, solve_cvxpy, solve_scs)
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 
 SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
-DEFAULT_TAU = 0.5
+DEFAULT_TAU = 0.1
 
 
 class ContractingVectorField:
@@ -61,7 +61,7 @@ class ContractingVectorField:
     def __init__(self, kernel: str = 'auto', n_features: int = 200,
                  bandwidth: Optional[float] = None, regularization: Optional[float] = None,
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
-                 slack_penalty: float = 1e2, solver: str = 'scs', solver_eps: float = 1e-4,
+                 slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
                  max_iters: int = 20000, progress=None):
         self.kernel = kernel
         self.n_features = n_features
@@ -135,20 +135,24 @@ class ContractingVectorField:
         rng = np.random.default_rng(self.seed)
         points = data.contraction_points(int(self.n_contraction_points), rng)
 
+        def fit_with(kernel, bandwidth, reg):
+            self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '
+                      f'lambda={reg:.3g}, tau={self.tau:.3g}, {len(points)} contraction points')
+            return fit_normalised(data, eq, points, kernel, self.n_features, bandwidth, reg,
+                                  self.tau, self.seed, self.slack_penalty, self.solver,
+                                  self.solver_eps, self.max_iters)
+
         selection = None
         kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization
         if kernel == 'auto' or bandwidth is None or reg is None:
-            from cvf_ros.learning.selection import select_hyperparameters
-            self._say('selecting kernel, bandwidth and regularization by held-out rollouts')
-            selection = select_hyperparameters(self, data, eq, points)
+            from cvf_ros.learning.selection import select_and_fit
+            self._say('choosing settings from the data (held-out validation)')
+            fit, selection = select_and_fit(self, data, eq, points, fit_with)
             kernel, bandwidth, reg = (selection['kernel'], selection['bandwidth'],
                                       selection['regularization'])
-        self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '
-                  f'lambda={reg:.3g}, tau={self.tau:.3g}, {len(points)} contraction points')
-        fit = fit_normalised(data, eq, points, kernel, self.n_features, bandwidth, reg,
-                             self.tau, self.seed, self.slack_penalty, self.solver,
-                             self.solver_eps, self.max_iters)
-        if fit['result'].status not in SOLVED:
+        else:
+            fit = fit_with(kernel, bandwidth, reg)
+        if not is_solved(fit['result'].status):
             raise SolverError(f'solver {fit["result"].solver} failed: status '
                               f'{fit["result"].status}', fit['result'].status)
         self.kernel_, self.bandwidth_, self.regularization_ = kernel, float(bandwidth), float(reg)
@@ -260,7 +264,7 @@ class ContractingVectorField:
         self._require_fitted()
         r = self.fit_report_
         return (f'{r.get("n_demonstrations", "?")} demos, {r.get("n_samples", "?")} samples, '
-                f'{self.kernel_} D={self.omega_.shape[0]}, bandwidth={self.bandwidth_:.3g}, '
+                f'{self.kernel_} D={self.theta_.shape[0]}, bandwidth={self.bandwidth_:.3g}, '
                 f'lambda={self.regularization_:.3g}, tau={self.tau_:.3g}, '
                 f'fit error {r.get("fit_error", float("nan")):.3f}, '
                 f'solve {r.get("solve_time", float("nan")):.2f} s, '
@@ -417,7 +421,7 @@ class NormalisedData:
 
 
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
-                   regularization, tau, seed, slack_penalty=1e2, solver='scs', eps=1e-4,
+                   regularization, tau, seed, slack_penalty=10.0, solver='scs', eps=1e-4,
                    max_iters=20000, warm=None) -> dict:
     """One fit with fixed settings in normalised coordinates.
 

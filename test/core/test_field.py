@@ -142,11 +142,16 @@ def test_plain_regression_has_no_constraints():
 def test_hyperparameters_are_selected_when_not_given():
     field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
     selection = field.fit_report_['selection']
-    assert selection['folds'] == 3
-    assert len(selection['scores']) >= 4
-    best = min(s['score'] for s in selection['scores'])
-    assert field.bandwidth_ in [s['bandwidth'] for s in selection['scores']
-                                if s['score'] == best]
+    scores = selection['velocity_cv']
+    assert {s['kernel'] for s in scores} == {'curl_free', 'gaussian_separable'}
+    assert len(selection['kernel_rollouts']) == 2
+    # The chosen kernel has the lower rollout error; its settings the lower held-out error.
+    rollouts = {s['kernel']: s['trajectory_error'] for s in selection['kernel_rollouts']}
+    assert field.kernel_ == min(rollouts, key=rollouts.get)
+    best = min((s for s in scores if s['kernel'] == field.kernel_),
+               key=lambda s: s['velocity_error'])
+    assert (field.bandwidth_, field.regularization_) == (best['bandwidth'],
+                                                         best['regularization'])
 
 
 def demo(pos, t):
