@@ -115,7 +115,8 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
 
     Raises:
         ValueError: bad start, duration, t_eval, goal or radius, or a field that does not
-            return a finite (n,) velocity at the start.
+            return an (n,) velocity. A non-finite velocity (at the start or later) is not an
+            error: the Rollout then has ``success=False`` and stops where it happened.
     """
     start = _vector(start, 'start')
     n = start.size
@@ -125,11 +126,12 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
     if velocity.shape != (n,):
         raise ValueError(f'field must map a ({n},) state to a ({n},) velocity, it returned '
                          f'shape {velocity.shape}')
-    if not np.all(np.isfinite(velocity)):
-        raise ValueError(f'field returned a non-finite velocity {velocity} at the start {start}')
     if goal_radius is not None and np.linalg.norm(start - goal) < goal_radius:
         return Rollout(np.zeros(1), start[None, :].copy(), True, 0.0, True,
                        'started inside the goal ball')
+    if not np.all(np.isfinite(velocity)):
+        return Rollout(np.zeros(1), start[None, :].copy(), False, float('nan'), False,
+                       f'field returned a non-finite velocity {velocity} at the start')
 
     def rhs(_t, x):
         return np.asarray(field(x), dtype=float).reshape(n)

@@ -85,6 +85,9 @@ def test_solver_failure_is_reported_not_raised():
     assert not result.success
     assert result.times[-1] < 1.0 + 1e-3
     assert result.message
+    at_start = rollout(lambda x: np.full(2, np.nan), [1.0, 1.0], 1.0)
+    assert not at_start.success and 'non-finite' in at_start.message
+    assert at_start.positions.shape == (1, 2)
 
 
 def test_rollout_batch():
@@ -111,7 +114,6 @@ def test_rollout_batch():
     ({'goal': [0.0, 0.0], 'goal_radius': -1.0}, 'goal_radius'),
     ({'goal': [0.0, 0.0, 0.0], 'goal_radius': 1.0}, 'goal has shape'),
     ({'field': lambda x: np.zeros(3)}, r'returned shape \(3,\)'),
-    ({'field': lambda x: np.full(2, np.nan)}, 'non-finite velocity'),
 ])
 def test_rollout_rejects_bad_input(kwargs, match):
     args = {'field': contracting, 'start': [1.0, 1.0], 'duration': 1.0}
@@ -284,3 +286,16 @@ def test_lasa_evaluation_is_fast_and_sensible():
     assert metrics['DurationToGoal'] == pytest.approx(np.mean(np.log(norms)) / 2.0, rel=1e-5)
     # Straight lines sampled every 2.5 ms: thousands of mm of accumulated DTW, like the paper.
     assert 1e3 < metrics['GridDTWD'] < 1e5
+
+
+def test_a_field_that_fails_mid_flight_gives_nan_errors_not_a_crash():
+    demos = exponential_demos(STARTS[:3], duration=2.0, n_samples=41)
+
+    def broken(x):
+        return -RATE * x if np.linalg.norm(x) > 5.0 else np.full(2, np.nan)
+
+    metrics = evaluate_field(broken, demos[:2], demos[2:], GOAL)
+    assert np.isnan(metrics['TrainingTrajectoryError'])
+    assert np.isnan(metrics['DistanceToGoal'])
+    assert metrics['NumberReachedGoal'] == 0
+    assert metrics['GridFractionReachedGoal'] == 0.0
