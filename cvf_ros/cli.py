@@ -1,0 +1,167 @@
+"""The ``cvf`` command line: train, benchmark and plot contracting vector fields.
+
+::
+
+    cvf train --lasa SHAPE [--demos 0,1,2,3] [--kernel curl_free|gaussian_separable] --out MODEL
+    cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] --out MODEL
+    cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
+    cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
+
+Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input.
+"""
+
+import argparse
+import sys
+import time
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _csv(text: str) -> list:
+    return [part.strip() for part in text.split(',') if part.strip()]
+
+
+def _add_settings(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--kernel', default='auto',
+                        choices=['auto', 'curl_free', 'gaussian_separable'],
+                        help='field family (default: chosen by validation)')
+    parser.add_argument('--n-features', type=int, default=200, help='parameters D (200)')
+    parser.add_argument('--bandwidth', type=float, default=None,
+                        help='bandwidth, in units of the RMS distance to the goal '
+                             '(default: chosen by validation)')
+    parser.add_argument('--regularization', type=float, default=None,
+                        help='lambda, relative to the mean squared velocity (default: chosen)')
+    parser.add_argument('--tau', type=float, default=None,
+                        help='contraction rate, in 1 / mean demonstration duration')
+    parser.add_argument('--n-contraction-points', type=int, default=250,
+                        help='points where the contraction LMI is imposed (250)')
+    parser.add_argument('--seed', type=int, default=0, help='random feature seed (0)')
+    parser.add_argument('--solver', default='scs', choices=['scs', 'clarabel', 'cvxpy-scs'])
+
+
+def _load_demos(args) -> list:
+    if getattr(args, 'lasa', None):
+        from cvf_ros.data.lasa import load_lasa
+        demos = load_lasa(args.lasa)
+        if getattr(args, 'demos', None):
+            try:
+                index = [int(i) for i in _csv(args.demos)]
+            except ValueError:
+                raise ValueError(f'--demos must be comma-separated integers, got {args.demos!r}')
+            bad = [i for i in index if not 0 <= i < len(demos)]
+            if bad:
+                raise ValueError(f'--demos {bad} out of range 0..{len(demos) - 1}')
+            demos = [demos[i] for i in index]
+        return demos
+    if getattr(args, 'bag', None):
+        from cvf_ros.data.bags import read_bag_demonstrations
+        if not args.topic:
+            raise ValueError('--bag needs --topic')
+        demos = []
+        for bag in args.bag:
+            found, rejected = read_bag_demonstrations(bag, args.topic, dims=_csv(args.dims))
+            for reason in rejected:
+                _say(f'[cvf] {bag}: rejected {reason}')
+            demos.extend(found)
+        if not demos:
+            raise ValueError(f'no usable demonstration on {args.topic} in {args.bag}')
+        return demos
+    raise ValueError('give --lasa SHAPE or --bag BAG --topic TOPIC')
+
+
+def cmd_train(args) -> int:
+    from cvf_ros.learning.field import ContractingVectorField, DEFAULT_TAU
+
+    start = time.perf_counter()
+    demos = _load_demos(args)
+    _say(f'[cvf] {len(demos)} demonstrations, {sum(d.n_samples for d in demos)} samples, '
+         f'{demos[0].n_dims}-D')
+    field = ContractingVectorField(
+        kernel=args.kernel, n_features=args.n_features, bandwidth=args.bandwidth,
+        regularization=args.regularization,
+        tau=DEFAULT_TAU if args.tau is None else args.tau,
+        n_contraction_points=args.n_contraction_points, seed=args.seed, solver=args.solver,
+        progress=lambda m: _say('[cvf] ' + m))
+    field.fit(demos)
+    if getattr(args, 'bag', None):
+        field.annotations['dims'] = _csv(args.dims)
+    field.save(args.out)
+    _say(f'[cvf] saved {args.out} in {time.perf_counter() - start:.2f} s')
+    print(field.summary())
+    return 0
+
+
+def cmd_benchmark(args) -> int:
+    if args.speed:
+        from cvf_ros.evaluation.speed import main as speed_main
+        return speed_main(json_path=args.json)
+    from cvf_ros.evaluation.benchmark import format_table, run_benchmark, write_json
+    results = run_benchmark(_csv(args.shapes), progress=lambda m: _say('[cvf] ' + m))
+    print(format_table(results))
+    if args.json:
+        write_json(results, args.json)
+        _say(f'[cvf] wrote {args.json}')
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from cvf_ros.evaluation.plotting import plot_field
+    from cvf_ros.learning.field import ContractingVectorField
+
+    field = ContractingVectorField.load(args.model)
+    demos = _load_demos(args) if (args.lasa or args.bag) else []
+    if not demos:
+        raise ValueError('cvf plot needs the demonstrations: --lasa SHAPE or --bag BAG --topic T')
+    plot_field(field, demos, args.out, title=f'{args.model}: {field.kernel_}')
+    _say(f'[cvf] wrote {args.out}')
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='cvf', description=__doc__.split('\n\n')[0])
+    sub = parser.add_subparsers(dest='command', required=True)
+
+    train = sub.add_parser('train', help='learn a field from LASA or rosbag2 demonstrations')
+    train.add_argument('--lasa', help='LASA shape name, e.g. Angle')
+    train.add_argument('--demos', help='LASA demonstrations to use, e.g. 0,1,2,3')
+    train.add_argument('--bag', action='append', help='rosbag2 path (repeatable)')
+    train.add_argument('--topic', help='bag topic: nav_msgs/Path or geometry_msgs/PoseStamped')
+    train.add_argument('--dims', default='x,y,z', help='position axes from the bag (x,y,z)')
+    train.add_argument('--out', required=True, help='model file to write')
+    _add_settings(train)
+    train.set_defaults(func=cmd_train)
+
+    bench = sub.add_parser('benchmark', help="the paper's LASA metrics table")
+    bench.add_argument('--shapes', default='Angle,CShape,GShape,JShape_2')
+    bench.add_argument('--json', help='write the results as JSON here')
+    bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
+    bench.set_defaults(func=cmd_benchmark)
+
+    plot = sub.add_parser('plot', help='PNG of a 2-D field with its demonstrations')
+    plot.add_argument('model')
+    plot.add_argument('--lasa')
+    plot.add_argument('--demos')
+    plot.add_argument('--bag', action='append')
+    plot.add_argument('--topic')
+    plot.add_argument('--dims', default='x,y')
+    plot.add_argument('--out', required=True)
+    plot.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as error:           # bad input: one clear line, no traceback
+        _say(f'cvf: error: {error}')
+        return 2
+    except RuntimeError as error:         # e.g. the solver failed
+        _say(f'cvf: error: {error}')
+        return 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,96 @@
+"""Figures of a 2-D field: streamlines, demonstrations, grid rollouts, contraction and potential.
+
+Panels (the paper's Figures 2-4): the field's streamlines with the demonstrations and rollouts
+from grid starts; contours of the largest eigenvalue of the symmetric Jacobian (negative =
+contracting, the contraction tube); for a curl-free field, contours of its potential V.
+"""
+
+import numpy as np
+
+
+def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
+               resolution: int = 60, extra_path=None) -> str:
+    """Write a PNG of ``field`` with ``demos``; returns ``path``.
+
+    Args:
+        field: a fitted 2-D ContractingVectorField.
+        demos: list of Demonstration (positions in the field's units).
+        path: output PNG path.
+        title: figure title.
+        grid_size: grid starts per axis for the rollouts.
+        resolution: grid points per axis for streamlines and contours.
+        extra_path: optional (K, 2) path to draw on top (e.g. the end effector's).
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from cvf_ros.evaluation.rollout import rollout
+
+    if field.n_dims_ != 2:
+        raise ValueError(f'plotting needs a 2-D field, this one has {field.n_dims_} dimensions')
+    points = np.vstack([d.positions for d in demos] + [field.goal_[None]])
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    margin = 0.2 * (hi - lo)
+    lo, hi = lo - margin, hi + margin
+    xs, ys = np.linspace(lo[0], hi[0], resolution), np.linspace(lo[1], hi[1], resolution)
+    X, Y = np.meshgrid(xs, ys)
+    states = np.column_stack([X.ravel(), Y.ravel()])
+    V = field(states)
+    J = field.jacobian(states)
+    max_eig = np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, -1].reshape(X.shape)
+    curl_free = getattr(field, 'kernel_', '') == 'curl_free'
+    n_panels = 3 if curl_free else 2
+    fig, axes = plt.subplots(1, n_panels, figsize=(6 * n_panels, 5.2))
+    duration = float(np.mean([d.duration for d in demos]))
+
+    ax = axes[0]
+    speed = np.linalg.norm(V, axis=1).reshape(X.shape)
+    ax.streamplot(xs, ys, V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape), color=speed,
+                  cmap='Blues', density=1.3, linewidth=0.8, arrowsize=0.8)
+    for i, d in enumerate(demos):
+        ax.plot(d.positions[:, 0], d.positions[:, 1], 'k.', ms=1.5,
+                label='demonstrations' if i == 0 else None)
+    g0 = np.linspace(points.min(axis=0)[0], points.max(axis=0)[0], grid_size)
+    g1 = np.linspace(points.min(axis=0)[1], points.max(axis=0)[1], grid_size)
+    for k, start in enumerate(np.array(np.meshgrid(g0, g1)).reshape(2, -1).T):
+        r = rollout(field, start, 30 * duration, goal=field.goal_,
+                    goal_radius=1e-3 * float(np.linalg.norm(hi - lo)))
+        ax.plot(r.positions[:, 0], r.positions[:, 1], '-', color='tab:green', lw=1.2,
+                label='rollouts from grid starts' if k == 0 else None)
+        ax.plot(*start, 's', color='tab:green', ms=4)
+    if extra_path is not None:
+        extra_path = np.asarray(extra_path)
+        ax.plot(extra_path[:, 0], extra_path[:, 1], '-', color='tab:orange', lw=2.5,
+                label='end effector')
+    ax.plot(*field.goal_, '*', color='tab:red', ms=14, label='goal')
+    ax.set_title('field, demonstrations and rollouts')
+    ax.legend(loc='best', fontsize=8)
+
+    ax = axes[1]
+    bound = max(abs(max_eig.min()), abs(max_eig.max()))
+    contour = ax.contourf(X, Y, max_eig, levels=21, cmap='RdBu_r', vmin=-bound, vmax=bound)
+    ax.contour(X, Y, max_eig, levels=[0.0], colors='k', linewidths=1.2)
+    fig.colorbar(contour, ax=ax, label='largest eigenvalue of sym. Jacobian (1/s)')
+    for d in demos:
+        ax.plot(d.positions[:, 0], d.positions[:, 1], 'k-', lw=0.6)
+    ax.set_title('contraction (blue: contracting, line: 0)')
+
+    if curl_free:
+        ax = axes[2]
+        P = field.potential(states).reshape(X.shape)
+        contour = ax.contourf(X, Y, P, levels=30, cmap='viridis')
+        fig.colorbar(contour, ax=ax, label='potential V')
+        ax.streamplot(xs, ys, V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape),
+                      color='w', density=0.8, linewidth=0.5, arrowsize=0.6)
+        ax.set_title('potential V (f = -grad V)')
+    for ax in axes:
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect('equal')
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
