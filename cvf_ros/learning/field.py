@@ -27,6 +27,8 @@ from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequenc
 
 SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
 DEFAULT_TAU = 0.1
+GOAL_BALL_POINTS = 25       # contraction points near the goal (see contraction_points)
+GOAL_BALL_RADIUS = 0.2      # in units of the RMS distance to the goal
 
 
 class ContractingVectorField:
@@ -413,11 +415,23 @@ class NormalisedData:
                               self.time_scale)
 
     def contraction_points(self, count: int, rng) -> np.ndarray:
-        """(m, n) points where the LMIs are imposed: a uniform sample of the demonstrations."""
+        """(m, n) points where the LMIs are imposed.
+
+        A uniform sample of the demonstration samples, plus ``GOAL_BALL_POINTS`` drawn
+        uniformly in a ball of radius ``GOAL_BALL_RADIUS`` around the goal: contraction on a
+        convex set around the equilibrium makes |x - goal| decrease there, so rollouts that
+        come near the goal cannot stall short of it.
+        """
         if count <= 0:
             return np.zeros((0, self.positions.shape[1]))
-        idx = rng.choice(self.n_samples, size=min(count, self.n_samples), replace=False)
-        return self.positions[np.sort(idx)]
+        n = self.positions.shape[1]
+        n_ball = min(GOAL_BALL_POINTS, max(count // 5, 1))
+        idx = rng.choice(self.n_samples, size=min(count - n_ball, self.n_samples),
+                         replace=False)
+        direction = rng.standard_normal((n_ball, n))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        radius = GOAL_BALL_RADIUS * rng.uniform(0.0, 1.0, (n_ball, 1)) ** (1.0 / n)
+        return np.vstack([self.positions[np.sort(idx)], radius * direction])
 
 
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
