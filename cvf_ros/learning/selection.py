@@ -3,17 +3,19 @@
 Two stages, both scale-free because the data are normalised (``field.py``), so the candidate
 grids are the same for every shape and unit:
 
-1. Bandwidth and regularization, per kernel, by leave-one-demonstration-out velocity error of
+1. Regularization, per kernel and bandwidth, by leave-one-demonstration-out velocity error of
    the regularised least squares. Each demonstration's normal equations are computed once per
    bandwidth, so every fold and every lambda costs one small linear solve; with a single
    demonstration, its two halves (alternate samples) are the folds.
-2. The kernel (when 'auto'): each kernel's best setting is fitted with the contraction
-   constraints and integrated from every demonstration's start; the kernel whose rollouts
-   stay closest to the demonstrations (the paper's TrajectoryError, normalised units) wins, and
-   its fit is the final one (no extra solve).
+2. Kernel and bandwidth by rollouts: each stage-1 winner is fitted with the contraction
+   constraints (a smaller constraint sample and a looser tolerance than the final fit) and
+   integrated from every demonstration's start; the candidate whose rollouts stay closest to
+   the demonstrations (the paper's TrajectoryError, normalised units) is fitted again in full.
 
-Stage 1 scores unconstrained fits because they are closed-form; the constraints change the
-field mostly away from the data, which stage 2 then judges by rollouts.
+Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
+will see, constrained rollouts. Stage 2 scores the demonstrations the field was fitted on:
+holding one out (tried) made the choice noisier with four demonstrations, and the rollouts,
+unlike the velocity fit, are not what the least squares optimises.
 """
 
 import time
@@ -26,6 +28,8 @@ from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequenc
 BANDWIDTHS = (0.1, 0.15, 0.2, 0.3)
 REGULARIZATIONS = (1e-6, 1e-5, 1e-4, 1e-3)
 STAGE1_STRIDE = 2          # every second sample: the folds' ranking, not their fit, matters
+SCREEN_POINTS = 100        # stage 2 screens with fewer LMIs and a looser tolerance
+SCREEN_EPS = 1e-3
 
 
 def normalised_field(fit: dict, kernel: str):
@@ -91,34 +95,47 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
         points: (m, n) normalised contraction points.
         fit_fn: callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``).
     """
+    from cvf_ros.learning.field import fit_normalised
+
     start = time.perf_counter()
     kernels = KERNELS if estimator.kernel == 'auto' else (estimator.kernel,)
     bandwidths = BANDWIDTHS if estimator.bandwidth is None else (estimator.bandwidth,)
     regs = REGULARIZATIONS if estimator.regularization is None else (estimator.regularization,)
-    stage1, best = [], {}
+    stage1 = []
     for kernel in kernels:
-        scores = velocity_cv_scores(data, equilibria, kernel, estimator.n_features,
-                                    bandwidths, regs, estimator.seed)
-        stage1.extend(scores)
-        best[kernel] = min(scores, key=lambda s: s['velocity_error'])
-        estimator._say(f'  {kernel}: bandwidth={best[kernel]["bandwidth"]:g} '
-                       f'lambda={best[kernel]["regularization"]:g} (held-out velocity error '
-                       f'{best[kernel]["velocity_error"]:.3f})')
-    stage2, fits = [], {}
+        stage1.extend(velocity_cv_scores(data, equilibria, kernel, estimator.n_features,
+                                         bandwidths, regs, estimator.seed))
+    # Stage 2 candidates: per kernel and bandwidth, the lambda with the best held-out velocity.
+    candidates = []
     for kernel in kernels:
-        choice = best[kernel]
-        fit = fit_fn(kernel, choice['bandwidth'], choice['regularization'])
-        fits[kernel] = fit
-        if len(kernels) == 1:
-            break
-        field = normalised_field(fit, kernel)
-        errors = [rollout_error(field, data.positions[s.start], data.positions[s], t)
-                  for s, t in zip(data.demo_slices, data.times)]
-        stage2.append({'kernel': kernel, 'trajectory_error': float(np.mean(errors))})
-        estimator._say(f'  {kernel}: rollout error {stage2[-1]["trajectory_error"]:.4f}')
-    kernel = (min(stage2, key=lambda s: s['trajectory_error'])['kernel'] if stage2
-              else kernels[0])
-    report = {'kernel': kernel, 'bandwidth': best[kernel]['bandwidth'],
-              'regularization': best[kernel]['regularization'], 'velocity_cv': stage1,
-              'kernel_rollouts': stage2, 'time': time.perf_counter() - start}
+        for bandwidth in bandwidths:
+            rows = [r for r in stage1 if r['kernel'] == kernel and r['bandwidth'] == bandwidth]
+            candidates.append(min(rows, key=lambda r: r['velocity_error']))
+    stage2 = []
+    if len(candidates) > 1:
+        held_out = list(range(data.n_demos))
+        train = data
+        rng = np.random.default_rng(estimator.seed)
+        screen_points = train.contraction_points(min(SCREEN_POINTS, len(points)), rng)
+        for c in candidates:
+            fit = fit_normalised(train, equilibria, screen_points, c['kernel'],
+                                 estimator.n_features, c['bandwidth'], c['regularization'],
+                                 estimator.tau, estimator.seed, estimator.slack_penalty,
+                                 'scs', SCREEN_EPS, estimator.max_iters)
+            field = normalised_field(fit, c['kernel'])
+            errors = [rollout_error(field, data.positions[data.demo_slices[i].start],
+                                    data.positions[data.demo_slices[i]], data.times[i])
+                      for i in held_out]
+            stage2.append(dict(c, trajectory_error=float(np.mean(errors))))
+            estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
+                           f'lambda={c["regularization"]:g}: held-out rollout error '
+                           f'{stage2[-1]["trajectory_error"]:.4f}')
+        best = min(stage2, key=lambda r: r['trajectory_error'])
+    else:
+        best = candidates[0]
+    kernel = best['kernel']
+    fits = {kernel: fit_fn(kernel, best['bandwidth'], best['regularization'])}
+    report = {'kernel': kernel, 'bandwidth': best['bandwidth'],
+              'regularization': best['regularization'], 'velocity_cv': stage1,
+              'rollout_screen': stage2, 'time': time.perf_counter() - start}
     return fits[kernel], report

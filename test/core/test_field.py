@@ -144,14 +144,17 @@ def test_hyperparameters_are_selected_when_not_given():
     selection = field.fit_report_['selection']
     scores = selection['velocity_cv']
     assert {s['kernel'] for s in scores} == {'curl_free', 'gaussian_separable'}
-    assert len(selection['kernel_rollouts']) == 2
-    # The chosen kernel has the lower rollout error; its settings the lower held-out error.
-    rollouts = {s['kernel']: s['trajectory_error'] for s in selection['kernel_rollouts']}
-    assert field.kernel_ == min(rollouts, key=rollouts.get)
-    best = min((s for s in scores if s['kernel'] == field.kernel_),
-               key=lambda s: s['velocity_error'])
-    assert (field.bandwidth_, field.regularization_) == (best['bandwidth'],
-                                                         best['regularization'])
+    screen = selection['rollout_screen']
+    assert len(screen) == 2 * 4                       # both kernels x 4 bandwidths
+    # The chosen setting has the lowest rollout error of the screen, and each screened
+    # lambda was the best held-out velocity error of its kernel and bandwidth.
+    best = min(screen, key=lambda s: s['trajectory_error'])
+    assert (field.kernel_, field.bandwidth_, field.regularization_) == (
+        best['kernel'], best['bandwidth'], best['regularization'])
+    for row in screen:
+        same = [s for s in scores
+                if (s['kernel'], s['bandwidth']) == (row['kernel'], row['bandwidth'])]
+        assert row['velocity_error'] == min(s['velocity_error'] for s in same)
 
 
 def demo(pos, t):
