@@ -1,9 +1,10 @@
 """
 cvf_policy: serves a learned contracting vector field as a velocity controller.
 
-Every ``1 / rate_hz`` seconds it reads the latest ``pose``, evaluates the field there and
-publishes the velocity as ``cmd_vel`` (geometry_msgs/TwistStamped, in the frame of the pose,
-metres per second on the axes ``dims``, zero elsewhere). The command is clamped to
+Every ``1 / rate_hz`` seconds (a fixed-rate loop in its own thread) it reads the latest
+``pose``, evaluates the field there and publishes the velocity as ``cmd_vel``
+(geometry_msgs/TwistStamped, in the frame of the pose, metres per second on the axes ``dims``,
+zero elsewhere). The command is clamped to
 ``max_linear_speed`` (direction kept) and changes by at most ``max_linear_accel / rate_hz`` per
 tick. It ramps to zero, within the same limit, when there is no model, the pose is older than
 ``pose_timeout``, the pose is within ``goal_tolerance`` of the attractor, or ``~/enable`` was
@@ -72,6 +73,13 @@ PARAMETERS = (
          minimum=2, maximum=2000),
 )
 
+# Periods missed in a stall of up to this many seconds are made up (published back to back, each
+# from the latest pose); after a longer stall the schedule restarts from now. Virtual machines
+# and loaded hosts deschedule processes for up to ~0.2 s now and then (measured on a 2-core VM).
+MAX_CATCH_UP_S = 0.25
+
+CMD_VEL_DEPTH = 100
+
 # The prediction thread holds the GIL for many short numpy calls; a short switch interval lets
 # the executor thread take it back within a fraction of a command period.
 GIL_SWITCH_INTERVAL = 2e-4
@@ -124,7 +132,10 @@ class PolicyNode(Node):
         self._limits = self._make_limits()
         self._swap_lock = threading.Lock()   # serialises model/goal swaps (not the timer)
 
-        self._cmd_pub = self.create_publisher(TwistStamped, 'cmd_vel', 10)
+        # Reliable (what velocity controllers subscribe with) but deep: a reliable writer
+        # blocks in publish while its history is full of unacknowledged samples, and a
+        # subscriber stalled for 0.2 s must not stall the command loop.
+        self._cmd_pub = self.create_publisher(TwistStamped, 'cmd_vel', CMD_VEL_DEPTH)
         self._path_pub = self.create_publisher(Path, '~/predicted_path', 1)
         self.create_subscription(PoseStamped, 'pose', self._on_pose, qos_profile_sensor_data)
         model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -137,13 +148,21 @@ class PolicyNode(Node):
 
         if self.params['model_path']:
             ok, message = self._load_file(self.params['model_path'])
-            (self.get_logger().info if ok else self.get_logger().warn)(message)
-        self._timer = self.create_timer(1.0 / self._limits.rate_hz, self._tick)
+            if ok:
+                self.get_logger().info(message)
+            else:
+                self.get_logger().warn(message)
 
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
         self._stop = threading.Event()
+        # The command loop has its own thread with a fixed-rate schedule rather than an rclpy
+        # timer: the executor adds up to milliseconds of latency under load and rcl timers drop
+        # the periods they miss, which costs more than 5 % of the ticks at 500 Hz.
+        self._commander = threading.Thread(target=self._command_loop, daemon=True,
+                                           name='cmd_vel')
         self._predictor = threading.Thread(target=self._predict_loop, daemon=True,
                                            name='predicted_path')
+        self._commander.start()
         self._predictor.start()
         self.get_logger().info(
             f'commanding {self._dims} at {self._limits.rate_hz:g} Hz, '
@@ -160,11 +179,8 @@ class PolicyNode(Node):
 
     def _on_parameters(self, names) -> None:
         old_rate = self._limits.rate_hz
-        self._limits = self._make_limits()
+        self._limits = self._make_limits()   # the command loop picks it up on its next tick
         if self._limits.rate_hz != old_rate:
-            self._timer.cancel()
-            self.destroy_timer(self._timer)
-            self._timer = self.create_timer(1.0 / self._limits.rate_hz, self._tick)
             self.get_logger().info(f'rate_hz is now {self._limits.rate_hz:g}')
 
     def _expected_frame(self) -> str:
@@ -174,6 +190,25 @@ class PolicyNode(Node):
         return model.frame_id if model is not None else ''
 
     # -- the hot path --------------------------------------------------------------------------
+
+    def _command_loop(self) -> None:
+        """Call _tick every 1 / rate_hz s on a fixed schedule, catching up after short delays."""
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            period = 1.0 / self._limits.rate_hz
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay > 0.0:
+                time.sleep(delay)
+            elif delay < -MAX_CATCH_UP_S:
+                deadline = time.monotonic()   # a long stall: resume rather than burst
+            try:
+                self._tick()
+            except Exception as error:   # e.g. the context is shut down while stopping
+                if self._stop.is_set() or not self.context.ok():
+                    return
+                self.get_logger().error(f'command tick failed: {error}',
+                                        throttle_duration_sec=2.0)
 
     def _tick(self) -> None:
         """Read the latest pose, evaluate the field, clamp, publish: nothing else."""
@@ -263,8 +298,10 @@ class PolicyNode(Node):
             response.success, response.message = False, 'model_path is empty'
         else:
             response.success, response.message = self._load_file(path)
-        (self.get_logger().info if response.success else self.get_logger().error)(
-            response.message)
+        if response.success:
+            self.get_logger().info(response.message)
+        else:
+            self.get_logger().error(response.message)
         return response
 
     # -- model swaps ---------------------------------------------------------------------------
@@ -347,8 +384,9 @@ class PolicyNode(Node):
         self._path_pub.publish(msg)
 
     def close(self) -> None:
-        """Stop the prediction thread (called before the node is destroyed)."""
+        """Stop the command and prediction threads (called before the node is destroyed)."""
         self._stop.set()
+        self._commander.join(timeout=2.0)
         self._predictor.join(timeout=2.0)
 
 

@@ -16,7 +16,11 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
     :param args: ROS command-line arguments, default ``sys.argv``.
     :returns: 0 after a requested shut-down, the SystemExit code of a refused start-up.
     """
-    rclpy.init(args=sys.argv if args is None else args)
+    try:
+        rclpy.init(args=sys.argv if args is None else args)
+    except Exception as error:   # e.g. a -p override rcl cannot parse
+        print(f'cannot start: {error}', file=sys.stderr)
+        return 2
     node = None
     code = 0
     try:

@@ -183,8 +183,10 @@ class TrainerNode(Node):
     def _train_on_start(self) -> None:
         self._start_timer.cancel()
         ok, message = self._guarded_retrain()
-        (self.get_logger().info if ok else self.get_logger().error)(
-            f'retrain on start: {message}')
+        if ok:
+            self.get_logger().info(f'retrain on start: {message}')
+        else:
+            self.get_logger().error(f'retrain on start: {message}')
 
     # -- demonstrations ------------------------------------------------------------------------
 

@@ -1,0 +1,62 @@
+"""cvf_sim over DDS: integrates cmd_vel, publishes pose, survives bad commands, resets."""
+
+import math
+import time
+
+from geometry_msgs.msg import PoseStamped, TwistStamped
+import pytest
+from std_srvs.srv import Trigger
+
+pytestmark = pytest.mark.ros
+
+
+def twist(vx=0.0, vy=0.0, frame='world'):
+    msg = TwistStamped()
+    msg.header.frame_id = frame
+    msg.twist.linear.x, msg.twist.linear.y = vx, vy
+    return msg
+
+
+def position(msg):
+    return (msg.pose.position.x, msg.pose.position.y, msg.pose.position.z)
+
+
+def test_sim_integrates_commands_and_resets(bed):
+    poses = bed.collect(PoseStamped, 'pose')
+    bed.start('sim_node', initial_position=[0.1, 0.2], rate_hz=100.0, frame_id='world',
+              cmd_timeout=0.3)
+    bed.wait_for(lambda: len(poses) > 20, 30.0, 'poses from cvf_sim')
+    first = poses[-1][1]
+    assert position(first) == pytest.approx((0.1, 0.2, 0.0))
+    assert first.header.frame_id == 'world'
+    assert first.pose.orientation.w == 1.0
+
+    # Publishing rate over a 1 s window of publisher stamps.
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in poses[-21:]]
+    rate = 20 / (stamps[-1] - stamps[0])
+    assert 80.0 < rate < 120.0, f'pose rate {rate:.1f} Hz, expected about 100'
+
+    cmd = bed.publisher(TwistStamped, 'cmd_vel')
+    bed.wait_for_subscribers(cmd)
+    # Bad commands first: a NaN and one in the wrong frame must both be ignored.
+    cmd.publish(twist(vx=math.nan))
+    cmd.publish(twist(vx=5.0, frame='map'))
+    time.sleep(0.3)
+    assert position(poses[-1][1]) == pytest.approx((0.1, 0.2, 0.0))
+
+    start = time.monotonic()
+    while time.monotonic() - start < 1.0:
+        cmd.publish(twist(vx=0.1, vy=-0.05))
+        time.sleep(0.02)
+    time.sleep(0.6)   # past cmd_timeout: the end effector must have stopped
+    x, y, _ = position(poses[-1][1])
+    # 1 s of commands plus at most cmd_timeout of coasting on the last one.
+    assert 0.1 + 0.09 < x < 0.1 + 0.1 * 1.35, f'x = {x}'
+    assert 0.2 - 0.05 * 1.35 < y < 0.2 - 0.045, f'y = {y}'
+    time.sleep(0.3)
+    assert position(poses[-1][1]) == pytest.approx((x, y, 0.0)), 'kept moving after timeout'
+
+    answer = bed.call(Trigger, '/cvf_sim/reset')
+    assert answer.success, answer.message
+    time.sleep(0.2)
+    assert position(poses[-1][1]) == pytest.approx((0.1, 0.2, 0.0))
