@@ -11,6 +11,7 @@ Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad i
 """
 
 import argparse
+import os
 import sys
 import time
 
@@ -114,7 +115,7 @@ def cmd_plot(args) -> int:
     demos = _load_demos(args) if (args.lasa or args.bag) else []
     if not demos:
         raise ValueError('cvf plot needs the demonstrations: --lasa SHAPE or --bag BAG --topic T')
-    plot_field(field, demos, args.out, title=f'{args.model}: {field.kernel_}')
+    plot_field(field, demos, args.out, title=f'{os.path.basename(args.model)}: {field.summary()}')
     _say(f'[cvf] wrote {args.out}')
     return 0
 

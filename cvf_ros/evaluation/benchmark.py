@@ -11,12 +11,11 @@ contraction constraints (the paper's Figure 1, middle). ``PAPER`` holds the pape
 import json
 import time
 
-import numpy as np
-
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.baselines import evaluate_dmp
 from cvf_ros.evaluation.metrics import evaluate_field, METRIC_KEYS
 from cvf_ros.learning.field import ContractingVectorField
+import numpy as np
 
 SHAPES = ('Angle', 'CShape', 'GShape', 'JShape_2')
 ROWS = METRIC_KEYS[:11] + ('TrainingTime', 'IntegrationSpeed')

@@ -16,11 +16,10 @@ import json
 import resource
 import time
 
-import numpy as np
-
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.field import ContractingVectorField, NormalisedData
+import numpy as np
 
 
 def _timed(fn, repeat=1):
@@ -35,7 +34,7 @@ def _timed(fn, repeat=1):
 
 def naive_cvxpy_fit(demos, kernel='curl_free', n_features=200, bandwidth=0.3, reg=1e-4,
                     tau=0.1, n_points=250, seed=0, eps=1e-4):
-    """The paper's program stated directly in cvxpy, as a first implementation would."""
+    """Solve the paper's program stated directly in cvxpy, as a first implementation would."""
     import cvxpy as cp
 
     goal = np.zeros(demos[0].n_dims)
@@ -62,8 +61,8 @@ def naive_cvxpy_fit(demos, kernel='curl_free', n_features=200, bandwidth=0.3, re
 
 def training_speed(progress=print) -> dict:
     demos = load_lasa('Angle')[:4]
-    settings = dict(kernel='curl_free', n_features=200, bandwidth=0.3, regularization=1e-4,
-                    n_contraction_points=250)
+    settings = {'kernel': 'curl_free', 'n_features': 200, 'bandwidth': 0.3,
+                'regularization': 1e-4, 'n_contraction_points': 250}
     ours, field = _timed(lambda: ContractingVectorField(**settings).fit(demos), repeat=3)
     progress(f'ours: {ours:.3f} s ({field.fit_report_["solver_iterations"]} SCS iterations)')
     select, _ = _timed(lambda: ContractingVectorField(n_features=200).fit(demos))
@@ -76,7 +75,7 @@ def training_speed(progress=print) -> dict:
 
 
 def s_shape_in(n: int, seed: int = 0) -> list:
-    """LASA's S shape embedded in a random 2-D subspace of R^n (the paper's scaling study)."""
+    """Return LASA's S shape in a random 2-D subspace of R^n (the paper's scaling study)."""
     from cvf_ros.learning.demonstrations import Demonstration
 
     rng = np.random.default_rng(seed)

@@ -26,7 +26,7 @@ SOLVED = ('solved', 'solved_inaccurate', 'optimal', 'optimal_inaccurate', 'close
 
 
 def is_solved(status: str) -> bool:
-    """True for an optimal or usable inaccurate solution (SCS: 'solved (inaccurate - ...)')."""
+    """Return True for an optimal or usable inaccurate solution ('solved (inaccurate ...)')."""
     status = str(status).lower()
     return status in SOLVED or status.startswith('solved')
 
@@ -201,7 +201,7 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
 
 def solve_cvxpy(problem: ContractionProblem, solver: str = 'CLARABEL',
                 eps: float = 1e-6, verbose: bool = False) -> SolveResult:
-    """The same program stated in cvxpy (vectorised, one cone per point)."""
+    """Solve the same program stated in cvxpy (one PSD cone per point)."""
     import cvxpy as cp
 
     t0 = time.perf_counter()

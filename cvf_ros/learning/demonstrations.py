@@ -74,7 +74,8 @@ def validate_demonstration(demo, index: int = 0) -> Demonstration:
         positions = np.array(positions, dtype=float)
         times = np.array(times, dtype=float).reshape(-1)
     except (TypeError, ValueError) as error:
-        raise ValueError(f'{label}: positions and times must be numeric arrays ({error})') from None
+        raise ValueError(f'{label}: positions and times must be numeric arrays '
+                         f'({error})') from None
     if positions.ndim == 1:
         positions = positions[:, None]
     if positions.ndim != 2:
@@ -121,7 +122,8 @@ def validate_demonstrations(demos: Sequence) -> list:
     try:
         demos = list(demos)
     except TypeError:
-        raise ValueError(f'expected a list of demonstrations, got {type(demos).__name__}') from None
+        raise ValueError('expected a list of demonstrations, got '
+                         f'{type(demos).__name__}') from None
     if not demos:
         raise ValueError('no demonstrations given: at least one is needed')
     checked = [validate_demonstration(d, i) for i, d in enumerate(demos)]

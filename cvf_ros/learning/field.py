@@ -17,13 +17,12 @@ import json
 import time
 from typing import Optional
 
-import numpy as np
-
 from cvf_ros.learning import model_file
-from cvf_ros.learning.cone_program import (ContractionProblem, is_solved, SolverError,
-                                           solve_closed_form, solve_cvxpy, solve_scs)
+from cvf_ros.learning.cone_program import (ContractionProblem, is_solved, solve_closed_form,
+                                           solve_cvxpy, solve_scs, SolverError)
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
+import numpy as np
 
 SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
 DEFAULT_TAU = 0.1
@@ -32,8 +31,10 @@ GOAL_BALL_RADIUS = 0.2      # in units of the RMS distance to the goal
 
 
 class ContractingVectorField:
-    """A vector field ``x' = f(x)`` learned from demonstrations, vanishing at the goal and
-    contracting (symmetric Jacobian <= -tau I) at the constraint points.
+    """A vector field ``x' = f(x)`` learned from demonstrations.
+
+    It vanishes at the goal and is contracting (symmetric Jacobian <= -tau I) at the
+    constraint points.
 
     Args:
         kernel: 'curl_free' (a gradient flow, f = -grad V), 'gaussian_separable', or 'auto'
@@ -82,7 +83,7 @@ class ContractingVectorField:
     # -- settings ------------------------------------------------------------------------------
 
     def get_params(self) -> dict:
-        """The constructor settings (scikit-learn convention)."""
+        """Return the constructor settings (scikit-learn convention)."""
         return {name: getattr(self, name) for name in (
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
@@ -221,7 +222,7 @@ class ContractingVectorField:
         return x2, single
 
     def __call__(self, x) -> np.ndarray:
-        """Velocity at ``x``: (n,) -> (n,) or (N, n) -> (N, n), user units per second."""
+        """Return the velocity at ``x``: (n,) -> (n,) or (N, n) -> (N, n), units per second."""
         self._require_fitted()
         x2, single = self._as_states(x)
         z = x2 @ self._in.T + self._bias
@@ -229,7 +230,7 @@ class ContractingVectorField:
         return v[0] if single else v
 
     def jacobian(self, x) -> np.ndarray:
-        """Jacobian ``df/dx`` at ``x``: (n, n) or (N, n, n), 1/second."""
+        """Return the Jacobian ``df/dx`` at ``x``: (n, n) or (N, n, n), 1/second."""
         self._require_fitted()
         x2, single = self._as_states(x)
         z = x2 @ self._in.T + self._bias
@@ -238,7 +239,10 @@ class ContractingVectorField:
         return J[0] if single else J
 
     def potential(self, x) -> np.ndarray:
-        """Curl-free only: V with f = -grad V and V(goal) = 0; () or (N,), units^2/second."""
+        """Return the potential V of a curl-free field: f = -grad V, V(goal) = 0.
+
+        Shape () or (N,), units^2 per second.
+        """
         self._require_fitted()
         if not self._curl_free:
             raise ValueError('potential() exists only for the curl_free kernel, this field is '
@@ -251,7 +255,7 @@ class ContractingVectorField:
         return v[0] if single else v
 
     def with_goal(self, goal) -> 'ContractingVectorField':
-        """A copy of this field translated so that its attractor is at ``goal``."""
+        """Return a copy of this field translated so that its attractor is at ``goal``."""
         self._require_fitted()
         goal = self._check_point(goal, self.n_dims_, 'goal')
         moved = copy.copy(self)
@@ -262,7 +266,7 @@ class ContractingVectorField:
         return moved
 
     def summary(self) -> str:
-        """One line: data, kernel, settings chosen, fit error, solve time, solver status."""
+        """Return one line: data, kernel, settings chosen, fit error, solve time, solver status."""
         self._require_fitted()
         r = self.fit_report_
         return (f'{r.get("n_demonstrations", "?")} demos, {r.get("n_samples", "?")} samples, '
@@ -276,7 +280,7 @@ class ContractingVectorField:
     # -- persistence ---------------------------------------------------------------------------
 
     def to_bytes(self) -> bytes:
-        """The model file's bytes (pickle-free npz, see ``model_file``)."""
+        """Return the model file's bytes (pickle-free npz, see ``model_file``)."""
         self._require_fitted()
         metadata = {
             'settings': _jsonable(self.get_params()),
@@ -350,7 +354,7 @@ def _json_default(value):
 
 
 def scalar_features(kernel: str, n_features: int, n_dims: int) -> int:
-    """Number of frequencies: D for curl-free; D / n for separable, so both have D parameters."""
+    """Return the number of frequencies: D (curl-free) or D / n (separable): D parameters."""
     return int(n_features) if kernel == 'curl_free' else max(1, int(n_features) // n_dims)
 
 
@@ -401,7 +405,7 @@ class NormalisedData:
                    length_scale, time_scale)
 
     def subset(self, keep) -> 'NormalisedData':
-        """The same normalisation restricted to the demonstrations indexed by ``keep``."""
+        """Return the same normalisation restricted to the demonstrations indexed by ``keep``."""
         slices, start = [], 0
         pos, vel = [], []
         for i in keep:

@@ -20,10 +20,9 @@ unlike the velocity fit, are not what the least squares optimises.
 
 import time
 
+from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 import numpy as np
 from scipy.integrate import solve_ivp
-
-from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 
 BANDWIDTHS = (0.1, 0.15, 0.2, 0.3)
 REGULARIZATIONS = (1e-6, 1e-5, 1e-4, 1e-3)
@@ -33,7 +32,7 @@ SCREEN_EPS = 1e-3
 
 
 def normalised_field(fit: dict, kernel: str):
-    """The fitted field of ``fit_normalised`` as a callable on normalised states (n,)."""
+    """Return the fitted field of ``fit_normalised`` as a callable on normalised states (n,)."""
     fmap = RandomFeatureMap(kernel, fit['omega'], fit['phase'])
     out = fmap.output_weights(fit['theta'])
     omega, phase = fit['omega'], fit['phase']

@@ -1,9 +1,8 @@
 """Shared fixtures: small synthetic demonstrations that converge to a goal."""
 
+from cvf_ros.learning.demonstrations import Demonstration
 import numpy as np
 import pytest
-
-from cvf_ros.learning.demonstrations import Demonstration
 
 
 def curved_demos(n_dims=2, n_demos=3, n_samples=200, goal=None, scale=1.0, seed=0,

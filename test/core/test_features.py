@@ -1,15 +1,14 @@
 """Random feature maps: kernel approximation, closed-form Jacobians, the equilibrium projection."""
 
+from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 import numpy as np
 import pytest
-
-from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 
 
 def curl_free_kernel(x, y, sigma):
     d = x - y
-    return np.exp(-d @ d / (2 * sigma ** 2)) / sigma ** 2 * (np.eye(len(x))
-                                                              - np.outer(d, d) / sigma ** 2)
+    scale = np.exp(-d @ d / (2 * sigma ** 2)) / sigma ** 2
+    return scale * (np.eye(len(x)) - np.outer(d, d) / sigma ** 2)
 
 
 def gaussian_kernel(x, y, sigma):

@@ -2,12 +2,11 @@
 
 import io
 
-import numpy as np
-import pytest
-
 from conftest import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.learning.model_file import ModelFileError
+import numpy as np
+import pytest
 
 FIXED = {'bandwidth': 0.3, 'regularization': 1e-4, 'n_features': 80,
          'n_contraction_points': 60}

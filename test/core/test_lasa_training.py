@@ -3,12 +3,11 @@
 import subprocess
 import sys
 
-import numpy as np
-import pytest
-
 from cvf_ros import ContractingVectorField
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.metrics import FieldSystem, goal_reaching
+import numpy as np
+import pytest
 
 
 @pytest.mark.slow
