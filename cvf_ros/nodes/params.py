@@ -92,6 +92,8 @@ class Spec:
 
     def validate(self, value, pending: Dict[str, Any]) -> Optional[str]:
         """Return why ``value`` is not acceptable for this parameter, or None."""
+        if value is None:
+            return None   # declared by type only, not set: the default (empty list) applies
         if isinstance(value, float) and not math.isfinite(value):
             return f'{self.name} must be finite, got {value}'
         if isinstance(value, (list, tuple)) and any(
@@ -134,7 +136,10 @@ class ParameterTable:
                 # An empty list carries no element type: declare the type, then set it typed.
                 node.declare_parameter(spec.name, spec.ros_type(), spec.descriptor())
                 if node.get_parameter_or(spec.name).value is None:
-                    node.set_parameters([Parameter(spec.name, spec.ros_type(), [])])
+                    if spec.read_only:   # cannot be set any more: it stays 'not set' = []
+                        self.values[spec.name] = []
+                    else:
+                        node.set_parameters([Parameter(spec.name, spec.ros_type(), [])])
             else:
                 node.declare_parameter(spec.name, value, spec.descriptor())
 
