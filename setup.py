@@ -23,7 +23,6 @@ setup(
     maintainer_email='cvf_ros@example.com',
     description='Learning Contracting Vector Fields for stable imitation learning, on ROS 2.',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'trainer_node = cvf_ros.nodes.trainer_node:main',

@@ -66,12 +66,13 @@ def ros_arg(value) -> str:
 class NodeProcess:
     """One node executable run as a child process, stopped with SIGINT."""
 
-    def __init__(self, module: str, params: dict, env: dict, log_path: str, argv=None):
+    def __init__(self, module: str, params: dict, env: dict, log_path: str, argv=None,
+                 ros_args=()):
         self.name = module
         self.log_path = log_path
         if argv is None:
             argv = [sys.executable, '-m', f'cvf_ros.nodes.{module}']
-        args = list(argv) + ['--ros-args']
+        args = list(argv) + ['--ros-args'] + list(ros_args)
         for name, value in params.items():
             args += ['-p', f'{name}:={ros_arg(value)}']
         self._log = open(log_path, 'w')
@@ -140,12 +141,12 @@ class TestBed:
 
     # -- processes -----------------------------------------------------------------------------
 
-    def start(self, module: str, argv=None, env=None, **params) -> NodeProcess:
+    def start(self, module: str, argv=None, env=None, ros_args=(), **params) -> NodeProcess:
         """Start ``cvf_ros.nodes.<module>`` with ROS parameters ``params``."""
         log = os.path.join(self.log_dir, f'{module}_{len(self.processes)}.log')
         merged = dict(self.env)
         merged.update(env or {})
-        process = NodeProcess(module, params, merged, log, argv=argv)
+        process = NodeProcess(module, params, merged, log, argv=argv, ros_args=ros_args)
         self.processes.append(process)
         return process
 

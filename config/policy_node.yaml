@@ -1,0 +1,30 @@
+# Parameters of cvf_policy (cvf_ros policy_node), with their defaults.
+#   ros2 run cvf_ros policy_node --ros-args --params-file <share>/cvf_ros/config/policy_node.yaml
+# Every parameter but dims and frame_id (read-only) can be changed at run time.
+cvf_policy:
+  ros__parameters:
+    # Model file loaded at start-up and by ~/reload; '' = wait for a model on the model topic.
+    model_path: ''
+    # cmd_vel publishing rate, Hz (> 0, <= 2000).
+    rate_hz: 500.0
+    # Axes of the pose the field lives on, out of 'x', 'y', 'z' (quote them: plain YAML reads
+    # y as a boolean). Must match the dims the model was trained on. Read-only.
+    dims: ['x', 'y', 'z']
+    # Speed limit of cmd_vel, m/s (> 0); a faster field velocity is scaled down, keeping its
+    # direction.
+    max_linear_speed: 0.25
+    # Limit on the change of cmd_vel, m/s^2 (> 0), applied per tick (max_linear_accel / rate_hz).
+    max_linear_accel: 1.0
+    # A pose older than this is stale and cmd_vel ramps to zero, s (> 0).
+    pose_timeout: 0.2
+    # Within this distance of the attractor cmd_vel ramps to zero, m (>= 0).
+    goal_tolerance: 0.001
+    # Frame pose and goal must be in; '' = the model's frame if it names one, else any. Also
+    # the cmd_vel frame before the first pose. Read-only.
+    frame_id: ''
+    # Rate of ~/predicted_path, Hz (0 to 10); 0 disables it.
+    prediction_rate_hz: 10.0
+    # Duration of the ~/predicted_path rollout, s (> 0).
+    prediction_horizon: 10.0
+    # Integration steps of the ~/predicted_path rollout (2 to 2000).
+    prediction_steps: 100

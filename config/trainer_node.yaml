@@ -1,0 +1,41 @@
+# Parameters of cvf_trainer (cvf_ros trainer_node), with their defaults.
+#   ros2 run cvf_ros trainer_node --ros-args --params-file <share>/cvf_ros/config/trainer_node.yaml
+# "read-only" parameters are read at start-up; the others can be changed with `ros2 param set`
+# and apply to the next ~/retrain.
+cvf_trainer:
+  ros__parameters:
+    # rosbag2 bags (directories, or .mcap / .db3 files) whose demonstrations are loaded at
+    # start-up. Read-only.
+    bag_paths: []
+    # Topic read from those bags: nav_msgs/msg/Path (one demonstration per message, timed by
+    # poses[i].header.stamp) or geometry_msgs/msg/PoseStamped (a stream split into
+    # demonstrations at time gaps). Read-only.
+    bag_topic: '/demonstrations'
+    # Axes of the poses the field is learned on, out of 'x', 'y', 'z'. Quote them: plain YAML
+    # reads y as a boolean. Saved in the model; the policy's dims must match. Read-only.
+    dims: ['x', 'y', 'z']
+    # Frame the demonstrations must be in; '' = the first demonstration received sets it.
+    # Saved in the model. Read-only.
+    frame_id: ''
+    # Model file written atomically after each successful ~/retrain (directories are created);
+    # '' = the model is only published on the model topic.
+    model_path: ''
+    # Matrix-valued kernel: 'curl_free' (a gradient field), 'gaussian_separable', or 'auto'
+    # (chosen by held-out validation).
+    kernel: 'auto'
+    # Number of random Fourier features (>= 1).
+    n_features: 200
+    # Kernel bandwidth, in units of the demonstrations' RMS distance to the goal (unitless);
+    # 0.0 = chosen from the data.
+    bandwidth: 0.0
+    # Ridge weight, relative to the mean squared demonstrated velocity (unitless);
+    # negative = chosen from the data, 0.0 = no regularisation.
+    regularization: -1.0
+    # Contraction rate, in units of 1 / (mean demonstration duration) (>= 0).
+    tau: 0.5
+    # Points where the contraction constraint is imposed; 0 = plain regression.
+    n_contraction_points: 250
+    # Seed of the random features and of the contraction points; -1 = a new random seed.
+    seed: 0
+    # Retrain once at start-up, after loading the bags. Read-only.
+    train_on_start: false
