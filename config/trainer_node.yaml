@@ -32,7 +32,7 @@ cvf_trainer:
     # negative = chosen from the data, 0.0 = no regularisation.
     regularization: -1.0
     # Contraction rate, in units of 1 / (mean demonstration duration) (>= 0).
-    tau: 0.5
+    tau: 0.1
     # Points where the contraction constraint is imposed; 0 = plain regression.
     n_contraction_points: 250
     # Seed of the random features and of the contraction points; -1 = a new random seed.

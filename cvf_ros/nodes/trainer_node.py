@@ -16,6 +16,7 @@ reason and the previous model stays.
 """
 
 import array
+import inspect
 import os
 import tempfile
 import threading
@@ -42,6 +43,11 @@ from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
 KERNELS = ('auto', 'curl_free', 'gaussian_separable')
+
+# The estimator's own defaults, so the node's defaults follow it (config/trainer_node.yaml is
+# checked against these by a test).
+_DEFAULTS = {name: p.default for name, p in
+             inspect.signature(ContractingVectorField.__init__).parameters.items()}
 
 # Rejection reasons listed in full in a ~/retrain answer; the rest are only counted.
 MAX_REASONS_IN_ANSWER = 3
@@ -70,17 +76,18 @@ PARAMETERS = (
          'empty: only published on the model topic.'),
     Spec('kernel', 'auto', 'Matrix-valued kernel: curl_free (a gradient field), '
          'gaussian_separable, or auto (chosen by held-out validation).', choices=KERNELS),
-    Spec('n_features', 200, 'Number of random Fourier features.', minimum=1, maximum=100000),
+    Spec('n_features', int(_DEFAULTS['n_features']), 'Number of random Fourier features.',
+         minimum=1, maximum=100000),
     Spec('bandwidth', 0.0, 'Kernel bandwidth in units of the RMS distance of the demonstrations '
          'to the goal; 0 = chosen from the data.', minimum=0.0),
     Spec('regularization', -1.0, 'Ridge weight relative to the mean squared demonstrated '
          'velocity; negative = chosen from the data (0 is no regularisation).'),
-    Spec('tau', 0.5, 'Contraction rate in units of 1 / (mean demonstration duration).',
-         minimum=0.0),
-    Spec('n_contraction_points', 250, 'Points where the contraction constraint is imposed; 0 = '
-         'plain regression.', minimum=0, maximum=100000),
-    Spec('seed', 0, 'Seed of the random features and contraction points; -1 = random.',
-         minimum=-1),
+    Spec('tau', float(_DEFAULTS['tau']), 'Contraction rate in units of 1 / (mean '
+         'demonstration duration).', minimum=0.0),
+    Spec('n_contraction_points', int(_DEFAULTS['n_contraction_points']), 'Points where the '
+         'contraction constraint is imposed; 0 = plain regression.', minimum=0, maximum=100000),
+    Spec('seed', int(_DEFAULTS['seed']), 'Seed of the random features and contraction points; '
+         '-1 = random.', minimum=-1),
     Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
          read_only=True),
 )
