@@ -29,7 +29,7 @@ from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import (check_dims, pose_to_position, pose_to_vector,
                                        rollout_to_path, velocity_to_twist)
 from cvf_ros.nodes.params import declare_or_exit, Spec
-from cvf_ros.nodes.runtime import run
+from cvf_ros.nodes.runtime import guarded, run
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -137,13 +137,14 @@ class PolicyNode(Node):
         # subscriber stalled for 0.2 s must not stall the command loop.
         self._cmd_pub = self.create_publisher(TwistStamped, 'cmd_vel', CMD_VEL_DEPTH)
         self._path_pub = self.create_publisher(Path, '~/predicted_path', 1)
-        self.create_subscription(PoseStamped, 'pose', self._on_pose, qos_profile_sensor_data)
+        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
+                                 qos_profile_sensor_data)
         model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.create_subscription(UInt8MultiArray, 'model', self._on_model, model_qos)
-        self.create_subscription(PoseStamped, 'goal', self._on_goal, 10)
-        self.create_service(SetBool, '~/enable', self._on_enable)
-        self.create_service(Trigger, '~/reload', self._on_reload)
+        self.create_subscription(UInt8MultiArray, 'model', guarded(self._on_model), model_qos)
+        self.create_subscription(PoseStamped, 'goal', guarded(self._on_goal), 10)
+        self.create_service(SetBool, '~/enable', guarded(self._on_enable))
+        self.create_service(Trigger, '~/reload', guarded(self._on_reload))
         self.params.on_change(self._on_parameters)
 
         if self.params['model_path']:

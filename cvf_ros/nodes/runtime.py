@@ -1,5 +1,6 @@
 """Start-up and clean shut-down shared by the node executables."""
 
+import functools
 import sys
 from typing import Callable, Optional
 
@@ -43,3 +44,31 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+def guarded(callback: Callable) -> Callable:
+    """
+    Wrap a subscription or service callback of a node so that no exception escapes it.
+
+    An exception escaping a callback ends ``executor.spin()`` and with it the node, so a bug
+    triggered by one odd message would stop the robot. Expected problems (ValueError from the
+    conversions) are handled inside the callbacks; this catches the rest, logs it (throttled)
+    and, for a service, answers ``success=False`` with the reason.
+    """
+    @functools.wraps(callback)
+    def wrapper(*args):
+        try:
+            return callback(*args)
+        except Exception as error:
+            node = getattr(callback, '__self__', None)
+            message = f'{callback.__name__} failed: {type(error).__name__}: {error}'
+            if node is not None:
+                node.get_logger().error(message, throttle_duration_sec=2.0)
+            if len(args) == 2 and hasattr(args[1], 'success'):   # (request, response)
+                response = args[1]
+                response.success = False
+                if hasattr(response, 'message'):
+                    response.message = message
+                return response
+            return None
+    return wrapper

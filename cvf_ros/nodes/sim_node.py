@@ -13,7 +13,7 @@ import time
 
 from cvf_ros.nodes.conversions import twist_to_velocity
 from cvf_ros.nodes.params import declare_or_exit, Spec
-from cvf_ros.nodes.runtime import run
+from cvf_ros.nodes.runtime import guarded, run
 from geometry_msgs.msg import PoseStamped, TwistStamped
 import numpy as np
 from rclpy.node import Node
@@ -54,8 +54,8 @@ class SimNode(Node):
         self._command_time = None    # monotonic seconds of the last accepted command
         self._last_step = time.monotonic()
         self._pose_pub = self.create_publisher(PoseStamped, 'pose', 10)
-        self.create_subscription(TwistStamped, 'cmd_vel', self._on_command, 10)
-        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_subscription(TwistStamped, 'cmd_vel', guarded(self._on_command), 10)
+        self.create_service(Trigger, '~/reset', guarded(self._on_reset))
         self._timer = self.create_timer(1.0 / self.params['rate_hz'], self._step)
         self.params.on_change(self._on_parameters)
         self.get_logger().info(f'simulating an end effector at {self._position.tolist()} m, '

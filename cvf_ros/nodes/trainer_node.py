@@ -30,7 +30,7 @@ from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import (check_dims, path_to_demonstration, pose_to_vector,
                                        stamp_to_seconds)
 from cvf_ros.nodes.params import declare_or_exit, Spec
-from cvf_ros.nodes.runtime import run
+from cvf_ros.nodes.runtime import guarded, run
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -137,14 +137,15 @@ class TrainerNode(Node):
         model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._model_pub = self.create_publisher(UInt8MultiArray, 'model', model_qos)
-        self.create_subscription(Path, 'demonstrations', self._on_path, 50)
-        self.create_subscription(PoseStamped, 'pose', self._on_pose, qos_profile_sensor_data)
-        self.create_service(Trigger, '~/start_recording', self._on_start_recording)
-        self.create_service(Trigger, '~/stop_recording', self._on_stop_recording)
-        self.create_service(Trigger, '~/clear_demonstrations', self._on_clear)
+        self.create_subscription(Path, 'demonstrations', guarded(self._on_path), 50)
+        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
+                                 qos_profile_sensor_data)
+        self.create_service(Trigger, '~/start_recording', guarded(self._on_start_recording))
+        self.create_service(Trigger, '~/stop_recording', guarded(self._on_stop_recording))
+        self.create_service(Trigger, '~/clear_demonstrations', guarded(self._on_clear))
         # Reentrant, so a second call can be answered "busy" while the first one fits.
         self._retrain_group = ReentrantCallbackGroup()
-        self.create_service(Trigger, '~/retrain', self._on_retrain,
+        self.create_service(Trigger, '~/retrain', guarded(self._on_retrain),
                             callback_group=self._retrain_group)
 
         self._publish_saved_model()

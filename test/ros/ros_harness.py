@@ -106,6 +106,8 @@ class NodeProcess:
 class TestBed:
     """A leased domain, the node processes of one test, and a driver node in this process."""
 
+    __test__ = False   # not a pytest test class despite its name
+
     def __init__(self, log_dir: str):
         self.log_dir = log_dir
         self.lease = DomainLease()

@@ -149,6 +149,25 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
     np.testing.assert_allclose(points[0], START)
     assert np.linalg.norm(points[-1] - field.goal_) < 0.2 * np.linalg.norm(START - field.goal_)
 
+    # ... published at most 10 times a second, from a thread that does not slow cmd_vel.
+    time.sleep(1.6)
+    now = time.monotonic()
+    recent = [t for t, _ in predicted if t > now - 1.5]
+    assert 5 <= len(recent) <= 16, f'{len(recent)} predicted paths in 1.5 s'
+
+    # Bad poses are ignored (logged), the node keeps commanding from the good ones.
+    bad_pub = bed.publisher(PoseStamped, 'pose')
+    bed.wait_for_subscribers(bad_pub)
+    nan_pose = pose_msg([float('nan'), 0.0])
+    no_orientation = pose_msg([0.3, 0.3])
+    no_orientation.pose.orientation.w = 0.0
+    for msg in (nan_pose, no_orientation, pose_msg([0.3, 0.3], frame='map')):
+        bad_pub.publish(msg)
+    time.sleep(0.3)
+    assert bed.processes[0].alive()
+    assert 'ignoring pose: pose has a non-finite position' in bed.processes[0].output()
+    np.testing.assert_allclose(linear(commands[-1][1])[:2], field(START), rtol=1e-6, atol=1e-9)
+
     # goal moves the attractor: the field there equals the original field translated.
     goal = np.array([0.05, 0.1])
     goal_pub = bed.publisher(PoseStamped, 'goal')
@@ -157,6 +176,11 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
     moved = field.with_goal(goal)
     bed.wait_for(lambda: np.allclose(linear(commands[-1][1])[:2], moved(START), rtol=1e-6,
                                      atol=1e-9), 5.0, 'commands of the moved field')
+
+    # Within goal_tolerance (default 1 mm) of the attractor: zero twists.
+    feeder.xy = goal + np.array([0.0006, 0.0])
+    bed.wait_for(lambda: not linear(commands[-1][1]).any(), 5.0, 'zero cmd_vel at the goal')
+    feeder.xy = START
 
     # enable false: zero twists; true: commanding again.
     answer = bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=False))
