@@ -1,4 +1,5 @@
-"""The ``cvf`` command line: train, benchmark and plot contracting vector fields.
+"""
+The ``cvf`` command line: train, benchmark and plot contracting vector fields.
 
 ::
 

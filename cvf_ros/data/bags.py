@@ -1,4 +1,5 @@
-"""Demonstrations from and to ROS 2 bags, with ``rosbags`` (pure Python, no ROS install needed).
+"""
+Demonstrations from and to ROS 2 bags, with ``rosbags`` (pure Python, no ROS install needed).
 
 Two topic types carry demonstrations:
 
@@ -71,9 +72,11 @@ def _to_demo(points: np.ndarray, stamps_ns: np.ndarray, name: str,
 def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', 'z'),
                             gap: Optional[float] = None
                             ) -> Tuple[List[Demonstration], List[str]]:
-    """Read the demonstrations recorded on one topic of a bag.
+    """
+    Read the demonstrations recorded on one topic of a bag.
 
-    Args:
+    Parameters
+    ----------
         path: the bag directory (or a bare ``.mcap`` / ``.db3`` file).
         topic: a ``nav_msgs/msg/Path`` or ``geometry_msgs/msg/PoseStamped`` topic in the bag.
         dims: the position axes to keep, by name, from ``'x'``, ``'y'``, ``'z'`` (a list, or a
@@ -82,16 +85,19 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
             this many seconds starts a new demonstration. Default: the larger of 0.5 s and 20
             times the median sampling period.
 
-    Returns:
+    Returns
+    -------
         ``(demos, rejected)``: the valid demonstrations in bag order, each with positions
         ``(T, len(dims))`` in the bag's unit and times ``(T,)`` in seconds from its first pose,
         named ``f'{topic}[{k}]'``; and one message per skipped demonstration explaining why
         (non-finite values, fewer than 3 poses, stamps that do not strictly increase).
 
-    Raises:
+    Raises
+    ------
         BagError: the path does not exist, the bag cannot be read, the topic is not in it (the
             message lists the topics there) or has another message type.
         ValueError: ``dims`` or ``gap`` is invalid.
+
     """
     axes = _check_dims(dims)
     if gap is not None:
@@ -209,9 +215,11 @@ def _write(path: Path, topic: str, msgtype: str, storage: str, stamped_messages)
 def write_path_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
                    frame_id: str = 'world', storage: str = 'mcap',
                    start_time: float = DEFAULT_START_TIME, gap_s: float = 1.0) -> Path:
-    """Write demonstrations to a new bag, one ``nav_msgs/msg/Path`` message per demonstration.
+    """
+    Write demonstrations to a new bag, one ``nav_msgs/msg/Path`` message per demonstration.
 
-    Args:
+    Parameters
+    ----------
         path: the bag directory to create (it must not exist).
         topic: the topic name, e.g. ``'/demonstrations'``.
         demos: Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
@@ -222,12 +230,15 @@ def write_path_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
         start_time: stamp of the first pose of the first demonstration, s since the epoch.
         gap_s: s between the end of one demonstration and the start of the next.
 
-    Returns:
+    Returns
+    -------
         The bag path. Pose stamps are ``start_time`` + offset + the demonstration's own times
         (relative to its first sample); each Path is stamped, and written, at its last pose.
 
-    Raises:
+    Raises
+    ------
         ValueError: invalid demonstrations, dims or storage. BagError: the path exists.
+
     """
     path, axes, demos = _prepare(path, demos, dims, storage)
     types = _TYPESTORE.types
@@ -249,9 +260,11 @@ def write_path_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
 def write_pose_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
                    frame_id: str = 'world', storage: str = 'mcap', gap_s: float = 2.0,
                    start_time: float = DEFAULT_START_TIME) -> Path:
-    """Write demonstrations to a new bag as one ``geometry_msgs/msg/PoseStamped`` stream.
+    """
+    Write demonstrations to a new bag as one ``geometry_msgs/msg/PoseStamped`` stream.
 
-    Args:
+    Parameters
+    ----------
         path: the bag directory to create (it must not exist).
         topic: the topic name, e.g. ``'/pose'``.
         demos: Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
@@ -263,11 +276,14 @@ def write_pose_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
             gap (by default max(0.5 s, 20 sampling periods)) so they are split again.
         start_time: stamp of the first pose, s since the epoch.
 
-    Returns:
+    Returns
+    -------
         The bag path. Each pose is written at its header stamp.
 
-    Raises:
+    Raises
+    ------
         ValueError: invalid demonstrations, dims, storage or gap_s. BagError: the path exists.
+
     """
     if not np.isfinite(gap_s) or gap_s <= 0:
         raise ValueError(f'gap_s must be a positive number of seconds, got {gap_s}')
@@ -288,7 +304,8 @@ def write_pose_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
 def write_demonstrations_bag(path, demos, topic: str = '/demonstrations',
                              dims: Sequence[str] = ('x', 'y', 'z'), frame_id: str = 'world',
                              storage: str = 'mcap') -> Path:
-    """Persist demonstrations as a Path bag (see :func:`write_path_bag`), e.g. for the trainer.
+    """
+    Persist demonstrations as a Path bag (see :func:`write_path_bag`), e.g. for the trainer.
 
     The default topic and dims match what ``read_bag_demonstrations(path, '/demonstrations')``
     reads back.

@@ -1,4 +1,5 @@
-"""The closed-loop demo: LASA demonstrations -> trainer_node -> policy_node drives sim_node.
+"""
+The closed-loop demo: LASA demonstrations -> trainer_node -> policy_node drives sim_node.
 
 Starts the three nodes as separate processes (real DDS, localhost discovery), publishes LASA
 Angle demonstrations 0-3 scaled to metres as ``nav_msgs/Path``, calls ``~/retrain``, and lets
@@ -34,7 +35,7 @@ def _stamp(seconds: float) -> Time:
 
 
 def path_message(demo, frame_id: str = 'world') -> Path:
-    """A demonstration (metres) as a Path whose pose stamps carry its timing."""
+    """Return a demonstration (metres) as a Path whose pose stamps carry its timing."""
     msg = Path()
     msg.header.frame_id = frame_id
     for p, t in zip(demo.positions, demo.times):

@@ -1,4 +1,5 @@
-"""The DMP baseline of the paper's comparison, with ``movement_primitives``.
+"""
+The DMP baseline of the paper's comparison, with ``movement_primitives``.
 
 As in the paper: one dynamical movement primitive is trained on the average of the training
 demonstrations. Each demonstration is resampled to a common phase (``S`` samples evenly spaced
@@ -25,13 +26,16 @@ DEFAULT_N_WEIGHTS = 10
 
 @dataclass(frozen=True)
 class DMPFit:
-    """A DMP trained on an average demonstration.
+    """
+    A DMP trained on an average demonstration.
 
-    Attributes:
+    Attributes
+    ----------
         dmp: the trained ``movement_primitives.dmp.DMP``.
         times: (S,) s, the average's time base, from 0 to the mean training duration.
         average: (S, n) the averaged training positions, demo unit.
         training_time: wall-clock s for resampling, averaging and imitation.
+
     """
 
     dmp: DMP
@@ -41,14 +45,18 @@ class DMPFit:
 
 
 def average_demonstration(demos, n_samples: Optional[int] = None):
-    """Resample demonstrations to a common phase and average them.
+    """
+    Resample demonstrations to a common phase and average them.
 
-    Args:
+    Parameters
+    ----------
         demos: validated demonstrations of one dimension n.
         n_samples: samples of the common base; default the median sample count.
 
-    Returns:
+    Returns
+    -------
         ``(times (S,), positions (S, n))``: times from 0 to the mean duration, s.
+
     """
     if n_samples is None:
         n_samples = int(np.median([d.n_samples for d in demos]))
@@ -66,9 +74,11 @@ def average_demonstration(demos, n_samples: Optional[int] = None):
 
 def fit_dmp(train_demos, goal=None, n_weights_per_dim: int = DEFAULT_N_WEIGHTS,
             n_samples: Optional[int] = None) -> DMPFit:
-    """Train one DMP on the average of the training demonstrations.
+    """
+    Train one DMP on the average of the training demonstrations.
 
-    Args:
+    Parameters
+    ----------
         train_demos: Demonstration objects or (positions, times) pairs, one dimension n.
         goal: (n,) goal the DMP is configured to; default the average's last point.
         n_weights_per_dim: radial basis functions per dimension of the forcing term (the
@@ -77,8 +87,10 @@ def fit_dmp(train_demos, goal=None, n_weights_per_dim: int = DEFAULT_N_WEIGHTS,
             last, largest weight).
         n_samples: samples of the average; default the median sample count.
 
-    Returns:
+    Returns
+    -------
         A :class:`DMPFit`.
+
     """
     demos = validate_demonstrations(train_demos)
     if int(n_weights_per_dim) < 2:
@@ -95,11 +107,14 @@ def fit_dmp(train_demos, goal=None, n_weights_per_dim: int = DEFAULT_N_WEIGHTS,
 
 
 class DMPSystem:
-    """A trained DMP as a system the metrics can roll out (see ``metrics.FieldSystem``).
+    """
+    A trained DMP as a system the metrics can roll out (see ``metrics.FieldSystem``).
 
-    Args:
+    Parameters
+    ----------
         dmp: a trained ``movement_primitives.dmp.DMP``; its goal is the attractor.
         dt: s between executor steps; default the DMP's ``dt_``.
+
     """
 
     def __init__(self, dmp: DMP, dt: Optional[float] = None):
@@ -109,9 +124,11 @@ class DMPSystem:
             raise ValueError(f'dt must be a positive number of seconds, got {dt}')
 
     def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None) -> Rollout:
-        """Run the DMP open loop from ``start`` (n,) for ``duration`` s.
+        """
+        Run the DMP open loop from ``start`` (n,) for ``duration`` s.
 
-        Args:
+        Parameters
+        ----------
             start: (n,) start position; the DMP starts at rest there.
             duration: s to run.
             t_eval: optional (K,) times in [0, duration] s to report (linear interpolation
@@ -119,8 +136,10 @@ class DMPSystem:
             goal, goal_radius: when given, stop when ``|y - goal| < goal_radius``; the entry
                 time and point are interpolated linearly between the two steps around it.
 
-        Returns:
+        Returns
+        -------
             A Rollout with positions and the DMP's own velocities.
+
         """
         start = np.array(start, dtype=float).reshape(-1)
         n = self.dmp.n_dims
@@ -184,18 +203,22 @@ def _interp(at: np.ndarray, times: np.ndarray, values: np.ndarray) -> np.ndarray
 def evaluate_dmp(train_demos, test_demos, goal, goal_radius: float = 1.0, grid_size: int = 4,
                  progress: Optional[Callable[[str], None]] = None,
                  n_weights_per_dim: int = DEFAULT_N_WEIGHTS) -> dict:
-    """Train the DMP baseline and score it with the paper's metrics.
+    """
+    Train the DMP baseline and score it with the paper's metrics.
 
-    Args:
+    Parameters
+    ----------
         train_demos: the training demonstrations (the DMP learns their average).
         test_demos: the held-out demonstrations.
         goal: (n,) goal, demo unit; the DMP's goal for every start.
         goal_radius, grid_size, progress: as :func:`metrics.evaluate_system`.
         n_weights_per_dim: forcing term basis functions per dimension.
 
-    Returns:
+    Returns
+    -------
         The metrics dict (keys ``metrics.METRIC_KEYS``) plus ``TrainingTime`` (s): the wall-clock
         time of :func:`fit_dmp`.
+
     """
     fit = fit_dmp(train_demos, goal, n_weights_per_dim)
     result = evaluate_system(DMPSystem(fit.dmp), train_demos, test_demos, goal, goal_radius,

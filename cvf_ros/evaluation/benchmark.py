@@ -1,4 +1,5 @@
-"""The paper's LASA benchmark: its metrics for DMP, plain regression, CVF-CF and CVF-GS.
+"""
+The paper's LASA benchmark: its metrics for DMP, plain regression, CVF-CF and CVF-GS.
 
 Protocol (paper, "Comparison with DMP, SEDS and CLFDM"): demonstrations 0-3 train, 4-6 test,
 the goal is the LASA origin, 1 mm goal ball, 16 grid starts. The CVF columns use ``cvf train``'s

@@ -1,4 +1,5 @@
-"""The paper's comparison metrics (Sindhwani, Tu, Khansari 2018, "Comparison Metrics").
+"""
+The paper's comparison metrics (Sindhwani, Tu, Khansari 2018, "Comparison Metrics").
 
 Every metric integrates the learned system from a start for a horizon, with the same integrator
 settings for every system compared. Units are those of the demonstrations (mm for LASA) and
@@ -72,11 +73,14 @@ METRIC_KEYS = ('TrainingTrajectoryError', 'TrainingVelocityError', 'TestTrajecto
 
 
 class FieldSystem:
-    """A vector field ``x' = f(x)`` as a system the metrics can roll out (with solve_ivp).
+    """
+    A vector field ``x' = f(x)`` as a system the metrics can roll out (with solve_ivp).
 
-    Args:
+    Parameters
+    ----------
         field: callable (n,) -> (n,) velocity, length unit per s.
         method, rtol, atol, max_step: solve_ivp settings (see :func:`rollout`).
+
     """
 
     def __init__(self, field: Callable[[np.ndarray], np.ndarray], method: str = 'RK45',
@@ -100,14 +104,17 @@ class FieldSystem:
 
 @dataclass(frozen=True)
 class Reproduction:
-    """Reproduction rollouts of demonstrations and their per-demonstration errors.
+    """
+    Reproduction rollouts of demonstrations and their per-demonstration errors.
 
-    Attributes:
+    Attributes
+    ----------
         rollouts: one Rollout per demonstration.
         trajectory_errors: (m,) mean position error, demo unit; nan where the rollout failed.
         velocity_errors: (m,) mean velocity error, demo unit per s; nan where it failed.
         final_distances: (m,) distance of the rollout's last state to the goal (nan if no goal).
         seconds: (m,) wall-clock seconds each rollout took.
+
     """
 
     rollouts: List[Rollout]
@@ -123,16 +130,20 @@ def _mean(values) -> float:
 
 
 def reproduce(system, demos: Sequence[Demonstration], goal=None) -> Reproduction:
-    """Roll ``system`` out from each demonstration's start for its duration, at its timestamps.
+    """
+    Roll ``system`` out from each demonstration's start for its duration, at its timestamps.
 
-    Args:
+    Parameters
+    ----------
         system: an object with ``simulate(start, duration, t_eval, goal, goal_radius)`` and
             ``velocities(rollout)`` (:class:`FieldSystem`, or the DMP baseline).
         demos: validated demonstrations.
         goal: optional (n,) goal for the final distances.
 
-    Returns:
+    Returns
+    -------
         A :class:`Reproduction`.
+
     """
     rollouts, traj, vel, final, seconds = [], [], [], [], []
     for demo in demos:
@@ -156,26 +167,33 @@ def reproduce(system, demos: Sequence[Demonstration], goal=None) -> Reproduction
 
 def goal_reaching(system, demos: Sequence[Demonstration], goal, goal_radius: float = 1.0,
                   horizon_factor: float = HORIZON_FACTOR) -> List[Rollout]:
-    """From each demonstration's start, roll out for ``horizon_factor * T_i`` or until the goal.
+    """
+    From each demonstration's start, roll out for ``horizon_factor * T_i`` or until the goal.
 
-    Returns:
+    Returns
+    -------
         One Rollout per demonstration, ``reached`` and ``time_to_goal`` (s) set.
+
     """
     return [system.simulate(d.positions[0], horizon_factor * d.duration, goal=goal,
                             goal_radius=goal_radius) for d in demos]
 
 
 def grid_starts(demos: Sequence[Demonstration], grid_size: int = 4) -> np.ndarray:
-    """Return the grid of starts enclosing the demonstrations.
+    """
+    Return the grid of starts enclosing the demonstrations.
 
-    Args:
+    Parameters
+    ----------
         demos: the demonstrations (all of them, training and test).
         grid_size: points per axis.
 
-    Returns:
+    Returns
+    -------
         (grid_size ** n, n) points: every combination of ``linspace(lo_k, hi_k, grid_size)``
         over the axes k, where lo and hi are the per-axis minimum and maximum of all samples;
         the first axis varies slowest. 4 in 2-D gives the paper's 16 starts.
+
     """
     grid_size = int(grid_size)
     if grid_size < 2:
@@ -193,7 +211,8 @@ def sampling_period(demos: Sequence[Demonstration]) -> float:
 
 def grid_rollouts(system, demos: Sequence[Demonstration], goal, goal_radius: float = 1.0,
                   grid_size: int = 4, horizon_factor: float = HORIZON_FACTOR) -> List[Rollout]:
-    """Roll out from every grid start for ``horizon_factor`` times the mean demo duration.
+    """
+    Roll out from every grid start for ``horizon_factor`` times the mean demo duration.
 
     Each rollout is sampled every :func:`sampling_period` s and stops on entering the goal ball.
     """
@@ -205,7 +224,8 @@ def grid_rollouts(system, demos: Sequence[Demonstration], goal, goal_radius: flo
 
 
 def dtw_to_demonstrations(trajectory: np.ndarray, demos: Sequence[Demonstration]) -> float:
-    """Smallest DTW distance from a trajectory (K, n) to any demonstration's positions.
+    """
+    Smallest DTW distance from a trajectory (K, n) to any demonstration's positions.
 
     dtaidistance's multi-dimensional DTW with the Euclidean inner distance: the sum of the
     Euclidean distances between matched points along the optimal warping path, demo unit.
@@ -221,7 +241,8 @@ def dtw_to_demonstrations(trajectory: np.ndarray, demos: Sequence[Demonstration]
 
 def dtw_distances(trajectories: Sequence[np.ndarray],
                   demos: Sequence[Demonstration]) -> np.ndarray:
-    """(G,) smallest DTW distance from each trajectory (K_g, n) to any demonstration.
+    """
+    (G,) smallest DTW distance from each trajectory (K_g, n) to any demonstration.
 
     The same distance as :func:`dtw_to_demonstrations`, computed for all pairs at once with
     dtaidistance's parallel (OpenMP) C distance matrix, restricted to the trajectory x
@@ -268,9 +289,11 @@ def _check_inputs(train_demos, test_demos, goal, goal_radius, grid_size):
 def evaluate_system(system, train_demos, test_demos, goal, goal_radius: float = 1.0,
                     grid_size: int = 4, progress: Optional[Callable[[str], None]] = None,
                     horizon_factor: float = HORIZON_FACTOR) -> dict:
-    """All the paper's metrics of a system; see the module docstring for the definitions.
+    """
+    All the paper's metrics of a system; see the module docstring for the definitions.
 
-    Args:
+    Parameters
+    ----------
         system: an object with ``simulate(start, duration, t_eval, goal, goal_radius)`` and
             ``velocities(rollout)``, like :class:`FieldSystem`.
         train_demos: the training demonstrations (Demonstration or (positions, times) pairs).
@@ -281,9 +304,11 @@ def evaluate_system(system, train_demos, test_demos, goal, goal_radius: float = 
         progress: optional callable(str) told when each stage starts.
         horizon_factor: the long horizon in demonstration durations (the paper's 30).
 
-    Returns:
+    Returns
+    -------
         A dict with exactly the keys in :data:`METRIC_KEYS`, float values (NumberReachedGoal an
         int); means over empty sets are nan.
+
     """
     train, test, goal, goal_radius = _check_inputs(train_demos, test_demos, goal, goal_radius,
                                                    grid_size)
@@ -321,16 +346,20 @@ def evaluate_field(field: Callable[[np.ndarray], np.ndarray], train_demos, test_
                    progress: Optional[Callable[[str], None]] = None, method: str = 'RK45',
                    rtol: float = 1e-6, atol: float = 1e-9,
                    max_step: Optional[float] = None) -> dict:
-    """Compute the paper's metrics of a vector field ``x' = field(x)``, integrated by solve_ivp.
+    """
+    Compute the paper's metrics of a vector field ``x' = field(x)``, integrated by solve_ivp.
 
-    Args:
+    Parameters
+    ----------
         field: callable (n,) -> (n,) velocity (e.g. a fitted ContractingVectorField).
         train_demos, test_demos, goal, goal_radius, grid_size, progress: as
             :func:`evaluate_system`.
         method, rtol, atol, max_step: solve_ivp settings for every rollout.
 
-    Returns:
+    Returns
+    -------
         The metrics dict (keys :data:`METRIC_KEYS`); the caller adds ``TrainingTime``.
+
     """
     system = FieldSystem(field, method=method, rtol=rtol, atol=atol, max_step=max_step)
     return evaluate_system(system, train_demos, test_demos, goal, goal_radius, grid_size,

@@ -1,4 +1,5 @@
-"""Figures of a 2-D field: streamlines, demonstrations, grid rollouts, contraction and potential.
+"""
+Figures of a 2-D field: streamlines, demonstrations, grid rollouts, contraction and potential.
 
 Panels (the paper's Figures 2-4): the field's streamlines with the demonstrations and rollouts
 from grid starts; contours of the largest eigenvalue of the symmetric Jacobian (negative =
@@ -10,9 +11,11 @@ import numpy as np
 
 def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
                resolution: int = 60, extra_path=None) -> str:
-    """Write a PNG of ``field`` with ``demos``; returns ``path``.
+    """
+    Write a PNG of ``field`` with ``demos``; returns ``path``.
 
-    Args:
+    Parameters
+    ----------
         field: a fitted 2-D ContractingVectorField.
         demos: list of Demonstration (positions in the field's units).
         path: output PNG path.
@@ -20,6 +23,7 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
         grid_size: grid starts per axis for the rollouts.
         resolution: grid points per axis for streamlines and contours.
         extra_path: optional (K, 2) path to draw on top (e.g. the end effector's).
+
     """
     import matplotlib
     matplotlib.use('Agg')

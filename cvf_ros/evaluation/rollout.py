@@ -1,4 +1,5 @@
-"""Integrate a learned dynamical system ``x' = f(x)`` from a start, with scipy's ``solve_ivp``.
+"""
+Integrate a learned dynamical system ``x' = f(x)`` from a start, with scipy's ``solve_ivp``.
 
 A rollout runs for a fixed horizon, or stops early when the state enters a ball around the goal
 (a terminal event located to the integrator's precision, so the last state lies on the ball's
@@ -14,9 +15,11 @@ from scipy.integrate import solve_ivp
 
 @dataclass(frozen=True)
 class Rollout:
-    """One integrated trajectory.
+    """
+    One integrated trajectory.
 
-    Attributes:
+    Attributes
+    ----------
         times: (K,) s since the start, increasing: the integrator's steps (from 0), or the
             requested ``t_eval`` times (up to the goal event, if any).
         positions: (K, n) states at ``times``, in the field's length unit.
@@ -27,6 +30,7 @@ class Rollout:
         message: the integrator's status message.
         velocities: (K, n) velocities at ``times``, when the system provides them (the DMP
             executor does; a vector field's are ``field(positions)``), else None.
+
     """
 
     times: np.ndarray
@@ -95,9 +99,11 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
             goal=None, goal_radius: Optional[float] = None, method: str = 'RK45',
             rtol: float = 1e-6, atol: float = 1e-9, max_step: Optional[float] = None
             ) -> Rollout:
-    """Integrate ``x' = field(x)`` from ``start`` for ``duration`` seconds.
+    """
+    Integrate ``x' = field(x)`` from ``start`` for ``duration`` seconds.
 
-    Args:
+    Parameters
+    ----------
         field: maps a state (n,) to a velocity (n,) (length unit per s).
         start: (n,) initial state.
         duration: s to integrate for (the horizon).
@@ -109,14 +115,17 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
         method, rtol, atol, max_step: passed to :func:`scipy.integrate.solve_ivp`; atol is in
             the field's length unit, max_step in s (default: no limit).
 
-    Returns:
+    Returns
+    -------
         A :class:`Rollout`. With a goal event, the states at the ``t_eval`` times before the
         event are followed by the state at the event itself (on the ball's surface).
 
-    Raises:
+    Raises
+    ------
         ValueError: bad start, duration, t_eval, goal or radius, or a field that does not
             return an (n,) velocity. A non-finite velocity (at the start or later) is not an
             error: the Rollout then has ``success=False`` and stops where it happened.
+
     """
     start = _vector(start, 'start')
     n = start.size

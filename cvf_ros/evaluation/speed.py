@@ -1,4 +1,5 @@
-"""Speed benchmark (``cvf benchmark --speed``): training, scaling and field evaluation.
+"""
+Speed benchmark (``cvf benchmark --speed``): training, scaling and field evaluation.
 
 Every figure is printed with its ratio to a baseline measured in the same run, because these
 machines are noisy:

@@ -1,4 +1,5 @@
-"""The convex program of the paper: regularised least squares under contraction LMIs.
+"""
+The convex program of the paper: regularised least squares under contraction LMIs.
 
 In projected parameters ``q`` (``theta = L q``, so the field vanishes on the equilibria) and one
 slack ``s_i >= 0`` per contraction point::
@@ -41,14 +42,17 @@ class SolverError(RuntimeError):
 
 @dataclass
 class ContractionProblem:
-    """Data of one program, in projected parameters.
+    """
+    Data of one program, in projected parameters.
 
-    Attributes:
+    Attributes
+    ----------
         quadratic: (r, r) symmetric PSD matrix Q.
         linear: (r,) vector c.
         sym_jacobians: (m, n, n, r) tensors T with Sym J(x_i) = T[i] @ q.
         tau: required contraction rate (normalised 1/time units).
         slack_penalty: weight of the mean slack; <= 0 makes the constraints hard.
+
     """
 
     quadratic: np.ndarray
@@ -88,7 +92,8 @@ class SolveResult:
 
 
 def lmi_vectorisation(n_dims: int) -> tuple:
-    """Linear map ``E`` (v, n*n) from a row-major symmetric matrix to its cone vector.
+    """
+    Linear map ``E`` (v, n*n) from a row-major symmetric matrix to its cone vector.
 
     Returns ``(E, kind)`` with kind 'l' (n = 1), 'q' (n = 2, second-order cone) or 's' (PSD
     cone in SCS's lower-triangular, column-major, sqrt(2)-scaled layout).
@@ -115,7 +120,8 @@ def lmi_vectorisation(n_dims: int) -> tuple:
 
 
 def contraction_constraints(problem: ContractionProblem) -> tuple:
-    """SCS constraint data ``(A, b, cone)`` for the LMIs and the slack signs.
+    """
+    SCS constraint data ``(A, b, cone)`` for the LMIs and the slack signs.
 
     Variables are ``x = [q (r), s (m)]``; SCS's form is ``A x + z = b, z in K``.
     """

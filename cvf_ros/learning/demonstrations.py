@@ -1,4 +1,5 @@
-"""Demonstrations: validated positions and timestamps, and the velocities estimated from them.
+"""
+Demonstrations: validated positions and timestamps, and the velocities estimated from them.
 
 A demonstration is what a robot is shown once: positions ``(T, n)`` in any length unit, at
 strictly increasing times ``(T,)`` in seconds. Recorded poses carry no velocities, so they are
@@ -16,14 +17,17 @@ MIN_SAMPLES = 3
 
 @dataclass(frozen=True)
 class Demonstration:
-    """One demonstrated motion.
+    """
+    One demonstrated motion.
 
-    Attributes:
+    Attributes
+    ----------
         positions: (T, n) positions, any length unit (the field is learned scale-free).
         times: (T,) strictly increasing timestamps, seconds.
         velocities: optional (T, n) measured velocities, length unit per second; estimated
             from positions and times when None.
         name: a label used in error messages and summaries.
+
     """
 
     positions: np.ndarray
@@ -55,7 +59,8 @@ def _label(index: int, name: str) -> str:
 
 
 def validate_demonstration(demo, index: int = 0) -> Demonstration:
-    """Return ``demo`` as a checked :class:`Demonstration` with float arrays.
+    """
+    Return ``demo`` as a checked :class:`Demonstration` with float arrays.
 
     Accepts a Demonstration or a ``(positions, times)`` / ``(positions, times, velocities)``
     tuple. Raises ValueError naming the demonstration and the sample that is wrong.
@@ -137,17 +142,21 @@ def validate_demonstrations(demos: Sequence) -> list:
 
 def estimate_velocities(positions: np.ndarray, times: np.ndarray,
                         half_window: Optional[int] = None) -> np.ndarray:
-    """Velocities by a local quadratic least-squares fit around each sample.
+    """
+    Velocities by a local quadratic least-squares fit around each sample.
 
-    Args:
+    Parameters
+    ----------
         positions: (T, n) positions.
         times: (T,) strictly increasing times, seconds.
         half_window: samples on each side of the fit window; default scales with T
             (between 2 and 15), which smooths noise without flattening the motion.
 
-    Returns:
+    Returns
+    -------
         (T, n) velocities, position unit per second. The fit uses the real timestamps, so
         irregular sampling (jitter, dropped messages) does not bias the estimate.
+
     """
     positions = np.asarray(positions, dtype=float)
     times = np.asarray(times, dtype=float)

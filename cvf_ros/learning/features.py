@@ -1,4 +1,5 @@
-"""Matrix-valued random Fourier feature maps and their projection onto fields vanishing on Z.
+"""
+Matrix-valued random Fourier feature maps and their projection onto fields vanishing on Z.
 
 Both maps give a field linear in the parameters, ``f(x) = Phi(x)^T theta``, with closed-form
 Jacobians (paper, section "Faster Solutions using Random Feature Approximations"):
@@ -35,14 +36,17 @@ def sample_frequencies(n_dims: int, n_features: int, bandwidth: float, seed) -> 
 
 
 class RandomFeatureMap:
-    """A random feature map of one kernel, with the linear algebra the fit needs.
+    """
+    A random feature map of one kernel, with the linear algebra the fit needs.
 
-    Attributes:
+    Attributes
+    ----------
         kernel: 'curl_free' or 'gaussian_separable'.
         omega: (D, n) frequencies.
         phase: (D,) phases.
         n_params: length of the full parameter vector theta (D for curl-free, D n for
             Gaussian separable, row-major over the (D, n) coefficient matrix).
+
     """
 
     def __init__(self, kernel: str, omega: np.ndarray, phase: np.ndarray):
@@ -84,7 +88,8 @@ class RandomFeatureMap:
         return tensor.reshape(len(x), self.n_dims, self.n_dims, self.n_params)
 
     def normal_equations(self, x: np.ndarray, y: np.ndarray, weights=None) -> tuple:
-        """Least-squares data reduced to its normal form, without forming the design tensor.
+        """
+        Least-squares data reduced to its normal form, without forming the design tensor.
 
         Returns ``(G, h, yy)`` with ``sum_i w_i |Phi(x_i)^T theta - y_i|^2 =
         theta^T G theta - 2 h^T theta + yy``: the fit's size no longer depends on N.
@@ -118,10 +123,13 @@ class RandomFeatureMap:
     # -- equilibria --------------------------------------------------------------------------
 
     def equilibrium_basis(self, equilibria: np.ndarray) -> np.ndarray:
-        """``L`` (n_params, r): orthonormal basis of parameters whose field vanishes on Z.
+        """
+        ``L`` (n_params, r): orthonormal basis of parameters whose field vanishes on Z.
 
-        Args:
+        Parameters
+        ----------
             equilibria: (k, n) points Z where the field must be exactly zero.
+
         """
         equilibria = np.atleast_2d(np.asarray(equilibria, dtype=float))
         if equilibria.shape[1] != self.n_dims:

@@ -1,4 +1,5 @@
-"""``ContractingVectorField``: the estimator, scikit-learn style.
+"""
+``ContractingVectorField``: the estimator, scikit-learn style.
 
 Learning happens in normalised coordinates so that no setting depends on units::
 
@@ -31,12 +32,14 @@ GOAL_BALL_RADIUS = 0.2      # in units of the RMS distance to the goal
 
 
 class ContractingVectorField:
-    """A vector field ``x' = f(x)`` learned from demonstrations.
+    """
+    A vector field ``x' = f(x)`` learned from demonstrations.
 
     It vanishes at the goal and is contracting (symmetric Jacobian <= -tau I) at the
     constraint points.
 
-    Args:
+    Parameters
+    ----------
         kernel: 'curl_free' (a gradient flow, f = -grad V), 'gaussian_separable', or 'auto'
             (chosen by held-out validation).
         n_features: parameters D of the field (curl-free: D frequencies; Gaussian separable:
@@ -59,6 +62,7 @@ class ContractingVectorField:
     ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``fit_report_`` (dict).
     ``annotations`` is a free dict of JSON-able extras (e.g. ``dims``, ``frame_id``) that is
     saved with the model.
+
     """
 
     def __init__(self, kernel: str = 'auto', n_features: int = 200,
@@ -115,15 +119,19 @@ class ContractingVectorField:
     # -- fitting -------------------------------------------------------------------------------
 
     def fit(self, demonstrations, goal=None, equilibria=None) -> 'ContractingVectorField':
-        """Learn the field.
+        """
+        Learn the field.
 
-        Args:
+        Parameters
+        ----------
             demonstrations: list of Demonstration or (positions (T, n), times (T,)) pairs.
             goal: (n,) attractor in user units; default the mean of the demonstrations' ends.
             equilibria: optional (k, n) further points where the field must vanish.
 
-        Returns:
+        Returns
+        -------
             self.
+
         """
         self._check_settings()
         start = time.perf_counter()
@@ -239,7 +247,8 @@ class ContractingVectorField:
         return J[0] if single else J
 
     def potential(self, x) -> np.ndarray:
-        """Return the potential V of a curl-free field: f = -grad V, V(goal) = 0.
+        """
+        Return the potential V of a curl-free field: f = -grad V, V(goal) = 0.
 
         Shape () or (N,), units^2 per second.
         """
@@ -359,13 +368,16 @@ def scalar_features(kernel: str, n_features: int, n_dims: int) -> int:
 
 
 class NormalisedData:
-    """Demonstration samples in normalised, goal-relative coordinates.
+    """
+    Demonstration samples in normalised, goal-relative coordinates.
 
-    Attributes:
+    Attributes
+    ----------
         positions: (N, n) all samples, ``(x - goal) / length_scale``.
         velocities: (N, n) in normalised units per normalised time.
         demo_slices: list of slices of each demonstration in the arrays above.
         times: list of (T_i,) normalised times, starting at 0.
+
     """
 
     def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
@@ -419,7 +431,8 @@ class NormalisedData:
                               self.time_scale)
 
     def contraction_points(self, count: int, rng) -> np.ndarray:
-        """(m, n) points where the LMIs are imposed.
+        """
+        (m, n) points where the LMIs are imposed.
 
         A uniform sample of the demonstration samples, plus ``GOAL_BALL_POINTS`` drawn
         uniformly in a ball of radius ``GOAL_BALL_RADIUS`` around the goal: contraction on a
@@ -441,7 +454,8 @@ class NormalisedData:
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
                    regularization, tau, seed, slack_penalty=10.0, solver='scs', eps=1e-4,
                    max_iters=20000, warm=None) -> dict:
-    """One fit with fixed settings in normalised coordinates.
+    """
+    One fit with fixed settings in normalised coordinates.
 
     Returns a dict with ``omega``, ``phase``, ``theta`` (full parameters), ``result``
     (SolveResult) and ``report`` (JSON-able numbers for the fit report).

@@ -1,4 +1,5 @@
-"""The model file: a pickle-free ``.npz`` of arrays plus JSON metadata, with a format version.
+"""
+The model file: a pickle-free ``.npz`` of arrays plus JSON metadata, with a format version.
 
 ``numpy.load(path, allow_pickle=False)`` reads it, so a file from another machine cannot run
 code when loaded. Layout (format version 1):

@@ -1,4 +1,5 @@
-"""Defaults from the data: bandwidth, regularization and kernel chosen by validation.
+"""
+Defaults from the data: bandwidth, regularization and kernel chosen by validation.
 
 Two stages, both scale-free because the data are normalised (``field.py``), so the candidate
 grids are the same for every shape and unit:
@@ -85,14 +86,17 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
 
 
 def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
-    """Choose the free settings of ``estimator`` and return ``(final fit, selection report)``.
+    """
+    Choose the free settings of ``estimator`` and return ``(final fit, selection report)``.
 
-    Args:
+    Parameters
+    ----------
         estimator: the ContractingVectorField whose None/'auto' settings are to be chosen.
         data: NormalisedData of the demonstrations.
         equilibria: (k, n) normalised equilibria.
         points: (m, n) normalised contraction points.
         fit_fn: callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``).
+
     """
     from cvf_ros.learning.field import fit_normalised
 
