@@ -17,6 +17,7 @@ directory with ``metadata.yaml``; a bare ``.mcap`` or ``.db3`` file can be read 
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
+from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -25,7 +26,6 @@ from rosbags.typesys import get_typestore, Stores
 PATH_TYPE = 'nav_msgs/msg/Path'
 POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
 SUPPORTED_TYPES = (PATH_TYPE, POSE_TYPE)
-AXES = ('x', 'y', 'z')
 STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 DEFAULT_START_TIME = 1_700_000_000.0     # s since the epoch, for written stamps
 MIN_DEFAULT_GAP = 0.5                    # s
@@ -36,20 +36,6 @@ _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 class BagError(ValueError):
     """A bag cannot be used: missing, unreadable, or without the requested topic."""
-
-
-def _check_dims(dims: Sequence[str]) -> Tuple[int, ...]:
-    if isinstance(dims, str):
-        dims = [d.strip() for d in dims.split(',')]
-    dims = list(dims)
-    if not dims:
-        raise ValueError(f'dims is empty: choose axes from {AXES}')
-    unknown = [d for d in dims if d not in AXES]
-    if unknown:
-        raise ValueError(f'unknown axes {unknown} in dims {dims}: choose from {AXES}')
-    if len(set(dims)) != len(dims):
-        raise ValueError(f'dims {dims} repeats an axis')
-    return tuple(AXES.index(d) for d in dims)
 
 
 def _stamp_ns(stamp) -> int:
@@ -99,7 +85,7 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         ValueError: ``dims`` or ``gap`` is invalid.
 
     """
-    axes = _check_dims(dims)
+    axes = check_dims(dims)
     if gap is not None:
         gap = float(gap)
         if not np.isfinite(gap) or gap <= 0:
@@ -179,7 +165,7 @@ def _make_pose(point: np.ndarray, axes: Tuple[int, ...], stamp_ns: int, frame_id
 
 
 def _prepare(path, demos, dims, storage: str):
-    axes = _check_dims(dims)
+    axes = check_dims(dims)
     if storage not in STORAGES:
         raise ValueError(f'unknown storage {storage!r}: choose from {sorted(STORAGES)}')
     if isinstance(demos, Demonstration):

@@ -484,10 +484,8 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     else:
         result = solve_cvxpy(problem, solver='SCS', eps=eps)
     theta = basis @ result.q
-    residual = data.velocities - np.einsum('nap,p->na', fmap.design(data.positions), theta) \
-        if data.n_samples * fmap.n_params * n < 5e7 else None
-    fit_error = (float(np.sqrt(np.sum(residual ** 2) / yy)) if residual is not None
-                 else float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / yy)))
+    # Relative RMS velocity error from the normal equations: no (N, n, p) design tensor.
+    fit_error = float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / yy))
     max_eig = float('nan')
     if len(points):
         eig = np.linalg.eigvalsh(np.einsum('mabr,r->mab', sym_q, result.q))

@@ -14,33 +14,14 @@ import math
 from typing import Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time
+from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
 
-AXES = ('x', 'y', 'z')
-
 # Quaternions much shorter than unit length are garbage (typically an unset orientation).
 MIN_QUATERNION_NORM = 1e-3
-
-
-def check_dims(dims: Sequence[str]) -> Tuple[int, ...]:
-    """
-    Validate axis names and return their indices into ``(x, y, z)``.
-
-    :param dims: non-empty sequence of distinct names from ``('x', 'y', 'z')``.
-    :returns: tuple of ints, e.g. ``('x', 'z') -> (0, 2)``.
-    """
-    dims = [str(d) for d in dims]
-    if not dims:
-        raise ValueError('dims is empty: name at least one axis out of x, y, z')
-    bad = [d for d in dims if d not in AXES]
-    if bad:
-        raise ValueError(f'dims {dims}: unknown axis {bad[0]!r}, expected names out of x, y, z')
-    if len(set(dims)) != len(dims):
-        raise ValueError(f'dims {dims}: an axis is named twice')
-    return tuple(AXES.index(d) for d in dims)
 
 
 def stamp_to_seconds(stamp: Time) -> float:

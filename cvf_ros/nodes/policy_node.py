@@ -25,6 +25,7 @@ import threading
 import time
 from typing import Optional
 
+from cvf_ros.data.axes import dims_rejection
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import (check_dims, pose_to_position, pose_to_vector,
                                        rollout_to_path, velocity_to_twist)
@@ -40,20 +41,12 @@ from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 
-def _check_dims(value, _pending):
-    try:
-        check_dims(value)
-    except ValueError as error:
-        return str(error)
-    return None
-
-
 PARAMETERS = (
     Spec('model_path', '', 'Model file loaded at start-up and by ~/reload; empty: wait for a '
          'model on the model topic.'),
     Spec('rate_hz', 500.0, 'cmd_vel publishing rate, Hz.', positive=True, maximum=2000.0),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the pose the field lives on (names out of x, y, z); '
-         'must match the model.', item_type=str, read_only=True, check=_check_dims),
+         'must match the model.', item_type=str, read_only=True, check=dims_rejection),
     Spec('max_linear_speed', 0.25, 'Speed limit of cmd_vel, m/s (direction kept).',
          positive=True),
     Spec('max_linear_accel', 1.0, 'Limit on the change of cmd_vel, m/s^2 (applied per tick).',

@@ -18,17 +18,17 @@ reason and the previous model stays.
 import array
 import inspect
 import os
-import tempfile
 import threading
 import time
 from typing import List, Optional
 
+from cvf_ros.data.axes import dims_rejection
 from cvf_ros.data.bags import read_bag_demonstrations
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.nodes.conversions import (check_dims, path_to_demonstration, pose_to_vector,
-                                       stamp_to_seconds)
+from cvf_ros.learning.model_file import write_atomically
+from cvf_ros.nodes.conversions import path_to_demonstration, pose_to_vector, stamp_to_seconds
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import guarded, run
 from geometry_msgs.msg import PoseStamped
@@ -53,14 +53,6 @@ _DEFAULTS = {name: p.default for name, p in
 MAX_REASONS_IN_ANSWER = 3
 
 
-def _check_dims(value, _pending):
-    try:
-        check_dims(value)
-    except ValueError as error:
-        return str(error)
-    return None
-
-
 PARAMETERS = (
     Spec('bag_paths', [], 'rosbag2 bags (directories or .mcap/.db3 files) whose demonstrations '
          'are loaded at start-up.', item_type=str, read_only=True),
@@ -69,7 +61,7 @@ PARAMETERS = (
          read_only=True),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the poses the field is learned on (names out of x, '
          'y, z); saved in the model so the policy can check it.', item_type=str,
-         read_only=True, check=_check_dims),
+         read_only=True, check=dims_rejection),
     Spec('frame_id', '', 'Frame demonstrations must be in; empty: the first demonstration '
          'received sets it. Saved in the model.', read_only=True),
     Spec('model_path', '', 'Where the model file is written (atomically) after each retrain; '
@@ -91,25 +83,6 @@ PARAMETERS = (
     Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
          read_only=True),
 )
-
-
-def write_atomically(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same directory and os.replace."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix='.' + os.path.basename(path) + '.', suffix='.tmp',
-                               dir=directory)
-    try:
-        with os.fdopen(fd, 'wb') as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        # Readers (a policy's ~/reload) see the old file or the new one, never a partial one.
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _one_line(text) -> str:
