@@ -161,11 +161,16 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
     nan_pose = pose_msg([float('nan'), 0.0])
     no_orientation = pose_msg([0.3, 0.3])
     no_orientation.pose.orientation.w = 0.0
-    for msg in (nan_pose, no_orientation, pose_msg([0.3, 0.3], frame='map')):
-        bad_pub.publish(msg)
-    time.sleep(0.3)
+    # The publisher can see the node's subscription before the node has matched this new
+    # writer, so a first sample may not arrive: resend until the (throttled) warning shows.
+    def nan_pose_reported():
+        for msg in (nan_pose, no_orientation, pose_msg([0.3, 0.3], frame='map')):
+            bad_pub.publish(msg)
+        time.sleep(0.05)
+        return 'ignoring pose: pose has a non-finite position' in bed.processes[0].output()
+
+    bed.wait_for(nan_pose_reported, 10.0, 'the warning about the NaN pose')
     assert bed.processes[0].alive()
-    assert 'ignoring pose: pose has a non-finite position' in bed.processes[0].output()
     np.testing.assert_allclose(linear(commands[-1][1])[:2], field(START), rtol=1e-6, atol=1e-9)
 
     # goal moves the attractor: the field there equals the original field translated.
