@@ -19,7 +19,8 @@ import time
 
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
-from cvf_ros.learning.field import ContractingVectorField, NormalisedData
+from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.fitting import NormalisedData
 import numpy as np
 
 

@@ -19,16 +19,14 @@ import time
 from typing import Optional
 
 from cvf_ros.learning import model_file
-from cvf_ros.learning.cone_program import (ContractionProblem, is_solved, solve_closed_form,
-                                           solve_cvxpy, solve_scs, SolverError)
+from cvf_ros.learning.cone_program import is_solved, SolverError
 from cvf_ros.learning.demonstrations import validate_demonstrations
-from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
+from cvf_ros.learning.features import KERNELS, RandomFeatureMap
+from cvf_ros.learning.fitting import fit_normalised, NormalisedData
 import numpy as np
 
 SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
 DEFAULT_TAU = 0.1
-GOAL_BALL_POINTS = 25       # contraction points near the goal (see contraction_points)
-GOAL_BALL_RADIUS = 0.2      # in units of the RMS distance to the goal
 
 
 class ContractingVectorField:
@@ -360,143 +358,3 @@ def _json_default(value):
     if isinstance(value, np.generic):
         return value.item()
     return str(value)
-
-
-def scalar_features(kernel: str, n_features: int, n_dims: int) -> int:
-    """Return the number of frequencies: D (curl-free) or D / n (separable): D parameters."""
-    return int(n_features) if kernel == 'curl_free' else max(1, int(n_features) // n_dims)
-
-
-class NormalisedData:
-    """
-    Demonstration samples in normalised, goal-relative coordinates.
-
-    Attributes
-    ----------
-        positions: (N, n) all samples, ``(x - goal) / length_scale``.
-        velocities: (N, n) in normalised units per normalised time.
-        demo_slices: list of slices of each demonstration in the arrays above.
-        times: list of (T_i,) normalised times, starting at 0.
-
-    """
-
-    def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
-                 time_scale):
-        self.positions = positions
-        self.velocities = velocities
-        self.demo_slices = demo_slices
-        self.times = times
-        self.goal = goal
-        self.length_scale = length_scale
-        self.time_scale = time_scale
-
-    @property
-    def n_samples(self) -> int:
-        return int(self.positions.shape[0])
-
-    @property
-    def n_demos(self) -> int:
-        return len(self.demo_slices)
-
-    @classmethod
-    def from_demonstrations(cls, demos, goal) -> 'NormalisedData':
-        positions = np.vstack([d.positions for d in demos])
-        length_scale = float(np.sqrt(np.mean(np.sum((positions - goal) ** 2, axis=1))))
-        if not length_scale > 1e-12 * max(1.0, float(np.max(np.abs(goal)))):
-            raise ValueError('the demonstrations do not move away from the goal: '
-                             'nothing to learn')
-        time_scale = float(np.mean([d.duration for d in demos]))
-        velocities = np.vstack([d.velocity_estimate() for d in demos])
-        slices, start = [], 0
-        for d in demos:
-            slices.append(slice(start, start + d.n_samples))
-            start += d.n_samples
-        times = [(d.times - d.times[0]) / time_scale for d in demos]
-        return cls((positions - goal) / length_scale,
-                   velocities * (time_scale / length_scale), slices, times, goal,
-                   length_scale, time_scale)
-
-    def subset(self, keep) -> 'NormalisedData':
-        """Return the same normalisation restricted to the demonstrations indexed by ``keep``."""
-        slices, start = [], 0
-        pos, vel = [], []
-        for i in keep:
-            s = self.demo_slices[i]
-            pos.append(self.positions[s])
-            vel.append(self.velocities[s])
-            slices.append(slice(start, start + s.stop - s.start))
-            start += s.stop - s.start
-        return NormalisedData(np.vstack(pos), np.vstack(vel), slices,
-                              [self.times[i] for i in keep], self.goal, self.length_scale,
-                              self.time_scale)
-
-    def contraction_points(self, count: int, rng) -> np.ndarray:
-        """
-        (m, n) points where the LMIs are imposed.
-
-        A uniform sample of the demonstration samples, plus ``GOAL_BALL_POINTS`` drawn
-        uniformly in a ball of radius ``GOAL_BALL_RADIUS`` around the goal: contraction on a
-        convex set around the equilibrium makes |x - goal| decrease there, so rollouts that
-        come near the goal cannot stall short of it.
-        """
-        if count <= 0:
-            return np.zeros((0, self.positions.shape[1]))
-        n = self.positions.shape[1]
-        n_ball = min(GOAL_BALL_POINTS, max(count // 5, 1))
-        idx = rng.choice(self.n_samples, size=min(count - n_ball, self.n_samples),
-                         replace=False)
-        direction = rng.standard_normal((n_ball, n))
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        radius = GOAL_BALL_RADIUS * rng.uniform(0.0, 1.0, (n_ball, 1)) ** (1.0 / n)
-        return np.vstack([self.positions[np.sort(idx)], radius * direction])
-
-
-def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
-                   regularization, tau, seed, slack_penalty=10.0, solver='scs', eps=1e-4,
-                   max_iters=20000, warm=None) -> dict:
-    """
-    One fit with fixed settings in normalised coordinates.
-
-    Returns a dict with ``omega``, ``phase``, ``theta`` (full parameters), ``result``
-    (SolveResult) and ``report`` (JSON-able numbers for the fit report).
-    """
-    n = data.positions.shape[1]
-    omega, phase = sample_frequencies(n, scalar_features(kernel, n_features, n), bandwidth, seed)
-    fmap = RandomFeatureMap(kernel, omega, phase)
-    basis = fmap.equilibrium_basis(equilibria)                          # (p, r)
-    G, h, yy = fmap.normal_equations(data.positions, data.velocities)
-    yy = max(yy, 1e-300)
-    quadratic = basis.T @ G @ basis / yy + regularization * np.eye(basis.shape[1])
-    linear = -2.0 * (basis.T @ h) / yy
-    if len(points):
-        jac = fmap.jacobian_design(points)                               # (m, n, n, p)
-        sym = 0.5 * (jac + jac.transpose(0, 2, 1, 3))
-        sym_q = sym @ basis                                              # (m, n, n, r)
-    else:
-        sym_q = np.zeros((0, n, n, basis.shape[1]))
-    problem = ContractionProblem(quadratic, linear, sym_q, float(tau), float(slack_penalty))
-    if len(points) == 0:
-        result = solve_closed_form(problem)
-    elif solver == 'scs':
-        result = solve_scs(problem, eps=eps, max_iters=max_iters, warm=warm)
-    elif solver == 'clarabel':
-        result = solve_cvxpy(problem, solver='CLARABEL')
-    else:
-        result = solve_cvxpy(problem, solver='SCS', eps=eps)
-    theta = basis @ result.q
-    # Relative RMS velocity error from the normal equations: no (N, n, p) design tensor.
-    fit_error = float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / yy))
-    max_eig = float('nan')
-    if len(points):
-        eig = np.linalg.eigvalsh(np.einsum('mabr,r->mab', sym_q, result.q))
-        max_eig = float(eig.max())
-    report = {
-        'kernel': kernel, 'bandwidth': float(bandwidth), 'regularization': float(regularization),
-        'tau': float(tau), 'n_features': int(n_features), 'n_contraction_points': len(points),
-        'solver': result.solver, 'solver_status': result.status,
-        'solver_iterations': result.iterations, 'solve_time': result.solve_time,
-        'primal_residual': result.primal_residual, 'dual_residual': result.dual_residual,
-        'fit_error': fit_error, 'max_slack': float(result.slack.max()) if result.slack.size
-        else 0.0, 'max_constraint_eigenvalue': max_eig,
-    }
-    return {'omega': omega, 'phase': phase, 'theta': theta, 'result': result, 'report': report}

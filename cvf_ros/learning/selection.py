@@ -52,7 +52,7 @@ def rollout_error(field, start, positions, times) -> float:
 
 def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, seed) -> list:
     """Stage 1: held-out relative velocity error for each (bandwidth, lambda)."""
-    from cvf_ros.learning.field import scalar_features
+    from cvf_ros.learning.fitting import scalar_features
 
     n = data.positions.shape[1]
     if data.n_demos > 1:
@@ -98,7 +98,7 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
         fit_fn: callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``).
 
     """
-    from cvf_ros.learning.field import fit_normalised
+    from cvf_ros.learning.fitting import fit_normalised
 
     start = time.perf_counter()
     kernels = KERNELS if estimator.kernel == 'auto' else (estimator.kernel,)

@@ -161,6 +161,7 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
     nan_pose = pose_msg([float('nan'), 0.0])
     no_orientation = pose_msg([0.3, 0.3])
     no_orientation.pose.orientation.w = 0.0
+
     # The publisher can see the node's subscription before the node has matched this new
     # writer, so a first sample may not arrive: resend until the (throttled) warning shows.
     def nan_pose_reported():
