@@ -19,8 +19,8 @@ cvf_policy:
     pose_timeout: 0.2
     # Within this distance of the attractor cmd_vel ramps to zero, m (>= 0).
     goal_tolerance: 0.001
-    # Frame pose and goal must be in; '' = the model's frame if it names one, else any. Also
-    # the cmd_vel frame before the first pose. Read-only.
+    # Frame pose and goal must be in, and the frame a model must have been trained in (if it
+    # names one); '' = accept any. Also the cmd_vel frame before the first pose. Read-only.
     frame_id: ''
     # Rate of ~/predicted_path, Hz (0 to 10); 0 disables it.
     prediction_rate_hz: 10.0

@@ -20,6 +20,10 @@ cvf_trainer:
     # Model file written atomically after each successful ~/retrain (directories are created);
     # '' = the model is only published on the model topic.
     model_path: ''
+    # Directory where every demonstration received on the topic or recorded is kept, one
+    # rosbag2 (mcap, nav_msgs/Path, x y z) per demonstration, and reloaded at start-up;
+    # ~/clear_demonstrations deletes them; '' = not persisted. Read-only.
+    data_dir: ''
     # Matrix-valued kernel: 'curl_free' (a gradient field), 'gaussian_separable', or 'auto'
     # (chosen by held-out validation).
     kernel: 'auto'
@@ -35,6 +39,9 @@ cvf_trainer:
     tau: 0.1
     # Points where the contraction constraint is imposed; 0 = plain regression.
     n_contraction_points: 250
+    # Weight of the slack of the contraction constraints; <= 0.0 makes them hard, and the solve
+    # can then be infeasible (~/retrain answers with the solver's status, the model stays).
+    slack_penalty: 10.0
     # Seed of the random features and of the contraction points; -1 = a new random seed.
     seed: 0
     # Retrain once at start-up, after loading the bags. Read-only.

@@ -14,7 +14,9 @@ Both storage formats of rosbag2 are read and written: ``mcap`` and ``sqlite3``. 
 directory with ``metadata.yaml``; a bare ``.mcap`` or ``.db3`` file can be read too.
 """
 
+import os
 from pathlib import Path
+import shutil
 from typing import List, Optional, Sequence, Tuple
 
 from cvf_ros.data.axes import check_dims
@@ -297,3 +299,139 @@ def write_demonstrations_bag(path, demos, topic: str = '/demonstrations',
     reads back.
     """
     return write_path_bag(path, topic, demos, dims=dims, frame_id=frame_id, storage=storage)
+
+
+# --- checks and the trainer's store ------------------------------------------------------------
+
+# A demonstration whose motion along the axes left out of ``dims`` is more than this fraction of
+# its motion along ``dims`` was made in more dimensions than the field is learned in: learning
+# from its projection would command a motion that was never shown.
+OFF_AXIS_FRACTION = 0.1
+
+
+def off_axis_rejection(positions_xyz: np.ndarray, dims: Sequence[str]) -> Optional[str]:
+    """
+    Return why a (T, 3) x, y, z demonstration does not live on ``dims``, or None if it does.
+
+    It does not when its extent (max - min) along an axis not in ``dims`` exceeds
+    ``OFF_AXIS_FRACTION`` times its largest extent along ``dims``.
+    """
+    axes = check_dims(dims)
+    positions_xyz = np.asarray(positions_xyz, dtype=float).reshape(-1, 3)
+    extent = positions_xyz.max(axis=0) - positions_xyz.min(axis=0)
+    inside = float(max(extent[list(axes)]))
+    for axis in range(3):
+        if axis not in axes and extent[axis] > OFF_AXIS_FRACTION * inside:
+            return (f'it moves {extent[axis]:.3g} along {"xyz"[axis]}, which is not in dims '
+                    f'{list(dims)} (it moves {inside:.3g} along them): a demonstration of '
+                    'another dimension; add the axis to dims or record in the plane')
+    return None
+
+
+class DemonstrationStore:
+    """
+    Demonstrations kept on disk, one rosbag2 (mcap, ``nav_msgs/msg/Path``) per demonstration.
+
+    Each demonstration is written as ``<directory>/demo_<k>/``: first to a hidden temporary
+    directory, then renamed, so a process killed while writing leaves either the whole bag or
+    a hidden leftover that the next :meth:`load` deletes. Positions are stored on all three
+    axes, so a restart with other ``dims`` still reads the right values.
+    """
+
+    TOPIC = '/demonstrations'
+    PREFIX = 'demo_'
+
+    def __init__(self, directory):
+        self.directory = Path(directory)
+        self._next = 0
+
+    def _bags(self) -> List[Path]:
+        if not self.directory.is_dir():
+            return []
+        return sorted(p for p in self.directory.iterdir()
+                      if p.is_dir() and p.name.startswith(self.PREFIX))
+
+    def load(self) -> Tuple[List[Tuple[Demonstration, str]], List[str]]:
+        """
+        Read every stored demonstration (x, y, z) and delete leftovers of interrupted writes.
+
+        Returns
+        -------
+            ``([(demo, frame_id)], rejected)``: demonstrations named after their bag, and one
+            reason per bag that could not be used (it stays on disk for inspection).
+
+        """
+        self.directory.mkdir(parents=True, exist_ok=True)
+        for leftover in self.directory.iterdir():
+            if leftover.name.startswith('.'):
+                _remove_tree(leftover)
+        loaded, rejected = [], []
+        for bag in self._bags():
+            try:
+                self._next = max(self._next, int(bag.name[len(self.PREFIX):]) + 1)
+            except ValueError:
+                pass
+            try:
+                demos, reasons = read_bag_demonstrations(bag, self.TOPIC, dims=('x', 'y', 'z'))
+                frame = _first_frame(bag)
+            except ValueError as error:
+                rejected.append(f'{bag.name}: {error}')
+                continue
+            rejected.extend(f'{bag.name}: {reason}' for reason in reasons)
+            for demo in demos:
+                loaded.append((Demonstration(demo.positions, demo.times, None, bag.name),
+                               frame))
+        return loaded, rejected
+
+    def add(self, positions_xyz: np.ndarray, times: np.ndarray, frame_id: str) -> str:
+        """Write one (T, 3) demonstration at (T,) times s; return its bag's name."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        name = f'{self.PREFIX}{self._next:06d}'
+        self._next += 1
+        tmp = self.directory / f'.writing_{name}'
+        _remove_tree(tmp)
+        write_path_bag(tmp, self.TOPIC, [(positions_xyz, times)], dims=('x', 'y', 'z'),
+                       frame_id=frame_id)
+        for written in tmp.iterdir():   # on disk before the rename makes the bag visible
+            fd = os.open(written, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        os.rename(tmp, self.directory / name)
+        _fsync_directory(self.directory)
+        return name
+
+    def clear(self) -> int:
+        """Delete every stored demonstration; return how many there were."""
+        bags = self._bags()
+        for bag in bags:
+            # Hidden first (atomic), so a kill during the deletion cannot bring half a bag back.
+            hidden = self.directory / f'.deleting_{bag.name}'
+            os.rename(bag, hidden)
+            _remove_tree(hidden)
+        if bags:
+            _fsync_directory(self.directory)
+        return len(bags)
+
+
+def _first_frame(bag: Path) -> str:
+    with Reader(bag) as reader:
+        for connection, _, raw in reader.messages():
+            return str(_TYPESTORE.deserialize_cdr(raw, connection.msgtype).header.frame_id)
+    return ''
+
+
+def _remove_tree(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def _fsync_directory(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

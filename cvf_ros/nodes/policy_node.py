@@ -6,9 +6,13 @@ Every ``1 / rate_hz`` seconds (a fixed-rate loop in its own thread) it reads the
 (geometry_msgs/TwistStamped, in the frame of the pose, metres per second on the axes ``dims``,
 zero elsewhere). The command is clamped to
 ``max_linear_speed`` (direction kept) and changes by at most ``max_linear_accel / rate_hz`` per
-tick. It ramps to zero, within the same limit, when there is no model, the pose is older than
-``pose_timeout``, the pose is within ``goal_tolerance`` of the attractor, or ``~/enable`` was
-called with false.
+tick, whatever happens: a model swap, a goal change, enable/disable and stale poses all go
+through the same ramp. It ramps to zero, within the same limit, when there is no model, the
+pose is older than ``pose_timeout``, the pose is within ``goal_tolerance`` of the attractor, or
+``~/enable`` was called with false. Poses and goals with non-finite values, a zero-norm
+quaternion or (with ``frame_id`` set) another frame are ignored with a throttled warning; a
+model that is corrupt, truncated, of another format version, dims or frame is refused with the
+reason logged, and the previous model keeps running.
 
 A model comes from ``model_path`` at start-up and on ``~/reload``, or as bytes on the
 transient-local ``model`` topic; each is built and checked completely, then swapped in with one
@@ -55,9 +59,9 @@ PARAMETERS = (
          positive=True),
     Spec('goal_tolerance', 0.001, 'Within this distance (m) of the attractor cmd_vel ramps to '
          'zero.', minimum=0.0),
-    Spec('frame_id', '', 'Frame that pose and goal must be in; empty: the frame of the model '
-         'if it names one, else any. Also the cmd_vel frame before a pose arrived.',
-         read_only=True),
+    Spec('frame_id', '', 'Frame that pose and goal must be in, and that a model must have been '
+         'trained in if it names one; empty: accept any. Also the cmd_vel frame before a pose '
+         'arrived.', read_only=True),
     Spec('prediction_rate_hz', 10.0, 'Rate of ~/predicted_path, Hz; 0 disables it.',
          minimum=0.0, maximum=10.0),
     Spec('prediction_horizon', 10.0, 'Duration of the ~/predicted_path rollout, s.',
@@ -178,10 +182,7 @@ class PolicyNode(Node):
             self.get_logger().info(f'rate_hz is now {self._limits.rate_hz:g}')
 
     def _expected_frame(self) -> str:
-        if self.params['frame_id']:
-            return self.params['frame_id']
-        model = self._model
-        return model.frame_id if model is not None else ''
+        return self.params['frame_id']
 
     # -- the hot path --------------------------------------------------------------------------
 
@@ -224,7 +225,13 @@ class PolicyNode(Node):
         size = math.hypot(*change)
         if size > limits.max_dv:
             change = change * (limits.max_dv / size)
-        self._command = self._command + change
+        command = self._command + change
+        # The ramp alone keeps the speed limit, except right after max_linear_speed was lowered
+        # at run time: the speed limit wins then (as ros2_control's speed limiter does).
+        speed = math.hypot(*command)
+        if speed > limits.max_speed:
+            command = command * (limits.max_speed / speed)
+        self._command = command
         frame = pose[1] if pose is not None else self._expected_frame()
         self._cmd_pub.publish(velocity_to_twist(
             self._command, self._dims, self.get_clock().now().to_msg(), frame))
@@ -329,6 +336,11 @@ class PolicyNode(Node):
         n_dims = int(getattr(field, 'n_dims_', len(self._dims)))
         if n_dims != len(self._dims):
             raise ValueError(f'the model has {n_dims} dimensions, dims is {self._dims}')
+        model_frame = str(annotations.get('frame_id', '') or '')
+        frame = self.params['frame_id']
+        if frame and model_frame and model_frame != frame:
+            raise ValueError(f'the model was trained in frame {model_frame!r}, this node '
+                             f'commands in frame {frame!r}')
         active_field = field
         if self._goal_override is not None:
             active_field = field.with_goal(self._goal_override)
@@ -337,8 +349,8 @@ class PolicyNode(Node):
         probe = np.asarray(active_field(goal + 1e-3), dtype=float).reshape(-1)
         if probe.shape != goal.shape or not np.isfinite(probe).all():
             raise ValueError(f'the model gives {probe.tolist()} near its goal')
-        return ActiveModel(base=field, field=active_field, goal=goal,
-                           frame_id=str(annotations.get('frame_id', '') or ''), source=source)
+        return ActiveModel(base=field, field=active_field, goal=goal, frame_id=model_frame,
+                           source=source)
 
     @staticmethod
     def _model_summary(field) -> str:

@@ -5,14 +5,21 @@ Demonstrations come from the bags in ``bag_paths`` (read at start-up), from ``de
 (nav_msgs/Path, one message = one demonstration, timed by ``poses[i].header.stamp``) and from
 ``pose`` (geometry_msgs/PoseStamped) recorded between ``~/start_recording`` and
 ``~/stop_recording``. Each one is validated on arrival; a bad one is rejected with its reason
-(logged, and listed in the next ``~/retrain`` answer) and the good ones are kept.
+(logged, and listed in the next ``~/retrain`` answer) and the good ones are kept: non-finite
+values, fewer than 3 poses, stamps that do not strictly increase, zero duration, another frame,
+motion along an axis that is not in ``dims`` (a demonstration of another dimension), and bags
+that are missing, unreadable or whose ``bag_topic`` has another type. With ``data_dir`` set,
+every demonstration received or recorded is written there as a rosbag2 before it counts as kept,
+and reloaded at start-up, so a crash or restart loses nothing taught.
 
 ``~/retrain`` fits a field on every demonstration held. It runs in its own callback group on a
 multi-threaded executor, so the node keeps taking demonstrations and answering the other services
 meanwhile; a second ``~/retrain`` while one runs is answered at once with "busy". On success the
 model is written atomically to ``model_path`` and its bytes are published on ``model``
 (reliable, transient local, depth 1, so late subscribers get it); on failure the answer gives the
-reason and the previous model stays.
+reason (the solver's status for a failed solve) and the previous model stays saved and
+published. A kill -9 at any moment leaves ``model_path`` as the old or the new file, never a
+part of one (temporary files of an interrupted write are removed at start-up).
 """
 
 import array
@@ -23,12 +30,13 @@ import time
 from typing import List, Optional
 
 from cvf_ros.data.axes import dims_rejection
-from cvf_ros.data.bags import read_bag_demonstrations
+from cvf_ros.data.bags import DemonstrationStore, off_axis_rejection, read_bag_demonstrations
+from cvf_ros.learning import model_file
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.model_file import write_atomically
-from cvf_ros.nodes.conversions import path_to_demonstration, pose_to_vector, stamp_to_seconds
+from cvf_ros.nodes.conversions import path_to_arrays, pose_to_position, stamp_to_seconds
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import guarded, run
 from geometry_msgs.msg import PoseStamped
@@ -51,6 +59,14 @@ _DEFAULTS = {name: p.default for name, p in
 
 # Rejection reasons listed in full in a ~/retrain answer; the rest are only counted.
 MAX_REASONS_IN_ANSWER = 3
+# Reasons held between two answers (a flood of bad paths must not grow memory without bound).
+MAX_REASONS_HELD = 100
+
+XYZ = ('x', 'y', 'z')
+
+# Test hook: seconds to sleep inside the model write, after the new bytes are in the temporary
+# file and before it replaces model_path, so a test can kill -9 the trainer mid-write.
+WRITE_DELAY_ENV = 'CVF_TRAINER_TEST_WRITE_DELAY_S'
 
 
 PARAMETERS = (
@@ -66,6 +82,9 @@ PARAMETERS = (
          'received sets it. Saved in the model.', read_only=True),
     Spec('model_path', '', 'Where the model file is written (atomically) after each retrain; '
          'empty: only published on the model topic.'),
+    Spec('data_dir', '', 'Directory where every demonstration received or recorded is kept as '
+         'a rosbag2 (one per demonstration), reloaded at start-up; empty: not persisted.',
+         read_only=True),
     Spec('kernel', 'auto', 'Matrix-valued kernel: curl_free (a gradient field), '
          'gaussian_separable, or auto (chosen by held-out validation).', choices=KERNELS),
     Spec('n_features', int(_DEFAULTS['n_features']), 'Number of random Fourier features.',
@@ -78,6 +97,8 @@ PARAMETERS = (
          'demonstration duration).', minimum=0.0),
     Spec('n_contraction_points', int(_DEFAULTS['n_contraction_points']), 'Points where the '
          'contraction constraint is imposed; 0 = plain regression.', minimum=0, maximum=100000),
+    Spec('slack_penalty', float(_DEFAULTS['slack_penalty']), 'Weight of the constraint slack; '
+         '<= 0 makes the contraction constraints hard (the solve can then be infeasible).'),
     Spec('seed', int(_DEFAULTS['seed']), 'Seed of the random features and contraction points; '
          '-1 = random.', minimum=-1),
     Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
@@ -104,8 +125,16 @@ class TrainerNode(Node):
         self._recorded = 0                       # recordings kept, for names
         self._recording: Optional[list] = None   # [(t s, (n,) position)] while recording
         self._recording_frame = ''
+        self._n_rejected = 0                     # reasons dropped beyond MAX_REASONS_HELD
         self._retraining = threading.Lock()      # held while a fit runs
         self._field = None
+        self._store = None
+        if self.params['data_dir']:
+            self._store = DemonstrationStore(self.params['data_dir'])
+        delay = os.environ.get(WRITE_DELAY_ENV, '')
+        if delay:
+            _slow_model_writes(float(delay))
+            self.get_logger().warn(f'{WRITE_DELAY_ENV}={delay}: model writes are slowed (test)')
 
         model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -121,8 +150,10 @@ class TrainerNode(Node):
         self.create_service(Trigger, '~/retrain', guarded(self._on_retrain),
                             callback_group=self._retrain_group)
 
+        self._remove_stale_temporaries()
         self._publish_saved_model()
         self._load_bags()
+        self._load_store()
         self._start_timer = None
         if self.params['train_on_start']:
             self._start_timer = self.create_timer(0.1, self._train_on_start,
@@ -146,20 +177,57 @@ class TrainerNode(Node):
         self._publish(field.to_bytes())
         self.get_logger().info(f'published the existing model {path}')
 
+    def _remove_stale_temporaries(self) -> None:
+        """Delete temporary model files left by a write that was killed (never model_path)."""
+        path = self.params['model_path']
+        if not path:
+            return
+        directory = os.path.dirname(os.path.abspath(path))
+        prefix = '.' + os.path.basename(path) + '.'
+        try:
+            names = [n for n in os.listdir(directory) if n.startswith(prefix)]
+        except OSError:
+            return
+        for name in names:
+            try:
+                os.unlink(os.path.join(directory, name))
+                self.get_logger().warn(f'removed {name}, left by an interrupted model write')
+            except OSError:
+                pass
+
     def _load_bags(self) -> None:
         for path in self.params['bag_paths']:
             try:
+                # All three axes, so a motion outside dims can be told apart from one in them.
                 demos, rejected = read_bag_demonstrations(path, self.params['bag_topic'],
-                                                          dims=self._dims)
+                                                          dims=XYZ)
             except ValueError as error:   # BagError, bad dims
                 self._reject(f'bag {path}', error)
                 continue
             for reason in rejected:
                 self._reject(f'bag {path}', reason)
-            with self._lock:
-                self._demos.extend(demos)
-            self.get_logger().info(f'loaded {len(demos)} demonstrations from {path} '
-                                   f'({len(rejected)} rejected)')
+            kept = 0
+            for demo in demos:
+                kept += self._accept(demo.positions, demo.times, '', f'bag {path}: {demo.name}',
+                                     persist=False) is not None
+            self.get_logger().info(f'loaded {kept} demonstrations from {path} '
+                                   f'({len(demos) - kept + len(rejected)} rejected)')
+
+    def _load_store(self) -> None:
+        if self._store is None:
+            return
+        try:
+            stored, rejected = self._store.load()
+        except OSError as error:
+            self.get_logger().error(f'cannot read data_dir {self._store.directory}: {error}')
+            return
+        for reason in rejected:
+            self._reject(f'data_dir {self._store.directory}', reason)
+        kept = 0
+        for demo, frame in stored:
+            kept += self._accept(demo.positions, demo.times, frame, demo.name,
+                                 persist=False) is not None
+        self.get_logger().info(f'reloaded {kept} demonstrations from {self._store.directory}')
 
     def _train_on_start(self) -> None:
         self._start_timer.cancel()
@@ -174,16 +242,45 @@ class TrainerNode(Node):
     def _reject(self, what: str, reason) -> None:
         message = _one_line(f'{what}: {reason}')
         with self._lock:
-            self._rejected.append(message)
+            if len(self._rejected) < MAX_REASONS_HELD:
+                self._rejected.append(message)
+            else:
+                self._n_rejected += 1
         self.get_logger().warn(f'rejected {message}')
 
-    def _keep(self, demo: Demonstration, frame: str) -> int:
+    def _accept(self, positions_xyz, times, frame: str, name: str, persist: bool = True):
+        """
+        Validate a (T, 3) demonstration, keep its projection on dims; return the count held.
+
+        Returns None (and records the reason) when it is rejected. With ``persist`` it is
+        written to data_dir before it counts as kept.
+        """
+        try:
+            if frame and self._frame and frame != self._frame:
+                raise ValueError(f'it is in frame {frame!r}, expected {self._frame!r}')
+            full = validate_demonstration(Demonstration(positions_xyz, times, name=name))
+            reason = off_axis_rejection(full.positions, self._dims)
+            if reason is not None:
+                raise ValueError(reason)
+            index = [XYZ.index(d) for d in self._dims]
+            demo = validate_demonstration(
+                Demonstration(full.positions[:, index], full.times, name=name))
+        except ValueError as error:
+            self._reject(name, error)
+            return None
+        if persist and self._store is not None:
+            try:
+                stored = self._store.add(full.positions, full.times - full.times[0], frame)
+            except (OSError, ValueError) as error:
+                self._reject(name, f'cannot be saved in data_dir: {error}')
+                return None
+            name = f'{name} (saved as {stored})'
         with self._lock:
             if frame and not self._frame:
                 self._frame = frame
             self._demos.append(demo)
             count = len(self._demos)
-        self.get_logger().info(f'kept {demo.name}: {demo.n_samples} samples over '
+        self.get_logger().info(f'kept {name}: {demo.n_samples} samples over '
                                f'{demo.duration:.3g} s ({count} held)')
         return count
 
@@ -191,18 +288,18 @@ class TrainerNode(Node):
         name = f'demonstrations[{self._received}]'
         self._received += 1
         try:
-            demo = path_to_demonstration(msg, self._dims, self._frame, name=name)
+            positions, times = path_to_arrays(msg, XYZ, self._frame)
         except ValueError as error:
             self._reject(name, error)
             return
-        self._keep(demo, msg.header.frame_id)
+        self._accept(positions, times, msg.header.frame_id, name)
 
     def _on_pose(self, msg: PoseStamped) -> None:
         samples = self._recording
         if samples is None:
             return
         try:
-            position = pose_to_vector(msg, self._dims, self._recording_frame or self._frame)
+            position = pose_to_position(msg, self._recording_frame or self._frame)
         except ValueError as error:
             self.get_logger().warn(f'recording: ignoring pose: {error}',
                                    throttle_duration_sec=2.0)
@@ -236,22 +333,23 @@ class TrainerNode(Node):
             response.success, response.message = False, 'not recording'
             return response
         name = f'recording[{self._recorded}]'
-        try:
-            if not samples:
-                raise ValueError('no valid pose arrived while recording')
-            times = np.array([t for t, _ in samples])
-            positions = np.array([p for _, p in samples])
-            demo = validate_demonstration(
-                Demonstration(positions, times - times[0], name=name))
-        except ValueError as error:
-            self._reject(name, error)
-            response.success, response.message = False, _one_line(f'{name} rejected: {error}')
+        if not samples:
+            self._reject(name, 'no valid pose arrived while recording')
+            response.success = False
+            response.message = f'{name} rejected: no valid pose arrived while recording'
+            return response
+        times = np.array([t for t, _ in samples])
+        positions = np.array([p for _, p in samples])
+        count = self._accept(positions, times - times[0], self._recording_frame, name)
+        if count is None:
+            with self._lock:
+                reason = self._rejected[-1] if self._rejected else name
+            response.success, response.message = False, f'rejected {reason}'
             return response
         self._recorded += 1
-        count = self._keep(demo, self._recording_frame)
         response.success = True
-        response.message = (f'kept {name}: {demo.n_samples} poses over {demo.duration:.3g} s; '
-                            f'{count} demonstrations held')
+        response.message = (f'kept {name}: {len(samples)} poses over '
+                            f'{times[-1] - times[0]:.3g} s; {count} demonstrations held')
         return response
 
     def _on_clear(self, _request, response):
@@ -259,9 +357,17 @@ class TrainerNode(Node):
             count = len(self._demos)
             self._demos = []
             self._rejected = []
+            self._n_rejected = 0
             self._frame = self.params['frame_id']
         response.success = True
         response.message = f'forgot {count} demonstrations'
+        if self._store is not None:
+            try:
+                removed = self._store.clear()
+                response.message += f' (deleted {removed} from data_dir)'
+            except OSError as error:
+                response.success = False
+                response.message += f', but cannot delete them from data_dir: {error}'
         self.get_logger().info(response.message)
         return response
 
@@ -290,6 +396,7 @@ class TrainerNode(Node):
             'regularization': p['regularization'] if p['regularization'] >= 0.0 else None,
             'tau': p['tau'], 'n_contraction_points': p['n_contraction_points'],
             'seed': p['seed'] if p['seed'] >= 0 else None,
+            'slack_penalty': p['slack_penalty'],
         }
 
     def _retrain(self):
@@ -297,12 +404,15 @@ class TrainerNode(Node):
         with self._lock:
             demos = list(self._demos)
             rejected, self._rejected = self._rejected, []
+            dropped, self._n_rejected = self._n_rejected, 0
             frame = self._frame
         notes = ''
         if rejected:
-            notes = f'; rejected {len(rejected)}: ' + ' | '.join(rejected[:MAX_REASONS_IN_ANSWER])
-            if len(rejected) > MAX_REASONS_IN_ANSWER:
-                notes += f' | and {len(rejected) - MAX_REASONS_IN_ANSWER} more'
+            notes = (f'; rejected {len(rejected) + dropped}: '
+                     + ' | '.join(rejected[:MAX_REASONS_IN_ANSWER]))
+            more = len(rejected) + dropped - MAX_REASONS_IN_ANSWER
+            if more > 0:
+                notes += f' | and {more} more'
         kept = 'previous model kept' if self._field is not None else 'no model yet'
         if not demos:
             return False, f'no demonstrations held; {kept}{notes}'
@@ -335,6 +445,22 @@ class TrainerNode(Node):
         msg = UInt8MultiArray()
         msg.data = array.array('B', data)
         self._model_pub.publish(msg)
+
+
+def _slow_model_writes(delay: float) -> None:
+    """Make model_file's fsync of the temporary model file sleep ``delay`` s first (test hook)."""
+    real = model_file.os
+
+    class SlowFsync:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        @staticmethod
+        def fsync(fd):
+            time.sleep(delay)
+            real.fsync(fd)
+
+    model_file.os = SlowFsync()
 
 
 def main(args=None) -> int:
