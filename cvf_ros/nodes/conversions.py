@@ -16,12 +16,16 @@ from typing import Optional, Sequence, Tuple
 from builtin_interfaces.msg import Time
 from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.model_file import ModelFileError
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
+from std_msgs.msg import UInt8MultiArray
 
 # Quaternions much shorter than unit length are garbage (typically an unset orientation).
 MIN_QUATERNION_NORM = 1e-3
+MAX_STAMP_S = 2.0 ** 31
 
 
 def stamp_to_seconds(stamp: Time) -> float:
@@ -30,9 +34,11 @@ def stamp_to_seconds(stamp: Time) -> float:
 
 
 def seconds_to_stamp(seconds: float) -> Time:
-    """Convert seconds (float, >= 0) to a builtin_interfaces/Time."""
-    if not math.isfinite(seconds) or seconds < 0.0:
-        raise ValueError(f'time {seconds} s is not a valid stamp (finite and >= 0 needed)')
+    """Convert seconds (float, >= 0 and < 2**31) to a builtin_interfaces/Time."""
+    if not math.isfinite(seconds) or seconds < 0.0 or seconds >= MAX_STAMP_S:
+        # Time.sec is an int32: a larger value would only fail later, when serialised.
+        raise ValueError(f'time {seconds} s is not a valid stamp (finite, >= 0 and < 2**31 '
+                         'needed)')
     sec = int(math.floor(seconds))
     nanosec = min(int(round((seconds - sec) * 1e9)), 999_999_999)
     return Time(sec=sec, nanosec=nanosec)
@@ -58,7 +64,7 @@ def _check_pose(pose, what: str) -> np.ndarray:
     quaternion = np.array([q.x, q.y, q.z, q.w], dtype=float)
     if not np.isfinite(quaternion).all():
         raise ValueError(f'{what} has a non-finite orientation {quaternion.tolist()}')
-    if np.linalg.norm(quaternion) < MIN_QUATERNION_NORM:
+    if math.hypot(*quaternion) < MIN_QUATERNION_NORM:   # hypot: no overflow for 1e200
         raise ValueError(f'{what} has a zero-norm orientation quaternion (unset orientation? '
                          'use w = 1 for identity)')
     return position
@@ -114,6 +120,23 @@ def path_to_demonstration(msg: Path, dims: Sequence[str], expected_frame: str = 
     """Convert a nav_msgs/Path to a validated Demonstration (positions on ``dims``, times s)."""
     positions, times = path_to_arrays(msg, dims, expected_frame)
     return validate_demonstration(Demonstration(positions, times, name=name))
+
+
+def message_to_field(msg: UInt8MultiArray) -> ContractingVectorField:
+    """
+    Decode a ``model`` message (the bytes of a model file) into a field.
+
+    Raises ModelFileError (a ValueError) with the reason for any blob that is not a usable
+    model file, whatever part of the decoder notices it.
+    """
+    data = bytes(msg.data)
+    try:
+        return ContractingVectorField.from_bytes(data)
+    except ModelFileError:
+        raise
+    except Exception as error:   # e.g. numpy's header parser on a flipped bit: TokenError
+        raise ModelFileError(f'corrupt model data ({len(data)} bytes): '
+                             f'{type(error).__name__}: {error}') from None
 
 
 def velocity_to_twist(velocity: np.ndarray, dims: Sequence[str], stamp: Time,
@@ -202,6 +225,8 @@ def demonstration_to_path(positions: np.ndarray, times: np.ndarray, dims: Sequen
         raise ValueError(f'positions have shape {positions.shape}, expected (T, {len(index)})')
     if times.shape[0] != positions.shape[0]:
         raise ValueError(f'{positions.shape[0]} positions but {times.shape[0]} times')
+    if not np.isfinite(positions).all():
+        raise ValueError('demonstration positions are not finite')
     full = np.zeros((positions.shape[0], 3))
     if base is not None:
         full[:] = np.asarray(base, dtype=float).reshape(3)

@@ -31,8 +31,8 @@ from typing import Optional
 
 from cvf_ros.data.axes import dims_rejection
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.nodes.conversions import (check_dims, pose_to_position, pose_to_vector,
-                                       rollout_to_path, velocity_to_twist)
+from cvf_ros.nodes.conversions import (check_dims, message_to_field, pose_to_position,
+                                       pose_to_vector, rollout_to_path, velocity_to_twist)
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import guarded, run
 from geometry_msgs.msg import PoseStamped, TwistStamped
@@ -261,7 +261,7 @@ class PolicyNode(Node):
 
     def _on_model(self, msg: UInt8MultiArray) -> None:
         try:
-            field = ContractingVectorField.from_bytes(bytes(msg.data))
+            field = message_to_field(msg)
             self._install(field, f'from the model topic ({len(msg.data)} bytes)')
         except Exception as error:  # ModelFileError, bad dims, or anything from a bad file
             self.get_logger().error(f'rejected model from the model topic: {error}; keeping '
