@@ -102,6 +102,80 @@ class FieldSystem:
         return np.array([np.asarray(self.field(x), dtype=float) for x in result.positions])
 
 
+class GlobalFieldSystem:
+    """
+    The globally convergent closed loop (``cvf_ros.learning.convergence``) as a system.
+
+    The learned field for the first ``trust_time`` seconds (or until the goal); then, from
+    outside the certified region, the corrected field until the state enters it (a terminal
+    event); then the learned field: the proof says the state stays in the region, so it is
+    not checked again.
+
+    Parameters
+    ----------
+        global_field: a ``GlobalField`` (``field.global_field()``).
+        method, rtol, atol, max_step: solve_ivp settings, as :class:`FieldSystem`.
+
+    """
+
+    def __init__(self, global_field, method: str = 'RK45', rtol: float = 1e-6,
+                 atol: float = 1e-9, max_step: Optional[float] = None):
+        self.global_field = global_field
+        self.options = {'method': method, 'rtol': rtol, 'atol': atol, 'max_step': max_step}
+
+    def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None) -> Rollout:
+        """Integrate from ``start`` (n,) for ``duration`` s; see :func:`rollout`."""
+        g = self.global_field
+        learned = g.field
+        t_eval = None if t_eval is None else np.asarray(t_eval, dtype=float)
+        pieces, t0, state = [], 0.0, np.asarray(start, dtype=float)
+        trust = min(g.trust_seconds, duration)
+        plan = [(learned, trust, None)] if trust > 0 else []
+        plan += [(g.corrected, duration, lambda x: -g.depth(x)), (learned, duration, None)]
+        for phase, (velocity, limit, stop) in enumerate(plan):
+            if stop is not None and g.inside(state):
+                continue                              # already in the region: skip F
+            span = min(limit, duration) - t0
+            if span <= 1e-12:
+                continue
+            local_eval = None
+            if t_eval is not None:                    # requested times of this phase + its end
+                wanted = t_eval[(t_eval > t0 - (1e-12 if not pieces else 0.0))
+                                & (t_eval < t0 + span)] - t0
+                local_eval = np.append(np.clip(wanted, 0.0, span), span)
+            part = rollout(velocity, state, span, t_eval=local_eval, goal=goal,
+                           goal_radius=goal_radius, stop=stop, **self.options)
+            times, states = part.times, part.positions
+            if t_eval is not None and not part.reached:
+                # The phase's end (a switch or the horizon) is an output only if requested.
+                end = t0 + float(times[-1])
+                if not np.any(np.isclose(t_eval, end, rtol=0.0, atol=1e-9)):
+                    times, states = times[:-1], states[:-1]
+            elif t_eval is None and pieces:
+                times, states = times[1:], states[1:]   # the start was the last output
+            pieces.append((times + t0, states, velocity))
+            end_time = float(part.times[-1])
+            state = part.positions[-1]
+            if part.reached or not part.success:
+                return self._merge(pieces, part.reached, part.time_to_goal + t0,
+                                   part.success, part.message)
+            t0 += end_time
+        return self._merge(pieces, False, float('nan'), True, 'horizon')
+
+    @staticmethod
+    def _merge(pieces, reached, time_to_goal, success, message) -> Rollout:
+        times = np.concatenate([p[0] for p in pieces])
+        states = np.vstack([p[1] for p in pieces])
+        velocities = np.vstack([np.array([p[2](x) for x in p[1]]).reshape(p[1].shape)
+                                for p in pieces])
+        return Rollout(times, states, reached, time_to_goal if reached else float('nan'),
+                       success, message, velocities)
+
+    def velocities(self, result: Rollout) -> np.ndarray:
+        """(K, n) the closed loop's velocity at each state of a rollout."""
+        return result.velocities
+
+
 @dataclass(frozen=True)
 class Reproduction:
     """
@@ -179,7 +253,8 @@ def goal_reaching(system, demos: Sequence[Demonstration], goal, goal_radius: flo
                             goal_radius=goal_radius) for d in demos]
 
 
-def grid_starts(demos: Sequence[Demonstration], grid_size: int = 4) -> np.ndarray:
+def grid_starts(demos: Sequence[Demonstration], grid_size: int = 4,
+                enlarge: float = 0.0) -> np.ndarray:
     """
     Return the grid of starts enclosing the demonstrations.
 
@@ -187,6 +262,7 @@ def grid_starts(demos: Sequence[Demonstration], grid_size: int = 4) -> np.ndarra
     ----------
         demos: the demonstrations (all of them, training and test).
         grid_size: points per axis.
+        enlarge: grow the box by this fraction of its size (0.2 = 20 %, centred).
 
     Returns
     -------
@@ -199,7 +275,9 @@ def grid_starts(demos: Sequence[Demonstration], grid_size: int = 4) -> np.ndarra
     if grid_size < 2:
         raise ValueError(f'grid_size must be >= 2, got {grid_size}')
     points = np.vstack([d.positions for d in demos])
-    axes = [np.linspace(lo, hi, grid_size) for lo, hi in zip(points.min(0), points.max(0))]
+    lower, upper = points.min(0), points.max(0)
+    pad = 0.5 * float(enlarge) * (upper - lower)
+    axes = [np.linspace(lo, hi, grid_size) for lo, hi in zip(lower - pad, upper + pad)]
     mesh = np.meshgrid(*axes, indexing='ij')
     return np.stack([m.ravel() for m in mesh], axis=1)
 
@@ -210,7 +288,8 @@ def sampling_period(demos: Sequence[Demonstration]) -> float:
 
 
 def grid_rollouts(system, demos: Sequence[Demonstration], goal, goal_radius: float = 1.0,
-                  grid_size: int = 4, horizon_factor: float = HORIZON_FACTOR) -> List[Rollout]:
+                  grid_size: int = 4, horizon_factor: float = HORIZON_FACTOR,
+                  enlarge: float = 0.0) -> List[Rollout]:
     """
     Roll out from every grid start for ``horizon_factor`` times the mean demo duration.
 
@@ -220,7 +299,7 @@ def grid_rollouts(system, demos: Sequence[Demonstration], goal, goal_radius: flo
     step = sampling_period(demos)
     t_eval = np.arange(0.0, horizon, step)
     return [system.simulate(s, horizon, t_eval=t_eval, goal=goal, goal_radius=goal_radius)
-            for s in grid_starts(demos, grid_size)]
+            for s in grid_starts(demos, grid_size, enlarge)]
 
 
 def dtw_to_demonstrations(trajectory: np.ndarray, demos: Sequence[Demonstration]) -> float:

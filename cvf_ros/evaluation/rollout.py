@@ -97,8 +97,8 @@ def check_horizon(duration, t_eval):
 
 def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t_eval=None,
             goal=None, goal_radius: Optional[float] = None, method: str = 'RK45',
-            rtol: float = 1e-6, atol: float = 1e-9, max_step: Optional[float] = None
-            ) -> Rollout:
+            rtol: float = 1e-6, atol: float = 1e-9, max_step: Optional[float] = None,
+            stop: Optional[Callable[[np.ndarray], float]] = None) -> Rollout:
     """
     Integrate ``x' = field(x)`` from ``start`` for ``duration`` seconds.
 
@@ -114,6 +114,8 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
             (a terminal event). A start already inside the ball is reached at t = 0.
         method, rtol, atol, max_step: passed to :func:`scipy.integrate.solve_ivp`; atol is in
             the field's length unit, max_step in s (default: no limit).
+        stop: optional continuous function of the state; the integration also stops where it
+            falls through 0 (``message`` is then 'stop event', the last state is there).
 
     Returns
     -------
@@ -152,18 +154,30 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
         goal_event.terminal = True
         goal_event.direction = -1
         events = [goal_event]
+    if stop is not None:
+        def stop_event(_t, x):
+            return float(stop(x))
+        stop_event.terminal = True
+        stop_event.direction = -1
+        events = (events or []) + [stop_event]
     options = {} if max_step is None else {'max_step': float(max_step)}
     with np.errstate(over='ignore', invalid='ignore'):
         sol = solve_ivp(rhs, (0.0, duration), start, method=method, t_eval=t_eval,
                         events=events, rtol=rtol, atol=atol, **options)
     times, positions = sol.t, sol.y.T
     reached, time_to_goal = False, float('nan')
-    if events is not None and sol.status == 1 and len(sol.t_events[0]):
+    message = sol.message
+    if goal_radius is not None and sol.status == 1 and len(sol.t_events[0]):
         reached, time_to_goal = True, float(sol.t_events[0][0])
         if times.size == 0 or times[-1] < time_to_goal:
             times = np.append(times, time_to_goal)
             positions = np.vstack([positions, sol.y_events[0][:1]])
-    return Rollout(times, positions, reached, time_to_goal, sol.status >= 0, sol.message)
+    elif stop is not None and sol.status == 1 and len(sol.t_events[-1]):
+        message = 'stop event'
+        if times.size == 0 or times[-1] < sol.t_events[-1][0]:
+            times = np.append(times, sol.t_events[-1][0])
+            positions = np.vstack([positions, sol.y_events[-1][:1]])
+    return Rollout(times, positions, reached, time_to_goal, sol.status >= 0, message)
 
 
 def rollout_batch(field: Callable[[np.ndarray], np.ndarray], starts, duration: float,

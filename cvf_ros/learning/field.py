@@ -20,6 +20,8 @@ from typing import Optional
 
 from cvf_ros.learning import model_file
 from cvf_ros.learning.cone_program import is_solved, SolverError
+from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAULT_RATE,
+                                          DEFAULT_TRUST_TIME, GlobalField, region_starts)
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, NormalisedData
@@ -53,11 +55,16 @@ class ContractingVectorField:
         solver: 'scs' (direct SCS, default), 'clarabel' or 'cvxpy-scs' (through cvxpy).
         solver_eps: SCS absolute and relative tolerance.
         max_iters: SCS iteration cap.
+        convergence_rate: k of the correction that makes the closed loop converge from
+            anywhere (``global_field``), in 1 / (mean demonstration duration).
+        trust_time: how long the closed loop follows the learned field unchanged from a
+            start before the correction may apply, in mean demonstration durations.
         progress: optional callable(str) told about long steps (selection, solve).
 
     Attributes set by ``fit``: ``kernel_``, ``bandwidth_``, ``regularization_``, ``tau_``,
     ``goal_`` (n,), ``equilibria_`` (k, n) user units, ``length_scale_``, ``time_scale_``,
-    ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``fit_report_`` (dict).
+    ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``fit_report_`` (dict),
+    ``region_`` (the certified ConvergenceRegion, see ``convergence.py``).
     ``annotations`` is a free dict of JSON-able extras (e.g. ``dims``, ``frame_id``) that is
     saved with the model.
 
@@ -67,7 +74,8 @@ class ContractingVectorField:
                  bandwidth: Optional[float] = None, regularization: Optional[float] = None,
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
                  slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
-                 max_iters: int = 20000, progress=None):
+                 max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
+                 trust_time: float = DEFAULT_TRUST_TIME, progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -79,6 +87,8 @@ class ContractingVectorField:
         self.solver = solver
         self.solver_eps = solver_eps
         self.max_iters = max_iters
+        self.convergence_rate = convergence_rate
+        self.trust_time = trust_time
         self.progress = progress
         self.annotations = {}
 
@@ -89,7 +99,7 @@ class ContractingVectorField:
         return {name: getattr(self, name) for name in (
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
-            'max_iters')}
+            'max_iters', 'convergence_rate', 'trust_time')}
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS + ('auto',):
@@ -107,6 +117,10 @@ class ContractingVectorField:
         if int(self.n_contraction_points) < 0:
             raise ValueError('n_contraction_points must be >= 0, got '
                              f'{self.n_contraction_points}')
+        if not (np.isfinite(self.convergence_rate) and self.convergence_rate > 0):
+            raise ValueError(f'convergence_rate must be > 0, got {self.convergence_rate}')
+        if not (np.isfinite(self.trust_time) and self.trust_time >= 0):
+            raise ValueError(f'trust_time must be >= 0, got {self.trust_time}')
         if self.solver not in SOLVERS:
             raise ValueError(f'solver must be one of {SOLVERS}, got {self.solver!r}')
 
@@ -174,10 +188,17 @@ class ContractingVectorField:
         self.theta_ = fit['theta']
         self._warm = fit['result'].warm
         self.fit_report_ = fit['report']
+        self._compile()
+        self._say('certifying the region where the field is kept as learned')
+        tic = time.perf_counter()
+        starts = region_starts(data.positions, np.array([data.positions[s.start]
+                                                         for s in data.demo_slices]), rng)
+        self.region_, stats = build_region(self, starts)
         self.fit_report_.update(n_demonstrations=len(demos), n_samples=data.n_samples,
                                 training_time=time.perf_counter() - start,
-                                selection=selection)
-        self._compile()
+                                selection=selection,
+                                region=dict(self.region_.summary(), **stats,
+                                            seconds=time.perf_counter() - tic))
         return self
 
     @staticmethod
@@ -261,6 +282,11 @@ class ContractingVectorField:
         v = (np.cos(z) - np.cos(self.phase_)) @ weights
         return v[0] if single else v
 
+    def global_field(self, rate=None, trust_time=None) -> GlobalField:
+        """Return the closed loop that converges from anywhere (``convergence.py``)."""
+        self._require_fitted()
+        return GlobalField(self, rate, trust_time)
+
     def with_goal(self, goal) -> 'ContractingVectorField':
         """Return a copy of this field translated so that its attractor is at ``goal``."""
         self._require_fitted()
@@ -300,7 +326,7 @@ class ContractingVectorField:
         }
         arrays = {'omega': self.omega_, 'phase': self.phase_, 'theta': self.theta_,
                   'goal': self.goal_, 'equilibria': (self.equilibria_ - self.goal_)
-                  / self.length_scale_}
+                  / self.length_scale_, **self.region_.to_arrays()}
         return model_file.encode(arrays, metadata)
 
     @classmethod
@@ -334,6 +360,11 @@ class ContractingVectorField:
             raise model_file.ModelFileError('model arrays are inconsistent with its metadata '
                                             f'(kernel {field.kernel_}, n={n}, D={D})')
         field.equilibria_ = field.goal_ + arrays['equilibria'] * field.length_scale_
+        try:
+            field.region_ = (ConvergenceRegion.from_arrays(arrays, n) if 'region_radii' in arrays
+                             else ConvergenceRegion.empty(n))
+        except (KeyError, ValueError) as error:
+            raise model_file.ModelFileError(f'model region is unusable: {error}') from None
         field._compile()
         return field
 

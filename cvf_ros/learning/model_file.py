@@ -7,7 +7,8 @@ code when loaded. Layout (format version 1):
 - ``format_version``: int64 scalar;
 - ``metadata``: a 0-d unicode array holding a JSON object (training settings, the fit report,
   the normalisation and free-form annotations such as ``dims`` and ``frame_id``);
-- one array per learned quantity, listed with its expected dimensions in ``ARRAYS``.
+- one array per learned quantity, listed with its expected dimensions in ``ARRAYS``, and the
+  certified convergence region in ``OPTIONAL_ARRAYS``.
 """
 
 import io
@@ -29,6 +30,13 @@ ARRAYS = {
     'goal': 1,           # (n,) attractor, user units
     'equilibria': 2,     # (k, n) equilibria relative to the goal, normalised coordinates
 }
+# Arrays a file may lack (it then has no certified region: the corrected field applies).
+OPTIONAL_ARRAYS = {
+    'region_centres': 2,       # (K, n) certified balls, relative to the goal, normalised
+    'region_radii': 1,         # (K,) their radii, normalised
+    'region_equilibrium': 1,   # (K,) index of the equilibrium each ball converges to
+    'region_scalars': 1,       # (2,) sample spacing, contraction margin
+}
 
 
 class ModelFileError(ValueError):
@@ -37,7 +45,8 @@ class ModelFileError(ValueError):
 
 def encode(arrays: dict, metadata: dict) -> bytes:
     """Serialise arrays and metadata to the bytes of a model file."""
-    payload = {name: np.ascontiguousarray(arrays[name], dtype=float) for name in ARRAYS}
+    payload = {name: np.ascontiguousarray(arrays[name], dtype=float)
+               for name in list(ARRAYS) + list(OPTIONAL_ARRAYS) if name in arrays}
     meta = dict(metadata, magic=MAGIC)
     buffer = io.BytesIO()
     np.savez(buffer, format_version=np.int64(FORMAT_VERSION),
@@ -65,7 +74,8 @@ def decode(data: bytes) -> tuple:
             missing = [name for name in ARRAYS if name not in names]
             if missing:
                 raise ModelFileError(f'model file lacks arrays {missing}')
-            arrays = {name: np.array(archive[name]) for name in ARRAYS}
+            arrays = {name: np.array(archive[name])
+                      for name in list(ARRAYS) + list(OPTIONAL_ARRAYS) if name in names}
     except ModelFileError:
         raise
     except (zipfile.BadZipFile, ValueError, KeyError, OSError, EOFError, TypeError,
@@ -73,7 +83,9 @@ def decode(data: bytes) -> tuple:
         raise ModelFileError(f'corrupt or truncated model data: {error}') from None
     if not isinstance(metadata, dict) or metadata.get('magic') != MAGIC:
         raise ModelFileError('not a cvf_ros model file (bad metadata)')
-    for name, ndim in ARRAYS.items():
+    for name, ndim in {**ARRAYS, **OPTIONAL_ARRAYS}.items():
+        if name not in arrays:
+            continue
         value = arrays[name]
         if value.ndim != ndim or value.dtype.kind != 'f':
             raise ModelFileError(f'model array {name!r} has shape {value.shape} and dtype '

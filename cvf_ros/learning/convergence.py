@@ -1,0 +1,309 @@
+"""
+Convergence from anywhere: a certified region where the learned field is kept as it is, and a
+minimal Lyapunov correction outside it.
+
+**Tube lemma.** Let ``gamma`` be a trajectory of ``f`` and suppose ``lambda_max(S) <= -m < 0``
+(``S`` the symmetric Jacobian) on every ball ``B(gamma(t), rho)``, t >= 0. A trajectory ``x``
+with ``|x(0) - gamma(0)| < rho`` has ``e = x - gamma`` with
+``d/dt |e|^2 / 2 = e . (f(x) - f(gamma)) = e . (int_0^1 S(gamma + s e) ds) e <= -m |e|^2``
+while ``x`` is in that ball (the ball is convex), so ``|e|`` decays like ``exp(-m t)`` and ``x``
+never leaves: ``x`` follows ``gamma`` to its equilibrium.
+
+**The region.** ``certificate.py`` proves ``lambda_max(S) <= -m`` on a ball of radius ``r(p)``
+around any point ``p``. We roll ``f`` out from the demonstration starts and points near the
+demonstrations, sample each rollout every ``<= delta``, and give sample
+``i`` the radius ``rho_i = min_{j >= i} r(p_j) - 2 delta`` (the ``2 delta`` covers the path
+between samples), ending in a certified ball around an equilibrium, or in a ball already in
+the region (then ``rho_i`` is also capped by how deep the rollout is inside that ball). By the
+lemma every state in a ball ``B(p_i, rho_i)`` converges to that equilibrium and stays within
+``rho_i + delta`` of the samples after ``p_i``: the union of the balls (the *certified region*)
+is where ``f`` is used unchanged.
+
+**Outside.** With ``V = |x - goal|^2`` and a rate ``k``, the corrected field
+
+    F(x) = f(x) - max(0, (x - g) . f(x) + k |x - g|^2) (x - g) / |x - g|^2
+
+has ``dV/dt <= -2 k V``: the state reaches the certified ball around the goal (part of the
+region) in finite time, unless it enters the region before. ``F = f`` wherever ``f`` already
+decreases ``V`` at rate ``k``, so the correction is minimal.
+
+**The closed loop** (a hybrid controller with a clock): the learned field ``f`` for the first
+``trust_time`` (default 2 mean demonstration durations: the demonstrated motions are reproduced
+exactly, even where they move away from the goal); then, unless the state is in the certified
+region, ``F`` until it enters it; then ``f`` for good. Every start converges to an equilibrium,
+and with one equilibrium (the goal) the closed loop is globally asymptotically stable: after
+the trusted phase, ``V`` decays exponentially until the state is in the region, where the
+tube lemma takes over; near the goal the certified ball gives Lyapunov stability. Moving the
+goal translates everything (the region is stored relative to the goal). What is not claimed:
+that ``f`` alone converges from everywhere (it does not, see the grid figures).
+
+All arrays are in the estimator's normalised coordinates (``field.py``) unless said otherwise.
+"""
+
+from dataclasses import dataclass
+from cvf_ros.learning.certificate import DEFAULT_MARGIN, FieldDerivatives
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.spatial import cKDTree
+
+DEFAULT_RATE = 0.5          # k of the correction, in 1 / time_scale_
+DEFAULT_TRUST_TIME = 2.0    # the learned field runs unchanged this long, in time_scale_
+SAMPLE_SPACING = 0.01       # delta, in length_scale_
+ROLLOUT_HORIZON = 30.0      # in time_scale_ (the paper's 30 T)
+DEEP = 0.5                  # a rollout stops this deep (relative) inside a ball of the region
+
+
+@dataclass
+class ConvergenceRegion:
+    """
+    A union of balls from each of which the learned field provably converges.
+
+    Attributes
+    ----------
+        centres: (K, n) ball centres, normalised.
+        radii: (K,) entry radii rho_i: a state inside ``B(centres[i], radii[i])`` converges.
+        spacing: delta: a converging state stays in the union of the balls grown by delta.
+        equilibrium: (K,) index of the equilibrium each ball converges to.
+        margin: the contraction margin m proven on the tubes, 1 / time_scale_.
+
+    """
+
+    centres: np.ndarray
+    radii: np.ndarray
+    spacing: float
+    equilibrium: np.ndarray
+    margin: float
+
+    def __post_init__(self):
+        self.centres = np.asarray(self.centres, dtype=float)
+        self.radii = np.asarray(self.radii, dtype=float)
+        self.equilibrium = np.asarray(self.equilibrium, dtype=int)
+        self._tree = cKDTree(self.centres) if len(self.radii) else None
+        self._max_radius = float(self.radii.max()) if len(self.radii) else 0.0
+
+    @classmethod
+    def empty(cls, n: int) -> 'ConvergenceRegion':
+        """A region with no balls (the corrected field applies everywhere)."""
+        return cls(np.zeros((0, n)), np.zeros(0), SAMPLE_SPACING, np.zeros(0, int), 0.0)
+
+    def __len__(self) -> int:
+        return int(len(self.radii))
+
+    def depth(self, x: np.ndarray, grow: float = 0.0) -> float:
+        """``max_i (radii_i + grow - |x - centres_i|)``: > 0 inside; -inf if none is near."""
+        if self._tree is None:
+            return -np.inf
+        near = self._tree.query_ball_point(x, self._max_radius + grow)
+        if not near:
+            return -np.inf
+        gaps = np.linalg.norm(self.centres[near] - x, axis=1)
+        return float(np.max(self.radii[near] + grow - gaps))
+
+    def relative_depth(self, x: np.ndarray) -> float:
+        """``max_i (1 - |x - centres_i| / radii_i)``: 1 at a centre, > 0 inside, -inf far."""
+        if self._tree is None:
+            return -np.inf
+        near = self._tree.query_ball_point(x, self._max_radius)
+        if not near:
+            return -np.inf
+        gaps = np.linalg.norm(self.centres[near] - x, axis=1)
+        return float(np.max(1.0 - gaps / self.radii[near]))
+
+    def contains(self, x: np.ndarray, grow: float = 0.0) -> bool:
+        """Whether the normalised state x (n,) is inside the (grown) region."""
+        return self.depth(x, grow) > 0.0
+
+    def to_arrays(self) -> dict:
+        """Arrays for the model file."""
+        return {'region_centres': self.centres, 'region_radii': self.radii,
+                'region_equilibrium': self.equilibrium,
+                'region_scalars': np.array([self.spacing, self.margin])}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, n: int) -> 'ConvergenceRegion':
+        """Inverse of :meth:`to_arrays`; ValueError if inconsistent."""
+        centres = np.asarray(arrays['region_centres'], dtype=float)
+        radii = np.asarray(arrays['region_radii'], dtype=float).reshape(-1)
+        eq = np.asarray(arrays['region_equilibrium']).reshape(-1)
+        scalars = np.asarray(arrays['region_scalars'], dtype=float).reshape(-1)
+        if (centres.ndim != 2 or centres.shape != (len(radii), n) or eq.shape != radii.shape
+                or scalars.shape != (2,) or not np.all(np.isfinite(centres))
+                or not np.all(radii > 0) or not np.all(np.isfinite(scalars))):
+            raise ValueError('the certified region arrays are inconsistent')
+        return cls(centres, radii, float(scalars[0]), eq.astype(int), float(scalars[1]))
+
+    def summary(self) -> dict:
+        """JSON-able description for reports."""
+        return {'balls': len(self), 'spacing': self.spacing, 'margin': self.margin,
+                'max_radius': self._max_radius,
+                'mean_radius': float(self.radii.mean()) if len(self) else 0.0}
+
+
+def region_starts(positions: np.ndarray, demo_starts: np.ndarray, rng,
+                  n_near: int = 20) -> np.ndarray:
+    """
+    Normalised starts whose rollouts build the region, most important first.
+
+    The demonstration starts, then ``n_near`` demonstration samples moved by up to 0.15 (to
+    cover the states near the demonstrations).
+    """
+    n = positions.shape[1]
+    idx = rng.choice(len(positions), size=n_near)
+    direction = rng.standard_normal((n_near, n))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    near = positions[idx] + 0.15 * rng.uniform(0.0, 1.0, (n_near, 1)) * direction
+    return np.vstack([demo_starts, near])
+
+
+def _sample_rollout(velocity, start, stop, horizon, spacing):
+    """Roll out and return states (K, n) spaced by <= ``spacing``, up to the ``stop`` event."""
+    def rhs(_t, x):
+        return velocity(x[None, :])[0]
+
+    def event(_t, x):
+        return stop(x)
+    event.terminal = True
+    event.direction = -1
+    sol = solve_ivp(rhs, (0.0, horizon), start, method='RK45', rtol=1e-7, atol=1e-9,
+                    events=[event], dense_output=True)
+    times = sol.t
+    if sol.status == 1 and len(sol.t_events[0]):
+        times = np.append(times[times < sol.t_events[0][0]], sol.t_events[0][0])
+    states = sol.sol(times).T if sol.sol is not None else sol.y.T
+    # Subdivide each step so consecutive samples are at most ``spacing`` apart.
+    chords = np.linalg.norm(np.diff(states, axis=0), axis=1)
+    pieces = np.maximum(1, np.ceil(chords / spacing).astype(int))
+    fine = [times[:1]] + [np.linspace(a, b, k + 1)[1:] for a, b, k in
+                          zip(times[:-1], times[1:], pieces)]
+    fine_t = np.concatenate(fine)
+    samples = sol.sol(fine_t).T if sol.sol is not None else states
+    return samples, sol.status == 1
+
+
+def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
+                 spacing: float = SAMPLE_SPACING, horizon: float = ROLLOUT_HORIZON):
+    """
+    Certify tubes around rollouts of ``field`` from normalised ``starts`` (S, n).
+
+    Returns
+    -------
+        ``(region, stats)``: the :class:`ConvergenceRegion` and a dict of counts.
+
+    """
+    derivatives = FieldDerivatives(field)
+    equilibria = (field.equilibria_ - field.goal_) / field.length_scale_      # (k, n)
+    eq_radii = derivatives.certified_radii(equilibria, margin)
+    centres, radii, owners = [], [], []
+    # Certified balls around the equilibria: a state there converges (the lemma with
+    # gamma = the equilibrium itself).
+    if eq_radii.max() > 0:
+        spacing = min(spacing, 0.25 * float(eq_radii.max()))
+    for i, r in enumerate(eq_radii):
+        if r > 0:
+            centres.append(equilibria[i:i + 1])
+            radii.append(np.array([r]))
+            owners.append(np.array([i]))
+    stats = {'rollouts': 0, 'converged': 0, 'certified_starts': 0,
+             'equilibrium_radii': eq_radii.tolist()}
+    if not centres:
+        return ConvergenceRegion.empty(field.n_dims_), stats
+    region = ConvergenceRegion(np.vstack(centres), np.concatenate(radii), spacing,
+                               np.concatenate(owners), margin)
+    for start in np.asarray(starts, dtype=float):
+        stats['rollouts'] += 1
+        if region.contains(start):
+            stats['certified_starts'] += 1
+            continue
+        # Roll out until the state is deep in a ball of the region (half its radius in), so
+        # that every state within the final tube radius of it is inside that ball too.
+        samples, stopped = _sample_rollout(derivatives.velocity, start,
+                                           lambda x: DEEP - max(region.relative_depth(x), -1.0), horizon,
+                                           spacing)
+        if not stopped:
+            continue
+        stats['converged'] += 1
+        end = samples[-1]
+        near = region._tree.query_ball_point(end, region._max_radius)
+        gaps = np.linalg.norm(region.centres[near] - end, axis=1)
+        best = int(np.argmax(1.0 - gaps / region.radii[near]))
+        entry_depth = float(region.radii[near][best] - gaps[best])
+        owner = int(region.equilibrium[near][best])
+        r = derivatives.certified_radii(samples, margin)
+        rho = np.minimum.accumulate(r[::-1])[::-1] - 2.0 * spacing
+        rho = np.minimum(rho, entry_depth)
+        keep = rho > 0
+        if not np.any(keep):
+            continue
+        if keep[0]:
+            stats['certified_starts'] += 1
+        region = ConvergenceRegion(np.vstack([region.centres, samples[keep]]),
+                                   np.concatenate([region.radii, rho[keep]]), spacing,
+                                   np.concatenate([region.equilibrium,
+                                                   np.full(int(keep.sum()), owner)]), margin)
+    return region, stats
+
+
+class GlobalField:
+    """
+    The closed loop of the module docstring: ``F`` outside the certified region, ``f`` inside.
+
+    Parameters
+    ----------
+        field: a fitted ContractingVectorField with a ``region_``.
+        rate: k of the correction, 1 / time_scale_ (default the field's
+            ``convergence_rate``).
+        trust_time: how long the learned field runs unchanged from a start, in time_scale_
+            (default the field's ``trust_time``); ``trust_seconds`` is that in seconds.
+
+    Which of the two applies is a mode, as in any hybrid controller: ``learned`` is entered when
+    the state is inside the region and kept while it stays inside the region grown by its
+    spacing (where the proof keeps it, unless pushed); see :meth:`update_mode`. All states and
+    velocities here are in the field's user units.
+
+    """
+
+    def __init__(self, field, rate=None, trust_time=None):
+        field._require_fitted()
+        self.field = field
+        self.region = field.region_
+        self.rate = float(field.convergence_rate if rate is None else rate)
+        if not (np.isfinite(self.rate) and self.rate > 0):
+            raise ValueError(f'the correction rate must be > 0, got {self.rate}')
+        trust = float(field.trust_time if trust_time is None else trust_time)
+        if not (np.isfinite(trust) and trust >= 0):
+            raise ValueError(f'trust_time must be >= 0, got {trust}')
+        self.trust_seconds = trust * field.time_scale_
+        self._k = self.rate / field.time_scale_
+
+    def _normalise(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, dtype=float) - self.field.goal_) / self.field.length_scale_
+
+    def depth(self, x) -> float:
+        """How far (normalised length) the state (n,) is inside the region; < 0 outside."""
+        return max(self.region.depth(self._normalise(x)), -1e6)
+
+    def inside(self, x, grow: bool = False) -> bool:
+        """Whether the state (n,) is in the region (grown by its spacing when ``grow``)."""
+        return self.region.contains(self._normalise(x), self.region.spacing if grow else 0.0)
+
+    def update_mode(self, x, learned: bool) -> bool:
+        """Return the mode after the state ``x``: enter inside, leave only outside the grown."""
+        return self.inside(x, grow=learned)
+
+    def corrected(self, x) -> np.ndarray:
+        """``F(x)`` (n,): f with the minimal correction that makes |x - goal|^2 decay at 2k."""
+        velocity = np.asarray(self.field(x), dtype=float)
+        error = np.asarray(x, dtype=float) - self.field.goal_
+        size = float(error @ error)
+        excess = float(error @ velocity) + self._k * size
+        if excess > 0.0 and size > 0.0:
+            velocity = velocity - (excess / size) * error
+        return velocity
+
+    def velocity(self, x, learned: bool) -> np.ndarray:
+        """The closed loop's velocity (n,) at ``x`` in the given mode."""
+        return np.asarray(self.field(x), dtype=float) if learned else self.corrected(x)
+
+    def __call__(self, x) -> np.ndarray:
+        """Memoryless version: f inside the grown region, F outside (for plots and checks)."""
+        return self.velocity(x, self.inside(x, grow=True))
