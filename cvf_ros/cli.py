@@ -6,6 +6,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf train --lasa SHAPE [--demos 0,1,2,3] [--kernel curl_free|gaussian_separable] --out MODEL
     cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
+    cvf benchmark --convergence [--shapes all] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
 
 Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input.
@@ -99,8 +100,21 @@ def cmd_benchmark(args) -> int:
     if args.speed:
         from cvf_ros.evaluation.speed import main as speed_main
         return speed_main(json_path=args.json)
+    if args.convergence:
+        import json
+        from cvf_ros.evaluation.convergence_survey import format_survey, run_survey
+        shapes = None if args.shapes in ('all', None) else _csv(args.shapes)
+        rows = run_survey(shapes, progress=lambda m: _say('[cvf] ' + m))
+        print(format_survey(rows))
+        if args.json:
+            with open(args.json, 'w') as handle:
+                json.dump(rows, handle, indent=2)
+            _say(f'[cvf] wrote {args.json}')
+        return 0
     from cvf_ros.evaluation.benchmark import format_table, run_benchmark, write_json
-    results = run_benchmark(_csv(args.shapes), progress=lambda m: _say('[cvf] ' + m))
+    from cvf_ros.evaluation.benchmark import SHAPES
+    shapes = _csv(args.shapes) if args.shapes else SHAPES
+    results = run_benchmark(shapes, progress=lambda m: _say('[cvf] ' + m))
     print(format_table(results))
     if args.json:
         write_json(results, args.json)
@@ -136,9 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(func=cmd_train)
 
     bench = sub.add_parser('benchmark', help="the paper's LASA metrics table")
-    bench.add_argument('--shapes', default='Angle,CShape,GShape,JShape_2')
+    bench.add_argument('--shapes', default=None,
+                       help='comma-separated LASA shapes (default: the paper\'s four; with '
+                            '--convergence: all 30)')
     bench.add_argument('--json', help='write the results as JSON here')
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
+    bench.add_argument('--convergence', action='store_true',
+                       help='count the starts that reach the goal on every LASA shape')
     bench.set_defaults(func=cmd_benchmark)
 
     plot = sub.add_parser('plot', help='PNG of a 2-D field with its demonstrations')

@@ -5,7 +5,8 @@ Protocol (paper, "Comparison with DMP, SEDS and CLFDM"): demonstrations 0-3 trai
 the goal is the LASA origin, 1 mm goal ball, 16 grid starts. The CVF columns use ``cvf train``'s
 defaults for everything but the kernel (bandwidth and lambda chosen from the data); the plain
 regression column is the Gaussian-separable fit with the same chosen settings and no
-contraction constraints (the paper's Figure 1, middle). ``PAPER`` holds the paper's numbers
+contraction constraints (the paper's Figure 1, middle); the closed-loop column is the CVF-GS
+field run as the globally convergent closed loop of ``cvf_ros.learning.convergence``. ``PAPER`` holds the paper's numbers
 (its DMP column and its CVF-CF / CVF-GS columns) for the README's side-by-side table.
 """
 
@@ -14,13 +15,14 @@ import time
 
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.baselines import evaluate_dmp
-from cvf_ros.evaluation.metrics import evaluate_field, METRIC_KEYS
+from cvf_ros.evaluation.metrics import (evaluate_field, evaluate_system, GlobalFieldSystem,
+                                        METRIC_KEYS)
 from cvf_ros.learning.field import ContractingVectorField
 import numpy as np
 
 SHAPES = ('Angle', 'CShape', 'GShape', 'JShape_2')
 ROWS = METRIC_KEYS[:11] + ('TrainingTime', 'IntegrationSpeed')
-METHODS = ('DMP', 'Regression', 'CVF-CF', 'CVF-GS')
+METHODS = ('DMP', 'Regression', 'CVF-CF', 'CVF-GS', 'CVF-GS closed loop')
 
 # The paper's Tables (DMP column; CVF-CF and CVF-GS from the columns it shows).
 _PAPER_ROWS = {
@@ -77,6 +79,10 @@ def benchmark_shape(shape: str, progress=print) -> dict:
         progress(f'[{shape}] {method}: {field.summary()}')
         results[method] = dict(evaluate_field(field, train, test, goal), TrainingTime=seconds)
         if method == 'CVF-GS':
+            progress(f'[{shape}] CVF-GS closed loop (global convergence)')
+            results['CVF-GS closed loop'] = dict(
+                evaluate_system(GlobalFieldSystem(field.global_field()), train, test, goal),
+                TrainingTime=seconds)
             progress(f'[{shape}] Regression (no contraction constraints)')
             plain, seconds = fit_cvf(train, kernel, bandwidth=field.bandwidth_,
                                      regularization=field.regularization_,

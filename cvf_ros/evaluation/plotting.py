@@ -3,7 +3,9 @@ Figures of a 2-D field: streamlines, demonstrations, grid rollouts, contraction 
 
 Panels (the paper's Figures 2-4): the field's streamlines with the demonstrations and rollouts
 from grid starts; contours of the largest eigenvalue of the symmetric Jacobian (negative =
-contracting, the contraction tube); for a curl-free field, contours of its potential V.
+contracting, the contraction tube) and the certified region (balls from which the learned
+field provably converges, ``cvf_ros.learning.convergence``); for a curl-free field, contours of
+its potential V.
 """
 
 import numpy as np
@@ -78,7 +80,8 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     fig.colorbar(contour, ax=ax, label='largest eigenvalue of sym. Jacobian (1/s)')
     for d in demos:
         ax.plot(d.positions[:, 0], d.positions[:, 1], 'k-', lw=0.6)
-    ax.set_title('contraction (blue: contracting, line: 0)')
+    _draw_region(ax, field)
+    ax.set_title('contraction (blue: contracting, line: 0; green: certified region)')
 
     if curl_free:
         ax = axes[2]
@@ -98,3 +101,18 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _draw_region(ax, field) -> None:
+    """Draw the certified region's balls (user units) in green."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+
+    region = getattr(field, 'region_', None)
+    if region is None or not len(region):
+        return
+    centres = region.centres * field.length_scale_ + field.goal_
+    radii = region.radii * field.length_scale_
+    patches = [Circle(c, r) for c, r in zip(centres, radii)]
+    ax.add_collection(PatchCollection(patches, facecolor='tab:green', edgecolor='tab:green',
+                                      alpha=0.5, linewidth=0.3))

@@ -1,0 +1,110 @@
+"""The contraction certificate: sound bounds, proven boxes, refused boxes."""
+
+from conftest import curved_demos
+from cvf_ros import ContractingVectorField
+from cvf_ros.learning.certificate import certify, FieldDerivatives
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope='module', params=['curl_free', 'gaussian_separable'])
+def contracting(request):
+    """A smooth field with a strong contraction rate around its goal."""
+    return ContractingVectorField(kernel=request.param, bandwidth=0.5, regularization=1e-3,
+                                  n_features=60, n_contraction_points=80, tau=1.0,
+                                  ).fit(curved_demos())
+
+
+@pytest.fixture(scope='module')
+def expanding():
+    """The same data fitted without contraction constraints, made to expand at one point."""
+    field = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-4, n_features=80,
+                                   n_contraction_points=0).fit(curved_demos())
+    return field
+
+
+def sym_max_eig(field, x):
+    jac = field.jacobian(np.atleast_2d(x))
+    return np.linalg.eigvalsh(0.5 * (jac + jac.transpose(0, 2, 1)))[:, -1]
+
+
+def test_derivatives_match_finite_differences(contracting):
+    d = FieldDerivatives(contracting)
+    x = np.random.default_rng(0).normal(size=(6, 2)) * 0.5
+    lam, slope = d.max_eigenvalue_and_slope(x)
+    field_x = x * contracting.length_scale_ + contracting.goal_
+    np.testing.assert_allclose(lam, sym_max_eig(contracting, field_x) * contracting.time_scale_,
+                               rtol=1e-9, atol=1e-9)
+    eps = 1e-6
+    for i, p in enumerate(x):
+        parts = []
+        for k in range(2):
+            step = np.zeros(2)
+            step[k] = eps
+            jp = contracting.jacobian((p + step) * contracting.length_scale_
+                                      + contracting.goal_) * contracting.time_scale_
+            jm = contracting.jacobian((p - step) * contracting.length_scale_
+                                      + contracting.goal_) * contracting.time_scale_
+            dj = (jp - jm) / (2 * eps)
+            parts.append(0.5 * (dj + dj.T))
+        assert slope[i] == pytest.approx(np.sqrt(sum(np.sum(a ** 2) for a in parts)), rel=1e-5)
+
+
+def test_certified_balls_really_contract(contracting, expanding):
+    # Sample points in each certified ball, out to its edge: all must contract by the margin.
+    # A bound that is too optimistic (a wrong L1 or M2) makes this fail.
+    for field in (contracting, expanding):
+        check_balls(field)
+
+
+def check_balls(field):
+    d = FieldDerivatives(field)
+    rng = np.random.default_rng(1)
+    centres = rng.uniform(-1.5, 1.5, (400, 2))
+    radii = d.certified_radii(centres, margin=0.01)
+    assert np.any(radii > 0)
+    inside = []
+    for c, r in zip(centres[radii > 0], radii[radii > 0]):
+        u = rng.standard_normal((20, 2))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        inside.append(c + r * rng.uniform(0.5, 1.0, (20, 1)) * u)
+    lam, _ = d.max_eigenvalue_and_slope(np.vstack(inside))
+    assert lam.max() <= -0.01
+
+
+def test_contracting_field_is_certified_on_a_box_around_the_goal(contracting):
+    g = contracting.goal_
+    half = 0.2 * contracting.length_scale_
+    cert = certify(contracting, g - half, g + half, margin=0.01)
+    assert cert.certified and not cert.refuted
+    assert cert.certified_fraction == pytest.approx(1.0)
+    assert cert.worst_bound <= -0.01
+    # Spot check the claim on a dense sample of the box.
+    xs = np.linspace(-1, 1, 41)
+    grid = np.array([[a, b] for a in xs for b in xs]) * half + g
+    assert sym_max_eig(contracting, grid).max() <= -0.01
+
+
+def test_box_with_an_expanding_spot_is_refused(expanding):
+    # Find a point where the unconstrained fit expands; a box around it must be refused and
+    # the counterexample must really expand.
+    rng = np.random.default_rng(2)
+    pts = expanding.goal_ + rng.uniform(-1, 1, (4000, 2)) * 2 * expanding.length_scale_
+    lam = sym_max_eig(expanding, pts)
+    assert lam.max() > 0, 'the unconstrained fit should expand somewhere'
+    spot = pts[np.argmax(lam)]
+    half = 0.2 * expanding.length_scale_
+    cert = certify(expanding, spot - half, spot + half, margin=0.0)
+    assert cert.refuted and not cert.certified
+    assert sym_max_eig(expanding, cert.counterexample)[0] > 0
+    # The certified part (if any) is made of cells that do contract.
+    for lo, hi in zip(cert.cells_lower[:50], cert.cells_upper[:50]):
+        assert sym_max_eig(expanding, 0.5 * (lo + hi))[0] <= 0
+
+
+def test_certify_rejects_bad_boxes(contracting):
+    with pytest.raises(ValueError, match='upper > lower'):
+        certify(contracting, [1.0, 1.0], [0.0, 2.0])
+    with pytest.raises(ValueError, match='dimension'):
+        certify(contracting, [0.0], [1.0])

@@ -1,0 +1,130 @@
+"""Global convergence: the certified region, the corrected closed loop, its persistence."""
+
+from conftest import curved_demos
+from cvf_ros import ContractingVectorField
+from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
+from cvf_ros.evaluation.rollout import rollout
+from cvf_ros.learning.convergence import ConvergenceRegion
+from cvf_ros.learning.model_file import ModelFileError
+from hypothesis import given, HealthCheck, settings, strategies as st
+import numpy as np
+import pytest
+
+QUICK = {'bandwidth': 0.3, 'regularization': 1e-4, 'n_features': 60,
+         'n_contraction_points': 60}
+
+
+@pytest.fixture(scope='module', params=['curl_free', 'gaussian_separable'])
+def fitted(request):
+    demos = curved_demos()
+    return ContractingVectorField(kernel=request.param, **QUICK).fit(demos), demos
+
+
+def test_region_is_reported_and_contains_the_goal(fitted):
+    field, _ = fitted
+    report = field.fit_report_['region']
+    assert report['balls'] == len(field.region_) > 1
+    assert report['rollouts'] >= 3 and report['seconds'] >= 0
+    assert field.global_field().inside(field.goal_)
+
+
+def test_learned_field_converges_from_every_ball_of_the_region(fitted):
+    # The claim of the tube lemma, checked by integration: a state anywhere in a ball of the
+    # region (here near its edge) reaches the goal under the learned field alone.
+    field, _ = fitted
+    region = field.region_
+    rng = np.random.default_rng(3)
+    pick = rng.choice(len(region), size=min(40, len(region)), replace=False)
+    u = rng.standard_normal((len(pick), field.n_dims_))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    starts = region.centres[pick] + 0.95 * region.radii[pick, None] * u
+    for x in starts * field.length_scale_ + field.goal_:
+        result = rollout(field, x, 30 * field.time_scale_, goal=field.goal_,
+                         goal_radius=1e-3 * field.length_scale_)
+        assert result.reached, f'from {x} inside the region the field stalled'
+
+
+def test_corrected_field_decreases_the_distance_to_the_goal(fitted):
+    field, _ = fitted
+    g = field.global_field()
+    rng = np.random.default_rng(4)
+    xs = field.goal_ + rng.normal(size=(500, 2)) * 5 * field.length_scale_
+    rate = g.rate / field.time_scale_
+    for x in xs:
+        e = x - field.goal_
+        assert e @ g.corrected(x) <= -rate * (e @ e) * (1 - 1e-9)
+    # Where the learned field already decreases |x - goal|^2 fast enough, nothing changes.
+    inward = [x for x in xs if (x - field.goal_) @ field(x) <= -rate * np.sum((x - field.goal_)
+                                                                          ** 2)]
+    for x in inward[:20]:
+        np.testing.assert_array_equal(g.corrected(x), field(x))
+
+
+def test_closed_loop_keeps_the_demonstrated_motion(fitted):
+    # From a demonstration start the trusted phase is the learned field itself.
+    field, demos = fitted
+    demo = demos[0]
+    t_eval = demo.times - demo.times[0]
+    plain = FieldSystem(field).simulate(demo.positions[0], demo.duration, t_eval=t_eval)
+    closed = GlobalFieldSystem(field.global_field()).simulate(demo.positions[0], demo.duration,
+                                                              t_eval=t_eval)
+    assert closed.positions.shape == demo.positions.shape
+    np.testing.assert_allclose(closed.positions, plain.positions, atol=1e-9)
+
+
+def test_closed_loop_outputs_the_requested_times_across_switches(fitted):
+    field, _ = fitted
+    system = GlobalFieldSystem(field.global_field(trust_time=0.1))
+    start = field.goal_ + np.array([4.0, -3.0]) * field.length_scale_
+    t_eval = np.linspace(0.0, 10 * field.time_scale_, 400)
+    result = system.simulate(start, t_eval[-1], t_eval=t_eval)
+    np.testing.assert_allclose(result.times, t_eval, atol=1e-9)
+    assert result.velocities.shape == result.positions.shape
+    assert np.linalg.norm(result.positions[-1] - field.goal_) < 0.05 * field.length_scale_
+
+
+def test_model_file_keeps_the_region_and_refuses_a_broken_one(fitted, tmp_path):
+    field, _ = fitted
+    path = tmp_path / 'm.npz'
+    field.save(str(path))
+    loaded = ContractingVectorField.load(str(path))
+    np.testing.assert_array_equal(loaded.region_.radii, field.region_.radii)
+    np.testing.assert_array_equal(loaded.region_.centres, field.region_.centres)
+    x = field.goal_ + 0.3 * field.length_scale_
+    np.testing.assert_array_equal(loaded.global_field()(x), field.global_field()(x))
+    arrays = dict(field.region_.to_arrays())
+    arrays['region_radii'] = -arrays['region_radii']
+    with pytest.raises(ValueError, match='inconsistent'):
+        ConvergenceRegion.from_arrays(arrays, 2)
+    blob = bytearray(field.to_bytes())
+    with pytest.raises(ModelFileError):
+        ContractingVectorField.from_bytes(bytes(blob[: len(blob) // 2]))
+
+
+def test_moved_goal_moves_the_closed_loop(fitted):
+    field, _ = fitted
+    shift = np.array([2.0, -1.0])
+    moved = field.with_goal(field.goal_ + shift)
+    x = field.goal_ + np.array([3.0, 1.0]) * field.length_scale_
+    np.testing.assert_allclose(moved.global_field().corrected(x + shift),
+                               field.global_field().corrected(x), atol=1e-12)
+    assert moved.global_field().inside(moved.goal_)
+
+
+@settings(max_examples=12, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(n_dims=st.sampled_from([2, 3]), seed=st.integers(0, 10_000),
+       scale=st.sampled_from([1e-3, 1.0, 500.0]), far=st.floats(2.0, 20.0),
+       kernel=st.sampled_from(['curl_free', 'gaussian_separable']))
+def test_random_demonstrations_far_starts_reach_the_goal(n_dims, seed, scale, far, kernel):
+    demos = curved_demos(n_dims=n_dims, seed=seed, scale=scale, n_samples=120)
+    field = ContractingVectorField(kernel=kernel, seed=seed, **QUICK).fit(demos)
+    system = GlobalFieldSystem(field.global_field())
+    rng = np.random.default_rng(seed)
+    for _ in range(3):
+        direction = rng.standard_normal(n_dims)
+        start = field.goal_ + far * field.length_scale_ * direction / np.linalg.norm(direction)
+        result = system.simulate(start, 30 * field.time_scale_, goal=field.goal_,
+                                 goal_radius=1e-3 * field.length_scale_)
+        assert result.reached, (f'{n_dims}-D start {far:.1f} length scales out did not reach '
+                                f'the goal: ended {result.final_position} ({result.message})')
