@@ -13,6 +13,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 MIN_SAMPLES = 3
+# Larger magnitudes are no physical position, time or velocity in any unit, and squaring their
+# differences (the normalisation, the least squares) overflows to inf.
+MAX_MAGNITUDE = 1e100
 
 
 @dataclass(frozen=True)
@@ -100,7 +103,17 @@ def validate_demonstration(demo, index: int = 0) -> Demonstration:
         i = int(bad[0]) + 1
         raise ValueError(f'{label}, sample {i}: timestamps must be strictly increasing '
                          f'(t[{i}] = {times[i]:.9g} <= t[{i - 1}] = {times[i - 1]:.9g})')
-    if velocities is not None:
+    if velocities is None:
+        # Velocities are estimated later; make sure that cannot overflow (huge positions over
+        # a tiny duration).
+        with np.errstate(over='ignore', invalid='ignore'):
+            speed = np.max(np.abs(np.diff(positions, axis=0)), axis=1) / steps
+        fast = np.flatnonzero(~(speed <= MAX_MAGNITUDE))
+        if fast.size:
+            i = int(fast[0]) + 1
+            raise ValueError(f'{label}, sample {i}: moves at {speed[i - 1]:.3g} units/s, more '
+                             f'than {MAX_MAGNITUDE:g} (a wrong unit or garbage timestamps)')
+    else:
         velocities = np.array(velocities, dtype=float)
         if velocities.ndim == 1:
             velocities = velocities[:, None]
@@ -117,6 +130,11 @@ def _check_finite(values: np.ndarray, label: str, what: str) -> None:
         flat = np.flatnonzero(~finite.reshape(values.shape[0], -1).all(axis=1))
         i = int(flat[0])
         raise ValueError(f'{label}, sample {i}: {what} is not finite ({values[i]})')
+    huge = np.abs(values) > MAX_MAGNITUDE
+    if huge.any():
+        i = int(np.flatnonzero(huge.reshape(values.shape[0], -1).any(axis=1))[0])
+        raise ValueError(f'{label}, sample {i}: {what} {values[i]} exceeds {MAX_MAGNITUDE:g} '
+                         'in magnitude (a wrong unit or a garbage value)')
 
 
 def validate_demonstrations(demos: Sequence) -> list:
