@@ -151,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser('benchmark', help="the paper's LASA metrics table")
     bench.add_argument('--shapes', default=None,
-                       help='comma-separated LASA shapes (default: the paper\'s four; with '
+                       help="comma-separated LASA shapes (default: the paper's four; with "
                             '--convergence: all 30)')
     bench.add_argument('--json', help='write the results as JSON here')
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')

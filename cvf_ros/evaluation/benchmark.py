@@ -6,8 +6,9 @@ the goal is the LASA origin, 1 mm goal ball, 16 grid starts. The CVF columns use
 defaults for everything but the kernel (bandwidth and lambda chosen from the data); the plain
 regression column is the Gaussian-separable fit with the same chosen settings and no
 contraction constraints (the paper's Figure 1, middle); the closed-loop column is the CVF-GS
-field run as the globally convergent closed loop of ``cvf_ros.learning.convergence``. ``PAPER`` holds the paper's numbers
-(its DMP column and its CVF-CF / CVF-GS columns) for the README's side-by-side table.
+field run as the globally convergent closed loop of ``cvf_ros.learning.convergence``.
+``PAPER`` holds the paper's numbers (its DMP column and its CVF-CF / CVF-GS columns) for the
+README's side-by-side table.
 """
 
 import json

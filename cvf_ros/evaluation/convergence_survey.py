@@ -11,7 +11,7 @@ goal ball; counted for the learned field alone and for the globally convergent c
 import time
 
 from cvf_ros.data.lasa import lasa_shape_names, load_lasa
-from cvf_ros.evaluation.metrics import FieldSystem, grid_starts, GlobalFieldSystem
+from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem, grid_starts
 from cvf_ros.learning.field import ContractingVectorField
 import numpy as np
 
@@ -22,7 +22,7 @@ HORIZON = 30.0             # mean demonstration durations
 
 
 def all_shapes() -> list:
-    """LASA's 30 shapes: the 26 single-pattern ones and the 4 Multi_Models."""
+    """Return LASA's 30 shapes: the 26 single-pattern ones and the 4 Multi_Models."""
     return lasa_shape_names(include_multi_models=True)
 
 

@@ -1,6 +1,7 @@
 """
-Convergence from anywhere: a certified region where the learned field is kept as it is, and a
-minimal Lyapunov correction outside it.
+Convergence from anywhere: a certified region and a minimal Lyapunov correction outside it.
+
+Inside the certified region the learned field is kept as it is.
 
 **Tube lemma.** Let ``gamma`` be a trajectory of ``f`` and suppose ``lambda_max(S) <= -m < 0``
 (``S`` the symmetric Jacobian) on every ball ``B(gamma(t), rho)``, t >= 0. A trajectory ``x``
@@ -41,6 +42,7 @@ All arrays are in the estimator's normalised coordinates (``field.py``) unless s
 """
 
 from dataclasses import dataclass
+
 from cvf_ros.learning.certificate import DEFAULT_MARGIN, FieldDerivatives
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -83,7 +85,7 @@ class ConvergenceRegion:
 
     @classmethod
     def empty(cls, n: int) -> 'ConvergenceRegion':
-        """A region with no balls (the corrected field applies everywhere)."""
+        """Return a region with no balls (the corrected field applies everywhere)."""
         return cls(np.zeros((0, n)), np.zeros(0), SAMPLE_SPACING, np.zeros(0, int), 0.0)
 
     def __len__(self) -> int:
@@ -217,8 +219,8 @@ def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
         # Roll out until the state is deep in a ball of the region (half its radius in), so
         # that every state within the final tube radius of it is inside that ball too.
         samples, stopped = _sample_rollout(derivatives.velocity, start,
-                                           lambda x: DEEP - max(region.relative_depth(x), -1.0), horizon,
-                                           spacing)
+                                           lambda x: DEEP - max(region.relative_depth(x), -1.0),
+                                           horizon, spacing)
         if not stopped:
             continue
         stats['converged'] += 1
@@ -301,7 +303,7 @@ class GlobalField:
         return velocity
 
     def velocity(self, x, learned: bool) -> np.ndarray:
-        """The closed loop's velocity (n,) at ``x`` in the given mode."""
+        """Return the velocity (n,) of the closed loop at a state, in the given mode."""
         return np.asarray(self.field(x), dtype=float) if learned else self.corrected(x)
 
     def __call__(self, x) -> np.ndarray:

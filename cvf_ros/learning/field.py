@@ -308,7 +308,16 @@ class ContractingVectorField:
                 f'fit error {r.get("fit_error", float("nan")):.3f}, '
                 f'solve {r.get("solve_time", float("nan")):.2f} s, '
                 f'status {r.get("solver_status", "?")}, max slack '
-                f'{r.get("max_slack", 0.0):.2g}')
+                f'{r.get("max_slack", 0.0):.2g}, {self._region_summary()}')
+
+    def _region_summary(self) -> str:
+        region = getattr(self, 'region_', None)
+        if region is None or not len(region):
+            return 'no certified region (the correction applies everywhere)'
+        eq = (region.equilibrium == 0) & np.all(region.centres == 0.0, axis=1)
+        goal_radius = float(region.radii[eq].max()) if np.any(eq) else 0.0
+        return (f'certified region {len(region)} balls, goal ball radius '
+                f'{goal_radius * self.length_scale_:.3g}, margin {region.margin:.2g}/T')
 
     # -- persistence ---------------------------------------------------------------------------
 

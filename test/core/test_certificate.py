@@ -9,7 +9,7 @@ import pytest
 
 @pytest.fixture(scope='module', params=['curl_free', 'gaussian_separable'])
 def contracting(request):
-    """A smooth field with a strong contraction rate around its goal."""
+    """Fit a smooth field with a strong contraction rate around its goal."""
     return ContractingVectorField(kernel=request.param, bandwidth=0.5, regularization=1e-3,
                                   n_features=60, n_contraction_points=80, tau=1.0,
                                   ).fit(curved_demos())
@@ -17,7 +17,7 @@ def contracting(request):
 
 @pytest.fixture(scope='module')
 def expanding():
-    """The same data fitted without contraction constraints, made to expand at one point."""
+    """Fit the same data without contraction constraints: it expands somewhere."""
     field = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
                                    regularization=1e-4, n_features=80,
                                    n_contraction_points=0).fit(curved_demos())

@@ -54,8 +54,8 @@ def test_corrected_field_decreases_the_distance_to_the_goal(fitted):
         e = x - field.goal_
         assert e @ g.corrected(x) <= -rate * (e @ e) * (1 - 1e-9)
     # Where the learned field already decreases |x - goal|^2 fast enough, nothing changes.
-    inward = [x for x in xs if (x - field.goal_) @ field(x) <= -rate * np.sum((x - field.goal_)
-                                                                          ** 2)]
+    error = xs - field.goal_
+    inward = xs[np.sum(error * field(xs), axis=1) <= -rate * np.sum(error ** 2, axis=1)]
     for x in inward[:20]:
         np.testing.assert_array_equal(g.corrected(x), field(x))
 

@@ -1,9 +1,9 @@
 """Every LASA shape: with ``cvf train``'s defaults, every start reaches the goal (closed loop)."""
 
+from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.convergence_survey import (all_shapes, ENLARGE, GOAL_RADIUS, GRID_SIZE,
                                                    HORIZON)
-from cvf_ros.data.lasa import load_lasa
-from cvf_ros.evaluation.metrics import grid_starts, GlobalFieldSystem
+from cvf_ros.evaluation.metrics import GlobalFieldSystem, grid_starts
 from cvf_ros.learning.field import ContractingVectorField
 import numpy as np
 import pytest
@@ -21,6 +21,6 @@ def test_every_start_reaches_the_goal(shape):
     system = GlobalFieldSystem(field.global_field())
     horizon = HORIZON * float(np.mean([d.duration for d in demos[:4]]))
     starts = np.vstack([[d.positions[0] for d in demos], grid_starts(demos, GRID_SIZE, ENLARGE)])
-    missed = [s for s in starts
-              if not system.simulate(s, horizon, goal=field.goal_, goal_radius=GOAL_RADIUS).reached]
+    missed = [s for s in starts if not system.simulate(s, horizon, goal=field.goal_,
+                                                       goal_radius=GOAL_RADIUS).reached]
     assert not missed, f'{len(missed)} of {len(starts)} starts missed the 1 mm ball: {missed[:3]}'
