@@ -303,7 +303,7 @@ class GlobalField:
         return velocity
 
     def velocity(self, x, learned: bool) -> np.ndarray:
-        """Return the velocity (n,) of the closed loop at a state, in the given mode."""
+        """Return what the closed loop commands at a state (n,) in the given mode."""
         return np.asarray(self.field(x), dtype=float) if learned else self.corrected(x)
 
     def __call__(self, x) -> np.ndarray:
