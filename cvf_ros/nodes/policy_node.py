@@ -24,6 +24,7 @@ never delays the command timer.
 
 from dataclasses import dataclass
 import math
+import re
 import sys
 import threading
 import time
@@ -77,6 +78,11 @@ MAX_CATCH_UP_S = 0.25
 
 CMD_VEL_DEPTH = 100
 
+# Each kind of bad pose or goal is warned about at most this often (rclpy's throttle is per call
+# site, so a flood of NaN poses would hide the one pose in the wrong frame).
+WARN_PERIOD_S = 2.0
+_KIND = re.compile(r"\[.*?\]|'.*?'|[-+]?\b\d[\d.e+-]*")
+
 # The prediction thread holds the GIL for many short numpy calls; a short switch interval lets
 # the executor thread take it back within a fraction of a command period.
 GIL_SWITCH_INTERVAL = 2e-4
@@ -128,6 +134,7 @@ class PolicyNode(Node):
         self._command = np.zeros(len(self._dims))
         self._limits = self._make_limits()
         self._swap_lock = threading.Lock()   # serialises model/goal swaps (not the timer)
+        self._warned = {}                    # kind of bad input -> when last warned
 
         # Reliable (what velocity controllers subscribe with) but deep: a reliable writer
         # blocks in publish while its history is full of unacknowledged samples, and a
@@ -255,7 +262,7 @@ class PolicyNode(Node):
         try:
             position = pose_to_position(msg, self._expected_frame())
         except ValueError as error:
-            self.get_logger().warn(f'ignoring pose: {error}', throttle_duration_sec=2.0)
+            self._warn_throttled(f'ignoring pose: {error}')
             return
         self._pose = (position, msg.header.frame_id, time.monotonic())
 
@@ -271,7 +278,7 @@ class PolicyNode(Node):
         try:
             goal = pose_to_vector(msg, self._dims, self._expected_frame())
         except ValueError as error:
-            self.get_logger().warn(f'ignoring goal: {error}', throttle_duration_sec=2.0)
+            self._warn_throttled(f'ignoring goal: {error}')
             return
         with self._swap_lock:
             self._goal_override = goal
@@ -285,6 +292,17 @@ class PolicyNode(Node):
                 self.get_logger().error(f'cannot move the attractor to {goal.tolist()}: {error}')
                 return
         self.get_logger().info(f'attractor moved to {goal.tolist()}')
+
+    def _warn_throttled(self, message: str) -> None:
+        """Warn at most every WARN_PERIOD_S per kind of problem (the message without values)."""
+        kind = _KIND.sub('', message)
+        now = time.monotonic()
+        if now - self._warned.get(kind, -math.inf) < WARN_PERIOD_S:
+            return
+        if len(self._warned) > 100:   # random frame names must not grow this without bound
+            self._warned.clear()
+        self._warned[kind] = now
+        self.get_logger().warn(message)
 
     def _on_enable(self, request, response):
         self._enabled = bool(request.data)

@@ -70,6 +70,7 @@ class NodeProcess:
                  ros_args=()):
         self.name = module
         self.log_path = log_path
+        self.killed = False   # set by kill9: its exit code -9 is then expected
         if argv is None:
             argv = [sys.executable, '-m', f'cvf_ros.nodes.{module}']
         args = list(argv) + ['--ros-args'] + list(ros_args)
@@ -87,6 +88,12 @@ class NodeProcess:
             self._log.flush()
         with open(self.log_path) as handle:
             return handle.read()
+
+    def kill9(self) -> None:
+        """SIGKILL the node, as a crash or power cut would end it (no clean-up runs)."""
+        self.killed = True
+        self.proc.kill()
+        self.proc.wait(10)
 
     def stop(self, timeout: float = 10.0) -> int:
         """SIGINT, wait; kill if it hangs. Return the exit code (None if it had to be killed)."""
@@ -183,7 +190,8 @@ class TestBed:
             if value:
                 return value
             for process in self.processes:
-                if not process.alive() and process.proc.returncode not in (0, None):
+                if (not process.alive() and not process.killed
+                        and process.proc.returncode not in (0, None)):
                     raise AssertionError(f'{process.name} exited with '
                                          f'{process.proc.returncode} while waiting for {what}')
             if time.monotonic() > deadline:
@@ -217,7 +225,8 @@ class TestBed:
         """Stop every node process; return name -> exit code (None if it had to be killed)."""
         codes = {}
         for k, process in enumerate(self.processes):
-            codes[f'{process.name}_{k}'] = process.stop()
+            code = process.stop()
+            codes[f'{process.name}_{k}'] = 0 if process.killed else code   # killed on purpose
         return codes
 
     def close(self) -> dict:

@@ -60,7 +60,7 @@ def test_bags_topic_retrain_and_late_policy(bed, tmp_path):
     assert message.startswith('6 demos')          # 3 + 2 from the bags, 1 from the topic
     for part in ('curl_free', 'fit error', 'status', 'solve', 'saved to ' + model_path,
                  'rejected 4', 'bag not found', 'pose 7 has a non-finite position',
-                 'at least 3', 'and 1 more'):
+                 'at least 3', "frame 'map', expected 'world'"):
         assert part in message, f'{part!r} missing from {message!r}'
     assert "frame 'map', expected 'world'" in bed.processes[0].output()
 
