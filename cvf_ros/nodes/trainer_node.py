@@ -58,7 +58,7 @@ _DEFAULTS = {name: p.default for name, p in
              inspect.signature(ContractingVectorField.__init__).parameters.items()}
 
 # Rejection reasons listed in full in a ~/retrain answer; the rest are only counted.
-MAX_REASONS_IN_ANSWER = 12
+MAX_REASONS_IN_ANSWER = 20
 # Reasons held between two answers (a flood of bad paths must not grow memory without bound).
 MAX_REASONS_HELD = 100
 
