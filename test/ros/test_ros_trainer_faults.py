@@ -20,9 +20,9 @@ import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from ros_harness import synthetic_demonstrations
 from rosbags.rosbag2 import Writer
 from rosbags.typesys import get_typestore, Stores
-from ros_harness import synthetic_demonstrations
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -44,7 +44,7 @@ def path_of(demo, frame='world', t0=100.0, z=None):
 
 
 def string_bag(path, topic):
-    """A bag whose topic carries std_msgs/String: another message type than the trainer reads."""
+    """Write a bag whose topic carries std_msgs/String, a type the trainer does not read."""
     store = get_typestore(Stores.ROS2_JAZZY)
     with Writer(path, version=9) as writer:
         connection = writer.add_connection(topic, 'std_msgs/msg/String', typestore=store)
@@ -129,8 +129,8 @@ def test_each_bad_demonstration_is_rejected_with_its_reason(bed, tmp_path):
     bag_reasons = [f'bag {tmp_path / "missing"}: bag not found',
                    f'bag {corrupt_dir}: cannot read bag',
                    f'bag {corrupt_file}: cannot read bag',
-                   "has type std_msgs/msg/String; expected nav_msgs/msg/Path or "
-                   "geometry_msgs/msg/PoseStamped"]
+                   'has type std_msgs/msg/String; expected nav_msgs/msg/Path or '
+                   'geometry_msgs/msg/PoseStamped']
     for reason in bag_reasons:
         assert reason in log and reason in answer.message, reason
     for k, (_, reason) in enumerate(cases):
