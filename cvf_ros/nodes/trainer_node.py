@@ -209,7 +209,7 @@ class TrainerNode(Node):
             kept = 0
             for demo in demos:
                 kept += self._accept(demo.positions, demo.times, '', f'bag {path}: {demo.name}',
-                                     persist=False) is not None
+                                     persist=False)[0] is not None
             self.get_logger().info(f'loaded {kept} demonstrations from {path} '
                                    f'({len(demos) - kept + len(rejected)} rejected)')
 
@@ -226,7 +226,7 @@ class TrainerNode(Node):
         kept = 0
         for demo, frame in stored:
             kept += self._accept(demo.positions, demo.times, frame, demo.name,
-                                 persist=False) is not None
+                                 persist=False)[0] is not None
         self.get_logger().info(f'reloaded {kept} demonstrations from {self._store.directory}')
 
     def _train_on_start(self) -> None:
@@ -239,7 +239,7 @@ class TrainerNode(Node):
 
     # -- demonstrations ------------------------------------------------------------------------
 
-    def _reject(self, what: str, reason) -> None:
+    def _reject(self, what: str, reason) -> str:
         message = _one_line(f'{what}: {reason}')
         with self._lock:
             if len(self._rejected) < MAX_REASONS_HELD:
@@ -247,13 +247,15 @@ class TrainerNode(Node):
             else:
                 self._n_rejected += 1
         self.get_logger().warn(f'rejected {message}')
+        return message
 
     def _accept(self, positions_xyz, times, frame: str, name: str, persist: bool = True):
         """
-        Validate a (T, 3) demonstration, keep its projection on dims; return the count held.
+        Validate a (T, 3) demonstration and keep its projection on dims.
 
-        Returns None (and records the reason) when it is rejected. With ``persist`` it is
-        written to data_dir before it counts as kept.
+        Returns ``(count held, None)``, or ``(None, reason)`` when it is rejected (the reason
+        is also logged and kept for the next answer). With ``persist`` it is written to
+        data_dir before it counts as kept.
         """
         try:
             if frame and self._frame and frame != self._frame:
@@ -266,14 +268,12 @@ class TrainerNode(Node):
             demo = validate_demonstration(
                 Demonstration(full.positions[:, index], full.times, name=name))
         except ValueError as error:
-            self._reject(name, error)
-            return None
+            return None, self._reject(name, error)
         if persist and self._store is not None:
             try:
                 stored = self._store.add(full.positions, full.times - full.times[0], frame)
             except (OSError, ValueError) as error:
-                self._reject(name, f'cannot be saved in data_dir: {error}')
-                return None
+                return None, self._reject(name, f'cannot be saved in data_dir: {error}')
             name = f'{name} (saved as {stored})'
         with self._lock:
             if frame and not self._frame:
@@ -282,7 +282,7 @@ class TrainerNode(Node):
             count = len(self._demos)
         self.get_logger().info(f'kept {name}: {demo.n_samples} samples over '
                                f'{demo.duration:.3g} s ({count} held)')
-        return count
+        return count, None
 
     def _on_path(self, msg: Path) -> None:
         name = f'demonstrations[{self._received}]'
@@ -340,10 +340,8 @@ class TrainerNode(Node):
             return response
         times = np.array([t for t, _ in samples])
         positions = np.array([p for _, p in samples])
-        count = self._accept(positions, times - times[0], self._recording_frame, name)
+        count, reason = self._accept(positions, times - times[0], self._recording_frame, name)
         if count is None:
-            with self._lock:
-                reason = self._rejected[-1] if self._rejected else name
             response.success, response.message = False, f'rejected {reason}'
             return response
         self._recorded += 1

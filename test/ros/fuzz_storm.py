@@ -1,0 +1,150 @@
+"""
+A DDS fuzz storm: random and malformed poses, goals, paths and model blobs, from its own process.
+
+Run by test_ros_fuzz_storm.py as a separate process (so the test's cmd_vel reader is not slowed
+by it): ``python fuzz_storm.py SEED N_POSES N_GOALS N_PATHS N_MODELS MODEL_FILE``. It waits
+until the nodes have subscribed, publishes everything in bursts, and prints one JSON line with
+the counts sent.
+"""
+
+import array
+import json
+import sys
+import time
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+import numpy as np
+import rclpy
+from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
+                       ReliabilityPolicy)
+from std_msgs.msg import UInt8MultiArray
+
+FRAMES = ['', 'world', 'world', 'map', 'wörld', 'a' * 1000, 'base link', '\t']
+SPECIAL = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1e300, -1e300, 5e-324, 1e15, 2.0 ** 31]
+BURST = 200
+
+
+class Fuzzer:
+    """Makes malformed messages from one seeded generator."""
+
+    def __init__(self, seed: int, model: bytes):
+        self.rng = np.random.default_rng(seed)
+        self.model = model
+
+    def value(self) -> float:
+        r = self.rng.random()
+        if r < 0.6:
+            return float(self.rng.normal(0.0, 0.1))
+        if r < 0.8:
+            return float(self.rng.choice(SPECIAL))
+        return float(self.rng.normal(0.0, 1.0) * 10.0 ** self.rng.integers(-300, 300))
+
+    def stamp(self) -> Time:
+        return Time(sec=int(self.rng.integers(-2 ** 31, 2 ** 31)),
+                    nanosec=int(self.rng.integers(0, 2 ** 32)))
+
+    def pose(self, valid_fraction: float = 0.3) -> PoseStamped:
+        msg = PoseStamped()
+        msg.header.frame_id = str(self.rng.choice(FRAMES))
+        msg.header.stamp = self.stamp()
+        p, q = msg.pose.position, msg.pose.orientation
+        if self.rng.random() < valid_fraction:
+            p.x, p.y, p.z = (float(v) for v in self.rng.normal(0.0, 0.2, 3))
+            q.w = 1.0
+            return msg
+        p.x, p.y, p.z = self.value(), self.value(), self.value()
+        if self.rng.random() < 0.3:
+            q.x = q.y = q.z = q.w = 0.0
+        else:
+            q.x, q.y, q.z, q.w = self.value(), self.value(), self.value(), self.value()
+        return msg
+
+    def path(self) -> Path:
+        msg = Path()
+        msg.header.frame_id = str(self.rng.choice(FRAMES))
+        n = int(self.rng.choice([0, 1, 2, 3, 5, 20, 60]))
+        timing = self.rng.choice(['increasing', 'random', 'equal', 'backward'])
+        for i in range(n):
+            pose = self.pose(valid_fraction=0.9)
+            pose.header.frame_id = '' if self.rng.random() < 0.8 else pose.header.frame_id
+            if timing == 'increasing':
+                pose.header.stamp = Time(sec=1000 + i // 10, nanosec=(i % 10) * 100_000_000)
+            elif timing == 'equal':
+                pose.header.stamp = Time(sec=7, nanosec=0)
+            elif timing == 'backward':
+                pose.header.stamp = Time(sec=5000 - i, nanosec=0)
+            msg.poses.append(pose)
+        return msg
+
+    def model_blob(self) -> bytes:
+        blob = bytearray(self.model)
+        kind = self.rng.integers(0, 6)
+        if kind == 0:
+            return bytes(blob[:int(self.rng.integers(0, len(blob)))])
+        if kind == 1:
+            for _ in range(int(self.rng.integers(1, 20))):
+                blob[int(self.rng.integers(0, len(blob)))] ^= 1 << int(self.rng.integers(0, 8))
+            return bytes(blob)
+        if kind == 2:
+            return self.rng.bytes(int(self.rng.integers(0, 20000)))
+        if kind == 3:
+            i = int(self.rng.integers(0, len(blob)))
+            return bytes(blob[:i] + self.rng.bytes(int(self.rng.integers(1, 500))) + blob[i:])
+        if kind == 4:
+            return b''
+        return bytes(b'PK\x03\x04' + self.rng.bytes(int(self.rng.integers(0, 2000))))
+
+
+def wait_for_subscribers(publishers, deadline: float) -> None:
+    while any(pub.get_subscription_count() < count for pub, count in publishers):
+        if time.monotonic() > deadline:
+            raise SystemExit('the nodes did not subscribe in time')
+        time.sleep(0.05)
+
+
+def main(argv) -> int:
+    seed, n_poses, n_goals, n_paths, n_models = (int(v) for v in argv[1:6])
+    with open(argv[6], 'rb') as handle:
+        fuzzer = Fuzzer(seed, handle.read())
+    rclpy.init()
+    node = rclpy.create_node('cvf_fuzzer')
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pose_pub = node.create_publisher(PoseStamped, 'pose', qos_profile_sensor_data)
+    goal_pub = node.create_publisher(PoseStamped, 'goal', 100)
+    path_pub = node.create_publisher(Path, 'demonstrations', 100)
+    model_pub = node.create_publisher(UInt8MultiArray, 'model', latched)
+    # pose: the policy and the trainer; goal and model: the policy; demonstrations: the trainer.
+    wait_for_subscribers([(pose_pub, 2), (goal_pub, 1), (path_pub, 1), (model_pub, 1)],
+                         time.monotonic() + 30.0)
+    time.sleep(0.5)   # let the matched readers be matched both ways
+    plan = ['pose'] * n_poses + ['goal'] * n_goals + ['path'] * n_paths + ['model'] * n_models
+    order = fuzzer.rng.permutation(len(plan))
+    sent = {'pose': 0, 'goal': 0, 'path': 0, 'model': 0}
+    started = time.monotonic()
+    for k, index in enumerate(order):
+        kind = plan[index]
+        if kind == 'pose':
+            pose_pub.publish(fuzzer.pose())
+        elif kind == 'goal':
+            goal_pub.publish(fuzzer.pose())
+        elif kind == 'path':
+            path_pub.publish(fuzzer.path())
+        else:
+            model_pub.publish(UInt8MultiArray(data=array.array('B', fuzzer.model_blob())))
+        sent[kind] += 1
+        if k % BURST == BURST - 1:
+            time.sleep(0.01)   # bursts: give the readers time, as a real flood would not
+    elapsed = time.monotonic() - started
+    time.sleep(1.0)   # reliable samples still in flight
+    sent.update(total=sum(sent.values()), seconds=round(elapsed, 2), seed=seed)
+    print(json.dumps(sent), flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main(sys.argv))
