@@ -5,23 +5,38 @@ Every figure is printed with its ratio to a baseline measured in the same run, b
 machines are noisy:
 
 - training a LASA shape (4 x 1000 samples, 200 features, 250 contraction points, default solver
-  accuracy) with our compact cone program on SCS, against the paper's problem written the
-  obvious way in cvxpy (the least-squares sum over every sample as a cvxpy expression, one
-  ``>>`` LMI per point, SCS at the same tolerance);
-- the scaling study of the paper: the S shape embedded in a random 2-D subspace of R^n;
-- field evaluation, one state and batches, against a plain numpy evaluation of the same
-  random-feature sum.
+  accuracy): the constrained fit (``fit_normalised``) with the compact cone program on SCS (the
+  estimator's default) and on Clarabel, against the paper's problem written the obvious way in
+  cvxpy (the least-squares sum over every sample as a cvxpy expression, one ``>>`` LMI per
+  point, SCS at the same tolerance); the estimator's whole ``fit`` and hyperparameter selection
+  are reported beside it;
+- the scaling study of the paper: the S shape embedded in a random 2-D subspace of R^n, our
+  solver (Clarabel, lazy LMIs from n = 12) against the paper's (SCS, 6000 iterations) where the
+  latter finishes in reasonable time; each row runs in a fresh process so that its peak
+  memory is its own;
+- field evaluation, one state and batches: ``FieldEvaluator`` against the estimator's own
+  ``__call__`` and a textbook design-matrix evaluation; a LASA rollout with each, beside the
+  paper's IntegrationSpeed.
 """
 
+from concurrent.futures import ProcessPoolExecutor
 import json
+import multiprocessing
 import resource
 import time
 
 from cvf_ros.data.lasa import load_lasa
+from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.learning.fitting import NormalisedData
+from cvf_ros.learning.fitting import fit_normalised, NormalisedData
 import numpy as np
+
+TRAINING = {'kernel': 'curl_free', 'n_features': 200, 'bandwidth': 0.3,
+            'regularization': 1e-4, 'n_contraction_points': 250}
+PAPER_TRAINING_SECONDS = (22.6, 25.2)
+PAPER_INTEGRATION_SECONDS = 0.04        # the paper's CVF IntegrationSpeed on Angle
+BASELINE_MAX_DIMS = 8                   # SCS at n = 16 needs about an hour and 2 GB (A dense)
 
 
 def _timed(fn, repeat=1):
@@ -61,19 +76,56 @@ def naive_cvxpy_fit(demos, kernel='curl_free', n_features=200, bandwidth=0.3, re
     return problem.status
 
 
-def training_speed(progress=print) -> dict:
+def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, **settings):
+    """
+    One constrained fit as ``ContractingVectorField.fit`` does it, without the extras.
+
+    Normalisation, contraction points and ``fit_normalised``; no selection, no certification.
+    Returns the fit dict of ``fit_normalised``.
+    """
+    s = dict(TRAINING, **settings)
+    n = demos[0].n_dims
+    goal = np.mean([d.positions[-1] for d in demos], axis=0)
+    data = NormalisedData.from_demonstrations(demos, goal)
+    points = data.contraction_points(s['n_contraction_points'], np.random.default_rng(seed))
+    return fit_normalised(data, np.zeros((1, n)), points, s['kernel'], s['n_features'],
+                          s['bandwidth'], s['regularization'], 0.1, seed, solver=solver,
+                          eps=eps, max_iters=max_iters)
+
+
+def training_speed(progress=print, repeat=3) -> dict:
+    """Training figures of issue 6 (seconds, iterations, ratio to naive cvxpy)."""
     demos = load_lasa('Angle')[:4]
-    settings = {'kernel': 'curl_free', 'n_features': 200, 'bandwidth': 0.3,
-                'regularization': 1e-4, 'n_contraction_points': 250}
-    ours, field = _timed(lambda: ContractingVectorField(**settings).fit(demos), repeat=3)
-    progress(f'ours: {ours:.3f} s ({field.fit_report_["solver_iterations"]} SCS iterations)')
-    select, _ = _timed(lambda: ContractingVectorField(n_features=200).fit(demos))
-    progress(f'with selection: {select:.3f} s')
+    out = {}
+    for solver in ('scs', 'clarabel'):
+        seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver), repeat=repeat)
+        r = fit['report']
+        out[solver] = {'fit_seconds': seconds, 'iterations': r['solver_iterations'],
+                       'status': r['solver_status'], 'fit_error': r['fit_error'],
+                       'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
+                       'max_slack': r['max_slack']}
+        progress(f'fit ({solver}): {seconds:.3f} s, {r["solver_iterations"]} iterations, '
+                 f'{r["solver_status"]}, fit error {r["fit_error"]:.4f}, max eig(Sym J) '
+                 f'{r["max_constraint_eigenvalue"]:+.4f} (tau 0.1), max slack '
+                 f'{r["max_slack"]:.1e}')
+    estimator, _ = _timed(lambda: ContractingVectorField(**TRAINING).fit(demos))
+    progress(f'ContractingVectorField.fit (fit and what the estimator adds): {estimator:.3f} s')
+    select, field = _timed(lambda: ContractingVectorField(n_features=200).fit(demos))
+    selection = field.fit_report_['selection']['time']
+    progress(f'with selection: {select:.3f} s (selection itself {selection:.3f} s)')
     naive, status = _timed(lambda: naive_cvxpy_fit(demos))
     progress(f'naive cvxpy: {naive:.3f} s ({status})')
-    return {'fit_seconds': ours, 'selection_and_fit_seconds': select,
-            'naive_cvxpy_seconds': naive, 'speedup_vs_naive': naive / ours,
-            'solver_iterations': field.fit_report_['solver_iterations']}
+    out.update({
+        'fit_seconds': out['scs']['fit_seconds'],
+        'fit_clarabel_seconds': out['clarabel']['fit_seconds'],
+        'solver_iterations': out['scs']['iterations'],
+        'estimator_fit_seconds': estimator, 'selection_seconds': selection,
+        'selection_and_fit_seconds': select, 'naive_cvxpy_seconds': naive,
+        'naive_cvxpy_status': status,
+        'speedup_vs_naive': naive / out['scs']['fit_seconds'],
+        'speedup_clarabel_vs_naive': naive / out['clarabel']['fit_seconds'],
+        'paper_training_seconds': list(PAPER_TRAINING_SECONDS)})
+    return out
 
 
 def s_shape_in(n: int, seed: int = 0) -> list:
@@ -86,66 +138,161 @@ def s_shape_in(n: int, seed: int = 0) -> list:
             for d in load_lasa('Sshape')[:4]]
 
 
-def scaling(dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500), progress=print):
+def scaling_row(n: int, D: int, solver: str) -> dict:
+    """Fit the embedded S shape once (run in a fresh process: peak RSS is this fit's)."""
+    demos = s_shape_in(n)
+    max_iters = 6000 if solver == 'scs' else 20000
+    seconds, fit = _timed(lambda: constrained_fit(
+        demos, solver=solver, max_iters=max_iters, n_features=D))
+    r = fit['report']
+    return {'n': n, 'D': D, 'solver': solver, 'seconds': seconds,
+            'iterations': r['solver_iterations'], 'rounds': r['solver_rounds'],
+            'cone_rows': r['cone_rows'], 'status': r['solver_status'],
+            'primal_residual': r['primal_residual'], 'dual_residual': r['dual_residual'],
+            'fit_error': r['fit_error'], 'max_slack': r['max_slack'],
+            'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
+            'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def _in_fresh_process(fn, *args):
+    context = multiprocessing.get_context('spawn')
+    with ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def scaling(dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500), progress=print,
+            baseline_max_dims=BASELINE_MAX_DIMS) -> list:
+    """Scaling rows: ours (Clarabel) for every (n, D), SCS as in the paper where it is run."""
     rows = []
-    for n, D in [(n, 300) for n in dims] + [(4, D) for D in features]:
-        demos = s_shape_in(n)
-        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        seconds, field = _timed(lambda: ContractingVectorField(
-            kernel='curl_free', n_features=D, bandwidth=0.3, regularization=1e-4,
-            n_contraction_points=250, max_iters=6000).fit(demos))
-        r = field.fit_report_
-        rows.append({'n': n, 'D': D, 'seconds': seconds, 'iterations': r['solver_iterations'],
-                     'status': r['solver_status'], 'primal_residual': r['primal_residual'],
-                     'dual_residual': r['dual_residual'],
-                     'peak_rss_mb': max(rss0, resource.getrusage(
-                         resource.RUSAGE_SELF).ru_maxrss) / 1024.0})
-        progress(f'n={n:2d} D={D}: {seconds:.2f} s, {r["solver_iterations"]} iterations, '
-                 f'{r["solver_status"]}, residuals {r["primal_residual"]:.1e} / '
-                 f'{r["dual_residual"]:.1e}, peak RSS {rows[-1]["peak_rss_mb"]:.0f} MB')
+    sweep = [(4, D) for D in features if not (D == 300 and 4 in dims)]
+    for n, D in [(n, 300) for n in dims] + sweep:
+        row = _in_fresh_process(scaling_row, n, D, 'clarabel')
+        if n <= baseline_max_dims:
+            base = _in_fresh_process(scaling_row, n, D, 'scs')
+            row['baseline'] = base
+            row['speedup_vs_scs'] = base['seconds'] / row['seconds']
+        rows.append(row)
+        base = row.get('baseline')
+        against = (f'; SCS {base["seconds"]:.2f} s, {base["iterations"]} it, '
+                   f'{base["peak_rss_mb"]:.0f} MB ({row["speedup_vs_scs"]:.1f}x)' if base
+                   else '')
+        progress(f'n={n:2d} D={D}: {row["seconds"]:.2f} s, {row["iterations"]} iterations in '
+                 f'{row["rounds"]} rounds, {row["cone_rows"]} cone rows, {row["status"]}, '
+                 f'residuals {row["primal_residual"]:.1e} / {row["dual_residual"]:.1e}, fit '
+                 f'error {row["fit_error"]:.3f}, peak RSS {row["peak_rss_mb"]:.0f} MB{against}')
     return rows
 
 
 def evaluation_speed(progress=print) -> dict:
+    """One-state and batch evaluation, and a LASA rollout, fast evaluator vs baselines."""
+    from cvf_ros.evaluation.rollout import rollout
+
     demos = load_lasa('Angle')[:4]
     field = ContractingVectorField(kernel='curl_free', bandwidth=0.3, regularization=1e-4,
                                    n_contraction_points=50).fit(demos)
+    fast = FieldEvaluator(field)
     x = demos[0].positions[100].copy()
-    n_calls = 20000
-    start = time.perf_counter()
-    for _ in range(n_calls):
-        field(x)
-    single = (time.perf_counter() - start) / n_calls
-    # Baseline: the textbook evaluation Phi(x)^T theta with the full design matrix.
+    buffer = np.empty(field.n_dims_)
+
+    def per_call(fn, calls):
+        best = float('inf')
+        for _ in range(5):
+            start = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            best = min(best, (time.perf_counter() - start) / calls)
+        return best
+
+    single = per_call(lambda: fast.one(x, buffer), 20000)
+    estimator_single = per_call(lambda: field(x), 20000)
+    # Textbook evaluation Phi(x)^T theta with the full design matrix.
     fmap = RandomFeatureMap(field.kernel_, field.omega_, field.phase_)
     xn = ((x - field.goal_) / field.length_scale_)[None]
-    start = time.perf_counter()
-    for _ in range(2000):
-        fmap.design(xn)[0] @ field.theta_
-    naive_single = (time.perf_counter() - start) / 2000
+    naive_single = per_call(lambda: fmap.design(xn)[0] @ field.theta_, 2000)
     X = np.random.default_rng(0).uniform(-40, 40, size=(1_000_000, 2))
-    batch, _ = _timed(lambda: field(X), repeat=3)
-    from cvf_ros.evaluation.rollout import rollout
+    out = np.empty_like(X)
+    batch, _ = _timed(lambda: fast.batch(X, out), repeat=5)
+    one_thread = FieldEvaluator(field, threads=1)
+    batch_1, _ = _timed(lambda: one_thread.batch(X, out), repeat=3)
+    estimator_batch, ref = _timed(lambda: field(X), repeat=3)
+    relative = float(np.max(np.abs(fast.batch(X) - ref)) / np.max(np.abs(ref)))
     d = demos[0]
-    integ, _ = _timed(lambda: rollout(field, d.positions[0], d.duration, t_eval=d.times
-                                      - d.times[0]), repeat=3)
-    out = {'single_state_us': single * 1e6, 'naive_single_state_us': naive_single * 1e6,
-           'batch_states_per_s': len(X) / batch, 'lasa_rollout_seconds': integ,
-           'paper_integration_speed_seconds': 0.04}
-    progress(f'one state: {out["single_state_us"]:.2f} us (textbook design-matrix '
-             f'evaluation {out["naive_single_state_us"]:.2f} us, '
-             f'{naive_single / single:.1f}x); batch {out["batch_states_per_s"]:.3g} states/s; '
-             f'LASA rollout {integ:.3f} s (paper 0.02-0.21 s)')
-    return out
+    t_eval = d.times - d.times[0]
+    integ, _ = _timed(lambda: rollout(fast, d.positions[0], d.duration, t_eval=t_eval),
+                      repeat=5)
+    estimator_integ, _ = _timed(lambda: rollout(field, d.positions[0], d.duration,
+                                                t_eval=t_eval), repeat=5)
+    fast.close()
+    result = {
+        'single_state_us': single * 1e6, 'estimator_single_state_us': estimator_single * 1e6,
+        'naive_single_state_us': naive_single * 1e6,
+        'batch_states_per_s': len(X) / batch, 'batch_threads': fast.threads,
+        'batch_one_thread_states_per_s': len(X) / batch_1,
+        'estimator_batch_states_per_s': len(X) / estimator_batch,
+        'batch_max_relative_difference': relative,
+        'lasa_rollout_seconds': integ, 'estimator_lasa_rollout_seconds': estimator_integ,
+        'paper_integration_speed_seconds': PAPER_INTEGRATION_SECONDS}
+    progress(f'one state: {single * 1e6:.2f} us (estimator {estimator_single * 1e6:.2f} us, '
+             f'{estimator_single / single:.1f}x; textbook design matrix '
+             f'{naive_single * 1e6:.2f} us, {naive_single / single:.1f}x)')
+    progress(f'batch: {len(X) / batch:.3g} states/s with {fast.threads} threads, '
+             f'{len(X) / batch_1:.3g} with 1 (estimator {len(X) / estimator_batch:.3g}, '
+             f'{estimator_batch / batch:.1f}x); max relative difference {relative:.1e}')
+    progress(f'LASA rollout: {integ * 1e3:.1f} ms (estimator {estimator_integ * 1e3:.1f} ms, '
+             f'{estimator_integ / integ:.1f}x; paper {PAPER_INTEGRATION_SECONDS} s, '
+             f'{PAPER_INTEGRATION_SECONDS / integ:.0f}x)')
+    return result
 
 
-def main(json_path=None, dims=(2, 4, 8, 16, 32)) -> int:
+def format_table(results) -> str:
+    """Markdown table of the figures and their same-run baselines."""
+    t, e = results['training'], results['evaluation']
+    lines = ['| figure | ours | baseline (same run) | ratio | target |',
+             '|---|---|---|---|---|',
+             f'| LASA fit, SCS (default) | {t["fit_seconds"]:.3f} s, '
+             f'{t["scs"]["iterations"]} it | naive cvxpy {t["naive_cvxpy_seconds"]:.1f} s | '
+             f'{t["speedup_vs_naive"]:.0f}x | <= 0.5 s, >= 10x |',
+             f'| LASA fit, Clarabel | {t["fit_clarabel_seconds"]:.3f} s, '
+             f'{t["clarabel"]["iterations"]} it | naive cvxpy {t["naive_cvxpy_seconds"]:.1f} s '
+             f'| {t["speedup_clarabel_vs_naive"]:.0f}x | <= 0.5 s, >= 10x |',
+             f'| estimator fit (incl. extras) | {t["estimator_fit_seconds"]:.3f} s | paper '
+             f'{PAPER_TRAINING_SECONDS[0]}-{PAPER_TRAINING_SECONDS[1]} s | '
+             f'{PAPER_TRAINING_SECONDS[0] / t["estimator_fit_seconds"]:.0f}x | |',
+             f'| selection (+ fit) | {t["selection_seconds"]:.2f} s '
+             f'({t["selection_and_fit_seconds"]:.2f} s) | one fit {t["fit_seconds"]:.2f} s | '
+             f'{t["selection_seconds"] / t["fit_seconds"]:.1f}x | <= 5 s |',
+             f'| one state | {e["single_state_us"]:.2f} us | estimator '
+             f'{e["estimator_single_state_us"]:.2f} us | '
+             f'{e["estimator_single_state_us"] / e["single_state_us"]:.1f}x | <= 5 us |',
+             f'| batch | {e["batch_states_per_s"]:.3g} states/s ({e["batch_threads"]} threads; '
+             f'1 thread {e["batch_one_thread_states_per_s"]:.3g}) | estimator '
+             f'{e["estimator_batch_states_per_s"]:.3g} | '
+             f'{e["batch_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x | >= 1e6 |',
+             f'| LASA rollout | {e["lasa_rollout_seconds"] * 1e3:.1f} ms | estimator '
+             f'{e["estimator_lasa_rollout_seconds"] * 1e3:.1f} ms; paper '
+             f'{PAPER_INTEGRATION_SECONDS * 1e3:.0f} ms | '
+             f'{e["estimator_lasa_rollout_seconds"] / e["lasa_rollout_seconds"]:.1f}x | |']
+    if results.get('scaling'):
+        lines += ['', '| n | D | ours (Clarabel) | iterations / rounds | cone rows | status | '
+                  'fit error | peak RSS | SCS 6000 it (paper) | ratio |',
+                  '|---|---|---|---|---|---|---|---|---|---|']
+        for r in results['scaling']:
+            b = r.get('baseline')
+            base = (f'{b["seconds"]:.2f} s, {b["iterations"]} it, {b["status"]}, '
+                    f'{b["peak_rss_mb"]:.0f} MB' if b else 'not run')
+            ratio = f'{r["speedup_vs_scs"]:.1f}x' if b else '-'
+            lines.append(f'| {r["n"]} | {r["D"]} | {r["seconds"]:.2f} s | {r["iterations"]} / '
+                         f'{r["rounds"]} | {r["cone_rows"]} | {r["status"]} | '
+                         f'{r["fit_error"]:.3f} | {r["peak_rss_mb"]:.0f} MB | {base} | {ratio} |')
+    return '\n'.join(lines)
+
+
+def main(json_path=None, dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500)) -> int:
+    """Run every part, print the figures and the table, write the JSON if asked."""
     say = lambda m: print('[speed] ' + m, flush=True)  # noqa: E731
-    results = {'training': training_speed(say), 'evaluation': evaluation_speed(say),
-               'scaling': scaling(dims, progress=say)}
-    t = results['training']
-    print(f'\ntraining: {t["fit_seconds"]:.3f} s vs naive cvxpy {t["naive_cvxpy_seconds"]:.2f} s '
-          f'({t["speedup_vs_naive"]:.1f}x); with selection {t["selection_and_fit_seconds"]:.2f} s')
+    results = {'training': training_speed(say), 'evaluation': evaluation_speed(say)}
+    results['scaling'] = scaling(dims, features, progress=say)
+    print('\n' + format_table(results))
     if json_path:
         with open(json_path, 'w') as handle:
             json.dump(results, handle, indent=2)

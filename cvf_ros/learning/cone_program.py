@@ -12,8 +12,22 @@ program's size depends on the number of features and contraction points, never o
 demonstration samples. Each LMI is written in the smallest cone that holds it: a half-line for
 n = 1, a 3-dimensional second-order cone for n = 2 (``[[a, b], [b, c]] >= 0`` iff
 ``a + c >= |(a - c, 2 b)|``), a PSD cone for n >= 3. The cone program is handed to SCS directly
-(the paper's solver); ``solve_cvxpy`` states the same program in cvxpy, for Clarabel or as a
+(the paper's solver), or to Clarabel directly (``solve_clarabel``, an interior-point method: 15-20
+iterations whatever the size); ``solve_cvxpy`` states the same program in cvxpy, as a
 cross-check.
+
+Two things keep large programs small:
+
+- **Whitening.** With ``Q = R^T R`` (Cholesky) and ``u = R q`` the quadratic term is ``|u|^2``,
+  so the KKT matrix has an identity block instead of a dense ill-conditioned ``Q``.
+- **Low-rank Jacobians and lazy LMIs.** For the curl-free kernel ``J(x_i) = W^T diag(a_i) W``
+  with ``a_i = C_i * theta`` (``LowRankJacobians``): the (m, n, n, r) tensor never has to exist.
+  At the optimum most LMIs are inactive and the active ones bind in one or two directions, so
+  ``solve_clarabel(active_set=True)`` imposes each LMI only on the subspace ``V_i`` of the
+  eigenvectors that were violated or nearly so (``V_i^T J_i V_i <= (s_i - tau) I``, a k x k
+  cone with k << n), re-checks every full n x n LMI at the new solution, widens the subspaces
+  where one is violated and stops when none is: the result satisfies the same constraints as
+  the full program, which has m n (n + 1) / 2 cone rows instead of sum_i k_i (k_i + 1) / 2.
 """
 
 from dataclasses import dataclass, field
@@ -52,14 +66,17 @@ class ContractionProblem:
         sym_jacobians: (m, n, n, r) tensors T with Sym J(x_i) = T[i] @ q.
         tau: required contraction rate (normalised 1/time units).
         slack_penalty: weight of the mean slack; <= 0 makes the constraints hard.
+        factors: optional ``LowRankJacobians`` giving the same Jacobians without the tensor;
+            ``sym_jacobians`` may then be None and is built only if a solver needs it.
 
     """
 
     quadratic: np.ndarray
     linear: np.ndarray
-    sym_jacobians: np.ndarray
+    sym_jacobians: Optional[np.ndarray]
     tau: float
     slack_penalty: float = 10.0
+    factors: Optional['LowRankJacobians'] = None
 
     @property
     def n_params(self) -> int:
@@ -67,11 +84,91 @@ class ContractionProblem:
 
     @property
     def n_points(self) -> int:
+        if self.sym_jacobians is None:
+            return self.factors.n_points
         return int(self.sym_jacobians.shape[0])
 
     @property
     def n_dims(self) -> int:
+        if self.sym_jacobians is None:
+            return self.factors.n_dims
         return int(self.sym_jacobians.shape[1]) if self.sym_jacobians.size else 0
+
+    def jacobian_tensor(self) -> np.ndarray:
+        """(m, n, n, r) tensor of ``Sym J``, built from the factors if it was not given."""
+        if self.sym_jacobians is None:
+            self.sym_jacobians = self.factors.blocks(np.arange(self.n_points), None)
+        return self.sym_jacobians
+
+    def jacobians_at(self, q: np.ndarray) -> np.ndarray:
+        """(m, n, n) matrices ``Sym J(x_i)`` of the parameters ``q``."""
+        if self.sym_jacobians is None:
+            return self.factors.matrices(q)
+        return np.einsum('mabr,r->mab', self.sym_jacobians, q)
+
+    def restricted_jacobians(self, idx: np.ndarray, bases: Optional[np.ndarray]) -> np.ndarray:
+        """(g, k, k, r) tensors of ``V_i^T Sym J(x_i) V_i`` for points idx, bases (g, n, k)."""
+        if self.sym_jacobians is None:
+            return self.factors.blocks(idx, bases)
+        if bases is None:
+            return self.sym_jacobians[idx]
+        return np.einsum('gak,gabr,gbl->gklr', bases, self.sym_jacobians[idx], bases,
+                         optimize=True)
+
+
+@dataclass
+class LowRankJacobians:
+    """
+    Curl-free Jacobians in factored form: ``J(x_i) = sum_j C[i, j] theta_j w_j w_j^T``.
+
+    With ``theta = basis @ q`` this is ``W^T diag(C_i * theta) W``: symmetric, and linear in q
+    through (m, D) weights instead of an (m, n, n, r) tensor.
+
+    Attributes
+    ----------
+        weights: (m, D) coefficients ``C`` (``c cos(w_j . x_i + b_j)`` for the curl-free map).
+        omega: (D, n) frequencies ``W``.
+        basis: (D, r) equilibrium basis ``L``.
+
+    """
+
+    weights: np.ndarray
+    omega: np.ndarray
+    basis: np.ndarray
+
+    @property
+    def n_points(self) -> int:
+        return int(self.weights.shape[0])
+
+    @property
+    def n_dims(self) -> int:
+        return int(self.omega.shape[1])
+
+    def matrices(self, q: np.ndarray) -> np.ndarray:
+        """(m, n, n) Jacobians at parameters q: one (m, D) x (D, n n) product."""
+        n = self.n_dims
+        outer = (self.omega[:, :, None] * self.omega[:, None, :]).reshape(-1, n * n)
+        return ((self.weights * (self.basis @ q)) @ outer).reshape(-1, n, n)
+
+    def blocks(self, idx: np.ndarray, bases: Optional[np.ndarray],
+               chunk_bytes: float = 64e6) -> np.ndarray:
+        """(g, k, k, r) tensors of ``V_i^T J_i V_i`` (bases None: V_i = I, k = n)."""
+        idx = np.asarray(idx, dtype=int)
+        D, r = self.basis.shape
+        k = self.n_dims if bases is None else bases.shape[2]
+        out = np.empty((len(idx), k, k, r))
+        step = max(1, int(chunk_bytes // (8.0 * D * k * k)))
+        for start in range(0, len(idx), step):
+            sel = idx[start:start + step]
+            if bases is None:
+                Z = np.broadcast_to(self.omega, (len(sel),) + self.omega.shape)   # (g, D, n)
+            else:
+                Z = self.omega @ bases[start:start + step]                         # (g, D, k)
+            coef = (self.weights[sel][:, :, None, None] * Z[:, :, :, None]
+                    * Z[:, :, None, :])                                            # (g, D, k, k)
+            out[start:start + len(sel)] = np.tensordot(coef, self.basis,
+                                                       axes=([1], [0]))
+        return out
 
 
 @dataclass
@@ -89,6 +186,8 @@ class SolveResult:
     dual_residual: float = float('nan')
     duality_gap: float = float('nan')
     warm: dict = field(default_factory=dict)
+    rounds: int = 1
+    cone_rows: int = 0
 
 
 def lmi_vectorisation(n_dims: int) -> tuple:
@@ -133,7 +232,7 @@ def contraction_constraints(problem: ContractionProblem) -> tuple:
     E, kind = lmi_vectorisation(n)
     v = E.shape[0]
     eye_vec = E @ np.eye(n).reshape(-1)                                     # (v,)
-    T = problem.sym_jacobians.reshape(m, n * n, r)
+    T = problem.jacobian_tensor().reshape(m, n * n, r)
     blocks = np.einsum('vk,mkr->mvr', E, T).reshape(m * v, r)             # dense, vectorised
     A_q = sp.csc_matrix(blocks)
     b_lmi = np.tile(-problem.tau * eye_vec, m)
@@ -201,8 +300,185 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
         status=str(info['status']), solver='scs', iterations=int(info['iter']),
         solve_time=time.perf_counter() - t0, setup_time=setup,
         primal_residual=float(info['res_pri']), dual_residual=float(info['res_dual']),
-        duality_gap=float(info['gap']),
+        duality_gap=float(info['gap']), cone_rows=len(b),
         warm={'x': x, 'y': np.asarray(sol['y']), 's': np.asarray(sol['s'])})
+
+
+ACTIVE_SET_MIN_DIMS = 12     # solve_clarabel imposes LMIs lazily from this dimension on
+ACTIVE_MARGIN = 0.05         # directions within this of binding join a point's subspace
+GROW_THRESHOLD = 1.0         # a point's subspace grows when its LMI is violated by > eps
+CLARABEL_STATUS = {'Solved': 'solved', 'AlmostSolved': 'solved_inaccurate'}
+
+
+def whitening(quadratic: np.ndarray) -> np.ndarray:
+    """Return upper-triangular ``R`` with ``Q = R^T R`` (a tiny ridge if Q is singular)."""
+    import scipy.linalg as sla
+
+    Q = 0.5 * (quadratic + quadratic.T)
+    try:
+        return sla.cholesky(Q, lower=False)
+    except np.linalg.LinAlgError:
+        ridge = 1e-12 * max(float(np.trace(Q)) / max(len(Q), 1), 1e-300)
+        return sla.cholesky(Q + ridge * np.eye(len(Q)), lower=False)
+
+
+def _triangle_rows(blocks: np.ndarray) -> tuple:
+    """
+    Cone rows of k x k LMIs ``(s_i - tau) I - B_i q >= 0`` in Clarabel's layout.
+
+    ``blocks`` is (g, k, k, r). Returns ``(rows (g, v, r), eye (v,), kind)``: kind 'l' for
+    k = 1, 'q' (a 3-dimensional second-order cone) for k = 2, 's' for k >= 3 (Clarabel's PSD
+    triangle: upper triangle by columns, off-diagonal entries times sqrt(2)).
+    """
+    g, k = blocks.shape[:2]
+    if k == 1:
+        return blocks[:, 0, 0, None, :], np.ones(1), 'l'
+    if k == 2:
+        a, b, c = blocks[:, 0, 0], blocks[:, 0, 1], blocks[:, 1, 1]
+        return np.stack([a + c, a - c, 2.0 * b], axis=1), np.array([2.0, 0.0, 0.0]), 'q'
+    upper_r, upper_c = np.triu_indices(k)
+    order = np.lexsort((upper_r, upper_c))                  # by column, then row
+    ri, ci = upper_r[order], upper_c[order]
+    scale = np.where(ri == ci, 1.0, np.sqrt(2.0))
+    return blocks[:, ri, ci, :] * scale[None, :, None], (ri == ci).astype(float), 's'
+
+
+def _clarabel_once(problem, R, groups, eps, verbose):
+    """Solve the program restricted to ``groups``: list of (point indices, bases or None)."""
+    import clarabel
+    import scipy.linalg as sla
+
+    r, m, tau = problem.n_params, problem.n_points, problem.tau
+    hard = problem.slack_penalty <= 0
+    constrained = np.concatenate([g[0] for g in groups]) if groups else np.zeros(0, int)
+    ns = 0 if hard else len(constrained)
+    slack_col = np.empty(m, dtype=int)
+    slack_col[constrained] = np.arange(len(constrained))
+    row_blocks, b_parts, s_rows, s_cols, s_vals = [], [], [], [], []
+    cones, n_l = [], ns                         # the slack signs lead the nonnegative block
+    row = ns
+    built = [(idx, bases.shape[2] if bases is not None else problem.n_dims,
+              _triangle_rows(problem.restricted_jacobians(idx, bases))) for idx, bases in groups]
+    built.sort(key=lambda item: 'lqs'.index(item[2][2]))     # Clarabel: cones in this order
+    for idx, k, (rows, eye, kind) in built:
+        g, v = rows.shape[:2]
+        row_blocks.append(rows.reshape(g * v, r))
+        b_parts.append(np.tile(-tau * eye, g))
+        if not hard:
+            nz = np.nonzero(eye)[0]
+            s_rows.append((row + np.arange(g)[:, None] * v + nz[None, :]).reshape(-1))
+            s_cols.append(np.repeat(slack_col[idx], len(nz)))
+            s_vals.append(-np.tile(eye[nz], g))
+        row += g * v
+        if kind == 'l':
+            n_l += g
+        elif kind == 'q':
+            cones.extend(clarabel.SecondOrderConeT(3) for _ in range(g))
+        else:
+            cones.extend(clarabel.PSDTriangleConeT(k) for _ in range(g))
+    A_q = np.vstack(row_blocks)                                         # (rows, r), dense
+    A_q = sla.solve_triangular(R, A_q.T, trans='T', lower=False).T      # whitened: A R^-1
+    n_rows = ns + A_q.shape[0]
+    A = sp.vstack([sp.csc_matrix((ns, r)), sp.csc_matrix(A_q)], format='csc')
+    if not hard:
+        sign = (np.arange(ns), np.arange(ns), -np.ones(ns))
+        rows_all = np.concatenate([sign[0]] + s_rows)
+        cols_all = np.concatenate([sign[1]] + s_cols)
+        vals_all = np.concatenate([sign[2]] + s_vals)
+        A = sp.hstack([A, sp.csc_matrix((vals_all, (rows_all, cols_all)), shape=(n_rows, ns))],
+                      format='csc')
+    b = np.concatenate([np.zeros(ns)] + b_parts)
+    c = np.concatenate([sla.solve_triangular(R, problem.linear, trans='T', lower=False),
+                        np.full(ns, problem.slack_penalty / max(m, 1))])
+    P = sp.diags(np.concatenate([np.full(r, 2.0), np.zeros(ns)]), format='csc')
+    cone_list = ([clarabel.NonnegativeConeT(n_l)] if n_l else []) + cones
+    settings = clarabel.DefaultSettings()
+    settings.verbose = verbose
+    settings.direct_solve_method = 'faer'
+    tol = min(float(eps), 1e-6)
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
+    sol = clarabel.DefaultSolver(P, c, A, b, cone_list, settings).solve()
+    x = np.asarray(sol.x)
+    q = sla.solve_triangular(R, x[:r], lower=False)
+    slack = np.zeros(m)
+    if not hard:
+        slack[constrained] = np.maximum(x[r:], 0.0)
+    status = CLARABEL_STATUS.get(str(sol.status), str(sol.status))
+    return q, slack, status, sol, n_rows
+
+
+def solve_clarabel(problem: ContractionProblem, eps: float = 1e-4,
+                   active_set: Optional[bool] = None, max_rounds: int = 30,
+                   verbose: bool = False) -> SolveResult:
+    """
+    Solve with Clarabel's own API (interior point), whitened, optionally with lazy LMIs.
+
+    ``active_set`` (default: n >= ACTIVE_SET_MIN_DIMS) imposes each LMI on a growing subspace
+    (module docstring) until every full LMI holds to ``eps``; otherwise every LMI is imposed
+    in full at once.
+    """
+    import scipy.linalg as sla
+
+    if problem.n_points == 0:
+        return solve_closed_form(problem)
+    t0 = time.perf_counter()
+    m, n, tau = problem.n_points, problem.n_dims, problem.tau
+    R = whitening(problem.quadratic)
+    if active_set is None:
+        active_set = n >= ACTIVE_SET_MIN_DIMS
+    setup = time.perf_counter() - t0
+    if not active_set:
+        q, slack, status, sol, n_rows = _clarabel_once(problem, R, [(np.arange(m), None)],
+                                                       eps, verbose)
+        return _clarabel_result(q, slack, status, sol, t0, setup, int(sol.iterations), 1,
+                                n_rows)
+    u = sla.solve_triangular(R, -0.5 * problem.linear, trans='T', lower=False)
+    q = sla.solve_triangular(R, u, lower=False)             # the unconstrained optimum
+    slack = np.zeros(m)
+    bases = [None] * m
+    iterations, rounds, sol, n_rows, status = 0, 0, None, 0, 'solved'
+    for _ in range(max_rounds):
+        lam, vec = np.linalg.eigh(problem.jacobians_at(q))
+        excess = lam - (slack - tau)[:, None]                # > 0: violated
+        if excess.max() <= eps:
+            break
+        grown = 0
+        for i in np.nonzero(excess.max(axis=1) > GROW_THRESHOLD * eps)[0]:
+            new = vec[i][:, excess[i] > -ACTIVE_MARGIN]
+            if bases[i] is not None:
+                new = new - bases[i] @ (bases[i].T @ new)
+                new = new[:, np.linalg.norm(new, axis=0) > 1e-3]
+                if new.shape[1] == 0:
+                    continue
+                new = np.hstack([bases[i], new])
+            bases[i] = np.linalg.qr(new)[0]
+            grown += 1
+        if grown == 0:
+            break
+        by_k = {}
+        for i, basis in enumerate(bases):
+            if basis is not None:
+                by_k.setdefault(basis.shape[1], []).append(i)
+        groups = [(np.array(idx), (None if k == n else np.stack([bases[i] for i in idx])))
+                  for k, idx in sorted(by_k.items())]
+        q, slack, status, sol, n_rows = _clarabel_once(problem, R, groups, eps, verbose)
+        iterations += int(sol.iterations)
+        rounds += 1
+        if not is_solved(status):
+            break
+    if sol is None:                                          # the unconstrained optimum holds
+        return SolveResult(q=q, slack=slack, status='solved', solver='clarabel',
+                           solve_time=time.perf_counter() - t0, setup_time=setup, rounds=0)
+    return _clarabel_result(q, slack, status, sol, t0, setup, iterations, rounds, n_rows)
+
+
+def _clarabel_result(q, slack, status, sol, t0, setup, iterations, rounds, n_rows):
+    return SolveResult(q=q, slack=slack, status=status, solver='clarabel',
+                       iterations=iterations, solve_time=time.perf_counter() - t0,
+                       setup_time=setup, primal_residual=float(sol.r_prim),
+                       dual_residual=float(sol.r_dual),
+                       duality_gap=float(abs(sol.obj_val - sol.obj_val_dual)), rounds=rounds,
+                       cone_rows=n_rows)
 
 
 def solve_cvxpy(problem: ContractionProblem, solver: str = 'CLARABEL',
@@ -222,7 +498,7 @@ def solve_cvxpy(problem: ContractionProblem, solver: str = 'CLARABEL',
     constraints = []
     if m:
         objective = objective + (0 if hard else problem.slack_penalty / m * cp.sum(slack))
-        T = problem.sym_jacobians.reshape(m * n * n, r)
+        T = problem.jacobian_tensor().reshape(m * n * n, r)
         sym = cp.reshape(T @ q, (m, n * n), order='C')
         shift = (-problem.tau if hard else slack - problem.tau)
         for i in range(m):

@@ -5,7 +5,8 @@ One constrained fit in normalised coordinates: the data, the contraction points,
 and calls ``fit_normalised`` once per setting tried (``selection.py``) and for the final fit.
 """
 
-from cvf_ros.learning.cone_program import (ContractionProblem, solve_closed_form, solve_cvxpy,
+from cvf_ros.learning.cone_program import (ContractionProblem, LowRankJacobians,
+                                           solve_clarabel, solve_closed_form, solve_cvxpy,
                                            solve_scs)
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 import numpy as np
@@ -120,19 +121,26 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     yy = max(yy, 1e-300)
     quadratic = basis.T @ G @ basis / yy + regularization * np.eye(basis.shape[1])
     linear = -2.0 * (basis.T @ h) / yy
-    if len(points):
+    factors = None
+    if len(points) and kernel == 'curl_free' and n > 2:
+        # J(x_i) = sum_j c cos(w_j . x_i + b_j) theta_j w_j w_j^T (features.jacobian_design):
+        # (m, D) weights instead of an (m, n, n, D) tensor; solvers build only what they need.
+        factors = LowRankJacobians(fmap.scale * np.cos(points @ omega.T + phase), omega, basis)
+        sym_q = None
+    elif len(points):
         jac = fmap.jacobian_design(points)                               # (m, n, n, p)
         sym = 0.5 * (jac + jac.transpose(0, 2, 1, 3))
         sym_q = sym @ basis                                              # (m, n, n, r)
     else:
         sym_q = np.zeros((0, n, n, basis.shape[1]))
-    problem = ContractionProblem(quadratic, linear, sym_q, float(tau), float(slack_penalty))
+    problem = ContractionProblem(quadratic, linear, sym_q, float(tau), float(slack_penalty),
+                                 factors)
     if len(points) == 0:
         result = solve_closed_form(problem)
     elif solver == 'scs':
         result = solve_scs(problem, eps=eps, max_iters=max_iters, warm=warm)
     elif solver == 'clarabel':
-        result = solve_cvxpy(problem, solver='CLARABEL')
+        result = solve_clarabel(problem, eps=eps)
     else:
         result = solve_cvxpy(problem, solver='SCS', eps=eps)
     theta = basis @ result.q
@@ -140,13 +148,14 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     fit_error = float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / yy))
     max_eig = float('nan')
     if len(points):
-        eig = np.linalg.eigvalsh(np.einsum('mabr,r->mab', sym_q, result.q))
+        eig = np.linalg.eigvalsh(problem.jacobians_at(result.q))
         max_eig = float(eig.max())
     report = {
         'kernel': kernel, 'bandwidth': float(bandwidth), 'regularization': float(regularization),
         'tau': float(tau), 'n_features': int(n_features), 'n_contraction_points': len(points),
         'solver': result.solver, 'solver_status': result.status,
         'solver_iterations': result.iterations, 'solve_time': result.solve_time,
+        'solver_rounds': result.rounds, 'cone_rows': result.cone_rows,
         'primal_residual': result.primal_residual, 'dual_residual': result.dual_residual,
         'fit_error': fit_error, 'max_slack': float(result.slack.max()) if result.slack.size
         else 0.0, 'max_constraint_eigenvalue': max_eig,

@@ -1,0 +1,130 @@
+"""
+A precompiled evaluator of a fitted field for hot paths: one state and large batches.
+
+``ContractingVectorField.__call__`` validates its input and allocates every intermediate; a
+control loop calling it at 1 kHz, or a rollout calling it thousands of times, pays for that
+more than for the arithmetic. ``FieldEvaluator`` takes the fitted arrays once (the same fold of
+normalisation, goal and parameters as ``field.py``) and then evaluates
+
+    f(x) = act(x W + b) U        act = sin (curl-free) or cos (Gaussian separable)
+
+into preallocated buffers with no checks: the caller passes float64 states of the right shape.
+Batches are cut into chunks small enough that the (chunk, D) angles stay in the L2 cache, and
+with ``threads > 1`` the chunks are shared by a thread pool (numpy releases the GIL in the
+ufuncs and BLAS calls). Results equal ``field(x)`` to rounding (float64, same formula).
+"""
+
+from concurrent.futures import ThreadPoolExecutor
+import os
+
+from cvf_ros.learning.features import RandomFeatureMap
+import numpy as np
+
+CHUNK_BYTES = 256 * 1024      # angles per chunk: about half an L2 cache
+PARALLEL_MIN_STATES = 8192    # below this a thread pool costs more than it saves
+
+
+class FieldEvaluator:
+    """
+    Evaluate a fitted ``ContractingVectorField`` without per-call overhead.
+
+    Parameters
+    ----------
+        field: a fitted ContractingVectorField (its ``omega_``, ``phase_``, ``theta_``,
+            ``goal_``, ``length_scale_``, ``time_scale_`` and ``kernel_`` are read once;
+            rebuild the evaluator when the field changes).
+        threads: worker threads for batches (default: the CPUs this process may use, at
+            most 4); 1 evaluates batches in the calling thread.
+
+    """
+
+    def __init__(self, field, threads=None):
+        fmap = RandomFeatureMap(field.kernel_, field.omega_, field.phase_)
+        scale_in = field.omega_ / field.length_scale_                           # (D, n)
+        self.n_dims = int(field.omega_.shape[1])
+        self.n_features = int(field.omega_.shape[0])
+        self._weights = np.ascontiguousarray(scale_in.T)                        # (n, D)
+        self._bias = np.ascontiguousarray(field.phase_ - scale_in @ field.goal_)
+        self._out = np.ascontiguousarray(fmap.output_weights(field.theta_)
+                                         * (field.length_scale_ / field.time_scale_))
+        self._act = np.sin if field.kernel_ == 'curl_free' else np.cos
+        self._angles = np.empty((1, self.n_features))
+        self._chunk = max(16, int(CHUNK_BYTES // (8 * self.n_features)))
+        if threads is None:
+            threads = min(4, len(os.sched_getaffinity(0)))
+        self.threads = max(1, int(threads))
+        self._pool = None
+        self._buffers = {}
+
+    def one(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
+        """
+        Return f(x) for one state x, shape (n,) float64, unchecked.
+
+        ``out`` (n,) receives the result if given (no allocation at all); the internal
+        angle buffer makes this method unsafe to call from two threads at once.
+        """
+        z = self._angles[0]
+        np.dot(x, self._weights, out=z)
+        z += self._bias
+        self._act(z, out=z)
+        if out is None:
+            return z @ self._out
+        return np.dot(z, self._out, out=out)
+
+    def batch(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
+        """Return f(x) for states x (N, n) float64, C-contiguous, unchecked; out (N, n)."""
+        N = x.shape[0]
+        if out is None:
+            out = np.empty((N, self.n_dims))
+        step = self._chunk
+        starts = range(0, N, step)
+        if self.threads == 1 or N < PARALLEL_MIN_STATES:
+            buffer = self._buffer(0)
+            for start in starts:
+                self._chunk_into(x, out, start, min(start + step, N), buffer)
+            return out
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads)
+        # Contiguous ranges of chunks, one per thread: each thread keeps its own buffer.
+        bounds = np.linspace(0, len(starts), self.threads + 1).astype(int)
+        jobs = [self._pool.submit(self._range_into, x, out, starts[lo:hi], step, N, k)
+                for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])) if hi > lo]
+        for job in jobs:
+            job.result()
+        return out
+
+    def __call__(self, x) -> np.ndarray:
+        """Return f(x) for (n,) or (N, n) states, like ``ContractingVectorField.__call__``."""
+        x = np.ascontiguousarray(x, dtype=float)
+        return self.one(x) if x.ndim == 1 else self.batch(x)
+
+    def close(self) -> None:
+        """Stop the thread pool (it is also stopped when the evaluator is collected)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __del__(self):
+        pool = getattr(self, '_pool', None)
+        if pool is not None:
+            pool.shutdown(wait=False)
+
+    # -- batches ----------------------------------------------------------------------------
+
+    def _buffer(self, k: int) -> np.ndarray:
+        buffer = self._buffers.get(k)
+        if buffer is None:
+            buffer = self._buffers[k] = np.empty((self._chunk, self.n_features))
+        return buffer
+
+    def _range_into(self, x, out, starts, step, N, k) -> None:
+        buffer = self._buffer(k)
+        for start in starts:
+            self._chunk_into(x, out, start, min(start + step, N), buffer)
+
+    def _chunk_into(self, x, out, start, stop, buffer) -> None:
+        z = buffer[:stop - start]
+        np.matmul(x[start:stop], self._weights, out=z)
+        z += self._bias
+        self._act(z, out=z)
+        np.matmul(z, self._out, out=out[start:stop])

@@ -1,0 +1,100 @@
+"""Tests of the cone program: factored Jacobians, Clarabel (full and lazy LMIs) against SCS."""
+
+from cvf_ros.learning.cone_program import (ContractionProblem, LowRankJacobians, solve_clarabel,
+                                           solve_scs)
+from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
+import numpy as np
+import pytest
+
+
+def make_problem(n, D=40, m=30, seed=0, slack_penalty=10.0, factored=False, tau=0.1):
+    """Return a small fit of a random smooth field, in the form fit_normalised builds."""
+    rng = np.random.default_rng(seed)
+    omega, phase = sample_frequencies(n, D, 0.5, seed)
+    fmap = RandomFeatureMap('curl_free', omega, phase)
+    basis = fmap.equilibrium_basis(np.zeros((1, n)))
+    x = rng.uniform(-1.0, 1.0, (200, n))
+    y = np.sin(2.0 * x) + 0.5 * x[:, ::-1]               # not a gradient flow, not contracting
+    G, h, yy = fmap.normal_equations(x, y)
+    quadratic = basis.T @ G @ basis / yy + 1e-4 * np.eye(basis.shape[1])
+    linear = -2.0 * basis.T @ h / yy
+    points = rng.uniform(-1.0, 1.0, (m, n))
+    tensor = np.einsum('mabp,pr->mabr', fmap.jacobian_design(points), basis)
+    factors = LowRankJacobians(fmap.scale * np.cos(points @ omega.T + phase), omega, basis)
+    return ContractionProblem(quadratic, linear, None if factored else tensor, tau,
+                              slack_penalty, factors if factored else None), tensor
+
+
+def objective(problem, result):
+    q = result.q
+    value = q @ problem.quadratic @ q + problem.linear @ q
+    if problem.slack_penalty > 0:
+        value += problem.slack_penalty / problem.n_points * result.slack.sum()
+    return value
+
+
+def max_excess(problem, result):
+    """Largest eigenvalue of Sym J - (s - tau) I over the points (<= 0: all LMIs hold)."""
+    eig = np.linalg.eigvalsh(problem.jacobians_at(result.q)).max(axis=1)
+    slack = result.slack if result.slack.size else np.zeros(problem.n_points)
+    return float(np.max(eig - slack + problem.tau))
+
+
+@pytest.mark.parametrize('n', [2, 3, 5])
+def test_low_rank_jacobians_equal_the_tensor(n):
+    dense, tensor = make_problem(n)
+    factored, _ = make_problem(n, factored=True)
+    rng = np.random.default_rng(1)
+    q = rng.standard_normal(dense.n_params)
+    assert factored.n_points == dense.n_points and factored.n_dims == n
+    np.testing.assert_allclose(factored.jacobians_at(q), dense.jacobians_at(q), rtol=1e-10,
+                               atol=1e-10)
+    np.testing.assert_allclose(factored.jacobian_tensor(), tensor, rtol=1e-10, atol=1e-12)
+    idx = np.array([0, 3, 7])
+    bases = np.stack([np.linalg.qr(rng.standard_normal((n, 2)))[0] for _ in idx])
+    fresh, _ = make_problem(n, factored=True)
+    np.testing.assert_allclose(fresh.restricted_jacobians(idx, bases),
+                               dense.restricted_jacobians(idx, bases), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize('n', [1, 2, 3, 4])
+def test_clarabel_matches_scs(n):
+    problem, _ = make_problem(n)
+    scs_result = solve_scs(problem, eps=1e-7, max_iters=100000)
+    result = solve_clarabel(problem, eps=1e-7, active_set=False)
+    assert result.status == 'solved' and scs_result.status == 'solved'
+    assert max_excess(problem, result) <= 1e-6
+    assert objective(problem, result) == pytest.approx(objective(problem, scs_result),
+                                                       rel=1e-4, abs=1e-6)
+    # The constraints bind: the unconstrained optimum violates them.
+    free = np.linalg.solve(problem.quadratic, -0.5 * problem.linear)
+    assert np.linalg.eigvalsh(problem.jacobians_at(free)).max() > 0
+
+
+@pytest.mark.parametrize('n', [2, 3, 6])
+def test_lazy_lmis_reach_the_full_optimum(n):
+    problem, _ = make_problem(n, factored=True)
+    full = solve_clarabel(problem, eps=1e-6, active_set=False)
+    lazy = solve_clarabel(problem, eps=1e-6, active_set=True)
+    assert lazy.status == 'solved' and lazy.rounds >= 1
+    assert max_excess(problem, lazy) <= 1e-6
+    assert objective(problem, lazy) == pytest.approx(objective(problem, full), rel=1e-5,
+                                                     abs=1e-7)
+    assert lazy.cone_rows <= full.cone_rows
+
+
+def test_hard_constraints():
+    problem, _ = make_problem(3, slack_penalty=0.0, tau=0.05)
+    result = solve_clarabel(problem, eps=1e-7, active_set=False)
+    assert result.status == 'solved' and result.slack.max() == 0.0
+    assert max_excess(problem, result) <= 1e-6
+    lazy = solve_clarabel(problem, eps=1e-7, active_set=True)
+    assert max_excess(problem, lazy) <= 1e-6
+    assert objective(problem, lazy) == pytest.approx(objective(problem, result), rel=1e-5)
+
+
+def test_no_points_is_the_closed_form():
+    problem, _ = make_problem(2, m=0)
+    result = solve_clarabel(problem)
+    np.testing.assert_allclose(result.q, np.linalg.solve(problem.quadratic,
+                                                         -0.5 * problem.linear))

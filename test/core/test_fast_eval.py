@@ -1,0 +1,63 @@
+"""FieldEvaluator returns what ContractingVectorField.__call__ returns, in every entry point."""
+
+from cvf_ros.learning.demonstrations import Demonstration
+from cvf_ros.learning.fast_eval import FieldEvaluator
+from cvf_ros.learning.field import ContractingVectorField
+import numpy as np
+import pytest
+
+
+def demos(n, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 2.0, 150)
+    out = []
+    for _ in range(2):
+        start = rng.uniform(1.0, 2.0, n)
+        positions = start[None, :] * np.exp(-2.0 * t)[:, None] \
+            + 0.1 * np.sin(3.0 * t)[:, None] * (1.0 - t / 2.0)[:, None]
+        out.append(Demonstration(positions + 0.5, t))
+    return out
+
+
+@pytest.fixture(scope='module', params=[('curl_free', 2), ('gaussian_separable', 2),
+                                        ('curl_free', 3)])
+def field(request):
+    kernel, n = request.param
+    return ContractingVectorField(kernel=kernel, n_features=60, bandwidth=0.5,
+                                  regularization=1e-4, n_contraction_points=40).fit(demos(n))
+
+
+def close(a, b):
+    scale = max(float(np.max(np.abs(b))), 1e-300)
+    return float(np.max(np.abs(a - b))) <= 1e-12 * scale
+
+
+def test_one_state_equals_the_estimator(field):
+    fast = FieldEvaluator(field)
+    rng = np.random.default_rng(1)
+    buffer = np.empty(field.n_dims_)
+    for x in rng.uniform(-1.0, 3.0, (50, field.n_dims_)):
+        expected = field(x)
+        assert close(fast.one(x), expected)
+        assert fast.one(x, buffer) is buffer and close(buffer, expected)
+        assert close(fast(x), expected) and fast(x).shape == (field.n_dims_,)
+
+
+@pytest.mark.parametrize('threads', [1, 2])
+@pytest.mark.parametrize('count', [1, 7, 1000, 20000])
+def test_batches_equal_the_estimator(field, threads, count):
+    fast = FieldEvaluator(field, threads=threads)
+    X = np.random.default_rng(count).uniform(-5.0, 5.0, (count, field.n_dims_))
+    expected = field(X)
+    assert close(fast.batch(X), expected)
+    out = np.full_like(X, np.nan)
+    assert fast.batch(X, out) is out and close(out, expected)
+    assert close(fast(X.tolist()), expected)
+    fast.close()
+
+
+def test_rebuilt_for_a_moved_goal(field):
+    moved = field.with_goal(field.goal_ + 1.0)
+    x = field.goal_ + 0.3
+    assert close(FieldEvaluator(moved).one(x), moved(x))
+    assert not close(FieldEvaluator(field).one(x), moved(x))
