@@ -22,6 +22,10 @@ cvf_policy:
     # Frame pose and goal must be in, and the frame a model must have been trained in (if it
     # names one); '' = accept any. Also the cmd_vel frame before the first pose. Read-only.
     frame_id: ''
+    # SCHED_FIFO priority (1 to 99) of the cmd_vel thread, as ros2_control's controller_manager
+    # does; 0 = normal scheduling. Without the right (CAP_SYS_NICE or an rtprio limit) the node
+    # warns and runs with normal scheduling. Read-only.
+    thread_priority: 50
     # Rate of ~/predicted_path, Hz (0 to 10); 0 disables it.
     prediction_rate_hz: 10.0
     # Duration of the ~/predicted_path rollout, s (> 0).

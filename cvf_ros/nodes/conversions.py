@@ -57,17 +57,18 @@ def _check_frame(frame: str, expected: str, what: str) -> None:
 
 def _check_pose(pose, what: str) -> np.ndarray:
     """Return the (3,) position of a geometry_msgs/Pose after checking it and its orientation."""
-    position = point_to_array(pose.position)
-    if not np.isfinite(position).all():
-        raise ValueError(f'{what} has a non-finite position {position.tolist()}')
-    q = pose.orientation
-    quaternion = np.array([q.x, q.y, q.z, q.w], dtype=float)
-    if not np.isfinite(quaternion).all():
-        raise ValueError(f'{what} has a non-finite orientation {quaternion.tolist()}')
+    # Plain floats and math, not numpy: this runs for every pose of a 10 kHz stream.
+    p, q = pose.position, pose.orientation
+    position = (p.x, p.y, p.z)
+    if not all(map(math.isfinite, position)):
+        raise ValueError(f'{what} has a non-finite position {list(position)}')
+    quaternion = (q.x, q.y, q.z, q.w)
+    if not all(map(math.isfinite, quaternion)):
+        raise ValueError(f'{what} has a non-finite orientation {list(quaternion)}')
     if math.hypot(*quaternion) < MIN_QUATERNION_NORM:   # hypot: no overflow for 1e200
         raise ValueError(f'{what} has a zero-norm orientation quaternion (unset orientation? '
                          'use w = 1 for identity)')
-    return position
+    return np.array(position)
 
 
 def pose_to_position(msg: PoseStamped, expected_frame: str = '') -> np.ndarray:

@@ -24,6 +24,7 @@ never delays the command timer.
 
 from dataclasses import dataclass
 import math
+import os
 import re
 import sys
 import threading
@@ -63,6 +64,9 @@ PARAMETERS = (
     Spec('frame_id', '', 'Frame that pose and goal must be in, and that a model must have been '
          'trained in if it names one; empty: accept any. Also the cmd_vel frame before a pose '
          'arrived.', read_only=True),
+    Spec('thread_priority', 50, 'SCHED_FIFO priority of the cmd_vel thread (as the ros2_control '
+         'controller_manager); 0: normal scheduling. Falls back to normal with a warning when '
+         'the system does not allow it.', minimum=0, maximum=99, read_only=True),
     Spec('prediction_rate_hz', 10.0, 'Rate of ~/predicted_path, Hz; 0 disables it.',
          minimum=0.0, maximum=10.0),
     Spec('prediction_horizon', 10.0, 'Duration of the ~/predicted_path rollout, s.',
@@ -141,8 +145,11 @@ class PolicyNode(Node):
         # subscriber stalled for 0.2 s must not stall the command loop.
         self._cmd_pub = self.create_publisher(TwistStamped, 'cmd_vel', CMD_VEL_DEPTH)
         self._path_pub = self.create_publisher(Path, '~/predicted_path', 1)
-        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
-                                 qos_profile_sensor_data)
+        # Sensor-data QoS (best effort) with depth 1: under a flood the executor takes the
+        # newest pose instead of working through a backlog of stale ones.
+        pose_qos = QoSProfile(depth=1, reliability=qos_profile_sensor_data.reliability,
+                              durability=qos_profile_sensor_data.durability)
+        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose), pose_qos)
         model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(UInt8MultiArray, 'model', guarded(self._on_model), model_qos)
@@ -195,6 +202,7 @@ class PolicyNode(Node):
 
     def _command_loop(self) -> None:
         """Call _tick every 1 / rate_hz s on a fixed schedule, catching up after short delays."""
+        self._set_realtime(self.params['thread_priority'], 'cmd_vel')
         deadline = time.monotonic()
         while not self._stop.is_set():
             period = 1.0 / self._limits.rate_hz
@@ -211,6 +219,18 @@ class PolicyNode(Node):
                     return
                 self.get_logger().error(f'command tick failed: {error}',
                                         throttle_duration_sec=2.0)
+
+    def _set_realtime(self, priority: int, name: str) -> None:
+        """Run the calling thread with SCHED_FIFO at ``priority`` if the system allows it."""
+        if priority <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as error:   # no CAP_SYS_NICE / rtprio, or not Linux
+            self.get_logger().warn(f'cannot run the {name} thread with SCHED_FIFO priority '
+                                   f'{priority} ({error}); it runs with normal scheduling')
+            return
+        self.get_logger().info(f'{name} thread runs with SCHED_FIFO priority {priority}')
 
     def _tick(self) -> None:
         """Read the latest pose, evaluate the field, clamp, publish: nothing else."""

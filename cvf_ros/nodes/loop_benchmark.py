@@ -1,0 +1,296 @@
+"""
+Control-loop benchmark: policy_node at 1 kHz under a 10 kHz pose flood and concurrent retrains.
+
+``python -m cvf_ros.nodes.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 10000]
+[--no-retrain] [--json OUT]`` starts, each as its own process over DDS (localhost): a
+``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node`` that this process
+asks to ``~/retrain`` again and again (default settings, chosen from the data, so each retrain
+is a full model selection), and a flooder publishing poses at ``flood_hz``. It measures, on the
+``cmd_vel`` stream:
+
+- the achieved rate and the period error ``|stamp[i+1] - stamp[i] - 1 / rate_hz|`` (p50, p99,
+  max), from the command stamps the policy writes at each tick;
+- pose-to-command latency: pose ``k`` of the flood lies at ``x0 + k dx`` on a line, so the
+  command ``f(x_k)`` tells which pose a tick used (the field is evaluated here at every ``x_k``
+  and matched to within 1e-9 m/s); latency is the stamp of the first command computed from a
+  pose minus that pose's send time (pose in -> command out, p50/p99), and that command's
+  arrival here minus the same send time (end to end, three processes).
+
+The limits are set out of the way (speed 100 m/s, acceleration 1e6 m/s^2) so that each command
+is exactly the field at the pose it used. Prints a table and one JSON line.
+"""
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+X0 = np.array([-0.1, 0.05])
+DX = np.array([0.0, -1e-6])            # m per flood pose: 0.1 m over 100,000 poses
+MATCH_TOLERANCE = 1e-9                 # m/s
+WARM_UP_S = 1.5
+FLOOD_SLEEP_S = 1e-4
+
+
+def demonstrations(n_demos: int = 4, samples: int = 300):
+    """Smooth 2-D motions to the origin in metres (a LASA-sized training set)."""
+    from cvf_ros.learning.demonstrations import Demonstration
+    times = np.linspace(0.0, 3.0, samples)
+    demos = []
+    for k in range(n_demos):
+        angle = 2.6 + 0.35 * k
+        start = 0.1 * np.array([np.cos(angle), np.sin(angle)])
+        decay = np.exp(-1.6 * times)[:, None]
+        bend = 0.03 * np.sin(np.pi * times / 3.0)[:, None] * np.array([[0.0, 1.0]])
+        demos.append(Demonstration(start * decay + bend * decay, times, name=f'demo[{k}]'))
+    return demos
+
+
+def flood(flood_hz: float, duration: float, out: str) -> int:
+    """Publish poses x0 + k dx at flood_hz for duration s; save their send times (ns)."""
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import qos_profile_sensor_data
+    rclpy.init()
+    node = rclpy.create_node('cvf_pose_flood')
+    pub = node.create_publisher(PoseStamped, 'pose', qos_profile_sensor_data)
+    deadline = time.monotonic() + 20.0
+    while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    count = int(flood_hz * duration)
+    sent = np.zeros(count, dtype=np.int64)
+    msg = PoseStamped()
+    msg.header.frame_id = 'world'
+    msg.pose.orientation.w = 1.0
+    start = time.monotonic()
+    k = 0
+    while k < count:
+        # Every pose that is due, then a short sleep: a steady flood without spinning a core.
+        due = min(int((time.monotonic() - start) * flood_hz) + 1, count)
+        while k < due:
+            x = X0 + k * DX
+            msg.pose.position.x, msg.pose.position.y = float(x[0]), float(x[1])
+            now = time.time_ns()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now, 1_000_000_000)
+            pub.publish(msg)
+            sent[k] = now
+            k += 1
+        time.sleep(FLOOD_SLEEP_S)
+    np.save(out, sent)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+def _start(args, env, log):
+    return subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
+def _stop(process) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def percentiles(values) -> dict:
+    """Return p50, p99 and max of ``values`` (NaN when empty)."""
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return {'p50': float('nan'), 'p99': float('nan'), 'max': float('nan')}
+    return {'p50': float(np.percentile(values, 50)), 'p99': float(np.percentile(values, 99)),
+            'max': float(values.max())}
+
+
+def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 10000.0,
+        retrain: bool = True, work_dir: str = '') -> dict:
+    """Run the benchmark; return the figures (see the module docstring)."""
+    import rclpy
+    from cvf_ros.data.bags import write_path_bag
+    from cvf_ros.learning.field import ContractingVectorField
+    from geometry_msgs.msg import TwistStamped
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    from scipy.spatial import cKDTree
+    from std_srvs.srv import Trigger
+
+    work = work_dir or tempfile.mkdtemp(prefix='cvf_loop_benchmark_')
+    demos = demonstrations()
+    field = ContractingVectorField(kernel='curl_free', n_features=200, bandwidth=0.3,
+                                   regularization=1e-4).fit(demos)
+    field.annotations.update(dims=['x', 'y'], frame_id='world')
+    model_path = os.path.join(work, 'policy_model.npz')
+    field.save(model_path)
+    bag = os.path.join(work, 'demos')
+    if not os.path.exists(bag):
+        write_path_bag(bag, '/demonstrations', demos, dims=('x', 'y'))
+    count = int(flood_hz * duration)
+    expected = field(X0[None, :] + np.arange(count)[:, None] * DX[None, :])
+    tree = cKDTree(expected)
+
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    logs = {name: open(os.path.join(work, f'{name}.log'), 'w')
+            for name in ('policy', 'trainer', 'flood')}
+    python = sys.executable
+    processes = {
+        'policy': _start([python, '-m', 'cvf_ros.nodes.policy_node', '--ros-args',
+                          '-p', f'model_path:={model_path}', '-p', "dims:=['x', 'y']",
+                          '-p', f'rate_hz:={float(rate_hz)}', '-p', 'max_linear_speed:=100.0',
+                          '-p', 'max_linear_accel:=1000000.0', '-p', 'pose_timeout:=0.5'],
+                         env, logs['policy']),
+    }
+    if retrain:
+        processes['trainer'] = _start(
+            [python, '-m', 'cvf_ros.nodes.trainer_node', '--ros-args',
+             '-p', f"bag_paths:=['{bag}']", '-p', "dims:=['x', 'y']",
+             # Its models go elsewhere: a swap would stop commands matching their poses.
+             '-r', 'model:=benchmark_trained_model'], env, logs['trainer'])
+
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('cvf_loop_benchmark', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    received = []
+
+    def on_command(msg):
+        received.append((time.time_ns(), msg.header.stamp.sec * 1_000_000_000
+                         + msg.header.stamp.nanosec, msg.twist.linear.x, msg.twist.linear.y))
+
+    node.create_subscription(TwistStamped, 'cmd_vel', on_command, QoSProfile(depth=10000))
+    retrains = {'done': 0, 'failed': 0, 'future': None, 'client': None, 'started': 0,
+                'since': 0.0, 'busy_s': 0.0}
+    if retrain:
+        retrains['client'] = node.create_client(Trigger, '/cvf_trainer/retrain')
+
+    def spin_until(predicate, timeout):
+        deadline = time.monotonic() + timeout
+        while not predicate() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        return predicate()
+
+    try:
+        if not spin_until(lambda: len(received) > 100, 30.0):
+            raise RuntimeError('no cmd_vel from the policy')
+        if retrain and not spin_until(retrains['client'].service_is_ready, 30.0):
+            raise RuntimeError('the trainer did not come up')
+        flood_out = os.path.join(work, 'flood_sent.npy')
+        processes['flood'] = _start([python, '-m', 'cvf_ros.nodes.loop_benchmark', '--flood',
+                                     '--flood-hz', str(flood_hz), '--duration', str(duration),
+                                     '--out', flood_out], env, logs['flood'])
+        started = time.monotonic()
+        while processes['flood'].poll() is None and time.monotonic() - started < duration + 60:
+            if retrain and (retrains['future'] is None or retrains['future'].done()):
+                if retrains['future'] is not None:
+                    answer = retrains['future'].result()
+                    retrains['done' if answer is not None and answer.success else 'failed'] += 1
+                    retrains['busy_s'] += time.monotonic() - retrains['since']
+                retrains['future'] = retrains['client'].call_async(Trigger.Request())
+                retrains['started'] += 1
+                retrains['since'] = time.monotonic()
+            executor.spin_once(timeout_sec=0.005)
+        flood_s = time.monotonic() - started
+        if retrains['future'] is not None and not retrains['future'].done():
+            retrains['busy_s'] += time.monotonic() - retrains['since']   # still running
+        spin_until(lambda: False, 0.3)   # commands still in flight
+        if processes['flood'].returncode != 0:
+            raise RuntimeError('the pose flood failed; see ' + logs['flood'].name)
+        sent = np.load(flood_out)
+    finally:
+        for name in ('flood', 'trainer', 'policy'):
+            if name in processes:
+                _stop(processes[name])
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        for log in logs.values():
+            log.close()
+
+    data = np.array(received, dtype=float).reshape(-1, 4)
+    data = data[np.argsort(data[:, 1], kind='stable')]
+    flood_start, flood_end = sent[0], sent[-1]
+    window = data[(data[:, 1] >= flood_start + WARM_UP_S * 1e9) & (data[:, 1] <= flood_end)]
+    stamps = window[:, 1]
+    periods = np.diff(stamps) * 1e-9
+    achieved = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9) if len(stamps) > 1 else 0.0
+    distance, index = tree.query(window[:, 2:4])
+    matched = distance <= MATCH_TOLERANCE
+    # A pose used by several ticks (a slow flood) counts once, with the first command from it.
+    used, first = np.unique(index[matched], return_index=True)
+    commands_used = window[matched][first]
+    to_command = (commands_used[:, 1] - sent[used]) * 1e-6     # ms
+    to_arrival = (commands_used[:, 0] - sent[used]) * 1e-6
+    flood_rate = (len(sent) - 1) / ((flood_end - flood_start) * 1e-9)
+    return {
+        'rate_hz': rate_hz, 'duration_s': duration,
+        'achieved_rate_hz': achieved, 'commands': int(len(stamps)),
+        'finite': bool(np.isfinite(data[:, 2:4]).all()),
+        'period_error_ms': percentiles(np.abs(periods - 1.0 / rate_hz) * 1e3),
+        'late_ticks_over_1ms': int(np.count_nonzero(periods > 1e-3 + 1.0 / rate_hz)),
+        'pose_to_command_ms': percentiles(to_command),
+        'pose_to_arrival_ms': percentiles(to_arrival),
+        'matched_commands': int(np.count_nonzero(matched)), 'poses_used': int(len(used)),
+        'flood_hz': flood_hz, 'flood_achieved_hz': flood_rate,
+        'retrains_started': retrains['started'], 'retrains_completed': retrains['done'],
+        'retrains_failed': retrains['failed'],
+        'retrain_busy_fraction': retrains['busy_s'] / flood_s if retrain else 0.0,
+        'work_dir': work,
+    }
+
+
+def report(figures: dict) -> str:
+    """Format the figures as a small table."""
+    lines = [f'policy_node at {figures["rate_hz"]:g} Hz for {figures["duration_s"]:g} s, pose '
+             f'flood {figures["flood_achieved_hz"]:.0f} Hz (asked {figures["flood_hz"]:g}), '
+             f'a retrain running {100 * figures["retrain_busy_fraction"]:.0f} % of the time '
+             f'({figures["retrains_started"]} started, {figures["retrains_completed"]} '
+             'completed)',
+             f'  achieved rate          {figures["achieved_rate_hz"]:9.1f} Hz '
+             f'({figures["commands"]} commands, {figures["late_ticks_over_1ms"]} periods '
+             '> 1 ms late)']
+    for key, title in (('period_error_ms', 'period error'),
+                       ('pose_to_command_ms', 'pose -> command'),
+                       ('pose_to_arrival_ms', 'pose -> command arrival')):
+        p = figures[key]
+        lines.append(f'  {title:<22} p50 {p["p50"]:7.3f} ms  p99 {p["p99"]:7.3f} ms  '
+                     f'max {p["max"]:7.3f} ms')
+    lines.append(f'  latency from {figures["matched_commands"]} commands matched to the '
+                 f'{figures["poses_used"]} poses they used (first command per pose)')
+    return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+    """Command line: run the benchmark (or, with --flood, be the pose flooder)."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--duration', type=float, default=10.0, help='seconds of flood')
+    parser.add_argument('--rate-hz', type=float, default=1000.0, help='policy rate_hz')
+    parser.add_argument('--flood-hz', type=float, default=10000.0, help='pose flood rate')
+    parser.add_argument('--no-retrain', action='store_true', help='no concurrent retrain')
+    parser.add_argument('--json', default='', help='also write the figures to this file')
+    parser.add_argument('--flood', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--out', default='', help=argparse.SUPPRESS)
+    args, _ros_args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+    if args.flood:
+        return flood(args.flood_hz, args.duration, args.out)
+    figures = run(args.duration, args.rate_hz, args.flood_hz, retrain=not args.no_retrain)
+    print(report(figures))
+    print(json.dumps(figures))
+    if args.json:
+        with open(args.json, 'w') as handle:
+            json.dump(figures, handle, indent=2)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
