@@ -11,7 +11,7 @@ machines are noisy:
   point, SCS at the same tolerance); the estimator's whole ``fit`` and hyperparameter selection
   are reported beside it;
 - the scaling study of the paper: the S shape embedded in a random 2-D subspace of R^n, our
-  solver (Clarabel, lazy LMIs from n = 12) against the paper's (SCS, 6000 iterations) where the
+  solver (Clarabel, lazy LMIs from n = 20) against the paper's (SCS, 6000 iterations) where the
   latter finishes in reasonable time; each row runs in a fresh process so that its peak
   memory is its own;
 - field evaluation, one state and batches: ``FieldEvaluator`` against the estimator's own

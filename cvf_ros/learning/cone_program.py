@@ -304,7 +304,7 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
         warm={'x': x, 'y': np.asarray(sol['y']), 's': np.asarray(sol['s'])})
 
 
-ACTIVE_SET_MIN_DIMS = 12     # solve_clarabel imposes LMIs lazily from this dimension on
+ACTIVE_SET_MIN_DIMS = 20     # solve_clarabel imposes LMIs lazily from this dimension on
 ACTIVE_MARGIN = 0.05         # directions within this of binding join a point's subspace
 GROW_THRESHOLD = 1.0         # a point's subspace grows when its LMI is violated by > eps
 CLARABEL_STATUS = {'Solved': 'solved', 'AlmostSolved': 'solved_inaccurate'}
@@ -343,6 +343,14 @@ def _triangle_rows(blocks: np.ndarray) -> tuple:
     return blocks[:, ri, ci, :] * scale[None, :, None], (ri == ci).astype(float), 's'
 
 
+def _dense_columns_csc(columns: np.ndarray, offset: int, n_rows: int) -> sp.csc_matrix:
+    """CSC matrix (n_rows, r) whose column j is ``columns[j]`` placed from row ``offset``."""
+    r, length = columns.shape
+    indptr = np.arange(r + 1, dtype=np.int64) * length
+    indices = np.tile(np.arange(offset, offset + length, dtype=np.int64), r)
+    return sp.csc_matrix((columns.reshape(-1), indices, indptr), shape=(n_rows, r))
+
+
 def _clarabel_once(problem, R, groups, eps, verbose):
     """Solve the program restricted to ``groups``: list of (point indices, bases or None)."""
     import clarabel
@@ -377,9 +385,11 @@ def _clarabel_once(problem, R, groups, eps, verbose):
         else:
             cones.extend(clarabel.PSDTriangleConeT(k) for _ in range(g))
     A_q = np.vstack(row_blocks)                                         # (rows, r), dense
-    A_q = sla.solve_triangular(R, A_q.T, trans='T', lower=False).T      # whitened: A R^-1
-    n_rows = ns + A_q.shape[0]
-    A = sp.vstack([sp.csc_matrix((ns, r)), sp.csc_matrix(A_q)], format='csc')
+    # Whitened, A R^-1, computed transposed: its rows are then the CSC columns of A.
+    A_qt = sla.solve_triangular(R, A_q.T, trans='T', lower=False, overwrite_b=True)
+    del A_q
+    n_rows = ns + A_qt.shape[1]
+    A = _dense_columns_csc(A_qt, ns, n_rows)
     if not hard:
         sign = (np.arange(ns), np.arange(ns), -np.ones(ns))
         rows_all = np.concatenate([sign[0]] + s_rows)
@@ -395,7 +405,7 @@ def _clarabel_once(problem, R, groups, eps, verbose):
     settings = clarabel.DefaultSettings()
     settings.verbose = verbose
     settings.direct_solve_method = 'faer'
-    tol = min(float(eps), 1e-6)
+    tol = float(eps)
     settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
     sol = clarabel.DefaultSolver(P, c, A, b, cone_list, settings).solve()
     x = np.asarray(sol.x)
