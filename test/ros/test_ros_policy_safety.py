@@ -182,7 +182,8 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
     bed.start('policy_node', model_path=path, dims=['x', 'y'], rate_hz=rate,
               max_linear_speed=max_speed, max_linear_accel=max_accel, pose_timeout=0.3)
     pose_pub = bed.publisher(PoseStamped, 'pose')
-    feeding = bed.node.create_timer(0.005, lambda: pose_pub.publish(pose_msg(START)))
+    at = {'xy': START}
+    feeding = bed.node.create_timer(0.005, lambda: pose_pub.publish(pose_msg(at['xy'])))
 
     def settled_on(velocity, tolerance=1e-9):
         def check():
@@ -229,8 +230,17 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
     mark('stale')
     feeding.cancel()
     bed.wait_for(settled_on(np.zeros(2), 0.0), 10.0, 'zero with a stale pose')
-    feeding = bed.node.create_timer(0.005, lambda: pose_pub.publish(pose_msg(START)))
+    feeding = bed.node.create_timer(0.005, lambda: pose_pub.publish(pose_msg(at['xy'])))
     bed.wait_for(settled_on(clamp(moved(START))), 10.0, 'the command after the pose returns')
+
+    # Poses far outside the demonstrations: whatever the field does there, the commands stay
+    # finite and within the limits (checked below with the rest).
+    for far in ([3.0, -2.0], [1e6, 1e6], [-1e150, 1e150], [1e300, 0.0]):
+        count = len(commands)
+        at['xy'] = np.array(far)
+        bed.wait_for(lambda: len(commands) > count + 100, 10.0, f'commands at {far}')
+    at['xy'] = START
+    bed.wait_for(settled_on(clamp(moved(START))), 10.0, 'the command back at the start')
 
     # Everything so far, on the published twists: finite, within the speed limit, and never a
     # step larger than max_linear_accel / rate_hz between two consecutive commands.
