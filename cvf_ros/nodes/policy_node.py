@@ -32,6 +32,7 @@ import time
 from typing import Optional
 
 from cvf_ros.data.axes import dims_rejection
+from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import (check_dims, message_to_field, pose_to_position,
                                        pose_to_vector, rollout_to_path, velocity_to_twist)
@@ -102,6 +103,8 @@ class ActiveModel:
     :param goal: (n,) attractor of ``field``, in the pose's unit.
     :param frame_id: the frame the model was trained in ('' if unknown).
     :param source: where it came from, for logs.
+    :param evaluate: (n,) -> (n,) the hot-path evaluation of ``field`` (a precompiled
+        evaluator, used by the command thread only: it reuses one buffer).
     """
 
     base: object
@@ -109,6 +112,7 @@ class ActiveModel:
     goal: np.ndarray
     frame_id: str
     source: str
+    evaluate: object
 
 
 @dataclass(frozen=True)
@@ -242,7 +246,7 @@ class PolicyNode(Node):
                 and time.monotonic() - pose[2] <= limits.pose_timeout):
             x = pose[0][self._index]
             if math.dist(x, model.goal) > limits.goal_tolerance:
-                target = self._evaluate(model.field, x)
+                target = self._evaluate(model.evaluate, x)
                 if target is not None:
                     speed = math.hypot(*target)
                     if speed > limits.max_speed:
@@ -383,12 +387,19 @@ class PolicyNode(Node):
         if self._goal_override is not None:
             active_field = field.with_goal(self._goal_override)
         goal = np.asarray(active_field.goal_, dtype=float).reshape(-1)
+        try:
+            evaluate = FieldEvaluator(active_field, threads=1).one
+        except Exception:   # a model the fast path does not know: the field itself serves
+            evaluate = active_field
         # One evaluation both checks the model works and warms it up before the timer uses it.
-        probe = np.asarray(active_field(goal + 1e-3), dtype=float).reshape(-1)
+        probe = np.asarray(evaluate(goal + 1e-3), dtype=float).reshape(-1)
+        expected = np.asarray(active_field(goal + 1e-3), dtype=float).reshape(-1)
         if probe.shape != goal.shape or not np.isfinite(probe).all():
             raise ValueError(f'the model gives {probe.tolist()} near its goal')
+        if not np.allclose(probe, expected, rtol=1e-9, atol=1e-12 * (1 + abs(expected).max())):
+            evaluate = active_field   # the fast evaluator disagrees: use the field itself
         return ActiveModel(base=field, field=active_field, goal=goal, frame_id=model_frame,
-                           source=source)
+                           source=source, evaluate=evaluate)
 
     @staticmethod
     def _model_summary(field) -> str:
