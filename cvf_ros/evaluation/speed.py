@@ -151,7 +151,19 @@ def scaling_row(n: int, D: int, solver: str) -> dict:
             'primal_residual': r['primal_residual'], 'dual_residual': r['dual_residual'],
             'fit_error': r['fit_error'], 'max_slack': r['max_slack'],
             'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
-            'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+            'peak_rss_mb': peak_rss_mb()}
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process (VmHWM: unlike ru_maxrss, not the parent's)."""
+    try:
+        with open('/proc/self/status') as handle:
+            for line in handle:
+                if line.startswith('VmHWM:'):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _in_fresh_process(fn, *args):
@@ -181,6 +193,13 @@ def scaling(dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500), progress
                  f'residuals {row["primal_residual"]:.1e} / {row["dual_residual"]:.1e}, fit '
                  f'error {row["fit_error"]:.3f}, peak RSS {row["peak_rss_mb"]:.0f} MB{against}')
     return rows
+
+
+def _cpu_seconds(fn) -> float:
+    """CPU seconds (all threads) that ``fn()`` takes: what wall time is on an idle core."""
+    start = time.process_time()
+    fn()
+    return time.process_time() - start
 
 
 def evaluation_speed(progress=print) -> dict:
@@ -214,6 +233,7 @@ def evaluation_speed(progress=print) -> dict:
     batch, _ = _timed(lambda: fast.batch(X, out), repeat=5)
     one_thread = FieldEvaluator(field, threads=1)
     batch_1, _ = _timed(lambda: one_thread.batch(X, out), repeat=3)
+    cpu_1 = min(_cpu_seconds(lambda: one_thread.batch(X, out)) for _ in range(3))
     estimator_batch, ref = _timed(lambda: field(X), repeat=3)
     relative = float(np.max(np.abs(fast.batch(X) - ref)) / np.max(np.abs(ref)))
     d = demos[0]
@@ -228,6 +248,7 @@ def evaluation_speed(progress=print) -> dict:
         'naive_single_state_us': naive_single * 1e6,
         'batch_states_per_s': len(X) / batch, 'batch_threads': fast.threads,
         'batch_one_thread_states_per_s': len(X) / batch_1,
+        'batch_states_per_cpu_second': len(X) / cpu_1,
         'estimator_batch_states_per_s': len(X) / estimator_batch,
         'batch_max_relative_difference': relative,
         'lasa_rollout_seconds': integ, 'estimator_lasa_rollout_seconds': estimator_integ,
@@ -236,7 +257,8 @@ def evaluation_speed(progress=print) -> dict:
              f'{estimator_single / single:.1f}x; textbook design matrix '
              f'{naive_single * 1e6:.2f} us, {naive_single / single:.1f}x)')
     progress(f'batch: {len(X) / batch:.3g} states/s with {fast.threads} threads, '
-             f'{len(X) / batch_1:.3g} with 1 (estimator {len(X) / estimator_batch:.3g}, '
+             f'{len(X) / batch_1:.3g} with 1, {len(X) / cpu_1:.3g} per CPU second (estimator '
+             f'{len(X) / estimator_batch:.3g}, '
              f'{estimator_batch / batch:.1f}x); max relative difference {relative:.1e}')
     progress(f'LASA rollout: {integ * 1e3:.1f} ms (estimator {estimator_integ * 1e3:.1f} ms, '
              f'{estimator_integ / integ:.1f}x; paper {PAPER_INTEGRATION_SECONDS} s, '
@@ -265,7 +287,8 @@ def format_table(results) -> str:
              f'{e["estimator_single_state_us"]:.2f} us | '
              f'{e["estimator_single_state_us"] / e["single_state_us"]:.1f}x | <= 5 us |',
              f'| batch | {e["batch_states_per_s"]:.3g} states/s ({e["batch_threads"]} threads; '
-             f'1 thread {e["batch_one_thread_states_per_s"]:.3g}) | estimator '
+             f'1 thread {e["batch_one_thread_states_per_s"]:.3g}; per CPU second '
+             f'{e["batch_states_per_cpu_second"]:.3g}) | estimator '
              f'{e["estimator_batch_states_per_s"]:.3g} | '
              f'{e["batch_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x | >= 1e6 |',
              f'| LASA rollout | {e["lasa_rollout_seconds"] * 1e3:.1f} ms | estimator '
