@@ -17,6 +17,7 @@ from typing import Callable, Optional
 
 from cvf_ros.evaluation.metrics import evaluate_system
 from cvf_ros.evaluation.rollout import check_goal, check_horizon, Rollout
+from cvf_ros.learning.averaging import average_demonstration  # noqa: F401 (re-exported)
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from movement_primitives.dmp import DMP
 import numpy as np
@@ -42,34 +43,6 @@ class DMPFit:
     times: np.ndarray
     average: np.ndarray
     training_time: float
-
-
-def average_demonstration(demos, n_samples: Optional[int] = None):
-    """
-    Resample demonstrations to a common phase and average them.
-
-    Parameters
-    ----------
-        demos: validated demonstrations of one dimension n.
-        n_samples: samples of the common base; default the median sample count.
-
-    Returns
-    -------
-        ``(times (S,), positions (S, n))``: times from 0 to the mean duration, s.
-
-    """
-    if n_samples is None:
-        n_samples = int(np.median([d.n_samples for d in demos]))
-    if n_samples < 3:
-        raise ValueError(f'n_samples must be >= 3, got {n_samples}')
-    phase = np.linspace(0.0, 1.0, n_samples)
-    resampled = []
-    for demo in demos:
-        t = demo.times - demo.times[0]
-        at = phase * demo.duration
-        resampled.append(np.stack([np.interp(at, t, demo.positions[:, k])
-                                   for k in range(demo.n_dims)], axis=1))
-    return phase * float(np.mean([d.duration for d in demos])), np.mean(resampled, axis=0)
 
 
 def fit_dmp(train_demos, goal=None, n_weights_per_dim: int = DEFAULT_N_WEIGHTS,

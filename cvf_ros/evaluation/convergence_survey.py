@@ -1,7 +1,7 @@
 """
 Does every start reach the goal? The learned field and its closed loop on LASA shapes.
 
-For each shape: ``cvf train``'s defaults on demonstrations 0-3 (goal = the LASA origin), then
+For each shape: ``cvf train``'s defaults on demonstrations 0-3 (goal = their mean end), then
 from the 7 demonstration starts and from a 10 x 10 grid over the demonstrations' bounding box
 enlarged by 20 %, a rollout of 30 T (T = mean demonstration duration) that stops in the 1 mm
 goal ball; counted for the learned field alone and for the globally convergent closed loop
@@ -30,7 +30,7 @@ def survey_shape(shape: str, progress=None) -> dict:
     """Train one shape and count the starts that reach the goal; returns a dict of figures."""
     demos = load_lasa(shape)
     tic = time.perf_counter()
-    field = ContractingVectorField().fit(demos[:4], goal=np.zeros(2))
+    field = ContractingVectorField().fit(demos[:4])
     seconds = time.perf_counter() - tic
     horizon = HORIZON * float(np.mean([d.duration for d in demos[:4]]))
     goal = field.goal_

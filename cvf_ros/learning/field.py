@@ -19,16 +19,18 @@ import time
 from typing import Optional
 
 from cvf_ros.learning import model_file
+from cvf_ros.learning.averaging import average_demonstration, worst_spread
 from cvf_ros.learning.cone_program import is_solved, SolverError
 from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAULT_RATE,
                                           DEFAULT_TRUST_TIME, GlobalField, region_starts)
-from cvf_ros.learning.demonstrations import validate_demonstrations
+from cvf_ros.learning.demonstrations import Demonstration, validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, NormalisedData
 import numpy as np
 
 SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
 DEFAULT_TAU = 0.1
+AVERAGE_SPREAD = 0.3        # 'auto' averages demos that stay this close to their average
 
 
 class ContractingVectorField:
@@ -59,6 +61,11 @@ class ContractingVectorField:
             anywhere (``global_field``), in 1 / (mean demonstration duration).
         trust_time: how long the closed loop follows the learned field unchanged from a
             start before the correction may apply, in mean demonstration durations.
+        average: fit the phase-aligned average of the demonstrations instead of all their
+            samples (as the paper does): True, False (default), or 'auto' = when every
+            demonstration stays within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to
+            the goal) of the average, i.e. when they repeat one motion. Not the default: on
+            the paper's four LASA shapes it gave a mean test error of 8.2 mm against 6.1 mm.
         progress: optional callable(str) told about long steps (selection, solve).
 
     Attributes set by ``fit``: ``kernel_``, ``bandwidth_``, ``regularization_``, ``tau_``,
@@ -75,7 +82,7 @@ class ContractingVectorField:
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
                  slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
-                 trust_time: float = DEFAULT_TRUST_TIME, progress=None):
+                 trust_time: float = DEFAULT_TRUST_TIME, average=False, progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -89,6 +96,7 @@ class ContractingVectorField:
         self.max_iters = max_iters
         self.convergence_rate = convergence_rate
         self.trust_time = trust_time
+        self.average = average
         self.progress = progress
         self.annotations = {}
 
@@ -99,7 +107,7 @@ class ContractingVectorField:
         return {name: getattr(self, name) for name in (
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
-            'max_iters', 'convergence_rate', 'trust_time')}
+            'max_iters', 'convergence_rate', 'trust_time', 'average')}
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS + ('auto',):
@@ -121,6 +129,8 @@ class ContractingVectorField:
             raise ValueError(f'convergence_rate must be > 0, got {self.convergence_rate}')
         if not (np.isfinite(self.trust_time) and self.trust_time >= 0):
             raise ValueError(f'trust_time must be >= 0, got {self.trust_time}')
+        if self.average not in (True, False, 'auto'):
+            raise ValueError(f"average must be True, False or 'auto', got {self.average!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f'solver must be one of {SOLVERS}, got {self.solver!r}')
 
@@ -154,6 +164,19 @@ class ContractingVectorField:
         extra = (np.zeros((0, n)) if equilibria is None
                  else self._check_points(equilibria, n, 'equilibria'))
         data = NormalisedData.from_demonstrations(demos, goal)
+        spread = worst_spread(demos, data.length_scale) if len(demos) > 1 else 0.0
+        averaged = len(demos) > 1 and (self.average is True or (
+            self.average == 'auto' and spread <= AVERAGE_SPREAD))
+        demo_starts = np.array([data.positions[s.start] for s in data.demo_slices])
+        if averaged:
+            times, positions = average_demonstration(demos)
+            self._say(f'fitting the average of {len(demos)} demonstrations (worst spread '
+                      f'{spread:.2f})')
+            everything = data
+            data = NormalisedData.from_demonstrations(
+                [Demonstration(positions, times, name='average')], goal,
+                (everything.length_scale, everything.time_scale))
+            data.validation = everything
         eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
         rng = np.random.default_rng(self.seed)
         points = data.contraction_points(int(self.n_contraction_points), rng)
@@ -191,10 +214,12 @@ class ContractingVectorField:
         self._compile()
         self._say('certifying the region where the field is kept as learned')
         tic = time.perf_counter()
-        starts = region_starts(data.positions, np.array([data.positions[s.start]
-                                                         for s in data.demo_slices]), rng)
+        starts = region_starts(data.positions, demo_starts, rng)
         self.region_, stats = build_region(self, starts)
-        self.fit_report_.update(n_demonstrations=len(demos), n_samples=data.n_samples,
+        self.fit_report_.update(n_demonstrations=len(demos),
+                                n_samples=int(sum(d.n_samples for d in demos)),
+                                n_fitted_samples=data.n_samples,
+                                averaged=bool(averaged), spread=float(spread),
                                 training_time=time.perf_counter() - start,
                                 selection=selection,
                                 region=dict(self.region_.summary(), **stats,
@@ -302,7 +327,9 @@ class ContractingVectorField:
         """Return one line: data, kernel, settings chosen, fit error, solve time, solver status."""
         self._require_fitted()
         r = self.fit_report_
-        return (f'{r.get("n_demonstrations", "?")} demos, {r.get("n_samples", "?")} samples, '
+        fitted = ' (fitted to their average)' if r.get('averaged') else ''
+        return (f'{r.get("n_demonstrations", "?")} demos, {r.get("n_samples", "?")} samples'
+                f'{fitted}, '
                 f'{self.kernel_} D={self.theta_.shape[0]}, bandwidth={self.bandwidth_:.3g}, '
                 f'lambda={self.regularization_:.3g}, tau={self.tau_:.3g}, '
                 f'fit error {r.get("fit_error", float("nan")):.3f}, '

@@ -30,8 +30,12 @@ class NormalisedData:
         velocities: (N, n) in normalised units per normalised time.
         demo_slices: list of slices of each demonstration in the arrays above.
         times: list of (T_i,) normalised times, starting at 0.
+        validation: optional NormalisedData (same scales) of the demonstrations that selection
+            scores rollouts against, when these arrays hold their average instead.
 
     """
+
+    validation = None
 
     def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
                  time_scale):
@@ -52,13 +56,17 @@ class NormalisedData:
         return len(self.demo_slices)
 
     @classmethod
-    def from_demonstrations(cls, demos, goal) -> 'NormalisedData':
+    def from_demonstrations(cls, demos, goal, scales=None) -> 'NormalisedData':
+        """Normalise ``demos``; ``scales`` = (length_scale, time_scale) to reuse, else own."""
         positions = np.vstack([d.positions for d in demos])
-        length_scale = float(np.sqrt(np.mean(np.sum((positions - goal) ** 2, axis=1))))
+        if scales is None:
+            length_scale = float(np.sqrt(np.mean(np.sum((positions - goal) ** 2, axis=1))))
+            time_scale = float(np.mean([d.duration for d in demos]))
+        else:
+            length_scale, time_scale = (float(s) for s in scales)
         if not length_scale > 1e-12 * max(1.0, float(np.max(np.abs(goal)))):
             raise ValueError('the demonstrations do not move away from the goal: '
                              'nothing to learn')
-        time_scale = float(np.mean([d.duration for d in demos]))
         velocities = np.vstack([d.velocity_estimate() for d in demos])
         slices, start = [], 0
         for d in demos:

@@ -14,9 +14,11 @@ grids are the same for every shape and unit:
    the demonstrations (the paper's TrajectoryError, normalised units) is fitted again in full.
 
 Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
-will see, constrained rollouts. Stage 2 scores the demonstrations the field was fitted on:
-holding one out (tried) made the choice noisier with four demonstrations, and the rollouts,
-unlike the velocity fit, are not what the least squares optimises.
+will see, constrained rollouts. Stage 2 scores rollouts from each demonstration's start against
+that demonstration: when the field is fitted to their average (``average``), the individual
+demonstrations are data the fit never saw; otherwise they are the fitted samples (holding one
+out, tried, made the choice noisier with four demonstrations, and the rollouts, unlike the
+velocity fit, are not what the least squares optimises).
 """
 
 import time
@@ -116,7 +118,10 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
             candidates.append(min(rows, key=lambda r: r['velocity_error']))
     stage2 = []
     if len(candidates) > 1:
-        held_out = list(range(data.n_demos))
+        # Rollouts are scored against the demonstrations themselves, also when the field is
+        # fitted to their average (then they are data the fit did not see).
+        scored = data.validation if data.validation is not None else data
+        held_out = list(range(scored.n_demos))
         train = data
         rng = np.random.default_rng(estimator.seed)
         screen_points = train.contraction_points(min(SCREEN_POINTS, len(points)), rng)
@@ -126,8 +131,8 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
                                  estimator.tau, estimator.seed, estimator.slack_penalty,
                                  'scs', SCREEN_EPS, estimator.max_iters)
             field = normalised_field(fit, c['kernel'])
-            errors = [rollout_error(field, data.positions[data.demo_slices[i].start],
-                                    data.positions[data.demo_slices[i]], data.times[i])
+            errors = [rollout_error(field, scored.positions[scored.demo_slices[i].start],
+                                    scored.positions[scored.demo_slices[i]], scored.times[i])
                       for i in held_out]
             stage2.append(dict(c, trajectory_error=float(np.mean(errors))))
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '

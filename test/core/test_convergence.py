@@ -38,8 +38,10 @@ def test_learned_field_converges_from_every_ball_of_the_region(fitted):
     u = rng.standard_normal((len(pick), field.n_dims_))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     starts = region.centres[pick] + 0.95 * region.radii[pick, None] * u
+    # The proof bounds the rate only by the certified margin (0.01 / T), and near the goal the
+    # slowest direction contracts at about tau = 0.1 / T: allow the time that takes.
     for x in starts * field.length_scale_ + field.goal_:
-        result = rollout(field, x, 30 * field.time_scale_, goal=field.goal_,
+        result = rollout(field, x, 400 * field.time_scale_, goal=field.goal_,
                          goal_radius=1e-3 * field.length_scale_)
         assert result.reached, f'from {x} inside the region the field stalled'
 

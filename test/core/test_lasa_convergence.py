@@ -17,7 +17,7 @@ def test_there_are_thirty_shapes():
 @pytest.mark.parametrize('shape', all_shapes())
 def test_every_start_reaches_the_goal(shape):
     demos = load_lasa(shape)
-    field = ContractingVectorField().fit(demos[:4], goal=np.zeros(2))
+    field = ContractingVectorField().fit(demos[:4])
     system = GlobalFieldSystem(field.global_field())
     horizon = HORIZON * float(np.mean([d.duration for d in demos[:4]]))
     starts = np.vstack([[d.positions[0] for d in demos], grid_starts(demos, GRID_SIZE, ENLARGE)])
