@@ -215,6 +215,30 @@ class TestBed:
         self.wait_for(future.done, timeout, f'the answer of {name}')
         return future.result()
 
+    def call_restarted(self, srv_type, name: str, request=None, timeout: float = 60.0,
+                       attempt: float = 5.0, accept=lambda answer: True):
+        """
+        Call a service of a node that was just restarted after a kill -9, resending until heard.
+
+        The killed process stays in DDS discovery for a while, so a client can look ready and
+        send the request to the dead server only; each attempt waits ``attempt`` s. Returns
+        the first answer that ``accept`` takes (a late earlier attempt may answer busy).
+        """
+        client = self.node.create_client(srv_type, name)
+        deadline = time.monotonic() + timeout
+        futures = []
+        while time.monotonic() < deadline:
+            if client.service_is_ready():
+                futures.append(client.call_async(
+                    request if request is not None else srv_type.Request()))
+            until = time.monotonic() + attempt
+            while time.monotonic() < until:
+                for future in futures:
+                    if future.done() and accept(future.result()):
+                        return future.result()
+                time.sleep(0.02)
+        raise AssertionError(f'no answer from {name} within {timeout} s')
+
     def call_async(self, srv_type, name: str, request=None):
         client = self.client(srv_type, name)
         return client.call_async(request if request is not None else srv_type.Request())

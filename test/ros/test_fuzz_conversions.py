@@ -12,6 +12,7 @@ import functools
 import math
 
 from builtin_interfaces.msg import Time
+from cvf_ros.learning.demonstrations import MAX_MAGNITUDE
 from cvf_ros.learning.model_file import ModelFileError
 from cvf_ros.nodes.conversions import (demonstration_to_path, message_to_field,
                                        MIN_QUATERNION_NORM, path_to_arrays,
@@ -164,7 +165,11 @@ def test_path_converters(msg, expected, dims):
     try:
         demo = path_to_demonstration(msg, dims, expected, name='fuzz')
     except ValueError as error:
-        assert len(msg.poses) < 3 or np.any(np.diff(times) <= 0), error
+        with np.errstate(over='ignore', invalid='ignore'):
+            speed = np.abs(np.diff(positions, axis=0)).max(axis=1) / np.diff(times)
+        assert (len(msg.poses) < 3 or np.any(np.diff(times) <= 0)
+                or np.abs(positions).max() > MAX_MAGNITUDE
+                or not np.all(speed <= MAX_MAGNITUDE)), error
         return
     assert demo.n_samples >= 3 and np.all(np.diff(demo.times) > 0)
     assert demo.positions.shape == (len(msg.poses), len(dims))

@@ -262,12 +262,14 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
 
     # Lowering max_linear_speed below the current speed: the new limit holds from the next tick.
     low = 0.01
-    count = len(commands)
     assert set_parameter(bed, 'max_linear_speed', low).successful
+    accepted = time.time()   # the node accepted it before answering
+    count = len(commands)
     bed.wait_for(lambda: len(commands) > count + 50, 10.0, 'commands after the change')
-    changed = [m for _, m in list(commands)[count:]]
-    first = next(k for k, m in enumerate(changed)
-                 if np.linalg.norm(linear(m)) <= low * (1 + 1e-9))
-    assert all(np.linalg.norm(linear(m)) <= low * (1 + 1e-9) for m in changed[first:])
-    assert first <= 3, f'{first} commands above the lowered limit'
+    # Commands stamped after the answer came back were computed with the new limit (one tick
+    # may have read the old one just before).
+    later = sorted((stamp(m), np.linalg.norm(linear(m))) for _, m in list(commands)
+                   if stamp(m) > accepted)
+    assert len(later) > 40
+    assert all(speed <= low * (1 + 1e-9) for _, speed in later[1:]), 'above the new limit'
     feeding.cancel()

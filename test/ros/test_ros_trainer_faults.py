@@ -233,8 +233,14 @@ def test_persisted_demonstrations_and_kill_9_during_fit_and_write(bed, tmp_path)
     def temporary():
         return [n for n in os.listdir(directory) if n.startswith('.model.npz.')]
 
-    pending = bed.call_async(Trigger, '/cvf_trainer/retrain')
-    bed.wait_for(temporary, 30.0, 'the model write to begin')
+    # The killed trainer stays in discovery for a while: resend until the new one fits.
+    for _ in range(10):
+        bed.call_async(Trigger, '/cvf_trainer/retrain')
+        try:
+            bed.wait_for(temporary, 6.0, 'the model write to begin')
+            break
+        except AssertionError:
+            continue
     trainer.kill9()
     assert temporary(), 'the kill did not land during the write'
     assert open(model_path, 'rb').read() == first_model
@@ -244,7 +250,8 @@ def test_persisted_demonstrations_and_kill_9_during_fit_and_write(bed, tmp_path)
     trainer = bed.start('trainer_node', **params)
     bed.wait_for(lambda: 'reloaded 4 demonstrations' in trainer.output(), 20.0, 'the reload')
     assert not temporary() and 'left by an interrupted model write' in trainer.output()
-    answer = bed.call(Trigger, '/cvf_trainer/retrain')
+    answer = bed.call_restarted(Trigger, '/cvf_trainer/retrain',
+                                accept=lambda answer: 'busy' not in answer.message)
     assert answer.success and answer.message.startswith('4 demos'), answer.message
     assert 'rejected' not in answer.message   # the NaN path was never persisted
     ContractingVectorField.load(model_path)
