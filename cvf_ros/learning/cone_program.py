@@ -307,6 +307,7 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
 ACTIVE_SET_MIN_DIMS = 20     # solve_clarabel imposes LMIs lazily from this dimension on
 ACTIVE_MARGIN = 0.05         # directions within this of binding join a point's subspace
 GROW_THRESHOLD = 1.0         # a point's subspace grows when its LMI is violated by > eps
+CLARABEL_OPTIONS = {}        # further clarabel.DefaultSettings attributes, name -> value
 CLARABEL_STATUS = {'Solved': 'solved', 'AlmostSolved': 'solved_inaccurate'}
 
 
@@ -407,7 +408,17 @@ def _clarabel_once(problem, R, groups, eps, verbose):
     settings.direct_solve_method = 'faer'
     tol = float(eps)
     settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
+    # Iterative refinement of each KKT solve costs a third of the time on large programs
+    # (n = 16: 27 s against 18 s, same iterations); the interior point method tolerates the
+    # slightly inexact steps and checks its residuals itself. If it stops short of 'Solved'
+    # anyway, the program is solved again with refinement.
+    settings.iterative_refinement_enable = False
+    for name, value in CLARABEL_OPTIONS.items():
+        setattr(settings, name, value)
     sol = clarabel.DefaultSolver(P, c, A, b, cone_list, settings).solve()
+    if str(sol.status) != 'Solved' and not settings.iterative_refinement_enable:
+        settings.iterative_refinement_enable = True
+        sol = clarabel.DefaultSolver(P, c, A, b, cone_list, settings).solve()
     x = np.asarray(sol.x)
     q = sla.solve_triangular(R, x[:r], lower=False)
     slack = np.zeros(m)
