@@ -264,12 +264,14 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
     low = 0.01
     assert set_parameter(bed, 'max_linear_speed', low).successful
     accepted = time.time()   # the node accepted it before answering
-    count = len(commands)
-    bed.wait_for(lambda: len(commands) > count + 50, 10.0, 'commands after the change')
+
     # Commands stamped after the answer came back were computed with the new limit (one tick
     # may have read the old one just before).
-    later = sorted((stamp(m), np.linalg.norm(linear(m))) for _, m in list(commands)
-                   if stamp(m) > accepted)
-    assert len(later) > 40
+    def later():
+        return sorted((stamp(m), np.linalg.norm(linear(m))) for _, m in list(commands)
+                      if stamp(m) > accepted)
+
+    bed.wait_for(lambda: len(later()) > 50, 10.0, 'commands after the change')
+    later = later()
     assert all(speed <= low * (1 + 1e-9) for _, speed in later[1:]), 'above the new limit'
     feeding.cancel()
