@@ -212,9 +212,9 @@ def test_persisted_demonstrations_and_kill_9_during_fit_and_write(bed, tmp_path)
     first_model = open(model_path, 'rb').read()
 
     # kill -9 while a slow fit runs: the model file is the previous one.
-    set_parameters(bed, n_features=600, n_contraction_points=1500)
+    set_parameters(bed, n_features=1000, n_contraction_points=3000)
     pending = bed.call_async(Trigger, '/cvf_trainer/retrain')
-    bed.wait_for(lambda: 'D=600' in trainer.output(), 10.0, 'the slow fit to start')
+    bed.wait_for(lambda: 'D=1000' in trainer.output(), 10.0, 'the slow fit to start')
     time.sleep(0.3)
     assert not pending.done(), 'the fit ended before the kill'
     trainer.kill9()
