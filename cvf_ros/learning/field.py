@@ -54,8 +54,11 @@ class ContractingVectorField:
         n_contraction_points: points where the LMI is imposed; 0 = plain regression.
         seed: seed of the random features and of the contraction point sample.
         slack_penalty: weight of the mean LMI slack; <= 0 makes the LMIs hard constraints.
-        solver: 'scs' (direct SCS, default), 'clarabel' or 'cvxpy-scs' (through cvxpy).
-        solver_eps: SCS absolute and relative tolerance.
+        solver: 'scs' (SCS called directly, the paper's solver, default), 'clarabel'
+            (Clarabel called directly: an interior-point method, about 2x faster here and its
+            LMIs hold to ~1e-7 where SCS at 1e-4 misses them by up to ~4e-3) or 'cvxpy-scs'
+            (the same program through cvxpy).
+        solver_eps: the solver's absolute and relative tolerance.
         max_iters: SCS iteration cap.
         convergence_rate: k of the correction that makes the closed loop converge from
             anywhere (``global_field``), in 1 / (mean demonstration duration).

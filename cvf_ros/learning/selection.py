@@ -9,7 +9,8 @@ grids are the same for every shape and unit:
    bandwidth, so every fold and every lambda costs one small linear solve; with a single
    demonstration, its two halves (alternate samples) are the folds.
 2. Kernel and bandwidth by rollouts: each stage-1 winner is fitted with the contraction
-   constraints (a smaller constraint sample and a looser tolerance than the final fit) and
+   constraints (a smaller constraint sample and a looser tolerance than the final fit, the
+   estimator's solver) and
    integrated from every demonstration's start; the candidate whose rollouts stay closest to
    the demonstrations (the paper's TrajectoryError, normalised units) is fitted again in full.
 
@@ -129,7 +130,8 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
             fit = fit_normalised(train, equilibria, screen_points, c['kernel'],
                                  estimator.n_features, c['bandwidth'], c['regularization'],
                                  estimator.tau, estimator.seed, estimator.slack_penalty,
-                                 'scs', SCREEN_EPS, estimator.max_iters)
+                                 estimator.solver if estimator.solver != 'cvxpy-scs' else 'scs',
+                                 SCREEN_EPS, estimator.max_iters)
             field = normalised_field(fit, c['kernel'])
             errors = [rollout_error(field, scored.positions[scored.demo_slices[i].start],
                                     scored.positions[scored.demo_slices[i]], scored.times[i])
