@@ -1,6 +1,6 @@
 # Parameters of cvf_policy (cvf_ros policy_node), with their defaults.
 #   ros2 run cvf_ros policy_node --ros-args --params-file <share>/cvf_ros/config/policy_node.yaml
-# Every parameter but dims and frame_id (read-only) can be changed at run time.
+# Every parameter not marked read-only can be changed at run time.
 cvf_policy:
   ros__parameters:
     # Model file loaded at start-up and by ~/reload; '' = wait for a model on the model topic.
@@ -19,6 +19,11 @@ cvf_policy:
     pose_timeout: 0.2
     # Within this distance of the attractor cmd_vel ramps to zero, m (>= 0).
     goal_tolerance: 0.001
+    # true: command the closed loop that reaches the goal from any pose (the learned field for
+    # the model's trust time from each start, then the Lyapunov-corrected field until the pose
+    # is in the certified region, then the learned field); false: the learned field only.
+    # Read-only.
+    global_convergence: true
     # Frame pose and goal must be in, and the frame a model must have been trained in (if it
     # names one); '' = accept any. Also the cmd_vel frame before the first pose. Read-only.
     frame_id: ''

@@ -20,6 +20,12 @@ reference assignment, so the timer never sees a half-built model. ``goal`` moves
 (it also applies to models received later). ``~/predicted_path`` shows the rollout of the field
 from the current pose, computed in a background thread at most 10 times a second so that it
 never delays the command timer.
+
+With ``global_convergence`` (default true) it commands the closed loop of
+``cvf_ros.learning.convergence``, which reaches the goal from any pose: the learned field for
+the model's trust time (2 mean demonstration durations) from each start (a new model, goal,
+enable, or the first fresh pose after a stale one), then, unless the pose is in the certified
+region, the field with the minimal Lyapunov correction, until it is; there the learned field.
 """
 
 from dataclasses import dataclass
@@ -62,6 +68,10 @@ PARAMETERS = (
          positive=True),
     Spec('goal_tolerance', 0.001, 'Within this distance (m) of the attractor cmd_vel ramps to '
          'zero.', minimum=0.0),
+    Spec('global_convergence', True, 'Command the closed loop that reaches the goal from any '
+         'pose (the learned field for the trust time after each start, then the Lyapunov-'
+         'corrected field until the pose is in the certified region, then the learned field); '
+         'false: the learned field only.', read_only=True),
     Spec('frame_id', '', 'Frame that pose and goal must be in, and that a model must have been '
          'trained in if it names one; empty: accept any. Also the cmd_vel frame before a pose '
          'arrived.', read_only=True),
@@ -105,6 +115,8 @@ class ActiveModel:
     :param source: where it came from, for logs.
     :param evaluate: (n,) -> (n,) the hot-path evaluation of ``field`` (a precompiled
         evaluator, used by the command thread only: it reuses one buffer).
+    :param closed_loop: the field's GlobalField (convergence from anywhere), or None when
+        ``global_convergence`` is off.
     """
 
     base: object
@@ -113,6 +125,7 @@ class ActiveModel:
     frame_id: str
     source: str
     evaluate: object
+    closed_loop: object = None
 
 
 @dataclass(frozen=True)
@@ -139,6 +152,10 @@ class PolicyNode(Node):
         # (position (3,), frame_id, monotonic receipt time); replaced, never mutated.
         self._pose = None
         self._enabled = True
+        # The closed loop's state: when the current start began (monotonic s; None = at the
+        # next fresh pose) and whether the pose is in the certified region (the learned mode).
+        self._start_time = None
+        self._in_region = False
         self._command = np.zeros(len(self._dims))
         self._limits = self._make_limits()
         self._swap_lock = threading.Lock()   # serialises model/goal swaps (not the timer)
@@ -242,15 +259,18 @@ class PolicyNode(Node):
         model = self._model
         pose = self._pose
         target = None
+        now = time.monotonic()
         if (self._enabled and model is not None and pose is not None
-                and time.monotonic() - pose[2] <= limits.pose_timeout):
+                and now - pose[2] <= limits.pose_timeout):
             x = pose[0][self._index]
             if math.dist(x, model.goal) > limits.goal_tolerance:
-                target = self._evaluate(model.evaluate, x)
+                target = self._evaluate(self._closed_loop_velocity(model, x, now), x)
                 if target is not None:
                     speed = math.hypot(*target)
                     if speed > limits.max_speed:
                         target = target * (limits.max_speed / speed)
+        else:
+            self._start_time = None   # no model, stale pose or disabled: the next is a new start
         # Ramp towards the target (zero when there is none) within the acceleration limit.
         change = -self._command if target is None else target - self._command
         size = math.hypot(*change)
@@ -266,6 +286,18 @@ class PolicyNode(Node):
         frame = pose[1] if pose is not None else self._expected_frame()
         self._cmd_pub.publish(velocity_to_twist(
             self._command, self._dims, self.get_clock().now().to_msg(), frame))
+
+    def _closed_loop_velocity(self, model: ActiveModel, x: np.ndarray, now: float):
+        """Return the callable that commands at ``x``: the learned field or the corrected one."""
+        loop = model.closed_loop
+        if loop is None:
+            return model.evaluate
+        if self._start_time is None:
+            self._start_time, self._in_region = now, False
+        if now - self._start_time <= loop.trust_seconds:
+            return model.evaluate
+        self._in_region = loop.update_mode(x, self._in_region)
+        return model.evaluate if self._in_region else loop.corrected
 
     def _evaluate(self, field, x: np.ndarray) -> Optional[np.ndarray]:
         try:
@@ -330,6 +362,7 @@ class PolicyNode(Node):
 
     def _on_enable(self, request, response):
         self._enabled = bool(request.data)
+        self._start_time = None
         response.success = True
         response.message = 'commanding' if self._enabled else 'stopped: zero twists'
         self.get_logger().info(response.message)
@@ -398,8 +431,16 @@ class PolicyNode(Node):
             raise ValueError(f'the model gives {probe.tolist()} near its goal')
         if not np.allclose(probe, expected, rtol=1e-9, atol=1e-12 * (1 + abs(expected).max())):
             evaluate = active_field   # the fast evaluator disagrees: use the field itself
+        closed_loop = None
+        if self.params['global_convergence']:
+            closed_loop = active_field.global_field()
+            probe = np.asarray(closed_loop.corrected(goal + 1e-3), dtype=float).reshape(-1)
+            if probe.shape != goal.shape or not np.isfinite(probe).all():
+                raise ValueError(f'the corrected field gives {probe.tolist()} near its goal')
+        # A new model or attractor starts a new motion: the trust time runs from the next pose.
+        self._start_time = None
         return ActiveModel(base=field, field=active_field, goal=goal, frame_id=model_frame,
-                           source=source, evaluate=evaluate)
+                           source=source, evaluate=evaluate, closed_loop=closed_loop)
 
     @staticmethod
     def _model_summary(field) -> str:
@@ -430,7 +471,13 @@ class PolicyNode(Node):
             return
         if time.monotonic() - pose[2] > self._limits.pose_timeout:
             return
-        points = rollout(model.field, pose[0][self._index], self.params['prediction_horizon'],
+        # The memoryless closed loop (learned field in the region, corrected outside) once the
+        # trust time is over, else the learned field: what the robot will do from here.
+        start = self._start_time
+        trusting = model.closed_loop is None or start is None or (
+            time.monotonic() - start <= model.closed_loop.trust_seconds)
+        field = model.field if trusting else model.closed_loop
+        points = rollout(field, pose[0][self._index], self.params['prediction_horizon'],
                          self.params['prediction_steps'], model.goal,
                          self._limits.goal_tolerance)
         steps = self.params['prediction_steps']

@@ -73,3 +73,33 @@ def test_held_out_start_reaches_the_goal_along_the_demonstration(bed):
           f'{len(path)} poses in {duration:.1f} s')
     assert final < REACH
     assert offsets.mean() < MEAN_DEVIATION
+
+
+def test_start_where_the_learned_field_stalls_still_reaches_the_goal(bed, tmp_path):
+    # Far from the demonstrations the learned field alone stalls; the policy's closed loop
+    # (global_convergence, the default) must still bring the sim to the goal.
+    from cvf_ros.evaluation.metrics import FieldSystem
+    from ros_harness import fit_test_field
+
+    field = fit_test_field(trust_time=0.5)          # 1.5 s of trusted learned field
+    start = field.goal_ + np.array([0.2, 0.0])
+    alone = FieldSystem(field).simulate(start, 30 * field.time_scale_, goal=field.goal_,
+                                        goal_radius=REACH)
+    assert not alone.reached, 'pick a start where the learned field alone stalls'
+    path = str(tmp_path / 'model.npz')
+    field.save(path)
+    poses = bed.collect(PoseStamped, 'pose')
+    bed.start('policy_node', dims=['x', 'y'], model_path=path, goal_tolerance=0.5e-3)
+    bed.start('sim_node', initial_position=[float(start[0]), float(start[1])], rate_hz=200.0,
+              frame_id='world')
+
+    def distance():
+        msg = poses[-1][1] if poses else None
+        return np.inf if msg is None else np.linalg.norm(
+            np.array([msg.pose.position.x, msg.pose.position.y]) - field.goal_)
+
+    tic = time.monotonic()
+    bed.wait_for(lambda: distance() < REACH, 60.0, f'the end effector within {REACH} m')
+    print(f'from {start} (where the field alone stalls at '
+          f'{np.linalg.norm(alone.final_position - field.goal_) * 1e3:.0f} mm): within '
+          f'{REACH * 1e3:g} mm of the goal after {time.monotonic() - tic:.1f} s')
