@@ -64,9 +64,16 @@ class NormalisedData:
             time_scale = float(np.mean([d.duration for d in demos]))
         else:
             length_scale, time_scale = (float(s) for s in scales)
-        if not length_scale > 1e-12 * max(1.0, float(np.max(np.abs(goal)))):
+        # Relative tests only, so that any unit works (1e-20 m as well as 1e20 mm).
+        magnitude = max(float(np.max(np.abs(goal))), float(np.max(np.abs(positions))))
+        if not length_scale > 1e-12 * magnitude:
             raise ValueError('the demonstrations do not move away from the goal: '
                              'nothing to learn')
+        extent = float(np.max(positions.max(axis=0) - positions.min(axis=0)))
+        if extent < 1e-9 * length_scale:
+            raise ValueError(f'the goal is {length_scale / max(extent, 1e-300):.3g} times '
+                             'farther from the demonstrations than they move: nothing to learn '
+                             '(is the goal in the same unit and frame?)')
         velocities = np.vstack([d.velocity_estimate() for d in demos])
         slices, start = [], 0
         for d in demos:
@@ -125,6 +132,10 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     omega, phase = sample_frequencies(n, scalar_features(kernel, n_features, n), bandwidth, seed)
     fmap = RandomFeatureMap(kernel, omega, phase)
     basis = fmap.equilibrium_basis(equilibria)                          # (p, r)
+    if basis.shape[1] == 0:
+        raise ValueError(f'n_features={n_features} leaves no free parameters once the field '
+                         f'must vanish at the {len(equilibria)} equilibria (goal included): '
+                         f'use more features')
     G, h, yy = fmap.normal_equations(data.positions, data.velocities)
     yy = max(yy, 1e-300)
     quadratic = basis.T @ G @ basis / yy + regularization * np.eye(basis.shape[1])

@@ -15,6 +15,7 @@ import io
 import json
 import os
 import tempfile
+import tokenize
 import zipfile
 
 import numpy as np
@@ -79,7 +80,9 @@ def decode(data: bytes) -> tuple:
     except ModelFileError:
         raise
     except (zipfile.BadZipFile, ValueError, KeyError, OSError, EOFError, TypeError,
-            json.JSONDecodeError) as error:
+            json.JSONDecodeError, SyntaxError, tokenize.TokenError) as error:
+        # (numpy parses the .npy header with Python's tokenizer: a flipped bit there raises
+        # TokenError or SyntaxError.)
         raise ModelFileError(f'corrupt or truncated model data: {error}') from None
     if not isinstance(metadata, dict) or metadata.get('magic') != MAGIC:
         raise ModelFileError('not a cvf_ros model file (bad metadata)')

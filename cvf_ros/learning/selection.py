@@ -80,6 +80,7 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
             error = 0.0
             for G_i, h_i, yy_i in parts:
                 G_tr, h_tr, yy_tr = G_all - G_i, h_all - h_i, yy_all - yy_i
+                yy_tr = max(yy_tr, 1e-300)   # a fold of motionless samples: nothing to scale
                 q = np.linalg.solve(G_tr / yy_tr + reg * np.eye(len(h_tr)), h_tr / yy_tr)
                 error += max(q @ G_i @ q - 2 * h_i @ q + yy_i, 0.0)
             scores.append({'kernel': kernel, 'bandwidth': float(bandwidth),

@@ -109,11 +109,8 @@ def test_fit_with_odd_goals(goal, kernel):
     check_fit(demos, goal=goal, kernel=kernel)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'known: a goal ~1e90 from the demonstrations gives a non-finite normalised problem and SCS '
-    'says "ScsWork allocation error!"; field.fit should refuse such a goal with a ValueError '
-    '(field.py / fitting.py, owned by others)'))
 def test_fit_with_a_goal_absurdly_far_from_the_data():
+    # Was "ScsWork allocation error!"; now refused before any solve, naming the goal.
     t = np.linspace(0.0, 1.0, 30)
     demos = [(np.outer(1 - t, [0.5, 0.2]) + 0.01 * k, t) for k in range(2)]
     check_fit(demos, goal=[0.0, 1e90])
@@ -136,3 +133,23 @@ def test_not_a_list_of_demonstrations():
             assert any(word in str(error) for word in SUBJECTS), error
         else:
             raise AssertionError(f'fit accepted {bad!r}')
+
+
+def test_units_far_below_a_metre_are_fitted():
+    # The "does not move away from the goal" test is relative: 1e-20-scale motions are fine.
+    t = np.linspace(0.0, 1.0, 40)
+    demos = [(np.outer(1 - t, [0.5, 0.2 + 0.05 * k]) * 1e-20, t) for k in range(2)]
+    field = check_fit(demos)
+    assert field is not None and np.linalg.norm(field(demos[0][0][0])) > 0
+
+
+def test_too_few_features_for_the_equilibria_is_a_clear_error():
+    t = np.linspace(0.0, 1.0, 40)
+    demos = [(np.outer(1 - t, [0.5, 0.2]), t)]
+    for kernel in ('curl_free', 'gaussian_separable'):
+        try:
+            ContractingVectorField(**dict(QUICK, kernel=kernel, n_features=1)).fit(demos)
+        except ValueError as error:
+            assert 'n_features' in str(error)
+        else:
+            raise AssertionError('one feature cannot vanish at the goal and still move')
