@@ -11,7 +11,6 @@ from cvf_ros.learning.field import ContractingVectorField
 from hypothesis import given, HealthCheck, settings, strategies as st
 from hypothesis.extra.numpy import arrays as np_arrays
 import numpy as np
-import pytest
 
 # Fixed small settings: these tests are about input handling, not about model selection.
 QUICK = {'kernel': 'curl_free', 'n_features': 20, 'bandwidth': 0.5, 'regularization': 1e-3,
