@@ -12,7 +12,5 @@ PATHS = [os.path.join(REPO, p) for p in ('cvf_ros', 'test', 'setup.py')]
 @pytest.mark.linter
 @pytest.mark.pep257
 def test_pep257():
-    # D417 (Google-style argument matching) misreads our 'name: description' lines under
-    # numpy-style section headers; to be removed once the docstrings use 'name : type' form.
-    rc = main(argv=['--add-ignore', 'D417'] + PATHS)
+    rc = main(argv=PATHS)
     assert rc == 0, 'Found code style errors / warnings'

@@ -65,13 +65,17 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
 
     Parameters
     ----------
-        path: the bag directory (or a bare ``.mcap`` / ``.db3`` file).
-        topic: a ``nav_msgs/msg/Path`` or ``geometry_msgs/msg/PoseStamped`` topic in the bag.
-        dims: the position axes to keep, by name, from ``'x'``, ``'y'``, ``'z'`` (a list, or a
-            comma-separated string such as ``'x,y'``).
-        gap: PoseStamped streams only: a jump between consecutive header stamps larger than
-            this many seconds starts a new demonstration. Default: the larger of 0.5 s and 20
-            times the median sampling period.
+    path
+        the bag directory (or a bare ``.mcap`` / ``.db3`` file).
+    topic
+        a ``nav_msgs/msg/Path`` or ``geometry_msgs/msg/PoseStamped`` topic in the bag.
+    dims
+        the position axes to keep, by name, from ``'x'``, ``'y'``, ``'z'`` (a list, or a
+        comma-separated string such as ``'x,y'``).
+    gap
+        PoseStamped streams only: a jump between consecutive header stamps larger than
+        this many seconds starts a new demonstration. Default: the larger of 0.5 s and 20
+        times the median sampling period.
 
     Returns
     -------
@@ -208,15 +212,23 @@ def write_path_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
 
     Parameters
     ----------
-        path: the bag directory to create (it must not exist).
-        topic: the topic name, e.g. ``'/demonstrations'``.
-        demos: Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
-            ``n == len(dims)``, times ``(T,)`` in s.
-        dims: the axis each position column is written to; the other axes are 0.
-        frame_id: the header frame of the path and of every pose.
-        storage: ``'mcap'`` or ``'sqlite3'``.
-        start_time: stamp of the first pose of the first demonstration, s since the epoch.
-        gap_s: s between the end of one demonstration and the start of the next.
+    path
+        the bag directory to create (it must not exist).
+    topic
+        the topic name, e.g. ``'/demonstrations'``.
+    demos
+        Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
+        ``n == len(dims)``, times ``(T,)`` in s.
+    dims
+        the axis each position column is written to; the other axes are 0.
+    frame_id
+        the header frame of the path and of every pose.
+    storage
+        ``'mcap'`` or ``'sqlite3'``.
+    start_time
+        stamp of the first pose of the first demonstration, s since the epoch.
+    gap_s
+        s between the end of one demonstration and the start of the next.
 
     Returns
     -------
@@ -253,16 +265,24 @@ def write_pose_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
 
     Parameters
     ----------
-        path: the bag directory to create (it must not exist).
-        topic: the topic name, e.g. ``'/pose'``.
-        demos: Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
-            ``n == len(dims)``, times ``(T,)`` in s.
-        dims: the axis each position column is written to; the other axes are 0.
-        frame_id: the header frame of every pose.
-        storage: ``'mcap'`` or ``'sqlite3'``.
-        gap_s: s of silence between consecutive demonstrations; keep it above the reader's
-            gap (by default max(0.5 s, 20 sampling periods)) so they are split again.
-        start_time: stamp of the first pose, s since the epoch.
+    path
+        the bag directory to create (it must not exist).
+    topic
+        the topic name, e.g. ``'/pose'``.
+    demos
+        Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
+        ``n == len(dims)``, times ``(T,)`` in s.
+    dims
+        the axis each position column is written to; the other axes are 0.
+    frame_id
+        the header frame of every pose.
+    storage
+        ``'mcap'`` or ``'sqlite3'``.
+    gap_s
+        s of silence between consecutive demonstrations; keep it above the reader's
+        gap (by default max(0.5 s, 20 sampling periods)) so they are split again.
+    start_time
+        stamp of the first pose, s since the epoch.
 
     Returns
     -------

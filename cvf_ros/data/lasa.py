@@ -52,8 +52,9 @@ def lasa_shape_names(include_multi_models: bool = False) -> List[str]:
 
     Parameters
     ----------
-        include_multi_models: also list the four ``Multi_Models_*`` files, which mix several
-            patterns in one file; by default only the 30 single-pattern shapes are listed.
+    include_multi_models
+        also list the four ``Multi_Models_*`` files, which mix several
+        patterns in one file; by default only the 30 single-pattern shapes are listed.
 
     Returns
     -------
@@ -85,8 +86,9 @@ def load_lasa(shape: str) -> List[Demonstration]:
 
     Parameters
     ----------
-        shape: a name from :func:`lasa_shape_names` (the ``Multi_Models_*`` files are accepted
-            too), case-sensitive as in the data set, e.g. ``'Angle'``.
+    shape
+        a name from :func:`lasa_shape_names` (the ``Multi_Models_*`` files are accepted
+        too), case-sensitive as in the data set, e.g. ``'Angle'``.
 
     Returns
     -------

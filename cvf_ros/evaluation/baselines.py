@@ -52,13 +52,17 @@ def fit_dmp(train_demos, goal=None, n_weights_per_dim: int = DEFAULT_N_WEIGHTS,
 
     Parameters
     ----------
-        train_demos: Demonstration objects or (positions, times) pairs, one dimension n.
-        goal: (n,) goal the DMP is configured to; default the average's last point.
-        n_weights_per_dim: radial basis functions per dimension of the forcing term (the
-            library's default 10: more weights make ``movement_primitives``' DMP swing away
-            after its execution time, where the normalised basis hands the forcing term to the
-            last, largest weight).
-        n_samples: samples of the average; default the median sample count.
+    train_demos
+        Demonstration objects or (positions, times) pairs, one dimension n.
+    goal
+        (n,) goal the DMP is configured to; default the average's last point.
+    n_weights_per_dim
+        radial basis functions per dimension of the forcing term (the
+        library's default 10: more weights make ``movement_primitives``' DMP swing away
+        after its execution time, where the normalised basis hands the forcing term to the
+        last, largest weight).
+    n_samples
+        samples of the average; default the median sample count.
 
     Returns
     -------
@@ -85,8 +89,10 @@ class DMPSystem:
 
     Parameters
     ----------
-        dmp: a trained ``movement_primitives.dmp.DMP``; its goal is the attractor.
-        dt: s between executor steps; default the DMP's ``dt_``.
+    dmp
+        a trained ``movement_primitives.dmp.DMP``; its goal is the attractor.
+    dt
+        s between executor steps; default the DMP's ``dt_``.
 
     """
 
@@ -102,12 +108,16 @@ class DMPSystem:
 
         Parameters
         ----------
-            start: (n,) start position; the DMP starts at rest there.
-            duration: s to run.
-            t_eval: optional (K,) times in [0, duration] s to report (linear interpolation
-                between executor steps); default every step.
-            goal, goal_radius: when given, stop when ``|y - goal| < goal_radius``; the entry
-                time and point are interpolated linearly between the two steps around it.
+        start
+            (n,) start position; the DMP starts at rest there.
+        duration
+            s to run.
+        t_eval
+            optional (K,) times in [0, duration] s to report (linear interpolation
+            between executor steps); default every step.
+        goal, goal_radius
+            when given, stop when ``|y - goal| < goal_radius``; the entry
+            time and point are interpolated linearly between the two steps around it.
 
         Returns
         -------
@@ -181,11 +191,16 @@ def evaluate_dmp(train_demos, test_demos, goal, goal_radius: float = 1.0, grid_s
 
     Parameters
     ----------
-        train_demos: the training demonstrations (the DMP learns their average).
-        test_demos: the held-out demonstrations.
-        goal: (n,) goal, demo unit; the DMP's goal for every start.
-        goal_radius, grid_size, progress: as :func:`metrics.evaluate_system`.
-        n_weights_per_dim: forcing term basis functions per dimension.
+    train_demos
+        the training demonstrations (the DMP learns their average).
+    test_demos
+        the held-out demonstrations.
+    goal
+        (n,) goal, demo unit; the DMP's goal for every start.
+    goal_radius, grid_size, progress
+        as :func:`metrics.evaluate_system`.
+    n_weights_per_dim
+        forcing term basis functions per dimension.
 
     Returns
     -------

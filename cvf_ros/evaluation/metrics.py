@@ -78,8 +78,10 @@ class FieldSystem:
 
     Parameters
     ----------
-        field: callable (n,) -> (n,) velocity, length unit per s.
-        method, rtol, atol, max_step: solve_ivp settings (see :func:`rollout`).
+    field
+        callable (n,) -> (n,) velocity, length unit per s.
+    method, rtol, atol, max_step
+        solve_ivp settings (see :func:`rollout`).
 
     """
 
@@ -113,8 +115,10 @@ class GlobalFieldSystem:
 
     Parameters
     ----------
-        global_field: a ``GlobalField`` (``field.global_field()``).
-        method, rtol, atol, max_step: solve_ivp settings, as :class:`FieldSystem`.
+    global_field
+        a ``GlobalField`` (``field.global_field()``).
+    method, rtol, atol, max_step
+        solve_ivp settings, as :class:`FieldSystem`.
 
     """
 
@@ -209,10 +213,13 @@ def reproduce(system, demos: Sequence[Demonstration], goal=None) -> Reproduction
 
     Parameters
     ----------
-        system: an object with ``simulate(start, duration, t_eval, goal, goal_radius)`` and
-            ``velocities(rollout)`` (:class:`FieldSystem`, or the DMP baseline).
-        demos: validated demonstrations.
-        goal: optional (n,) goal for the final distances.
+    system
+        an object with ``simulate(start, duration, t_eval, goal, goal_radius)`` and
+        ``velocities(rollout)`` (:class:`FieldSystem`, or the DMP baseline).
+    demos
+        validated demonstrations.
+    goal
+        optional (n,) goal for the final distances.
 
     Returns
     -------
@@ -260,9 +267,12 @@ def grid_starts(demos: Sequence[Demonstration], grid_size: int = 4,
 
     Parameters
     ----------
-        demos: the demonstrations (all of them, training and test).
-        grid_size: points per axis.
-        enlarge: grow the box by this fraction of its size (0.2 = 20 %, centred).
+    demos
+        the demonstrations (all of them, training and test).
+    grid_size
+        points per axis.
+    enlarge
+        grow the box by this fraction of its size (0.2 = 20 %, centred).
 
     Returns
     -------
@@ -373,15 +383,23 @@ def evaluate_system(system, train_demos, test_demos, goal, goal_radius: float = 
 
     Parameters
     ----------
-        system: an object with ``simulate(start, duration, t_eval, goal, goal_radius)`` and
-            ``velocities(rollout)``, like :class:`FieldSystem`.
-        train_demos: the training demonstrations (Demonstration or (positions, times) pairs).
-        test_demos: the held-out demonstrations (may be empty: Test* are then nan).
-        goal: (n,) goal, demo unit.
-        goal_radius: radius of the goal ball, demo unit (1.0 = the paper's 1 mm for LASA).
-        grid_size: grid points per axis.
-        progress: optional callable(str) told when each stage starts.
-        horizon_factor: the long horizon in demonstration durations (the paper's 30).
+    system
+        an object with ``simulate(start, duration, t_eval, goal, goal_radius)`` and
+        ``velocities(rollout)``, like :class:`FieldSystem`.
+    train_demos
+        the training demonstrations (Demonstration or (positions, times) pairs).
+    test_demos
+        the held-out demonstrations (may be empty: Test* are then nan).
+    goal
+        (n,) goal, demo unit.
+    goal_radius
+        radius of the goal ball, demo unit (1.0 = the paper's 1 mm for LASA).
+    grid_size
+        grid points per axis.
+    progress
+        optional callable(str) told when each stage starts.
+    horizon_factor
+        the long horizon in demonstration durations (the paper's 30).
 
     Returns
     -------
@@ -430,10 +448,13 @@ def evaluate_field(field: Callable[[np.ndarray], np.ndarray], train_demos, test_
 
     Parameters
     ----------
-        field: callable (n,) -> (n,) velocity (e.g. a fitted ContractingVectorField).
-        train_demos, test_demos, goal, goal_radius, grid_size, progress: as
-            :func:`evaluate_system`.
-        method, rtol, atol, max_step: solve_ivp settings for every rollout.
+    field
+        callable (n,) -> (n,) velocity (e.g. a fitted ContractingVectorField).
+    train_demos, test_demos, goal, goal_radius, grid_size, progress
+        as
+        :func:`evaluate_system`.
+    method, rtol, atol, max_step
+        solve_ivp settings for every rollout.
 
     Returns
     -------

@@ -18,13 +18,20 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
 
     Parameters
     ----------
-        field: a fitted 2-D ContractingVectorField.
-        demos: list of Demonstration (positions in the field's units).
-        path: output PNG path.
-        title: figure title.
-        grid_size: grid starts per axis for the rollouts.
-        resolution: grid points per axis for streamlines and contours.
-        extra_path: optional (K, 2) path to draw on top (e.g. the end effector's).
+    field
+        a fitted 2-D ContractingVectorField.
+    demos
+        list of Demonstration (positions in the field's units).
+    path
+        output PNG path.
+    title
+        figure title.
+    grid_size
+        grid starts per axis for the rollouts.
+    resolution
+        grid points per axis for streamlines and contours.
+    extra_path
+        optional (K, 2) path to draw on top (e.g. the end effector's).
 
     """
     import matplotlib

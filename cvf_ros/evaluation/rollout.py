@@ -104,18 +104,26 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
 
     Parameters
     ----------
-        field: maps a state (n,) to a velocity (n,) (length unit per s).
-        start: (n,) initial state.
-        duration: s to integrate for (the horizon).
-        t_eval: optional (K,) increasing times in [0, duration] s at which to report the state;
-            default: the integrator's own steps.
-        goal: (n,) goal state, needed with ``goal_radius``.
-        goal_radius: when given, the integration stops as soon as ``|x - goal| < goal_radius``
-            (a terminal event). A start already inside the ball is reached at t = 0.
-        method, rtol, atol, max_step: passed to :func:`scipy.integrate.solve_ivp`; atol is in
-            the field's length unit, max_step in s (default: no limit).
-        stop: optional continuous function of the state; the integration also stops where it
-            falls through 0 (``message`` is then 'stop event', the last state is there).
+    field
+        maps a state (n,) to a velocity (n,) (length unit per s).
+    start
+        (n,) initial state.
+    duration
+        s to integrate for (the horizon).
+    t_eval
+        optional (K,) increasing times in [0, duration] s at which to report the state;
+        default: the integrator's own steps.
+    goal
+        (n,) goal state, needed with ``goal_radius``.
+    goal_radius
+        when given, the integration stops as soon as ``|x - goal| < goal_radius``
+        (a terminal event). A start already inside the ball is reached at t = 0.
+    method, rtol, atol, max_step
+        passed to :func:`scipy.integrate.solve_ivp`; atol is in
+        the field's length unit, max_step in s (default: no limit).
+    stop
+        optional continuous function of the state; the integration also stops where it
+        falls through 0 (``message`` is then 'stop event', the last state is there).
 
     Returns
     -------

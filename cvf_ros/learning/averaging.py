@@ -18,8 +18,10 @@ def phase_aligned(demos, n_samples: Optional[int] = None) -> tuple:
 
     Parameters
     ----------
-        demos: validated demonstrations of one dimension n.
-        n_samples: samples per demonstration; default the median sample count.
+    demos
+        validated demonstrations of one dimension n.
+    n_samples
+        samples per demonstration; default the median sample count.
 
     Returns
     -------

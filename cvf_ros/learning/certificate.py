@@ -35,7 +35,8 @@ class FieldDerivatives:
 
     Parameters
     ----------
-        field: a fitted ContractingVectorField.
+    field
+        a fitted ContractingVectorField.
 
     Attributes
     ----------
@@ -157,11 +158,16 @@ def certify(field, lower, upper, margin: float = DEFAULT_MARGIN, max_evaluations
 
     Parameters
     ----------
-        field: a fitted ContractingVectorField.
-        lower, upper: (n,) corners of the box, the field's length unit.
-        margin: contraction margin to prove, 1/s.
-        max_evaluations: budget of cell centres.
-        initial_cells: cells per axis to start with (fewer in high dimension).
+    field
+        a fitted ContractingVectorField.
+    lower, upper
+        (n,) corners of the box, the field's length unit.
+    margin
+        contraction margin to prove, 1/s.
+    max_evaluations
+        budget of cell centres.
+    initial_cells
+        cells per axis to start with (fewer in high dimension).
 
     Returns
     -------

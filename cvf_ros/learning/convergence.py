@@ -251,11 +251,14 @@ class GlobalField:
 
     Parameters
     ----------
-        field: a fitted ContractingVectorField with a ``region_``.
-        rate: k of the correction, 1 / time_scale_ (default the field's
-            ``convergence_rate``).
-        trust_time: how long the learned field runs unchanged from a start, in time_scale_
-            (default the field's ``trust_time``); ``trust_seconds`` is that in seconds.
+    field
+        a fitted ContractingVectorField with a ``region_``.
+    rate
+        k of the correction, 1 / time_scale_ (default the field's
+        ``convergence_rate``).
+    trust_time
+        how long the learned field runs unchanged from a start, in time_scale_
+        (default the field's ``trust_time``); ``trust_seconds`` is that in seconds.
 
     Which of the two applies is a mode, as in any hybrid controller: ``learned`` is entered when
     the state is inside the region and kept while it stays inside the region grown by its

@@ -165,10 +165,13 @@ def estimate_velocities(positions: np.ndarray, times: np.ndarray,
 
     Parameters
     ----------
-        positions: (T, n) positions.
-        times: (T,) strictly increasing times, seconds.
-        half_window: samples on each side of the fit window; default scales with T
-            (between 2 and 15), which smooths noise without flattening the motion.
+    positions
+        (T, n) positions.
+    times
+        (T,) strictly increasing times, seconds.
+    half_window
+        samples on each side of the fit window; default scales with T
+        (between 2 and 15), which smooths noise without flattening the motion.
 
     Returns
     -------

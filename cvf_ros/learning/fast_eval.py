@@ -30,11 +30,13 @@ class FieldEvaluator:
 
     Parameters
     ----------
-        field: a fitted ContractingVectorField (its ``omega_``, ``phase_``, ``theta_``,
-            ``goal_``, ``length_scale_``, ``time_scale_`` and ``kernel_`` are read once;
-            rebuild the evaluator when the field changes).
-        threads: worker threads for batches (default: the CPUs this process may use, at
-            most 4); 1 evaluates batches in the calling thread.
+    field
+        a fitted ContractingVectorField (its ``omega_``, ``phase_``, ``theta_``,
+        ``goal_``, ``length_scale_``, ``time_scale_`` and ``kernel_`` are read once;
+        rebuild the evaluator when the field changes).
+    threads
+        worker threads for batches (default: the CPUs this process may use, at
+        most 4); 1 evaluates batches in the calling thread.
 
     """
 

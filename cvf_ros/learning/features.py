@@ -128,7 +128,8 @@ class RandomFeatureMap:
 
         Parameters
         ----------
-            equilibria: (k, n) points Z where the field must be exactly zero.
+        equilibria
+            (k, n) points Z where the field must be exactly zero.
 
         """
         equilibria = np.atleast_2d(np.asarray(equilibria, dtype=float))

@@ -42,34 +42,49 @@ class ContractingVectorField:
 
     Parameters
     ----------
-        kernel: 'curl_free' (a gradient flow, f = -grad V), 'gaussian_separable', or 'auto'
-            (chosen by held-out validation).
-        n_features: parameters D of the field (curl-free: D frequencies; Gaussian separable:
-            D / n frequencies, each with an n-vector of weights).
-        bandwidth: kernel bandwidth in units of the demonstrations' RMS distance to the goal;
-            None = chosen by held-out validation.
-        regularization: lambda of ``lambda |theta|^2``, relative to the mean squared
-            demonstrated velocity; None = chosen by held-out validation.
-        tau: contraction rate in units of 1 / (mean demonstration duration).
-        n_contraction_points: points where the LMI is imposed; 0 = plain regression.
-        seed: seed of the random features and of the contraction point sample.
-        slack_penalty: weight of the mean LMI slack; <= 0 makes the LMIs hard constraints.
-        solver: 'scs' (SCS called directly, the paper's solver, default), 'clarabel'
-            (Clarabel called directly: an interior-point method, about 2x faster here and its
-            LMIs hold to ~1e-7 where SCS at 1e-4 misses them by up to ~4e-3) or 'cvxpy-scs'
-            (the same program through cvxpy).
-        solver_eps: the solver's absolute and relative tolerance.
-        max_iters: SCS iteration cap.
-        convergence_rate: k of the correction that makes the closed loop converge from
-            anywhere (``global_field``), in 1 / (mean demonstration duration).
-        trust_time: how long the closed loop follows the learned field unchanged from a
-            start before the correction may apply, in mean demonstration durations.
-        average: fit the phase-aligned average of the demonstrations instead of all their
-            samples (as the paper does): True, False (default), or 'auto' = when every
-            demonstration stays within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to
-            the goal) of the average, i.e. when they repeat one motion. Not the default: on
-            the paper's four LASA shapes it gave a mean test error of 8.2 mm against 6.1 mm.
-        progress: optional callable(str) told about long steps (selection, solve).
+    kernel
+        'curl_free' (a gradient flow, f = -grad V), 'gaussian_separable', or 'auto'
+        (chosen by held-out validation).
+    n_features
+        parameters D of the field (curl-free: D frequencies; Gaussian separable:
+        D / n frequencies, each with an n-vector of weights).
+    bandwidth
+        kernel bandwidth in units of the demonstrations' RMS distance to the goal;
+        None = chosen by held-out validation.
+    regularization
+        lambda of ``lambda |theta|^2``, relative to the mean squared
+        demonstrated velocity; None = chosen by held-out validation.
+    tau
+        contraction rate in units of 1 / (mean demonstration duration).
+    n_contraction_points
+        points where the LMI is imposed; 0 = plain regression.
+    seed
+        seed of the random features and of the contraction point sample.
+    slack_penalty
+        weight of the mean LMI slack; <= 0 makes the LMIs hard constraints.
+    solver
+        'scs' (SCS called directly, the paper's solver, default), 'clarabel'
+        (Clarabel called directly: an interior-point method, about 2x faster here and its
+        LMIs hold to ~1e-7 where SCS at 1e-4 misses them by up to ~4e-3) or 'cvxpy-scs'
+        (the same program through cvxpy).
+    solver_eps
+        the solver's absolute and relative tolerance.
+    max_iters
+        SCS iteration cap.
+    convergence_rate
+        k of the correction that makes the closed loop converge from
+        anywhere (``global_field``), in 1 / (mean demonstration duration).
+    trust_time
+        how long the closed loop follows the learned field unchanged from a
+        start before the correction may apply, in mean demonstration durations.
+    average
+        fit the phase-aligned average of the demonstrations instead of all their
+        samples (as the paper does): True, False (default), or 'auto' = when every
+        demonstration stays within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to
+        the goal) of the average, i.e. when they repeat one motion. Not the default: on
+        the paper's four LASA shapes it gave a mean test error of 8.2 mm against 6.1 mm.
+    progress
+        optional callable(str) told about long steps (selection, solve).
 
     Attributes set by ``fit``: ``kernel_``, ``bandwidth_``, ``regularization_``, ``tau_``,
     ``goal_`` (n,), ``equilibria_`` (k, n) user units, ``length_scale_``, ``time_scale_``,
@@ -149,9 +164,12 @@ class ContractingVectorField:
 
         Parameters
         ----------
-            demonstrations: list of Demonstration or (positions (T, n), times (T,)) pairs.
-            goal: (n,) attractor in user units; default the mean of the demonstrations' ends.
-            equilibria: optional (k, n) further points where the field must vanish.
+        demonstrations
+            list of Demonstration or (positions (T, n), times (T,)) pairs.
+        goal
+            (n,) attractor in user units; default the mean of the demonstrations' ends.
+        equilibria
+            optional (k, n) further points where the field must vanish.
 
         Returns
         -------

@@ -95,11 +95,16 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
 
     Parameters
     ----------
-        estimator: the ContractingVectorField whose None/'auto' settings are to be chosen.
-        data: NormalisedData of the demonstrations.
-        equilibria: (k, n) normalised equilibria.
-        points: (m, n) normalised contraction points.
-        fit_fn: callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``).
+    estimator
+        the ContractingVectorField whose None/'auto' settings are to be chosen.
+    data
+        NormalisedData of the demonstrations.
+    equilibria
+        (k, n) normalised equilibria.
+    points
+        (m, n) normalised contraction points.
+    fit_fn
+        callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``).
 
     """
     from cvf_ros.learning.fitting import fit_normalised
