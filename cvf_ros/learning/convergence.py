@@ -38,6 +38,12 @@ tube lemma takes over; near the goal the certified ball gives Lyapunov stability
 goal translates everything (the region is stored relative to the goal). What is not claimed:
 that ``f`` alone converges from everywhere (it does not, see the grid figures).
 
+**Several equilibria** (``fit(..., equilibria=...)``): ``F`` corrects towards the nearest one,
+so within each one's Voronoi cell the distance to it decays; the region holds tubes to each.
+Proven: a state in a ball of the region converges to that ball's equilibrium. Not proven: which
+equilibrium a start outside the region ends at, and the motion along the boundary between two
+cells, where ``F`` switches.
+
 All arrays are in the estimator's normalised coordinates (``field.py``) unless said otherwise.
 """
 
@@ -296,9 +302,17 @@ class GlobalField:
         return self.inside(x, grow=learned)
 
     def corrected(self, x) -> np.ndarray:
-        """``F(x)`` (n,): f with the minimal correction that makes |x - goal|^2 decay at 2k."""
+        """
+        Return ``F(x)`` (n,): f minimally corrected so that |x - z|^2 decays at 2k.
+
+        ``z`` is the nearest equilibrium (the goal when it is the only one).
+        """
         velocity = np.asarray(self.field(x), dtype=float)
-        error = np.asarray(x, dtype=float) - self.field.goal_
+        x = np.asarray(x, dtype=float)
+        equilibria = self.field.equilibria_
+        nearest = equilibria[int(np.argmin(np.sum((equilibria - x) ** 2, axis=1)))] \
+            if len(equilibria) > 1 else self.field.goal_
+        error = x - nearest
         size = float(error @ error)
         excess = float(error @ velocity) + self._k * size
         if excess > 0.0 and size > 0.0:

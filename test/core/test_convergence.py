@@ -130,3 +130,25 @@ def test_random_demonstrations_far_starts_reach_the_goal(n_dims, seed, scale, fa
                                  goal_radius=1e-3 * field.length_scale_)
         assert result.reached, (f'{n_dims}-D start {far:.1f} length scales out did not reach '
                                 f'the goal: ended {result.final_position} ({result.message})')
+
+
+def test_two_equilibria_each_demonstration_reaches_its_own():
+    # Demonstrations ending at two attractors: the goal (0, 0) and a second equilibrium.
+    other = np.array([4.0, 0.0])
+    first = curved_demos(n_demos=2, seed=1)
+    second = [type(d)(other + (d.positions - d.positions[-1]) * np.array([-1.0, 1.0]), d.times)
+              for d in curved_demos(n_demos=2, seed=2)]
+    field = ContractingVectorField(kernel='gaussian_separable', **QUICK).fit(
+        first + second, goal=np.zeros(2), equilibria=[other])
+    assert np.linalg.norm(field(other)) < 1e-9
+    system = GlobalFieldSystem(field.global_field())
+    for demos, target in ((first, np.zeros(2)), (second, other)):
+        for d in demos:
+            result = system.simulate(d.positions[0], 30 * field.time_scale_, goal=target,
+                                     goal_radius=1e-2)
+            assert result.reached, f'a demonstration to {target} ended at {result.final_position}'
+    # Far starts end at one of the two (which one is not part of the guarantee).
+    rng = np.random.default_rng(0)
+    for x in rng.normal(size=(6, 2)) * 5:
+        end = system.simulate(x, 60 * field.time_scale_).final_position
+        assert min(np.linalg.norm(end), np.linalg.norm(end - other)) < 1e-2, end
