@@ -58,6 +58,12 @@ class ContractingVectorField:
         contraction rate in units of 1 / (mean demonstration duration).
     n_contraction_points
         points where the LMI is imposed; 0 = plain regression.
+    tube_radius
+        move every second demonstration sample among the contraction points by up to this
+        distance (units of the RMS distance to the goal), so that contraction is also imposed
+        near the demonstrations; 0 (default) = at the samples. Not the default: 0.1 changed
+        the LASA test errors by +18% (Angle), +45% (CShape), -24% (GShape), +3% (JShape_2):
+        the field must then also contract where the demonstrations' velocities disagree.
     seed
         seed of the random features and of the contraction point sample.
     slack_penalty
@@ -100,7 +106,8 @@ class ContractingVectorField:
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
                  slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
-                 trust_time: float = DEFAULT_TRUST_TIME, average=False, progress=None):
+                 trust_time: float = DEFAULT_TRUST_TIME, average=False,
+                 tube_radius: float = 0.0, progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -115,6 +122,7 @@ class ContractingVectorField:
         self.convergence_rate = convergence_rate
         self.trust_time = trust_time
         self.average = average
+        self.tube_radius = tube_radius
         self.progress = progress
         self.annotations = {}
 
@@ -125,7 +133,7 @@ class ContractingVectorField:
         return {name: getattr(self, name) for name in (
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
-            'max_iters', 'convergence_rate', 'trust_time', 'average')}
+            'max_iters', 'convergence_rate', 'trust_time', 'average', 'tube_radius')}
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS + ('auto',):
@@ -147,6 +155,8 @@ class ContractingVectorField:
             raise ValueError(f'convergence_rate must be > 0, got {self.convergence_rate}')
         if not (np.isfinite(self.trust_time) and self.trust_time >= 0):
             raise ValueError(f'trust_time must be >= 0, got {self.trust_time}')
+        if not (np.isfinite(self.tube_radius) and self.tube_radius >= 0):
+            raise ValueError(f'tube_radius must be >= 0, got {self.tube_radius}')
         if self.average not in (True, False, 'auto'):
             raise ValueError(f"average must be True, False or 'auto', got {self.average!r}")
         if self.solver not in SOLVERS:
@@ -200,7 +210,8 @@ class ContractingVectorField:
             data.validation = everything
         eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
         rng = np.random.default_rng(self.seed)
-        points = data.contraction_points(int(self.n_contraction_points), rng)
+        points = data.contraction_points(int(self.n_contraction_points), rng,
+                                         float(self.tube_radius))
 
         def fit_with(kernel, bandwidth, reg):
             self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '

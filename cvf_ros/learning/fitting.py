@@ -98,14 +98,16 @@ class NormalisedData:
                               [self.times[i] for i in keep], self.goal, self.length_scale,
                               self.time_scale)
 
-    def contraction_points(self, count: int, rng) -> np.ndarray:
+    def contraction_points(self, count: int, rng, tube_radius: float = 0.0) -> np.ndarray:
         """
         (m, n) points where the LMIs are imposed.
 
         A uniform sample of the demonstration samples, plus ``GOAL_BALL_POINTS`` drawn
         uniformly in a ball of radius ``GOAL_BALL_RADIUS`` around the goal: contraction on a
         convex set around the equilibrium makes |x - goal| decrease there, so rollouts that
-        come near the goal cannot stall short of it.
+        come near the goal cannot stall short of it. With ``tube_radius`` > 0 every second
+        sample is moved uniformly within that distance, so the LMIs cover a tube around the
+        demonstrations (same count, so the solve costs the same).
         """
         if count <= 0:
             return np.zeros((0, self.positions.shape[1]))
@@ -116,7 +118,13 @@ class NormalisedData:
         direction = rng.standard_normal((n_ball, n))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
         radius = GOAL_BALL_RADIUS * rng.uniform(0.0, 1.0, (n_ball, 1)) ** (1.0 / n)
-        return np.vstack([self.positions[np.sort(idx)], radius * direction])
+        samples = self.positions[np.sort(idx)]
+        if tube_radius > 0:
+            moved = samples[1::2]
+            offset = rng.standard_normal(moved.shape)
+            offset /= np.linalg.norm(offset, axis=1, keepdims=True)
+            moved += offset * tube_radius * rng.uniform(0.0, 1.0, (len(moved), 1)) ** (1.0 / n)
+        return np.vstack([samples, radius * direction])
 
 
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,

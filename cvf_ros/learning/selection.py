@@ -131,7 +131,8 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
         held_out = list(range(scored.n_demos))
         train = data
         rng = np.random.default_rng(estimator.seed)
-        screen_points = train.contraction_points(min(SCREEN_POINTS, len(points)), rng)
+        screen_points = train.contraction_points(min(SCREEN_POINTS, len(points)), rng,
+                                                 estimator.tube_radius)
         for c in candidates:
             fit = fit_normalised(train, equilibria, screen_points, c['kernel'],
                                  estimator.n_features, c['bandwidth'], c['regularization'],

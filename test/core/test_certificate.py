@@ -108,3 +108,24 @@ def test_certify_rejects_bad_boxes(contracting):
         certify(contracting, [1.0, 1.0], [0.0, 2.0])
     with pytest.raises(ValueError, match='dimension'):
         certify(contracting, [0.0], [1.0])
+
+
+def test_tube_points_make_the_field_contract_near_the_demonstrations():
+    # Contraction imposed on a tube around the demonstrations: more of the tube contracts
+    # than with the LMIs at the samples only.
+    demos = curved_demos()
+    settings = dict(kernel='gaussian_separable', bandwidth=0.15, regularization=1e-4,
+                    n_features=80, n_contraction_points=80)
+    rng = np.random.default_rng(5)
+    positions = np.vstack([d.positions for d in demos])
+    u = rng.standard_normal((3000, 2))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    fractions = []
+    for tube in (0.0, 0.15):
+        field = ContractingVectorField(tube_radius=tube, **settings).fit(demos)
+        near = (positions[rng.integers(len(positions), size=3000)]
+                + 0.1 * field.length_scale_ * rng.uniform(0, 1, (3000, 1)) * u)
+        fractions.append(np.mean(sym_max_eig(field, near) < 0))
+    assert fractions[1] > fractions[0], fractions
+    with pytest.raises(ValueError, match='tube_radius'):
+        ContractingVectorField(tube_radius=-1.0, **settings).fit(demos)
