@@ -114,8 +114,8 @@ def test_tube_points_make_the_field_contract_near_the_demonstrations():
     # Contraction imposed on a tube around the demonstrations: more of the tube contracts
     # than with the LMIs at the samples only.
     demos = curved_demos()
-    settings = dict(kernel='gaussian_separable', bandwidth=0.15, regularization=1e-4,
-                    n_features=80, n_contraction_points=80)
+    settings = {'kernel': 'gaussian_separable', 'bandwidth': 0.15, 'regularization': 1e-4,
+                'n_features': 80, 'n_contraction_points': 80}
     rng = np.random.default_rng(5)
     positions = np.vstack([d.positions for d in demos])
     u = rng.standard_normal((3000, 2))
