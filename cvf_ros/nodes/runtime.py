@@ -34,6 +34,12 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
             executor.shutdown(timeout_sec=1.0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # the normal way to stop a node
+    except Exception:
+        # SIGINT shuts the context down from rclpy's signal handler; an executor that was
+        # building its wait set at that moment raises RCLError ("the given context is not
+        # valid") instead of ExternalShutdownException. That is still a requested stop.
+        if rclpy.ok():
+            raise
     except SystemExit as stop:
         code = stop.code if isinstance(stop.code, int) else 1
     finally:
