@@ -236,6 +236,10 @@ def evaluation_speed(progress=print) -> dict:
     cpu_1 = min(_cpu_seconds(lambda: one_thread.batch(X, out)) for _ in range(3))
     estimator_batch, ref = _timed(lambda: field(X), repeat=3)
     relative = float(np.max(np.abs(fast.batch(X) - ref)) / np.max(np.abs(ref)))
+    single_precision = FieldEvaluator(field, batch_dtype=np.float32)
+    batch_32, _ = _timed(lambda: single_precision.batch(X, out), repeat=5)
+    relative_32 = float(np.max(np.abs(single_precision.batch(X) - ref)) / np.max(np.abs(ref)))
+    single_precision.close()
     d = demos[0]
     t_eval = d.times - d.times[0]
     integ, _ = _timed(lambda: rollout(fast, d.positions[0], d.duration, t_eval=t_eval),
@@ -251,6 +255,8 @@ def evaluation_speed(progress=print) -> dict:
         'batch_states_per_cpu_second': len(X) / cpu_1,
         'estimator_batch_states_per_s': len(X) / estimator_batch,
         'batch_max_relative_difference': relative,
+        'batch_float32_states_per_s': len(X) / batch_32,
+        'batch_float32_max_relative_difference': relative_32,
         'lasa_rollout_seconds': integ, 'estimator_lasa_rollout_seconds': estimator_integ,
         'paper_integration_speed_seconds': PAPER_INTEGRATION_SECONDS}
     progress(f'one state: {single * 1e6:.2f} us (estimator {estimator_single * 1e6:.2f} us, '
@@ -260,6 +266,8 @@ def evaluation_speed(progress=print) -> dict:
              f'{len(X) / batch_1:.3g} with 1, {len(X) / cpu_1:.3g} per CPU second (estimator '
              f'{len(X) / estimator_batch:.3g}, '
              f'{estimator_batch / batch:.1f}x); max relative difference {relative:.1e}')
+    progress(f'batch in float32: {len(X) / batch_32:.3g} states/s, max relative difference '
+             f'{relative_32:.1e}')
     progress(f'LASA rollout: {integ * 1e3:.1f} ms (estimator {estimator_integ * 1e3:.1f} ms, '
              f'{estimator_integ / integ:.1f}x; paper {PAPER_INTEGRATION_SECONDS} s, '
              f'{PAPER_INTEGRATION_SECONDS / integ:.0f}x)')
@@ -291,6 +299,11 @@ def format_table(results) -> str:
              f'{e["batch_states_per_cpu_second"]:.3g}) | estimator '
              f'{e["estimator_batch_states_per_s"]:.3g} | '
              f'{e["batch_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x | >= 1e6 |',
+             f'| batch, float32 | {e["batch_float32_states_per_s"]:.3g} states/s (relative '
+             f'error {e["batch_float32_max_relative_difference"]:.1e}) | estimator '
+             f'{e["estimator_batch_states_per_s"]:.3g} | '
+             f'{e["batch_float32_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x '
+             f'| >= 1e6 |',
              f'| LASA rollout | {e["lasa_rollout_seconds"] * 1e3:.1f} ms | estimator '
              f'{e["estimator_lasa_rollout_seconds"] * 1e3:.1f} ms; paper '
              f'{PAPER_INTEGRATION_SECONDS * 1e3:.0f} ms | '

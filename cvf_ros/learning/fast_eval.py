@@ -12,6 +12,11 @@ into preallocated buffers with no checks: the caller passes float64 states of th
 Batches are cut into chunks small enough that the (chunk, D) angles stay in the L2 cache, and
 with ``threads > 1`` the chunks are shared by a thread pool (numpy releases the GIL in the
 ufuncs and BLAS calls). Results equal ``field(x)`` to rounding (float64, same formula).
+
+``batch_dtype=np.float32`` computes batches in single precision: numpy's float32 ``sin`` and
+``cos`` are vectorised (SIMD) where the float64 ones are not, about 14x faster on this machine,
+with a relative error of about 1e-6 (measured by the speed benchmark): for grids, plots and
+sampling, not for the control loop (``one`` is always float64).
 """
 
 from concurrent.futures import ThreadPoolExecutor
@@ -37,10 +42,13 @@ class FieldEvaluator:
     threads
         worker threads for batches (default: the CPUs this process may use, at
         most 4); 1 evaluates batches in the calling thread.
+    batch_dtype
+        precision of ``batch``: np.float64 (default, equal to ``field(x)`` to rounding) or
+        np.float32 (faster, relative error ~1e-6); results are float64 either way.
 
     """
 
-    def __init__(self, field, threads=None):
+    def __init__(self, field, threads=None, batch_dtype=np.float64):
         fmap = RandomFeatureMap(field.kernel_, field.omega_, field.phase_)
         scale_in = field.omega_ / field.length_scale_                           # (D, n)
         self.n_dims = int(field.omega_.shape[1])
@@ -57,6 +65,12 @@ class FieldEvaluator:
         self.threads = max(1, int(threads))
         self._pool = None
         self._buffers = {}
+        self._dtype = np.dtype(batch_dtype)
+        if self._dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
+            raise ValueError(f'batch_dtype must be float64 or float32, got {self._dtype}')
+        self._batch_weights = self._weights.astype(self._dtype)
+        self._batch_bias = self._bias.astype(self._dtype)
+        self._batch_out = self._out.astype(self._dtype)
 
     def one(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
         """
@@ -116,7 +130,7 @@ class FieldEvaluator:
     def _buffer(self, k: int) -> np.ndarray:
         buffer = self._buffers.get(k)
         if buffer is None:
-            buffer = self._buffers[k] = np.empty((self._chunk, self.n_features))
+            buffer = self._buffers[k] = np.empty((self._chunk, self.n_features), self._dtype)
         return buffer
 
     def _range_into(self, x, out, starts, step, N, k) -> None:
@@ -126,7 +140,13 @@ class FieldEvaluator:
 
     def _chunk_into(self, x, out, start, stop, buffer) -> None:
         z = buffer[:stop - start]
-        np.matmul(x[start:stop], self._weights, out=z)
-        z += self._bias
+        states = x[start:stop]
+        if self._dtype != states.dtype:
+            states = states.astype(self._dtype)
+        np.matmul(states, self._batch_weights, out=z)
+        z += self._batch_bias
         self._act(z, out=z)
-        np.matmul(z, self._out, out=out[start:stop])
+        if self._dtype == out.dtype:
+            np.matmul(z, self._batch_out, out=out[start:stop])
+        else:
+            out[start:stop] = z @ self._batch_out

@@ -61,3 +61,19 @@ def test_rebuilt_for_a_moved_goal(field):
     x = field.goal_ + 0.3
     assert close(FieldEvaluator(moved).one(x), moved(x))
     assert not close(FieldEvaluator(field).one(x), moved(x))
+
+
+@pytest.mark.parametrize('threads', [1, 2])
+def test_single_precision_batches_are_close(field, threads):
+    X = np.random.default_rng(7).normal(size=(20000, field.n_dims_)) * field.length_scale_
+    X += field.goal_
+    expected = field(X)
+    got = FieldEvaluator(field, threads=threads, batch_dtype=np.float32).batch(X)
+    assert got.dtype == np.float64
+    error = np.abs(got - expected).max() / np.abs(expected).max()
+    assert 1e-12 < error < 1e-5    # single precision: not exact, but ~1e-6
+
+
+def test_other_batch_precisions_are_refused(field):
+    with pytest.raises(ValueError, match='batch_dtype'):
+        FieldEvaluator(field, batch_dtype=np.float16)
