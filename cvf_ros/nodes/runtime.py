@@ -1,11 +1,21 @@
 """Start-up and clean shut-down shared by the node executables."""
 
+import faulthandler
 import functools
+import os
 import sys
+import threading
 from typing import Callable, Optional
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+# rclpy's destroy_node waits until no thread uses the node; a thread stuck in the middleware at
+# shut-down (seen in two teardowns of one full test run, not reproduced alone) would keep the
+# process alive after SIGINT. The state worth keeping is already on disk (models and
+# demonstrations are written atomically), so after this long the process reports the threads'
+# stacks and exits anyway.
+TEARDOWN_TIMEOUT_S = 5.0
 
 
 def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None) -> int:
@@ -43,13 +53,25 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
     except SystemExit as stop:
         code = stop.code if isinstance(stop.code, int) else 1
     finally:
+        watchdog = threading.Timer(TEARDOWN_TIMEOUT_S, _teardown_hung, args=(code,))
+        watchdog.daemon = True
+        watchdog.start()
         if node is not None:
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
+        watchdog.cancel()
     return code
+
+
+def _teardown_hung(code: int) -> None:
+    print(f'shut-down did not finish within {TEARDOWN_TIMEOUT_S:g} s; the threads were:',
+          file=sys.stderr, flush=True)
+    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def guarded(callback: Callable) -> Callable:
