@@ -5,16 +5,17 @@ import functools
 import os
 import sys
 import threading
+import time
 from typing import Callable, Optional
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-# rclpy's destroy_node waits until no thread uses the node; a thread stuck in the middleware at
-# shut-down (seen in two teardowns of one full test run, not reproduced alone) would keep the
-# process alive after SIGINT. The state worth keeping is already on disk (models and
-# demonstrations are written atomically), so after this long the process reports the threads'
-# stacks and exits anyway.
+# A node that does not exit within 10 s of SIGINT was seen three times in four full test runs
+# (not reproduced alone; no stack was captured): rclpy's destroy_node waits until no thread
+# uses the node, and interpreter exit joins leftover non-daemon threads. The state worth keeping
+# is already on disk (models and demonstrations are written atomically), so after this long the
+# process reports every thread's stack and exits anyway.
 TEARDOWN_TIMEOUT_S = 5.0
 
 
@@ -34,6 +35,10 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
         return 2
     node = None
     code = 0
+    exit_code = [0]     # what the watchdog exits with, kept up to date below
+    watchdog = threading.Thread(target=_exit_watchdog, daemon=True, name='exit_watchdog',
+                                args=(rclpy.get_default_context(), exit_code))
+    watchdog.start()
     try:
         node = make_node()
         executor = make_executor() if make_executor is not None else SingleThreadedExecutor()
@@ -53,25 +58,26 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
     except SystemExit as stop:
         code = stop.code if isinstance(stop.code, int) else 1
     finally:
-        watchdog = threading.Timer(TEARDOWN_TIMEOUT_S, _teardown_hung, args=(code,))
-        watchdog.daemon = True
-        watchdog.start()
+        exit_code[0] = code
         if node is not None:
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
-        watchdog.cancel()
     return code
 
 
-def _teardown_hung(code: int) -> None:
-    print(f'shut-down did not finish within {TEARDOWN_TIMEOUT_S:g} s; the threads were:',
-          file=sys.stderr, flush=True)
+def _exit_watchdog(context, exit_code: list) -> None:
+    """Once the context is shut down (SIGINT, or the end of run), allow the process 5 s."""
+    while context.ok():
+        time.sleep(0.5)
+    time.sleep(TEARDOWN_TIMEOUT_S)
+    print(f'shut-down did not finish within {TEARDOWN_TIMEOUT_S:g} s of the context going '
+          'down; the threads were:', file=sys.stderr, flush=True)
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     sys.stderr.flush()
-    os._exit(code)
+    os._exit(exit_code[0])
 
 
 def guarded(callback: Callable) -> Callable:
