@@ -70,6 +70,11 @@ class NormalisedData:
             raise ValueError('the demonstrations do not move away from the goal: '
                              'nothing to learn')
         extent = float(np.max(positions.max(axis=0) - positions.min(axis=0)))
+        motion = max(float(np.max(d.positions.max(axis=0) - d.positions.min(axis=0)))
+                     for d in demos)
+        if motion < 1e-9 * length_scale and extent >= 1e-9 * length_scale:
+            raise ValueError('no demonstration moves (each stays at one point): nothing to '
+                             'learn')
         if extent < 1e-9 * length_scale:
             raise ValueError(f'the goal is {length_scale / max(extent, 1e-300):.3g} times '
                              'farther from the demonstrations than they move: nothing to learn '

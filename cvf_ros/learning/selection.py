@@ -80,12 +80,18 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
             error = 0.0
             for G_i, h_i, yy_i in parts:
                 G_tr, h_tr, yy_tr = G_all - G_i, h_all - h_i, yy_all - yy_i
-                yy_tr = max(yy_tr, 1e-300)   # a fold of motionless samples: nothing to scale
-                q = np.linalg.solve(G_tr / yy_tr + reg * np.eye(len(h_tr)), h_tr / yy_tr)
+                if not yy_tr > 0:      # the other folds do not move: nothing to predict from
+                    error = np.inf
+                    break
+                try:
+                    q = np.linalg.solve(G_tr / yy_tr + reg * np.eye(len(h_tr)), h_tr / yy_tr)
+                except np.linalg.LinAlgError:      # degenerate folds: this setting loses
+                    error = np.inf
+                    break
                 error += max(q @ G_i @ q - 2 * h_i @ q + yy_i, 0.0)
             scores.append({'kernel': kernel, 'bandwidth': float(bandwidth),
                            'regularization': float(reg),
-                           'velocity_error': float(np.sqrt(error / yy_all))})
+                           'velocity_error': float(np.sqrt(error / max(yy_all, 1e-300)))})
     return scores
 
 
