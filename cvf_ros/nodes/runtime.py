@@ -11,11 +11,11 @@ from typing import Callable, Optional
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-# A node that does not exit within 10 s of SIGINT was seen three times in four full test runs
-# (not reproduced alone; no stack was captured): rclpy's destroy_node waits until no thread
-# uses the node, and interpreter exit joins leftover non-daemon threads. The state worth keeping
-# is already on disk (models and demonstrations are written atomically), so after this long the
-# process reports every thread's stack and exits anyway.
+SPIN_TIMEOUT_S = 0.2
+# A backstop: whatever still hangs 5 s after the context went down (rclpy's destroy_node waits
+# until no thread uses the node; interpreter exit joins non-daemon threads) gets every thread's
+# stack reported and the process exits anyway. The state worth keeping is already on disk
+# (models and demonstrations are written atomically).
 TEARDOWN_TIMEOUT_S = 5.0
 
 
@@ -44,7 +44,11 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
         executor = make_executor() if make_executor is not None else SingleThreadedExecutor()
         executor.add_node(node)
         try:
-            executor.spin()
+            # Not executor.spin(): it waits with no timeout, and a SIGINT whose wake-up lands
+            # while the executor builds its wait set is missed, so spin never returns (the
+            # stacks of a hung trainer showed it in wait_set.wait). A bounded wait re-checks.
+            while rclpy.ok():
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
         finally:
             executor.shutdown(timeout_sec=1.0)
     except (KeyboardInterrupt, ExternalShutdownException):
