@@ -97,25 +97,31 @@ class ConvergenceRegion:
     def __len__(self) -> int:
         return int(len(self.radii))
 
+    def _near(self, x: np.ndarray, reach: float) -> tuple:
+        """Return (indices (k,), distances (k,)) of the centres within ``reach`` of x."""
+        if self._tree is None:
+            return np.zeros(0, int), np.zeros(0)
+        near = np.asarray(self._tree.query_ball_point(x, reach), dtype=int)
+        return near, np.linalg.norm(self.centres[near] - x, axis=1)
+
     def depth(self, x: np.ndarray, grow: float = 0.0) -> float:
         """``max_i (radii_i + grow - |x - centres_i|)``: > 0 inside; -inf if none is near."""
-        if self._tree is None:
-            return -np.inf
-        near = self._tree.query_ball_point(x, self._max_radius + grow)
-        if not near:
-            return -np.inf
-        gaps = np.linalg.norm(self.centres[near] - x, axis=1)
-        return float(np.max(self.radii[near] + grow - gaps))
+        near, gaps = self._near(x, self._max_radius + grow)
+        return float(np.max(self.radii[near] + grow - gaps)) if len(near) else -np.inf
 
-    def relative_depth(self, x: np.ndarray) -> float:
-        """``max_i (1 - |x - centres_i| / radii_i)``: 1 at a centre, > 0 inside, -inf far."""
-        if self._tree is None:
-            return -np.inf
-        near = self._tree.query_ball_point(x, self._max_radius)
-        if not near:
-            return -np.inf
-        gaps = np.linalg.norm(self.centres[near] - x, axis=1)
-        return float(np.max(1.0 - gaps / self.radii[near]))
+    def deepest(self, x: np.ndarray) -> tuple:
+        """
+        Return ``(i, relative depth)`` of the ball x is relatively deepest in.
+
+        The relative depth ``1 - |x - centres_i| / radii_i`` is 1 at a centre, > 0 inside;
+        ``(-1, -inf)`` when no ball is near.
+        """
+        near, gaps = self._near(x, self._max_radius)
+        if not len(near):
+            return -1, -np.inf
+        relative = 1.0 - gaps / self.radii[near]
+        best = int(np.argmax(relative))
+        return int(near[best]), float(relative[best])
 
     def contains(self, x: np.ndarray, grow: float = 0.0) -> bool:
         """Whether the normalised state x (n,) is inside the (grown) region."""
@@ -225,17 +231,14 @@ def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
         # Roll out until the state is deep in a ball of the region (half its radius in), so
         # that every state within the final tube radius of it is inside that ball too.
         samples, stopped = _sample_rollout(derivatives.velocity, start,
-                                           lambda x: DEEP - max(region.relative_depth(x), -1.0),
+                                           lambda x: DEEP - max(region.deepest(x)[1], -1.0),
                                            horizon, spacing)
         if not stopped:
             continue
         stats['converged'] += 1
-        end = samples[-1]
-        near = region._tree.query_ball_point(end, region._max_radius)
-        gaps = np.linalg.norm(region.centres[near] - end, axis=1)
-        best = int(np.argmax(1.0 - gaps / region.radii[near]))
-        entry_depth = float(region.radii[near][best] - gaps[best])
-        owner = int(region.equilibrium[near][best])
+        best, relative = region.deepest(samples[-1])
+        entry_depth = relative * float(region.radii[best])    # absolute depth in that ball
+        owner = int(region.equilibrium[best])
         r = derivatives.certified_radii(samples, margin)
         rho = np.minimum.accumulate(r[::-1])[::-1] - 2.0 * spacing
         rho = np.minimum(rho, entry_depth)
