@@ -46,3 +46,6 @@ cvf_trainer:
     seed: 0
     # Retrain once at start-up, after loading the bags. Read-only.
     train_on_start: false
+    # Added to the nice value of every trainer thread at start-up (0-19), so fits yield the CPU
+    # to a control loop on the same machine; 0 = unchanged. Read-only.
+    niceness: 10

@@ -1,11 +1,12 @@
 """
-Control-loop benchmark: policy_node at 1 kHz under a 10 kHz pose flood and concurrent retrains.
+Control-loop benchmark: policy_node at 1 kHz fed 1 kHz poses while another process retrains.
 
-``python -m cvf_ros.nodes.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 10000]
-[--no-retrain] [--json OUT]`` starts, each as its own process over DDS (localhost): a
-``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node`` that this process
+``python -m cvf_ros.nodes.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 1000]
+[--no-retrain] [--trainer-niceness N] [--json OUT]`` starts, each as its own process over DDS
+(localhost): a ``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node`` that this process
 asks to ``~/retrain`` again and again (default settings, chosen from the data, so each retrain
-is a full model selection), and a flooder publishing poses at ``flood_hz``. It measures, on the
+is a full model selection), and a flooder publishing poses at ``flood_hz`` (1 kHz: a 1 kHz
+robot's pose stream; 10 kHz is the stress run of ``test_ros_load.py``). It measures, on the
 ``cmd_vel`` stream:
 
 - the achieved rate and the period error ``|stamp[i+1] - stamp[i] - 1 / rate_hz|`` (p50, p99,
@@ -111,8 +112,8 @@ def percentiles(values) -> dict:
             'max': float(values.max())}
 
 
-def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 10000.0,
-        retrain: bool = True, work_dir: str = '') -> dict:
+def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.0,
+        retrain: bool = True, work_dir: str = '', trainer_niceness: int = -1) -> dict:
     """Run the benchmark; return the figures (see the module docstring)."""
     import rclpy
     from cvf_ros.data.bags import write_path_bag
@@ -155,7 +156,9 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 10000
             [python, '-m', 'cvf_ros.nodes.trainer_node', '--ros-args',
              '-p', f"bag_paths:=['{bag}']", '-p', "dims:=['x', 'y']",
              # Its models go elsewhere: a swap would stop commands matching their poses.
-             '-r', 'model:=benchmark_trained_model'], env, logs['trainer'])
+             '-r', 'model:=benchmark_trained_model']
+            + (['-p', f'niceness:={int(trainer_niceness)}'] if trainer_niceness >= 0 else []),
+            env, logs['trainer'])
 
     context = Context()
     rclpy.init(context=context)
@@ -275,15 +278,18 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--duration', type=float, default=10.0, help='seconds of flood')
     parser.add_argument('--rate-hz', type=float, default=1000.0, help='policy rate_hz')
-    parser.add_argument('--flood-hz', type=float, default=10000.0, help='pose flood rate')
+    parser.add_argument('--flood-hz', type=float, default=1000.0, help='pose rate, Hz')
     parser.add_argument('--no-retrain', action='store_true', help='no concurrent retrain')
+    parser.add_argument('--trainer-niceness', type=int, default=-1,
+                        help="the trainer's niceness parameter (default: its own default)")
     parser.add_argument('--json', default='', help='also write the figures to this file')
     parser.add_argument('--flood', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--out', default='', help=argparse.SUPPRESS)
     args, _ros_args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     if args.flood:
         return flood(args.flood_hz, args.duration, args.out)
-    figures = run(args.duration, args.rate_hz, args.flood_hz, retrain=not args.no_retrain)
+    figures = run(args.duration, args.rate_hz, args.flood_hz, retrain=not args.no_retrain,
+                  trainer_niceness=args.trainer_niceness)
     print(report(figures))
     print(json.dumps(figures))
     if args.json:

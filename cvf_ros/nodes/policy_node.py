@@ -43,7 +43,7 @@ from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import (check_dims, message_to_field, pose_to_position,
                                        pose_to_vector, rollout_to_path, velocity_to_twist)
 from cvf_ros.nodes.params import declare_or_exit, Spec
-from cvf_ros.nodes.runtime import guarded, run
+from cvf_ros.nodes.runtime import event_executor_or_default, guarded, run
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -521,7 +521,7 @@ def rollout(field, x0: np.ndarray, horizon: float, steps: int, goal: np.ndarray,
 
 def main(args=None) -> int:
     """Run the cvf_policy node until shut down."""
-    return run(PolicyNode, args=args)
+    return run(PolicyNode, make_executor=event_executor_or_default, args=args)
 
 
 if __name__ == '__main__':

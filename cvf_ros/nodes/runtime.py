@@ -84,6 +84,52 @@ def _exit_watchdog(context, exit_code: list) -> None:
     os._exit(exit_code[0])
 
 
+def lower_priority(niceness: int) -> int:
+    """
+    Raise the nice value of every thread of this process by ``niceness``; return how many.
+
+    On Linux nice values are per thread and a new thread inherits its creator's, so the
+    existing threads (BLAS pool, DDS, watchdog) are set one by one, and the listing is
+    repeated until it shows no thread not yet set (a thread may be started meanwhile by one
+    not yet set). A thread that ends meanwhile is skipped.
+    """
+    if niceness <= 0:
+        return 0
+    target = min(19, os.getpriority(os.PRIO_PROCESS, 0) + int(niceness))
+    done = set()
+    for _ in range(10):
+        try:
+            tids = {int(tid) for tid in os.listdir('/proc/self/task')} - done
+        except OSError:          # no /proc: this thread only
+            tids = {0} - done
+        if not tids:
+            break
+        for tid in tids:
+            try:
+                if os.getpriority(os.PRIO_PROCESS, tid) < target:
+                    os.setpriority(os.PRIO_PROCESS, tid, target)
+            except OSError:
+                pass
+        done |= tids
+    return len(done)
+
+
+def event_executor_or_default():
+    """
+    Return rclpy's EventsExecutor where this rclpy has it, else a SingleThreadedExecutor.
+
+    The EventsExecutor waits and dispatches in C++, so a pose reaches its callback without a
+    pass of rclpy's Python wait-set loop holding the GIL the command thread needs. At 1 kHz
+    over DDS with a retrain in another process, pose-to-command p99 was 2.1-2.8 ms with it and
+    4.5-6.3 ms with the SingleThreadedExecutor (``loop_benchmark``, three 10 s runs each).
+    """
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:
+        return SingleThreadedExecutor()
+    return EventsExecutor()
+
+
 def guarded(callback: Callable) -> Callable:
     """
     Wrap a subscription or service callback of a node so that no exception escapes it.

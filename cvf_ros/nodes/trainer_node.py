@@ -38,7 +38,7 @@ from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.model_file import write_atomically
 from cvf_ros.nodes.conversions import path_to_arrays, pose_to_position, stamp_to_seconds
 from cvf_ros.nodes.params import declare_or_exit, Spec
-from cvf_ros.nodes.runtime import guarded, run
+from cvf_ros.nodes.runtime import guarded, lower_priority, run
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -103,6 +103,9 @@ PARAMETERS = (
          '-1 = random.', minimum=-1),
     Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
          read_only=True),
+    Spec('niceness', 10, 'Added to the nice value of every trainer thread at start-up, so fits '
+         'yield the CPU to a control loop on the same machine; 0 = unchanged.', minimum=0,
+         maximum=19, read_only=True),
 )
 
 
@@ -129,6 +132,8 @@ class TrainerNode(Node):
         self._retraining = threading.Lock()      # held while a fit runs
         self._field = None
         self._store = None
+        if self.params['niceness'] > 0:
+            lower_priority(self.params['niceness'])
         if self.params['data_dir']:
             self._store = DemonstrationStore(self.params['data_dir'])
         delay = os.environ.get(WRITE_DELAY_ENV, '')

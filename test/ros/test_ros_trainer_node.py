@@ -172,3 +172,32 @@ def test_recording_clear_and_failed_retrain(bed, tmp_path):
     assert not answer.success
     assert 'no demonstrations held' in answer.message and 'previous model kept' in answer.message
     assert open(model_path, 'rb').read() == before
+
+
+def _thread_nice_values(pid: int) -> dict:
+    """Nice value of every thread of process ``pid`` (field 19 of /proc/<pid>/task/*/stat)."""
+    values = {}
+    for tid in os.listdir(f'/proc/{pid}/task'):
+        try:
+            with open(f'/proc/{pid}/task/{tid}/stat') as handle:
+                stat = handle.read()
+        except OSError:          # the thread just ended
+            continue
+        values[int(tid)] = int(stat.rsplit(')', 1)[1].split()[16])
+    return values
+
+
+def test_fits_run_with_the_niceness_on_every_thread(bed, tmp_path):
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    if base + 7 > 19:
+        pytest.skip('this test process is already too nice')
+    bag = write_path_bag(tmp_path / 'paths', '/demonstrations', synthetic_demonstrations(),
+                         dims=('x', 'y'))
+    trainer = bed.start('trainer_node', bag_paths=[str(bag)], dims=['x', 'y'], niceness=7,
+                        **QUICK)
+    answer = bed.call(Trigger, '/cvf_trainer/retrain')
+    assert answer.success, answer.message
+    values = _thread_nice_values(trainer.proc.pid)
+    # The BLAS pool, DDS threads, executor workers and the fitting thread all yield the CPU.
+    assert len(values) > 3
+    assert set(values.values()) == {base + 7}, values
