@@ -62,7 +62,7 @@ class ContractingVectorField:
         move every second demonstration sample among the contraction points by up to this
         distance (units of the RMS distance to the goal), so that contraction is also imposed
         near the demonstrations; 0 (default) = at the samples. Not the default: 0.1 changed
-        the LASA test errors by +18% (Angle), +45% (CShape), -24% (GShape), +3% (JShape_2):
+        the LASA test errors (fitting all samples) by +18% (Angle), +45% (CShape), -24% (GShape), +3% (JShape_2):
         the field must then also contract where the demonstrations' velocities disagree.
     seed
         seed of the random features and of the contraction point sample.
@@ -85,10 +85,11 @@ class ContractingVectorField:
         start before the correction may apply, in mean demonstration durations.
     average
         fit the phase-aligned average of the demonstrations instead of all their
-        samples (as the paper does): True, False (default), or 'auto' = when every
+        samples (as the paper does): True, False, or 'auto' (default) = when every
         demonstration stays within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to
-        the goal) of the average, i.e. when they repeat one motion. Not the default: on
-        the paper's four LASA shapes it gave a mean test error of 8.2 mm against 6.1 mm.
+        the goal) of the average, i.e. when they repeat one motion (27 of the 30 LASA shapes;
+        not Multi_Models_1, heee, or demonstrations from different places). The individual
+        demonstrations then validate the settings.
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -106,7 +107,7 @@ class ContractingVectorField:
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
                  slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
-                 trust_time: float = DEFAULT_TRUST_TIME, average=False,
+                 trust_time: float = DEFAULT_TRUST_TIME, average='auto',
                  tube_radius: float = 0.0, progress=None):
         self.kernel = kernel
         self.n_features = n_features

@@ -7,7 +7,8 @@ grids are the same for every shape and unit:
 1. Regularization, per kernel and bandwidth, by leave-one-demonstration-out velocity error of
    the regularised least squares. Each demonstration's normal equations are computed once per
    bandwidth, so every fold and every lambda costs one small linear solve; with a single
-   demonstration, its two halves (alternate samples) are the folds.
+   demonstration, its two halves (alternate samples) are the folds. A fit to the
+   demonstrations' average is scored on the demonstrations instead.
 2. Kernel and bandwidth by rollouts: each stage-1 winner is fitted with the contraction
    constraints (a smaller constraint sample and a looser tolerance than the final fit, the
    estimator's solver) and
@@ -69,6 +70,9 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
                                           bandwidth, seed)
         fmap = RandomFeatureMap(kernel, omega, phase)
         basis = fmap.equilibrium_basis(equilibria)
+        if data.validation is not None:
+            scores.extend(_scores_on_validation(data, fmap, basis, kernel, bandwidth, regs))
+            continue
         parts = []
         for g in groups:
             G, h, yy = fmap.normal_equations(data.positions[g], data.velocities[g])
@@ -92,6 +96,32 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
             scores.append({'kernel': kernel, 'bandwidth': float(bandwidth),
                            'regularization': float(reg),
                            'velocity_error': float(np.sqrt(error / max(yy_all, 1e-300)))})
+    return scores
+
+
+def _scores_on_validation(data, fmap, basis, kernel, bandwidth, regs) -> list:
+    """Stage 1 for a fit to the demonstrations' average: velocity error on the demonstrations.
+
+    Alternate samples of one smooth trajectory are near copies of each other, so holding half
+    of them out always favours the smallest lambda; the demonstrations the average was made of
+    are data that fit never sees.
+    """
+    G, h, yy = fmap.normal_equations(data.positions, data.velocities)
+    G, h = basis.T @ G @ basis, basis.T @ h
+    v = data.validation
+    G_v, h_v, yy_v = fmap.normal_equations(v.positions[::STAGE1_STRIDE],
+                                           v.velocities[::STAGE1_STRIDE])
+    G_v, h_v = basis.T @ G_v @ basis, basis.T @ h_v
+    scores = []
+    for reg in regs:
+        try:
+            q = np.linalg.solve(G / yy + reg * np.eye(len(h)), h / yy)
+            error = max(q @ G_v @ q - 2 * h_v @ q + yy_v, 0.0)
+        except np.linalg.LinAlgError:
+            error = np.inf
+        scores.append({'kernel': kernel, 'bandwidth': float(bandwidth),
+                       'regularization': float(reg),
+                       'velocity_error': float(np.sqrt(error / max(yy_v, 1e-300)))})
     return scores
 
 

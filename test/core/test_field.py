@@ -81,10 +81,11 @@ def test_potential_refused_for_separable_kernel():
         field.potential(np.zeros(2))
 
 
-@pytest.mark.parametrize('points,rtol', [(0, 1e-9), (60, 1e-2)])
+@pytest.mark.parametrize('points,rtol', [(0, 1e-9), (60, 1e-3)])
 def test_units_do_not_matter(points, rtol):
-    # Exact for the closed-form fit; up to the solver's tolerance with the cone program.
-    settings = dict(FIXED, n_contraction_points=points)
+    # Exact for the closed-form fit; up to the solver's tolerance with the cone program (at the
+    # default 1e-4 the two solves of the averaged demonstrations differ by up to 2%).
+    settings = dict(FIXED, n_contraction_points=points, solver_eps=1e-6)
     mm = ContractingVectorField(kernel='curl_free', **settings).fit(curved_demos(scale=1000.0))
     m = ContractingVectorField(kernel='curl_free', **settings).fit(curved_demos(scale=1.0))
     x = np.array([0.5, 0.3])

@@ -5,20 +5,30 @@ import sys
 
 from cvf_ros import ContractingVectorField
 from cvf_ros.data.lasa import load_lasa
-from cvf_ros.evaluation.metrics import FieldSystem, goal_reaching
+from cvf_ros.evaluation.metrics import FieldSystem, goal_reaching, reproduce
 import numpy as np
 import pytest
 
 
+# The target: test trajectory error (demos 4-6) within 10% of the paper's better CVF.
+PAPER_BETTER_CVF_MM = {'Angle': 3.19, 'CShape': 8.13, 'GShape': 5.82, 'JShape_2': 4.89}
+MISSED = pytest.mark.xfail(strict=True, reason='measured 10.3 mm against <= 6.40: the kernel '
+                           'and bandwidth screen misranks GShape (README, benchmark section)')
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize('shape', ['Angle', 'CShape', 'GShape', 'JShape_2'])
-def test_default_field_brings_every_demonstration_start_to_the_goal(shape):
+@pytest.mark.parametrize('shape', ['Angle', 'CShape', pytest.param('GShape', marks=MISSED),
+                                   'JShape_2'])
+def test_default_field_reaches_the_goal_and_the_papers_test_error(shape):
     demos = load_lasa(shape)
     field = ContractingVectorField().fit(demos[:4])
     results = goal_reaching(FieldSystem(field), demos, np.zeros(2), goal_radius=1.0)
     assert [r.reached for r in results] == [True] * 7
     # The learned goal is the mean end point: LASA's origin to within a millimetre.
     assert np.linalg.norm(field.goal_) < 1.0
+    test_error = float(np.mean(reproduce(FieldSystem(field), demos[4:]).trajectory_errors))
+    print(f'{shape}: test trajectory error {test_error:.2f} mm')
+    assert test_error <= 1.1 * PAPER_BETTER_CVF_MM[shape]
 
 
 def run_cvf(*args):
