@@ -62,8 +62,9 @@ class ContractingVectorField:
         move every second demonstration sample among the contraction points by up to this
         distance (units of the RMS distance to the goal), so that contraction is also imposed
         near the demonstrations; 0 (default) = at the samples. Not the default: 0.1 changed
-        the LASA test errors (fitting all samples) by +18% (Angle), +45% (CShape), -24% (GShape), +3% (JShape_2):
-        the field must then also contract where the demonstrations' velocities disagree.
+        the LASA test errors (fitting all samples) by +18% (Angle), +45% (CShape), -24%
+        (GShape), +3% (JShape_2): the field must then also contract where the
+        demonstrations' velocities disagree.
     seed
         seed of the random features and of the contraction point sample.
     slack_penalty

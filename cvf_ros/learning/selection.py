@@ -100,7 +100,8 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
 
 
 def _scores_on_validation(data, fmap, basis, kernel, bandwidth, regs) -> list:
-    """Stage 1 for a fit to the demonstrations' average: velocity error on the demonstrations.
+    """
+    Stage 1 for a fit to the demonstrations' average: velocity error on the demonstrations.
 
     Alternate samples of one smooth trajectory are near copies of each other, so holding half
     of them out always favours the smallest lambda; the demonstrations the average was made of

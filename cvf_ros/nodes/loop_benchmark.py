@@ -3,11 +3,11 @@ Control-loop benchmark: policy_node at 1 kHz fed 1 kHz poses while another proce
 
 ``python -m cvf_ros.nodes.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 1000]
 [--no-retrain] [--trainer-niceness N] [--json OUT]`` starts, each as its own process over DDS
-(localhost): a ``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node`` that this process
-asks to ``~/retrain`` again and again (default settings, chosen from the data, so each retrain
-is a full model selection), and a flooder publishing poses at ``flood_hz`` (1 kHz: a 1 kHz
-robot's pose stream; 10 kHz is the stress run of ``test_ros_load.py``). It measures, on the
-``cmd_vel`` stream:
+(localhost): a ``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node``
+that this process asks to ``~/retrain`` again and again (default settings, chosen from the
+data, so each retrain is a full model selection), and a flooder publishing poses at
+``flood_hz`` (1 kHz: a 1 kHz robot's pose stream; 10 kHz is the stress run of
+``test_ros_load.py``). It measures, on the ``cmd_vel`` stream:
 
 - the achieved rate and the period error ``|stamp[i+1] - stamp[i] - 1 / rate_hz|`` (p50, p99,
   max), from the command stamps the policy writes at each tick;

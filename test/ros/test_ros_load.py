@@ -3,7 +3,8 @@ Load test: policy_node at 1 kHz with a 10 kHz pose flood and retrains in another
 
 Runs the control-loop benchmark (``python -m cvf_ros.nodes.loop_benchmark --flood-hz 10000``,
 ten times a 1 kHz robot's pose rate) for a few seconds and prints its figures. This machine has
-2 shared cores, so the asserts are only a generous floor (the figures themselves are the benchmark's output, not a timed assert).
+2 shared cores, so the asserts are only a generous floor (the figures themselves are the
+benchmark's output, not a timed assert).
 """
 
 import json
