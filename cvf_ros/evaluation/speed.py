@@ -26,6 +26,8 @@ import resource
 import time
 
 from cvf_ros.data.lasa import load_lasa
+from cvf_ros.learning.averaging import average_demonstration
+from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.field import ContractingVectorField
@@ -76,17 +78,24 @@ def naive_cvxpy_fit(demos, kernel='curl_free', n_features=200, bandwidth=0.3, re
     return problem.status
 
 
-def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, **settings):
+def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, average=False,
+                    **settings):
     """
     One constrained fit as ``ContractingVectorField.fit`` does it, without the extras.
 
     Normalisation, contraction points and ``fit_normalised``; no selection, no certification.
-    Returns the fit dict of ``fit_normalised``.
+    ``average``: fit the demonstrations' phase-aligned average (what ``cvf train`` fits when
+    they repeat one motion) instead of all their samples. Returns the fit dict of
+    ``fit_normalised``.
     """
     s = dict(TRAINING, **settings)
     n = demos[0].n_dims
     goal = np.mean([d.positions[-1] for d in demos], axis=0)
     data = NormalisedData.from_demonstrations(demos, goal)
+    if average:
+        times, positions = average_demonstration(demos)
+        data = NormalisedData.from_demonstrations([Demonstration(positions, times)], goal,
+                                                  (data.length_scale, data.time_scale))
     points = data.contraction_points(s['n_contraction_points'], np.random.default_rng(seed))
     return fit_normalised(data, np.zeros((1, n)), points, s['kernel'], s['n_features'],
                           s['bandwidth'], s['regularization'], 0.1, seed, solver=solver,
@@ -108,6 +117,14 @@ def training_speed(progress=print, repeat=3) -> dict:
                  f'{r["solver_status"]}, fit error {r["fit_error"]:.4f}, max eig(Sym J) '
                  f'{r["max_constraint_eigenvalue"]:+.4f} (tau 0.1), max slack '
                  f'{r["max_slack"]:.1e}')
+    for solver in ('scs', 'clarabel'):
+        seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver, average=True),
+                              repeat=repeat)
+        r = fit['report']
+        out[f'average_{solver}'] = {'fit_seconds': seconds, 'iterations': r['solver_iterations'],
+                                    'status': r['solver_status']}
+        progress(f'fit of their average ({solver}): {seconds:.3f} s, '
+                 f'{r["solver_iterations"]} iterations, {r["solver_status"]}')
     estimator, _ = _timed(lambda: ContractingVectorField(**TRAINING).fit(demos))
     progress(f'ContractingVectorField.fit (fit and what the estimator adds): {estimator:.3f} s')
     select, field = _timed(lambda: ContractingVectorField(n_features=200).fit(demos))
@@ -285,6 +302,12 @@ def format_table(results) -> str:
              f'| LASA fit, Clarabel | {t["fit_clarabel_seconds"]:.3f} s, '
              f'{t["clarabel"]["iterations"]} it | naive cvxpy {t["naive_cvxpy_seconds"]:.1f} s '
              f'| {t["speedup_clarabel_vs_naive"]:.0f}x | <= 0.5 s, >= 10x |',
+             f'| LASA fit of the average (what cvf train fits), SCS / Clarabel | '
+             f'{t["average_scs"]["fit_seconds"]:.3f} s, {t["average_scs"]["iterations"]} it / '
+             f'{t["average_clarabel"]["fit_seconds"]:.3f} s, '
+             f'{t["average_clarabel"]["iterations"]} it | all samples, SCS '
+             f'{t["fit_seconds"]:.3f} s | '
+             f'{t["average_scs"]["fit_seconds"] / t["fit_seconds"]:.1f}x the time | |',
              f'| estimator fit (incl. extras) | {t["estimator_fit_seconds"]:.3f} s | paper '
              f'{PAPER_TRAINING_SECONDS[0]}-{PAPER_TRAINING_SECONDS[1]} s | '
              f'{PAPER_TRAINING_SECONDS[0] / t["estimator_fit_seconds"]:.0f}x | |',
