@@ -31,11 +31,12 @@ def test_sim_integrates_commands_and_resets(bed):
     assert first.header.frame_id == 'world'
     assert first.pose.orientation.w == 1.0
 
-    # Publishing rate over 20 periods of publisher stamps once running (the first poses, while
-    # the new process still settles, once measured 64 Hz in a full run).
-    bed.wait_for(lambda: len(poses) > 60, 30.0, '60 poses from cvf_sim')
-    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in poses[40:61]]
-    rate = 20 / (stamps[-1] - stamps[0])
+    # Publishing rate over 200 periods of publisher stamps once running: over the first poses
+    # (a process still settling) or over 20 periods, one stall of the shared machine (~0.1 s)
+    # measured 64 and 69 Hz in full runs.
+    bed.wait_for(lambda: len(poses) > 240, 30.0, '240 poses from cvf_sim')
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in poses[40:241]]
+    rate = 200 / (stamps[-1] - stamps[0])
     assert 80.0 < rate < 120.0, f'pose rate {rate:.1f} Hz, expected about 100'
 
     cmd = bed.publisher(TwistStamped, 'cmd_vel')
