@@ -22,6 +22,10 @@ import numpy as np
 
 FORMAT_VERSION = 1
 MAGIC = 'cvf_ros.ContractingVectorField'
+# Refused before anything is decompressed: a few KB of deflated zeros can claim gigabytes
+# (a "zip bomb" on the model topic would otherwise exhaust a policy's memory). A 2-D LASA model
+# is about 70 KB, n = 32 with D = 300 under 1 MB.
+MAX_EXPANDED_BYTES = 64 * 2 ** 20
 
 # name -> number of dimensions; shapes are cross-checked against the metadata on load.
 ARRAYS = {
@@ -62,6 +66,14 @@ def decode(data: bytes) -> tuple:
     data = bytes(data)
     if not data:
         raise ModelFileError('model data is empty')
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as members:
+            expanded = sum(info.file_size for info in members.infolist())
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as error:
+        raise ModelFileError(f'corrupt or truncated model data: {error}') from None
+    if expanded > MAX_EXPANDED_BYTES:
+        raise ModelFileError(f'model data would expand to {expanded} bytes, more than the '
+                             f'{MAX_EXPANDED_BYTES} a model file may hold: refused')
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as archive:
             names = set(archive.files)

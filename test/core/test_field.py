@@ -4,7 +4,7 @@ import io
 
 from conftest import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
-from cvf_ros.learning.model_file import ModelFileError
+from cvf_ros.learning.model_file import MAX_EXPANDED_BYTES, ModelFileError
 import numpy as np
 import pytest
 
@@ -130,6 +130,25 @@ def test_corrupt_truncated_and_foreign_model_files_are_refused(fitted, tmp_path)
         ContractingVectorField.from_bytes(buffer.getvalue())
     with pytest.raises(ModelFileError, match='no model file'):
         ContractingVectorField.load(str(tmp_path / 'missing.npz'))
+
+
+def test_a_model_blob_that_would_expand_beyond_the_cap_is_refused(fitted):
+    field, _ = fitted
+    with np.load(io.BytesIO(field.to_bytes()), allow_pickle=False) as archive:
+        arrays = {k: archive[k] for k in archive.files}
+    arrays['theta'] = np.zeros(MAX_EXPANDED_BYTES // 8 + 1)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    bomb = buffer.getvalue()
+    assert len(bomb) < 1e6                 # 64 MB of zeros deflate to well under 1 MB
+    with pytest.raises(ModelFileError, match='would expand to .* refused'):
+        ContractingVectorField.from_bytes(bomb)
+    # A compressed file of normal size is still read.
+    arrays['theta'] = field.theta_
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    again = ContractingVectorField.from_bytes(buffer.getvalue())
+    assert np.array_equal(again(field.goal_ + 0.1), field(field.goal_ + 0.1))
 
 
 def test_plain_regression_has_no_constraints():
