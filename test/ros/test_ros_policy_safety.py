@@ -63,6 +63,16 @@ def other_version(blob: bytes) -> bytes:
     return buffer.getvalue()
 
 
+def zip_bomb(blob: bytes) -> bytes:
+    """The model with theta replaced by 64 MB of zeros, deflated to well under 1 MB."""
+    with np.load(io.BytesIO(blob), allow_pickle=False) as archive:
+        arrays = {k: archive[k] for k in archive.files}
+    arrays['theta'] = np.zeros(model_file.MAX_EXPANDED_BYTES // 8 + 1)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
 def three_d_field(annotate: bool):
     demos = [Demonstration(np.c_[d.positions, 0.5 * d.positions[:, 0]], d.times)
              for d in synthetic_demonstrations()]
@@ -121,6 +131,7 @@ def test_bad_models_poses_and_goals_are_refused_with_their_reason(bed, fields):
          "the model has 3 dimensions, dims is ['x', 'y']"),
         ('other frame', fit_test_field(frame_id='map').to_bytes(),
          "the model was trained in frame 'map', this node commands in frame 'world'"),
+        ('zip bomb', zip_bomb(blob), 'refused'),
     ]
     model_pub = bed.publisher(UInt8MultiArray, 'model', LATCHED)
     bed.wait_for_subscribers(model_pub)
