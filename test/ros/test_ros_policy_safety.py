@@ -64,7 +64,7 @@ def other_version(blob: bytes) -> bytes:
 
 
 def zip_bomb(blob: bytes) -> bytes:
-    """The model with theta replaced by 64 MB of zeros, deflated to well under 1 MB."""
+    """Return the model with theta replaced by 64 MB of zeros, deflated to under 1 MB."""
     with np.load(io.BytesIO(blob), allow_pickle=False) as archive:
         arrays = {k: archive[k] for k in archive.files}
     arrays['theta'] = np.zeros(model_file.MAX_EXPANDED_BYTES // 8 + 1)
