@@ -3,6 +3,7 @@
 import faulthandler
 import functools
 import os
+import signal
 import sys
 import threading
 import time
@@ -10,9 +11,10 @@ from typing import Callable, Optional
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 
 SPIN_TIMEOUT_S = 0.2
-# A backstop: whatever still hangs 5 s after the context went down (rclpy's destroy_node waits
+# A backstop: whatever still hangs 5 s after the stop request (rclpy's destroy_node waits
 # until no thread uses the node; interpreter exit joins non-daemon threads) gets every thread's
 # stack reported and the process exits anyway. The state worth keeping is already on disk
 # (models and demonstrations are written atomically).
@@ -28,8 +30,19 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
     :param args: ROS command-line arguments, default ``sys.argv``.
     :returns: 0 after a requested shut-down, the SystemExit code of a refused start-up.
     """
+    # A crash in native code (rclpy, DDS) then leaves every thread's Python stack in the log.
+    faulthandler.enable(all_threads=True)
+    # SIGINT and SIGTERM only set this flag, which the spinning thread reads between bounded
+    # waits and then tears down by itself. rclpy's own handlers shut the context down from
+    # rclpy's signal thread while the spinning thread destroys the executor's SIGINT guard
+    # condition: 1 stop in about 120 segfaulted there (faulthandler:
+    # SignalHandlerGuardCondition.destroy called from Executor.shutdown).
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
     try:
-        rclpy.init(args=sys.argv if args is None else args)
+        rclpy.init(args=sys.argv if args is None else args,
+                   signal_handler_options=SignalHandlerOptions.NO)
     except Exception as error:   # e.g. a -p override rcl cannot parse
         print(f'cannot start: {error}', file=sys.stderr)
         return 2
@@ -37,48 +50,48 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
     code = 0
     exit_code = [0]     # what the watchdog exits with, kept up to date below
     watchdog = threading.Thread(target=_exit_watchdog, daemon=True, name='exit_watchdog',
-                                args=(rclpy.get_default_context(), exit_code))
+                                args=(rclpy.get_default_context(), stop, exit_code))
     watchdog.start()
     try:
         node = make_node()
         executor = make_executor() if make_executor is not None else SingleThreadedExecutor()
         executor.add_node(node)
         try:
-            # Not executor.spin(): it waits with no timeout, and a SIGINT whose wake-up lands
-            # while the executor builds its wait set is missed, so spin never returns (the
-            # stacks of a hung trainer showed it in wait_set.wait). A bounded wait re-checks.
-            while rclpy.ok():
+            # Not executor.spin(): it waits with no timeout; a bounded wait re-checks the flag.
+            while rclpy.ok() and not stop.is_set():
                 executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
         finally:
+            _close(node)
             executor.shutdown(timeout_sec=1.0)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # the normal way to stop a node
-    except Exception:
-        # SIGINT shuts the context down from rclpy's signal handler; an executor that was
-        # building its wait set at that moment raises RCLError ("the given context is not
-        # valid") instead of ExternalShutdownException. That is still a requested stop.
-        if rclpy.ok():
-            raise
-    except SystemExit as stop:
-        code = stop.code if isinstance(stop.code, int) else 1
+        pass  # a stop before the handlers were in place, or the context shut down elsewhere
+    except SystemExit as stop_code:
+        code = stop_code.code if isinstance(stop_code.code, int) else 1
     finally:
         exit_code[0] = code
+        stop.set()
         if node is not None:
-            close = getattr(node, 'close', None)
-            if close is not None:
-                close()
+            _close(node)
             node.destroy_node()
         rclpy.try_shutdown()
     return code
 
 
-def _exit_watchdog(context, exit_code: list) -> None:
-    """Once the context is shut down (SIGINT, or the end of run), allow the process 5 s."""
-    while context.ok():
+def _close(node) -> None:
+    """Call the node's ``close()`` (stop its own threads) once, if it has one."""
+    close = getattr(node, 'close', None)
+    if close is not None and not getattr(node, '_cvf_closed', False):
+        node._cvf_closed = True
+        close()
+
+
+def _exit_watchdog(context, stop: threading.Event, exit_code: list) -> None:
+    """Once a stop is requested (or the context is down), allow the process 5 s."""
+    while context.ok() and not stop.is_set():
         time.sleep(0.5)
     time.sleep(TEARDOWN_TIMEOUT_S)
-    print(f'shut-down did not finish within {TEARDOWN_TIMEOUT_S:g} s of the context going '
-          'down; the threads were:', file=sys.stderr, flush=True)
+    print(f'shut-down did not finish within {TEARDOWN_TIMEOUT_S:g} s of the stop request; '
+          'the threads were:', file=sys.stderr, flush=True)
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     sys.stderr.flush()
     os._exit(exit_code[0])
