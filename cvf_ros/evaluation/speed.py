@@ -26,8 +26,6 @@ import resource
 import time
 
 from cvf_ros.data.lasa import load_lasa
-from cvf_ros.learning.averaging import average_demonstration
-from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.field import ContractingVectorField
@@ -93,9 +91,7 @@ def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, aver
     goal = np.mean([d.positions[-1] for d in demos], axis=0)
     data = NormalisedData.from_demonstrations(demos, goal)
     if average:
-        times, positions = average_demonstration(demos)
-        data = NormalisedData.from_demonstrations([Demonstration(positions, times)], goal,
-                                                  (data.length_scale, data.time_scale))
+        data = data.averaged(demos)
     points = data.contraction_points(s['n_contraction_points'], np.random.default_rng(seed))
     return fit_normalised(data, np.zeros((1, n)), points, s['kernel'], s['n_features'],
                           s['bandwidth'], s['regularization'], 0.1, seed, solver=solver,

@@ -19,11 +19,11 @@ import time
 from typing import Optional
 
 from cvf_ros.learning import model_file
-from cvf_ros.learning.averaging import average_demonstration, worst_spread
+from cvf_ros.learning.averaging import worst_spread
 from cvf_ros.learning.cone_program import is_solved, SolverError
 from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAULT_RATE,
                                           DEFAULT_TRUST_TIME, GlobalField, region_starts)
-from cvf_ros.learning.demonstrations import Demonstration, validate_demonstrations
+from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, NormalisedData
 import numpy as np
@@ -202,14 +202,9 @@ class ContractingVectorField:
             self.average == 'auto' and spread <= AVERAGE_SPREAD))
         demo_starts = np.array([data.positions[s.start] for s in data.demo_slices])
         if averaged:
-            times, positions = average_demonstration(demos)
             self._say(f'fitting the average of {len(demos)} demonstrations (worst spread '
                       f'{spread:.2f})')
-            everything = data
-            data = NormalisedData.from_demonstrations(
-                [Demonstration(positions, times, name='average')], goal,
-                (everything.length_scale, everything.time_scale))
-            data.validation = everything
+            data = data.averaged(demos)
         eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
         rng = np.random.default_rng(self.seed)
         points = data.contraction_points(int(self.n_contraction_points), rng,

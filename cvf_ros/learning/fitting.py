@@ -5,9 +5,11 @@ One constrained fit in normalised coordinates: the data, the contraction points,
 and calls ``fit_normalised`` once per setting tried (``selection.py``) and for the final fit.
 """
 
+from cvf_ros.learning.averaging import average_demonstration
 from cvf_ros.learning.cone_program import (ContractionProblem, LowRankJacobians,
                                            solve_clarabel, solve_closed_form, solve_cvxpy,
                                            solve_scs)
+from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 import numpy as np
 
@@ -102,6 +104,19 @@ class NormalisedData:
         return NormalisedData(np.vstack(pos), np.vstack(vel), slices,
                               [self.times[i] for i in keep], self.goal, self.length_scale,
                               self.time_scale)
+
+    def averaged(self, demos) -> 'NormalisedData':
+        """
+        Return the phase-aligned average of ``demos`` (those these data hold), same scales.
+
+        Its ``validation`` is these data: the demonstrations selection scores against.
+        """
+        times, positions = average_demonstration(demos)
+        average = NormalisedData.from_demonstrations(
+            [Demonstration(positions, times, name='average')], self.goal,
+            (self.length_scale, self.time_scale))
+        average.validation = self
+        return average
 
     def contraction_points(self, count: int, rng, tube_radius: float = 0.0) -> np.ndarray:
         """

@@ -55,7 +55,15 @@ def rollout_error(field, start, positions, times) -> float:
 
 
 def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, seed) -> list:
-    """Stage 1: held-out relative velocity error for each (bandwidth, lambda)."""
+    """
+    Stage 1: held-out relative velocity error for each (bandwidth, lambda).
+
+    Folds are the demonstrations (leave one out); a single demonstration is split into its
+    alternate samples. A fit to the demonstrations' average (``data.validation`` set) is
+    scored on the demonstrations instead: alternate samples of one smooth curve are near
+    copies of each other, so holding half of them out always favours the smallest lambda,
+    whereas the demonstrations the average was made of are data that fit never sees.
+    """
     from cvf_ros.learning.fitting import scalar_features
 
     n = data.positions.shape[1]
@@ -70,60 +78,45 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
                                           bandwidth, seed)
         fmap = RandomFeatureMap(kernel, omega, phase)
         basis = fmap.equilibrium_basis(equilibria)
+
+        def projected(x, v):
+            G, h, yy = fmap.normal_equations(x, v)
+            return basis.T @ G @ basis, basis.T @ h, yy
+
         if data.validation is not None:
-            scores.extend(_scores_on_validation(data, fmap, basis, kernel, bandwidth, regs))
-            continue
-        parts = []
-        for g in groups:
-            G, h, yy = fmap.normal_equations(data.positions[g], data.velocities[g])
-            parts.append((basis.T @ G @ basis, basis.T @ h, yy))
-        G_all = sum(p[0] for p in parts)
-        h_all = sum(p[1] for p in parts)
-        yy_all = sum(p[2] for p in parts)
+            v = data.validation
+            # (train, test) normal equations of the one split: the average against the demos.
+            splits = [(projected(data.positions, data.velocities),
+                       projected(v.positions[::STAGE1_STRIDE], v.velocities[::STAGE1_STRIDE]))]
+        else:
+            parts = [projected(data.positions[g], data.velocities[g]) for g in groups]
+            total = tuple(sum(p[k] for p in parts) for k in range(3))
+            splits = [(tuple(a - b for a, b in zip(total, part)), part) for part in parts]
+        tested = sum(test[2] for _, test in splits)
         for reg in regs:
-            error = 0.0
-            for G_i, h_i, yy_i in parts:
-                G_tr, h_tr, yy_tr = G_all - G_i, h_all - h_i, yy_all - yy_i
-                if not yy_tr > 0:      # the other folds do not move: nothing to predict from
-                    error = np.inf
-                    break
-                try:
-                    q = np.linalg.solve(G_tr / yy_tr + reg * np.eye(len(h_tr)), h_tr / yy_tr)
-                except np.linalg.LinAlgError:      # degenerate folds: this setting loses
-                    error = np.inf
-                    break
-                error += max(q @ G_i @ q - 2 * h_i @ q + yy_i, 0.0)
+            error = sum(_held_out_error(train, test, reg) for train, test in splits)
             scores.append({'kernel': kernel, 'bandwidth': float(bandwidth),
                            'regularization': float(reg),
-                           'velocity_error': float(np.sqrt(error / max(yy_all, 1e-300)))})
+                           'velocity_error': float(np.sqrt(error / max(tested, 1e-300)))})
     return scores
 
 
-def _scores_on_validation(data, fmap, basis, kernel, bandwidth, regs) -> list:
+def _held_out_error(train: tuple, test: tuple, reg: float) -> float:
     """
-    Stage 1 for a fit to the demonstrations' average: velocity error on the demonstrations.
+    Squared velocity error on ``test`` of the ridge fit to ``train``; inf if that is degenerate.
 
-    Alternate samples of one smooth trajectory are near copies of each other, so holding half
-    of them out always favours the smallest lambda; the demonstrations the average was made of
-    are data that fit never sees.
+    Both are projected normal equations ``(G, h, yy)``; lambda is relative to ``train``'s
+    mean squared velocity, as in ``fit_normalised``.
     """
-    G, h, yy = fmap.normal_equations(data.positions, data.velocities)
-    G, h = basis.T @ G @ basis, basis.T @ h
-    v = data.validation
-    G_v, h_v, yy_v = fmap.normal_equations(v.positions[::STAGE1_STRIDE],
-                                           v.velocities[::STAGE1_STRIDE])
-    G_v, h_v = basis.T @ G_v @ basis, basis.T @ h_v
-    scores = []
-    for reg in regs:
-        try:
-            q = np.linalg.solve(G / yy + reg * np.eye(len(h)), h / yy)
-            error = max(q @ G_v @ q - 2 * h_v @ q + yy_v, 0.0)
-        except np.linalg.LinAlgError:
-            error = np.inf
-        scores.append({'kernel': kernel, 'bandwidth': float(bandwidth),
-                       'regularization': float(reg),
-                       'velocity_error': float(np.sqrt(error / max(yy_v, 1e-300)))})
-    return scores
+    G, h, yy = train
+    G_t, h_t, yy_t = test
+    if not yy > 0:      # the training part does not move: nothing to predict from
+        return np.inf
+    try:
+        q = np.linalg.solve(G / yy + reg * np.eye(len(h)), h / yy)
+    except np.linalg.LinAlgError:      # degenerate folds: this setting loses
+        return np.inf
+    return max(q @ G_t @ q - 2 * h_t @ q + yy_t, 0.0)
 
 
 def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
@@ -165,21 +158,19 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
         scored = data.validation if data.validation is not None else data
-        held_out = list(range(scored.n_demos))
-        train = data
         rng = np.random.default_rng(estimator.seed)
-        screen_points = train.contraction_points(min(SCREEN_POINTS, len(points)), rng,
-                                                 estimator.tube_radius)
+        screen_points = data.contraction_points(min(SCREEN_POINTS, len(points)), rng,
+                                                estimator.tube_radius)
         for c in candidates:
-            fit = fit_normalised(train, equilibria, screen_points, c['kernel'],
+            fit = fit_normalised(data, equilibria, screen_points, c['kernel'],
                                  estimator.n_features, c['bandwidth'], c['regularization'],
                                  estimator.tau, estimator.seed, estimator.slack_penalty,
                                  estimator.solver if estimator.solver != 'cvxpy-scs' else 'scs',
                                  SCREEN_EPS, estimator.max_iters)
             field = normalised_field(fit, c['kernel'])
-            errors = [rollout_error(field, scored.positions[scored.demo_slices[i].start],
-                                    scored.positions[scored.demo_slices[i]], scored.times[i])
-                      for i in held_out]
+            errors = [rollout_error(field, scored.positions[piece.start],
+                                    scored.positions[piece], times)
+                      for piece, times in zip(scored.demo_slices, scored.times)]
             stage2.append(dict(c, trajectory_error=float(np.mean(errors))))
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
                            f'lambda={c["regularization"]:g}: held-out rollout error '

@@ -46,7 +46,7 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
     except Exception as error:   # e.g. a -p override rcl cannot parse
         print(f'cannot start: {error}', file=sys.stderr)
         return 2
-    node = None
+    node = executor = None
     code = 0
     exit_code = [0]     # what the watchdog exits with, kept up to date below
     watchdog = threading.Thread(target=_exit_watchdog, daemon=True, name='exit_watchdog',
@@ -56,13 +56,9 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
         node = make_node()
         executor = make_executor() if make_executor is not None else SingleThreadedExecutor()
         executor.add_node(node)
-        try:
-            # Not executor.spin(): it waits with no timeout; a bounded wait re-checks the flag.
-            while rclpy.ok() and not stop.is_set():
-                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
-        finally:
-            _close(node)
-            executor.shutdown(timeout_sec=1.0)
+        # Not executor.spin(): it waits with no timeout; a bounded wait re-checks the flag.
+        while rclpy.ok() and not stop.is_set():
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # a stop before the handlers were in place, or the context shut down elsewhere
     except SystemExit as stop_code:
@@ -70,19 +66,16 @@ def run(make_node: Callable, make_executor: Optional[Callable] = None, args=None
     finally:
         exit_code[0] = code
         stop.set()
+        # The node's own threads first (the policy stops commanding), then the executor.
+        close = getattr(node, 'close', None)
+        if close is not None:
+            close()
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
         if node is not None:
-            _close(node)
             node.destroy_node()
         rclpy.try_shutdown()
     return code
-
-
-def _close(node) -> None:
-    """Call the node's ``close()`` (stop its own threads) once, if it has one."""
-    close = getattr(node, 'close', None)
-    if close is not None and not getattr(node, '_cvf_closed', False):
-        node._cvf_closed = True
-        close()
 
 
 def _exit_watchdog(context, stop: threading.Event, exit_code: list) -> None:

@@ -132,8 +132,7 @@ class TrainerNode(Node):
         self._retraining = threading.Lock()      # held while a fit runs
         self._field = None
         self._store = None
-        if self.params['niceness'] > 0:
-            lower_priority(self.params['niceness'])
+        lower_priority(self.params['niceness'])
         if self.params['data_dir']:
             self._store = DemonstrationStore(self.params['data_dir'])
         delay = os.environ.get(WRITE_DELAY_ENV, '')
