@@ -249,6 +249,9 @@ def evaluation_speed(progress=print) -> dict:
     cpu_1 = min(_cpu_seconds(lambda: one_thread.batch(X, out)) for _ in range(3))
     estimator_batch, ref = _timed(lambda: field(X), repeat=3)
     relative = float(np.max(np.abs(fast.batch(X) - ref)) / np.max(np.abs(ref)))
+    libm = FieldEvaluator(field, half_angle=False)      # numpy's scalar float64 cos/sin
+    batch_libm, _ = _timed(lambda: libm.batch(X, out), repeat=3)
+    libm.close()
     single_precision = FieldEvaluator(field, batch_dtype=np.float32)
     batch_32, _ = _timed(lambda: single_precision.batch(X, out), repeat=5)
     relative_32 = float(np.max(np.abs(single_precision.batch(X) - ref)) / np.max(np.abs(ref)))
@@ -264,6 +267,7 @@ def evaluation_speed(progress=print) -> dict:
         'single_state_us': single * 1e6, 'estimator_single_state_us': estimator_single * 1e6,
         'naive_single_state_us': naive_single * 1e6,
         'batch_states_per_s': len(X) / batch, 'batch_threads': fast.threads,
+        'batch_half_angle': fast.half_angle, 'batch_libm_states_per_s': len(X) / batch_libm,
         'batch_one_thread_states_per_s': len(X) / batch_1,
         'batch_states_per_cpu_second': len(X) / cpu_1,
         'estimator_batch_states_per_s': len(X) / estimator_batch,
@@ -278,7 +282,9 @@ def evaluation_speed(progress=print) -> dict:
     progress(f'batch: {len(X) / batch:.3g} states/s with {fast.threads} threads, '
              f'{len(X) / batch_1:.3g} with 1, {len(X) / cpu_1:.3g} per CPU second (estimator '
              f'{len(X) / estimator_batch:.3g}, '
-             f'{estimator_batch / batch:.1f}x); max relative difference {relative:.1e}')
+             f'{estimator_batch / batch:.1f}x; libm cos/sin {len(X) / batch_libm:.3g}, '
+             f'{batch_libm / batch:.1f}x); half-angle {fast.half_angle}, max relative '
+             f'difference {relative:.1e}')
     progress(f'batch in float32: {len(X) / batch_32:.3g} states/s, max relative difference '
              f'{relative_32:.1e}')
     progress(f'LASA rollout: {integ * 1e3:.1f} ms (estimator {estimator_integ * 1e3:.1f} ms, '
@@ -313,10 +319,13 @@ def format_table(results) -> str:
              f'| one state | {e["single_state_us"]:.2f} us | estimator '
              f'{e["estimator_single_state_us"]:.2f} us | '
              f'{e["estimator_single_state_us"] / e["single_state_us"]:.1f}x | <= 5 us |',
-             f'| batch | {e["batch_states_per_s"]:.3g} states/s ({e["batch_threads"]} threads; '
+             f'| batch{" (tan half-angle)" if e.get("batch_half_angle") else ""} | '
+             f'{e["batch_states_per_s"]:.3g} states/s ({e["batch_threads"]} threads; '
              f'1 thread {e["batch_one_thread_states_per_s"]:.3g}; per CPU second '
-             f'{e["batch_states_per_cpu_second"]:.3g}) | estimator '
-             f'{e["estimator_batch_states_per_s"]:.3g} | '
+             f'{e["batch_states_per_cpu_second"]:.3g}; relative error '
+             f'{e["batch_max_relative_difference"]:.1e}) | estimator '
+             f'{e["estimator_batch_states_per_s"]:.3g}; libm cos '
+             f'{e.get("batch_libm_states_per_s", float("nan")):.3g} | '
              f'{e["batch_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x | >= 1e6 |',
              f'| batch, float32 | {e["batch_float32_states_per_s"]:.3g} states/s (relative '
              f'error {e["batch_float32_max_relative_difference"]:.1e}) | estimator '

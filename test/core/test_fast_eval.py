@@ -77,3 +77,13 @@ def test_single_precision_batches_are_close(field, threads):
 def test_other_batch_precisions_are_refused(field):
     with pytest.raises(ValueError, match='batch_dtype'):
         FieldEvaluator(field, batch_dtype=np.float16)
+
+
+@pytest.mark.parametrize('half_angle', [False, True])
+def test_both_float64_batch_paths_equal_the_estimator(field, half_angle):
+    # The half-angle path (tan) is the default only where numpy vectorises tan; both must
+    # give the estimator's values to rounding wherever they run, far angles included.
+    X = np.random.default_rng(5).uniform(-40.0, 40.0, (3000, field.n_dims_))
+    fast = FieldEvaluator(field, threads=1, half_angle=half_angle)
+    assert fast.half_angle is half_angle
+    assert close(fast.batch(X), field(X))
