@@ -268,40 +268,150 @@ def solve_closed_form(problem: ContractionProblem) -> SolveResult:
                        solve_time=time.perf_counter() - start)
 
 
-def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 20000,
-              warm: Optional[dict] = None, verbose: bool = False) -> SolveResult:
-    """Solve with SCS (direct linear solver), optionally warm-started from a previous solve."""
+SCS_PRECONDITION = 0.25       # solve_scs works in u with q = Q^(-1/4) u (see there)
+SCS_SCALE = 1e-4              # its initial dual scale: SCS's adaptive scale ends near 1e-6
+
+
+def _scs_linear_solver():
+    """SCS settings selecting its dense direct solver (the LMI rows are dense), if built."""
     import scs
 
+    try:
+        import scs._scs_dense  # noqa: F401
+        return {'linear_solver': scs.LinearSolver.CPU_DENSE}
+    except (ImportError, AttributeError):
+        return {}
+
+
+def _project_onto_cones(z: np.ndarray, cone: dict) -> np.ndarray:
+    """Euclidean projection of ``z`` onto the 'l' and 3-dimensional 'q' cones (n <= 2)."""
+    s = z.copy()
+    n_l = cone.get('l', 0)
+    s[:n_l] = np.maximum(z[:n_l], 0.0)
+    sizes = cone.get('q', [])
+    if not sizes:
+        return s
+    blocks = s[n_l:n_l + 3 * len(sizes)].reshape(-1, 3)
+    t, v = blocks[:, 0].copy(), blocks[:, 1:].copy()
+    norm = np.linalg.norm(v, axis=1)
+    half = 0.5 * (t + norm)
+    ratio = np.divide(half, norm, out=np.zeros_like(norm), where=norm > 0)
+    outside = norm > np.abs(t)
+    blocks[outside, 0] = half[outside]
+    blocks[outside, 1:] = v[outside] * ratio[outside, None]
+    blocks[norm <= -t] = 0.0
+    return s
+
+
+def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge=True):
+    """
+    One SCS solve in ``u`` (``q = M u``), hard (s = 0) or with slacks.
+
+    ``start``: None (the ridge solution, y = 0, if ``ridge``; else SCS's own start) or
+    (q, slack, y_lmi, s_lmi) in the original variables. Returns (q, slack, y_lmi, s_lmi,
+    info, n_rows).
+    """
+    import scs
+
+    r, m = problem.n_params, problem.n_points
+    M, M_inv, Q_u = precondition
+    program = ContractionProblem(problem.quadratic, problem.linear,
+                                 problem.jacobian_tensor(), problem.tau,
+                                 0.0 if hard else problem.slack_penalty)
+    A, b, cone = contraction_constraints(program)
+    A = sp.hstack([sp.csc_matrix(A[:, :r].toarray() @ M), A[:, r:]], format='csc')
+    n_sign = 0 if hard else m                           # sign rows come first, then the LMIs
+    P = sp.block_diag([2.0 * Q_u, sp.csc_matrix((n_sign, n_sign))], format='csc')
+    c = np.concatenate([M @ problem.linear, np.full(n_sign, problem.slack_penalty / max(m, 1))])
+    data = {'P': sp.triu(P, format='csc'), 'A': A, 'b': b, 'c': c}
+    settings = {'eps_abs': eps, 'eps_rel': eps, 'max_iters': max_iters, 'verbose': verbose,
+                'alpha': 1.8}
+    if hard:
+        settings.update(_scs_linear_solver(), scale=SCS_SCALE)
+    solver = scs.SCS(data, cone, **settings)
+    if start is None and ('s' in cone or not ridge):
+        sol = solver.solve(warm_start=False)
+    elif start is None:
+        u = np.linalg.solve(Q_u, -0.5 * (M @ problem.linear))        # the ridge solution
+        x = np.concatenate([u, np.zeros(n_sign)])
+        sol = solver.solve(warm_start=True, x=x, y=np.zeros(len(b)),
+                           s=_project_onto_cones(b - A @ x, cone))
+    else:
+        q0, slack0, y_lmi, s_lmi = start
+        x = np.concatenate([M_inv @ q0, slack0[:n_sign]])
+        sign_dual = np.maximum(problem.slack_penalty / max(m, 1) - _dual_traces(problem, y_lmi),
+                               0.0)
+        y = np.concatenate([sign_dual[:n_sign], y_lmi])
+        s = np.concatenate([np.maximum(slack0, 0.0)[:n_sign], s_lmi])
+        sol = solver.solve(warm_start=True, x=x, y=y, s=s)
+    x, y, s = (np.asarray(sol[k]) for k in ('x', 'y', 's'))
+    slack = np.maximum(x[r:], 0.0) if not hard else np.zeros(m)
+    return M @ x[:r], slack, y[n_sign:], s[n_sign:], sol['info'], len(b)
+
+
+def _dual_traces(problem, y_lmi):
+    """(m,) ``tr Y_i`` of the LMI duals: the soft program's ``s_i`` is 0 where <= penalty / m."""
+    E, _ = lmi_vectorisation(problem.n_dims)
+    eye_vec = E @ np.eye(problem.n_dims).reshape(-1)
+    return y_lmi.reshape(problem.n_points, -1) @ eye_vec
+
+
+def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 20000,
+              warm: Optional[dict] = None, verbose: bool = False) -> SolveResult:
+    """
+    Solve with SCS (direct linear solver), optionally warm-started from a previous solve.
+
+    Three things make SCS converge in fewer iterations than on the program as written (module
+    docstring): the parameters are preconditioned, ``q = Q^(-1/4) u`` (halfway to whitening,
+    which is worse than either), the start is the ridge solution (or ``warm``) with SCS's
+    dual scale started at ``SCS_SCALE`` (it falls there from 0.1 anyway), and, with
+    slacks, the program is first solved with every ``s_i = 0`` (no slack columns; SCS's
+    dense solver): its solution solves the program with slacks exactly when every LMI's dual
+    ``Y_i`` has ``tr Y_i <= penalty / m`` (the KKT conditions of ``s_i``), which is checked;
+    otherwise, or if that solve is infeasible or inaccurate, the program with slacks is solved
+    as written (no preconditioning, SCS's start), as before.
+    """
     if problem.n_points == 0:
         return solve_closed_form(problem)
     t0 = time.perf_counter()
     r, m = problem.n_params, problem.n_points
-    hard = problem.slack_penalty <= 0
-    A, b, cone = contraction_constraints(problem)
-    n_var = r + (0 if hard else m)
-    P = sp.block_diag([2.0 * problem.quadratic, sp.csc_matrix((n_var - r, n_var - r))],
-                      format='csc')
-    c = np.concatenate([problem.linear,
-                        np.full(n_var - r, problem.slack_penalty / max(m, 1))])
-    data = {'P': sp.triu(P, format='csc'), 'A': A, 'b': b, 'c': c}
-    solver = scs.SCS(data, cone, eps_abs=eps, eps_rel=eps, max_iters=max_iters,
-                     verbose=verbose, alpha=1.8)
-    setup = time.perf_counter() - t0
+    soft = problem.slack_penalty > 0
+    lam, V = np.linalg.eigh(0.5 * (problem.quadratic + problem.quadratic.T))
+    lam = np.maximum(lam, 1e-12 * max(float(lam.max()), 1e-300))
+    M = (V * lam ** -SCS_PRECONDITION) @ V.T
+    M_inv = (V * lam ** SCS_PRECONDITION) @ V.T
+    Q_u = (V * lam ** (1.0 - 2.0 * SCS_PRECONDITION)) @ V.T
+    precondition = (M, M_inv, Q_u)
+    n_rows = m * lmi_vectorisation(problem.n_dims)[0].shape[0]
+    start = None
     if warm and all(k in warm and len(warm[k]) == n for k, n in
-                    (('x', n_var), ('y', len(b)), ('s', len(b)))):
-        sol = solver.solve(warm_start=True, x=warm['x'], y=warm['y'], s=warm['s'])
+                    (('x', r + (m if soft else 0)), ('y', n_rows + (m if soft else 0)),
+                     ('s', n_rows + (m if soft else 0)))):
+        offset = m if soft else 0
+        start = (np.asarray(warm['x'][:r]), np.asarray(warm['x'][r:]) if soft else np.zeros(m),
+                 np.asarray(warm['y'][offset:]), np.asarray(warm['s'][offset:]))
+    setup = time.perf_counter() - t0
+    q, slack, y_lmi, s_lmi, info, cone_rows = _scs_once(problem, True, precondition, start,
+                                                        eps, max_iters, verbose)
+    iterations = int(info['iter'])
+    if soft and not (str(info['status']) == 'solved' and np.all(
+            _dual_traces(problem, y_lmi) <= problem.slack_penalty / m)):
+        # The program with slacks as written, SCS's defaults: as good as before this fast path.
+        plain = (np.eye(r), np.eye(r), 0.5 * (problem.quadratic + problem.quadratic.T))
+        q, slack, y_lmi, s_lmi, info, cone_rows = _scs_once(problem, False, plain, start, eps,
+                                                            max_iters, verbose, ridge=False)
+        iterations += int(info['iter'])
+    if soft:
+        sign_dual = np.maximum(problem.slack_penalty / m - _dual_traces(problem, y_lmi), 0.0)
+        warm_out = {'x': np.concatenate([q, slack]), 'y': np.concatenate([sign_dual, y_lmi]),
+                    's': np.concatenate([slack, s_lmi])}
     else:
-        sol = solver.solve()
-    info = sol['info']
-    x = np.asarray(sol['x'])
+        warm_out = {'x': q.copy(), 'y': y_lmi, 's': s_lmi}
     return SolveResult(
-        q=x[:r].copy(), slack=np.maximum(x[r:], 0.0) if not hard else np.zeros(m),
-        status=str(info['status']), solver='scs', iterations=int(info['iter']),
+        q=q, slack=slack, status=str(info['status']), solver='scs', iterations=iterations,
         solve_time=time.perf_counter() - t0, setup_time=setup,
         primal_residual=float(info['res_pri']), dual_residual=float(info['res_dual']),
-        duality_gap=float(info['gap']), cone_rows=len(b),
-        warm={'x': x, 'y': np.asarray(sol['y']), 's': np.asarray(sol['s'])})
+        duality_gap=float(info['gap']), cone_rows=cone_rows, warm=warm_out)
 
 
 ACTIVE_SET_MIN_DIMS = 20     # solve_clarabel imposes LMIs lazily from this dimension on

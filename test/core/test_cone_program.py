@@ -98,3 +98,19 @@ def test_no_points_is_the_closed_form():
     result = solve_clarabel(problem)
     np.testing.assert_allclose(result.q, np.linalg.solve(problem.quadratic,
                                                          -0.5 * problem.linear))
+
+
+@pytest.mark.parametrize('n,tau', [(1, 0.1), (2, 0.1), (2, 3.0), (3, 3.0)])
+def test_scs_fast_path_and_fallback_match_clarabel(n, tau):
+    # tau = 0.1: the program without slacks is solved and certified (zero slacks); tau = 3:
+    # the slacks are needed, so the program with slacks is solved as well.
+    problem, _ = make_problem(n, tau=tau)
+    result = solve_scs(problem, eps=1e-6, max_iters=100000)
+    reference = solve_clarabel(problem, eps=1e-8, active_set=False)
+    assert result.status == 'solved'
+    assert max_excess(problem, result) <= 1e-5
+    assert (result.slack.max() > 1e-3) == (reference.slack.max() > 1e-3)
+    assert objective(problem, result) == pytest.approx(objective(problem, reference), rel=1e-5)
+    again = solve_scs(problem, eps=1e-6, max_iters=100000, warm=result.warm)
+    assert again.status == 'solved' and again.iterations <= result.iterations
+    assert objective(problem, again) == pytest.approx(objective(problem, reference), rel=1e-5)
