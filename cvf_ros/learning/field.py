@@ -86,11 +86,12 @@ class ContractingVectorField:
         start before the correction may apply, in mean demonstration durations.
     average
         fit the phase-aligned average of the demonstrations instead of all their
-        samples (as the paper does): True, False, or 'auto' (default) = when every
+        samples (the paper's protocol): False (default), True, or 'auto' = when every
         demonstration stays within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to
-        the goal) of the average, i.e. when they repeat one motion (27 of the 30 LASA shapes;
-        not Multi_Models_1, heee, or demonstrations from different places). The individual
-        demonstrations then validate the settings.
+        the goal) of the average. The individual demonstrations then validate the settings.
+        Not the default: off the one averaged curve the field is left to the random feature
+        draw, and the test error with it (LASA Angle, 8 seeds: 3.2-14.9 mm averaged,
+        3.4-4.8 mm on all samples; README).
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -108,7 +109,7 @@ class ContractingVectorField:
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
                  slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
-                 trust_time: float = DEFAULT_TRUST_TIME, average='auto',
+                 trust_time: float = DEFAULT_TRUST_TIME, average=False,
                  tube_radius: float = 0.0, progress=None):
         self.kernel = kernel
         self.n_features = n_features

@@ -35,7 +35,9 @@ def test_auto_averages_repetitions_but_not_different_motions():
     mixed = ContractingVectorField(average='auto', **QUICK).fit(similar[:2] + mirrored[:2])
     assert not mixed.fit_report_['averaged'] and mixed.fit_report_['spread'] > 0.3
     assert not ContractingVectorField(average=False, **QUICK).fit(similar).fit_report_['averaged']
-    assert ContractingVectorField(**QUICK).fit(similar).fit_report_['averaged']   # the default
+    # The default fits all samples (the averaged field's test error hinged on the draw).
+    assert not ContractingVectorField(**QUICK).fit(similar).fit_report_['averaged']
+    assert ContractingVectorField(average=True, **QUICK).fit(similar).fit_report_['averaged']
 
 
 def test_lambda_of_an_averaged_fit_is_scored_on_the_individual_demonstrations():
