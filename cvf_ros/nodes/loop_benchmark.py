@@ -17,6 +17,11 @@ data, so each retrain is a full model selection), and a flooder publishing poses
   pose minus that pose's send time (pose in -> command out, p50/p99), and that command's
   arrival here minus the same send time (end to end, three processes).
 
+Before any node starts, a lone busy loop runs for ``--probe`` seconds (default 5) and reports
+the gaps in its own clock readings longer than 1 ms: the baseline of this run, what the machine
+(a shared VM: its scheduler preempts whole vCPUs for tens of ms) does to a process that does
+nothing but read the clock. A p99 latency can be no better than these gaps allow.
+
 The limits are set out of the way (speed 100 m/s, acceleration 1e6 m/s^2) so that each command
 is exactly the field at the pose it used. Prints a table and one JSON line.
 """
@@ -103,6 +108,27 @@ def _stop(process) -> None:
             process.wait()
 
 
+def machine_stalls(seconds: float) -> dict:
+    """
+    Gaps > 1 ms between consecutive clock readings of a busy loop, over ``seconds``.
+
+    Returns the count, the share of the time they cover, the largest (ms) and the fraction of
+    1 ms slots that fall inside one (what a 1 kHz loop would lose to them at best).
+    """
+    gaps = []
+    start = last = time.perf_counter()
+    while last - start < seconds:
+        now = time.perf_counter()
+        if now - last > 1e-3:
+            gaps.append(now - last)
+        last = now
+    total = last - start
+    gaps = np.asarray(gaps)
+    return {'seconds': total, 'gaps_over_1ms': int(gaps.size),
+            'stalled_fraction': float(gaps.sum() / total),
+            'max_gap_ms': float(gaps.max() * 1e3) if gaps.size else 0.0}
+
+
 def percentiles(values) -> dict:
     """Return p50, p99 and max of ``values`` (NaN when empty)."""
     values = np.asarray(values, dtype=float)
@@ -113,7 +139,8 @@ def percentiles(values) -> dict:
 
 
 def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.0,
-        retrain: bool = True, work_dir: str = '', trainer_niceness: int = -1) -> dict:
+        retrain: bool = True, work_dir: str = '', trainer_niceness: int = -1,
+        probe: float = 5.0) -> dict:
     """Run the benchmark; return the figures (see the module docstring)."""
     import rclpy
     from cvf_ros.data.bags import write_path_bag
@@ -125,6 +152,7 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
     from scipy.spatial import cKDTree
     from std_srvs.srv import Trigger
 
+    stalls = machine_stalls(probe) if probe > 0 else None
     work = work_dir or tempfile.mkdtemp(prefix='cvf_loop_benchmark_')
     demos = demonstrations()
     field = ContractingVectorField(kernel='curl_free', n_features=200, bandwidth=0.3,
@@ -248,7 +276,7 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
         'retrains_started': retrains['started'], 'retrains_completed': retrains['done'],
         'retrains_failed': retrains['failed'],
         'retrain_busy_fraction': retrains['busy_s'] / flood_s if retrain else 0.0,
-        'work_dir': work,
+        'machine_stalls': stalls, 'work_dir': work,
     }
 
 
@@ -270,6 +298,11 @@ def report(figures: dict) -> str:
                      f'max {p["max"]:7.3f} ms')
     lines.append(f'  latency from {figures["matched_commands"]} commands matched to the '
                  f'{figures["poses_used"]} poses they used (first command per pose)')
+    m = figures.get('machine_stalls')
+    if m:
+        lines.append(f'  baseline, a lone busy loop for {m["seconds"]:.0f} s before: '
+                     f'{m["gaps_over_1ms"]} gaps > 1 ms, {100 * m["stalled_fraction"]:.2f} % of '
+                     f'the time, largest {m["max_gap_ms"]:.1f} ms')
     return '\n'.join(lines)
 
 
@@ -283,13 +316,15 @@ def main(argv=None) -> int:
     parser.add_argument('--trainer-niceness', type=int, default=-1,
                         help="the trainer's niceness parameter (default: its own default)")
     parser.add_argument('--json', default='', help='also write the figures to this file')
+    parser.add_argument('--probe', type=float, default=5.0,
+                        help='seconds of the busy-loop baseline before the run (0: none)')
     parser.add_argument('--flood', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--out', default='', help=argparse.SUPPRESS)
     args, _ros_args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     if args.flood:
         return flood(args.flood_hz, args.duration, args.out)
     figures = run(args.duration, args.rate_hz, args.flood_hz, retrain=not args.no_retrain,
-                  trainer_niceness=args.trainer_niceness)
+                  trainer_niceness=args.trainer_niceness, probe=args.probe)
     print(report(figures))
     print(json.dumps(figures))
     if args.json:

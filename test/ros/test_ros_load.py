@@ -21,7 +21,7 @@ def test_policy_at_1_khz_under_pose_flood_and_retrain(bed, tmp_path):
     out = tmp_path / 'figures.json'
     bench = bed.start('loop_benchmark', argv=[
         sys.executable, '-m', 'cvf_ros.nodes.loop_benchmark', '--duration', str(DURATION_S),
-        '--flood-hz', '10000', '--json', str(out)])
+        '--flood-hz', '10000', '--probe', '0', '--json', str(out)])
     bed.wait_for(lambda: bench.proc.poll() is not None, 180.0, 'the benchmark to finish')
     print(bench.output())
     assert bench.proc.returncode == 0
