@@ -172,7 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from cvf_ros.blas_threads import limit_blas_threads
+
     args = build_parser().parse_args(argv)
+    limit_blas_threads()
     try:
         return args.func(args)
     except ValueError as error:           # bad input: one clear line, no traceback

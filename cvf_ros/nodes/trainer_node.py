@@ -29,6 +29,7 @@ import threading
 import time
 from typing import List, Optional
 
+from cvf_ros.blas_threads import limit_blas_threads
 from cvf_ros.data.axes import dims_rejection
 from cvf_ros.data.bags import DemonstrationStore, off_axis_rejection, read_bag_demonstrations
 from cvf_ros.learning import model_file
@@ -467,6 +468,7 @@ def _slow_model_writes(delay: float) -> None:
 
 def main(args=None) -> int:
     """Run the cvf_trainer node until shut down."""
+    limit_blas_threads()     # fits share the machine with the control loop
     return run(TrainerNode, make_executor=lambda: MultiThreadedExecutor(num_threads=4),
                args=args)
 

@@ -1,0 +1,28 @@
+"""One BLAS thread for our own processes unless the user asked for more."""
+
+import os
+
+# The matrices are small (D = 200 features): on a shared 2-core machine OpenBLAS's second
+# thread spins against the other processes. `cvf train --lasa Angle` took 2.9-3.2 s as a whole
+# process with numpy's default 2 threads and 1.4-1.6 s with one on a quiet machine, and 3.7-13 s
+# against 1.5 s with one more busy process.
+THREAD_VARIABLES = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
+
+
+def limit_blas_threads() -> bool:
+    """
+    Limit numpy's and scipy's BLAS to one thread, unless a *_NUM_THREADS variable is set.
+
+    For executables (``cvf``, ``trainer_node``), not for library imports: the limit is process
+    wide. Returns whether it was applied (threadpoolctl missing: not applied).
+    """
+    if any(name in os.environ for name in THREAD_VARIABLES):
+        return False
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return False
+    import numpy  # noqa: F401  (load both BLAS libraries first: the limit applies to loaded ones)
+    import scipy.linalg  # noqa: F401
+    threadpool_limits(limits=1, user_api='blas')
+    return True
