@@ -122,8 +122,8 @@ class NormalisedData:
         """
         (m, n) points where the LMIs are imposed.
 
-        A uniform sample of the demonstration samples, plus ``GOAL_BALL_POINTS`` drawn
-        uniformly in a ball of radius ``GOAL_BALL_RADIUS`` around the goal: contraction on a
+        A uniform sample of the demonstration samples, plus the goal and ``GOAL_BALL_POINTS``
+        - 1 drawn uniformly in a ball of radius ``GOAL_BALL_RADIUS`` around it: contraction on a
         convex set around the equilibrium makes |x - goal| decrease there, so rollouts that
         come near the goal cannot stall short of it. With ``tube_radius`` > 0 every second
         sample is moved uniformly within that distance, so the LMIs cover a tube around the
@@ -138,6 +138,9 @@ class NormalisedData:
         direction = rng.standard_normal((n_ball, n))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
         radius = GOAL_BALL_RADIUS * rng.uniform(0.0, 1.0, (n_ball, 1)) ** (1.0 / n)
+        # The first is the goal itself: a ball sample can miss the equilibrium by enough for a
+        # bandwidth-0.1 field to expand there (BendedLine: Sym J eigenvalue +0.02 at the goal).
+        radius[0] = 0.0
         samples = self.positions[np.sort(idx)]
         if tube_radius > 0:
             moved = samples[1::2]

@@ -24,3 +24,8 @@ def test_every_start_reaches_the_goal(shape):
     missed = [s for s in starts if not system.simulate(s, horizon, goal=field.goal_,
                                                        goal_radius=GOAL_RADIUS).reached]
     assert not missed, f'{len(missed)} of {len(starts)} starts missed the 1 mm ball: {missed[:3]}'
+    # The goal is a constraint point: the field contracts at the equilibrium itself (to SCS's
+    # tolerance on the normalised LMI), so the goal is locally exponentially stable under f.
+    J = field.jacobian(field.goal_) * field.time_scale_
+    assert np.linalg.eigvalsh(0.5 * (J + J.T)).max() <= -0.9 * field.tau_
+    assert field.region_.summary()['balls'] > 0
