@@ -16,13 +16,22 @@ machines are noisy:
   memory is its own;
 - field evaluation, one state and batches: ``FieldEvaluator`` against the estimator's own
   ``__call__`` and a textbook design-matrix evaluation; a LASA rollout with each, beside the
-  paper's IntegrationSpeed.
+  paper's IntegrationSpeed;
+- the control loop: ``python -m cvf_ros.nodes.loop_benchmark`` in a subprocess (policy_node at
+  1 kHz across processes over DDS, a retrain running, with its same-run busy-loop baseline of
+  the machine's stalls); skipped with a message where rclpy is not installed. This module does
+  not import rclpy.
 """
 
 from concurrent.futures import ProcessPoolExecutor
+import importlib.util
 import json
 import multiprocessing
+import os
 import resource
+import subprocess
+import sys
+import tempfile
 import time
 
 from cvf_ros.data.lasa import load_lasa
@@ -36,7 +45,7 @@ TRAINING = {'kernel': 'curl_free', 'n_features': 200, 'bandwidth': 0.3,
             'regularization': 1e-4, 'n_contraction_points': 250}
 PAPER_TRAINING_SECONDS = (22.6, 25.2)
 PAPER_INTEGRATION_SECONDS = 0.04        # the paper's CVF IntegrationSpeed on Angle
-BASELINE_MAX_DIMS = 8                   # SCS at n = 16 needs about an hour and 2 GB (A dense)
+BASELINE_MAX_DIMS = 8                   # SCS: n = 16 31 s, n = 32 over 14 min (not run here)
 
 
 def _timed(fn, repeat=1):
@@ -187,7 +196,7 @@ def _in_fresh_process(fn, *args):
 
 def scaling(dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500), progress=print,
             baseline_max_dims=BASELINE_MAX_DIMS) -> list:
-    """Scaling rows: ours (Clarabel) for every (n, D), SCS as in the paper where it is run."""
+    """Scaling rows: Clarabel for every (n, D), SCS (the default solver) up to n = 8."""
     rows = []
     sweep = [(4, D) for D in features if not (D == 300 and 4 in dims)]
     for n, D in [(n, 300) for n in dims] + sweep:
@@ -304,7 +313,7 @@ def format_table(results) -> str:
              f'| LASA fit, Clarabel | {t["fit_clarabel_seconds"]:.3f} s, '
              f'{t["clarabel"]["iterations"]} it | naive cvxpy {t["naive_cvxpy_seconds"]:.1f} s '
              f'| {t["speedup_clarabel_vs_naive"]:.0f}x | <= 0.5 s, >= 10x |',
-             f'| LASA fit of the average (what cvf train fits), SCS / Clarabel | '
+             f'| LASA fit of the average (average=True), SCS / Clarabel | '
              f'{t["average_scs"]["fit_seconds"]:.3f} s, {t["average_scs"]["iterations"]} it / '
              f'{t["average_clarabel"]["fit_seconds"]:.3f} s, '
              f'{t["average_clarabel"]["iterations"]} it | all samples, SCS '
@@ -336,9 +345,20 @@ def format_table(results) -> str:
              f'{e["estimator_lasa_rollout_seconds"] * 1e3:.1f} ms; paper '
              f'{PAPER_INTEGRATION_SECONDS * 1e3:.0f} ms | '
              f'{e["estimator_lasa_rollout_seconds"] / e["lasa_rollout_seconds"]:.1f}x | |']
+    c = results.get('control_loop')
+    if c:
+        m = c.get('machine_stalls') or {}
+        lines.append(
+            f'| control loop, policy_node at {c["rate_hz"]:g} Hz, retrain running | '
+            f'{c["achieved_rate_hz"]:.1f} Hz; period error p50 / p99 '
+            f'{c["period_error_ms"]["p50"]:.2f} / {c["period_error_ms"]["p99"]:.2f} ms; '
+            f'pose -> command p99 {c["pose_to_command_ms"]["p99"]:.2f} ms | a lone busy loop '
+            f'(same run): {100 * m.get("stalled_fraction", float("nan")):.1f} % of the time in '
+            f'gaps > 1 ms, largest {m.get("max_gap_ms", float("nan")):.0f} ms | | '
+            f'p99 <= 2 ms |')
     if results.get('scaling'):
-        lines += ['', '| n | D | ours (Clarabel) | iterations / rounds | cone rows | status | '
-                  'fit error | peak RSS | SCS 6000 it (paper) | ratio |',
+        lines += ['', '| n | D | Clarabel | iterations / rounds | cone rows | status | '
+                  'fit error | peak RSS | SCS (default), 6000 it cap | SCS time / Clarabel |',
                   '|---|---|---|---|---|---|---|---|---|---|']
         for r in results['scaling']:
             b = r.get('baseline')
@@ -351,11 +371,33 @@ def format_table(results) -> str:
     return '\n'.join(lines)
 
 
+def control_loop(progress=print, timeout: float = 300.0):
+    """The loop benchmark's figures (dict), or None where rclpy is missing or it failed."""
+    if importlib.util.find_spec('rclpy') is None:
+        progress('control loop: skipped (rclpy is not installed)')
+        return None
+    with tempfile.TemporaryDirectory() as work:
+        out = os.path.join(work, 'loop.json')
+        env = dict(os.environ)
+        env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        done = subprocess.run([sys.executable, '-m', 'cvf_ros.nodes.loop_benchmark',
+                               '--json', out], capture_output=True, text=True,
+                              timeout=timeout, env=env)
+        if done.returncode != 0 or not os.path.exists(out):
+            progress(f'control loop: failed ({done.returncode}): {done.stderr.strip()[-300:]}')
+            return None
+        with open(out) as handle:
+            figures = json.load(handle)
+    progress('control loop: ' + done.stdout.split('\n{')[0].strip())
+    return figures
+
+
 def main(json_path=None, dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500)) -> int:
     """Run every part, print the figures and the table, write the JSON if asked."""
     say = lambda m: print('[speed] ' + m, flush=True)  # noqa: E731
     results = {'training': training_speed(say), 'evaluation': evaluation_speed(say)}
     results['scaling'] = scaling(dims, features, progress=say)
+    results['control_loop'] = control_loop(say)
     print('\n' + format_table(results))
     if json_path:
         with open(json_path, 'w') as handle:
