@@ -372,7 +372,7 @@ def format_table(results) -> str:
 
 
 def control_loop(progress=print, timeout: float = 300.0):
-    """The loop benchmark's figures (dict), or None where rclpy is missing or it failed."""
+    """Run the loop benchmark; return its figures (dict), None without rclpy or on failure."""
     if importlib.util.find_spec('rclpy') is None:
         progress('control loop: skipped (rclpy is not installed)')
         return None

@@ -90,7 +90,7 @@ class ContractingVectorField:
         demonstration stays within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to
         the goal) of the average. The individual demonstrations then validate the settings.
         Not the default: off the one averaged curve the field is left to the random feature
-        draw, and the test error with it (LASA Angle, 8 seeds: 3.2-14.9 mm averaged,
+        draw, and the test error with it (LASA Angle, 8 seeds: 3.2-25.4 mm averaged,
         3.4-4.8 mm on all samples; README).
     progress
         optional callable(str) told about long steps (selection, solve).
