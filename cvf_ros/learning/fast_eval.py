@@ -35,7 +35,11 @@ import os
 
 from cvf_ros.learning.features import RandomFeatureMap
 import numpy as np
-from numpy._core._multiarray_umath import __cpu_features__
+
+try:        # numpy's CPU dispatch table (private; numpy is pinned, but do not depend on it)
+    from numpy._core._multiarray_umath import __cpu_features__
+except ImportError:
+    __cpu_features__ = {}
 
 # numpy dispatches its SVML (vectorised float64 tan) on AVX-512 Skylake-X and later.
 VECTORISED_TAN = bool(__cpu_features__.get('AVX512_SKX', False))
