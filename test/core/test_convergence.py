@@ -152,3 +152,22 @@ def test_two_equilibria_each_demonstration_reaches_its_own():
     for x in rng.normal(size=(6, 2)) * 5:
         end = system.simulate(x, 60 * field.time_scale_).final_position
         assert min(np.linalg.norm(end), np.linalg.norm(end - other)) < 1e-2, end
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    'known: inside the certified region the closed loop follows f, and f may approach the '
+    'goal as slowly as its slowest contraction rate (here -0.22/T at the goal, tau = 0.1): '
+    'this start is 1.1e-3 length scales out after 30 T and reaches the 1e-3 ball at 30.4 T '
+    '(README)'))
+def test_slow_final_approach_found_by_the_property_test():
+    # The example hypothesis found for the property test above (session 4); it reaches the
+    # ball later than 30 T. Kept so the case is seen, and noticed when it is fixed.
+    demos = curved_demos(n_dims=2, seed=163, scale=1e-3, n_samples=120)
+    field = ContractingVectorField(kernel='gaussian_separable', seed=163, **QUICK).fit(demos)
+    system = GlobalFieldSystem(field.global_field())
+    rng = np.random.default_rng(163)
+    direction = rng.standard_normal(2)
+    start = field.goal_ + 4.0 * field.length_scale_ * direction / np.linalg.norm(direction)
+    result = system.simulate(start, 30 * field.time_scale_, goal=field.goal_,
+                             goal_radius=1e-3 * field.length_scale_)
+    assert result.reached
