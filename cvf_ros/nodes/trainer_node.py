@@ -114,6 +114,9 @@ def _one_line(text) -> str:
     return ' '.join(str(text).split())
 
 
+POSE_QUEUE_DEPTH = 1000     # recorded poses queued while the node is busy
+
+
 class TrainerNode(Node):
     """Holds demonstrations, learns fields on ~/retrain, publishes them; see module docstring."""
 
@@ -145,8 +148,13 @@ class TrainerNode(Node):
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._model_pub = self.create_publisher(UInt8MultiArray, 'model', model_qos)
         self.create_subscription(Path, 'demonstrations', guarded(self._on_path), 50)
-        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
-                                 qos_profile_sensor_data)
+        # Best effort (matches any pose publisher) but a deep queue: a recording keeps every
+        # pose through a stall of this niced process (with depth 5 a loaded test run kept 49 of
+        # 54 poses sent at 20 Hz); 1000 is 1 s at 1 kHz.
+        pose_qos = QoSProfile(depth=POSE_QUEUE_DEPTH,
+                              reliability=qos_profile_sensor_data.reliability,
+                              durability=qos_profile_sensor_data.durability)
+        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose), pose_qos)
         self.create_service(Trigger, '~/start_recording', guarded(self._on_start_recording))
         self.create_service(Trigger, '~/stop_recording', guarded(self._on_stop_recording))
         self.create_service(Trigger, '~/clear_demonstrations', guarded(self._on_clear))
