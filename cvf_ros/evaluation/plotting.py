@@ -88,7 +88,7 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     for d in demos:
         ax.plot(d.positions[:, 0], d.positions[:, 1], 'k-', lw=0.6)
     _draw_region(ax, field)
-    ax.set_title('contraction (blue: contracting, line: 0; green: certified region)')
+    ax.set_title('contraction (blue: contracting; green: certified)')
 
     if curl_free:
         ax = axes[2]
