@@ -112,8 +112,8 @@ def machine_stalls(seconds: float) -> dict:
     """
     Gaps > 1 ms between consecutive clock readings of a busy loop, over ``seconds``.
 
-    Returns the count, the share of the time they cover, the largest (ms) and the fraction of
-    1 ms slots that fall inside one (what a 1 kHz loop would lose to them at best).
+    Returns their count, the share of the time they cover and the largest (ms): what any
+    process on this machine loses, whatever it does.
     """
     gaps = []
     start = last = time.perf_counter()
