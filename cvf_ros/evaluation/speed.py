@@ -91,8 +91,8 @@ def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, aver
     One constrained fit as ``ContractingVectorField.fit`` does it, without the extras.
 
     Normalisation, contraction points and ``fit_normalised``; no selection, no certification.
-    ``average``: fit the demonstrations' phase-aligned average (what ``cvf train`` fits when
-    they repeat one motion) instead of all their samples. Returns the fit dict of
+    ``average``: fit the demonstrations' phase-aligned average (``average=True`` of the
+    estimator, the paper's protocol) instead of all their samples. Returns the fit dict of
     ``fit_normalised``.
     """
     s = dict(TRAINING, **settings)
@@ -111,25 +111,21 @@ def training_speed(progress=print, repeat=3) -> dict:
     """Training figures of issue 6 (seconds, iterations, ratio to naive cvxpy)."""
     demos = load_lasa('Angle')[:4]
     out = {}
-    for solver in ('scs', 'clarabel'):
-        seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver), repeat=repeat)
-        r = fit['report']
-        out[solver] = {'fit_seconds': seconds, 'iterations': r['solver_iterations'],
-                       'status': r['solver_status'], 'fit_error': r['fit_error'],
-                       'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
-                       'max_slack': r['max_slack']}
-        progress(f'fit ({solver}): {seconds:.3f} s, {r["solver_iterations"]} iterations, '
-                 f'{r["solver_status"]}, fit error {r["fit_error"]:.4f}, max eig(Sym J) '
-                 f'{r["max_constraint_eigenvalue"]:+.4f} (tau 0.1), max slack '
-                 f'{r["max_slack"]:.1e}')
-    for solver in ('scs', 'clarabel'):
-        seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver, average=True),
-                              repeat=repeat)
-        r = fit['report']
-        out[f'average_{solver}'] = {'fit_seconds': seconds, 'iterations': r['solver_iterations'],
-                                    'status': r['solver_status']}
-        progress(f'fit of their average ({solver}): {seconds:.3f} s, '
-                 f'{r["solver_iterations"]} iterations, {r["solver_status"]}')
+    for average in (False, True):
+        for solver in ('scs', 'clarabel'):
+            seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver, average=average),
+                                  repeat=repeat)
+            r = fit['report']
+            out[f'average_{solver}' if average else solver] = {
+                'fit_seconds': seconds, 'iterations': r['solver_iterations'],
+                'status': r['solver_status'], 'fit_error': r['fit_error'],
+                'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
+                'max_slack': r['max_slack']}
+            progress(f'fit{" of their average" if average else ""} ({solver}): {seconds:.3f} s, '
+                     f'{r["solver_iterations"]} iterations, {r["solver_status"]}, fit error '
+                     f'{r["fit_error"]:.4f}, max eig(Sym J) '
+                     f'{r["max_constraint_eigenvalue"]:+.4f} (tau 0.1), max slack '
+                     f'{r["max_slack"]:.1e}')
     estimator, _ = _timed(lambda: ContractingVectorField(**TRAINING).fit(demos))
     progress(f'ContractingVectorField.fit (fit and what the estimator adds): {estimator:.3f} s')
     select, field = _timed(lambda: ContractingVectorField(n_features=200).fit(demos))

@@ -30,7 +30,7 @@ Two things keep large programs small:
   the full program, which has m n (n + 1) / 2 cone rows instead of sum_i k_i (k_i + 1) / 2.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import time
 from typing import Optional
 
@@ -305,7 +305,7 @@ def _project_onto_cones(z: np.ndarray, cone: dict) -> np.ndarray:
 
 def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge=True):
     """
-    One SCS solve in ``u`` (``q = M u``), hard (s = 0) or with slacks.
+    One SCS solve in ``u`` (``q = M u``; ``M`` None: in ``q``), hard (s = 0) or with slacks.
 
     ``start``: None (the ridge solution, y = 0, if ``ridge``; else SCS's own start) or
     (q, slack, y_lmi, s_lmi) in the original variables. Returns (q, slack, y_lmi, s_lmi,
@@ -315,14 +315,13 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
 
     r, m = problem.n_params, problem.n_points
     M, M_inv, Q_u = precondition
-    program = ContractionProblem(problem.quadratic, problem.linear,
-                                 problem.jacobian_tensor(), problem.tau,
-                                 0.0 if hard else problem.slack_penalty)
-    A, b, cone = contraction_constraints(program)
-    A = sp.hstack([sp.csc_matrix(A[:, :r].toarray() @ M), A[:, r:]], format='csc')
+    A, b, cone = contraction_constraints(replace(problem, slack_penalty=0.0) if hard else problem)
+    if M is not None:
+        A = sp.hstack([sp.csc_matrix(A[:, :r].toarray() @ M), A[:, r:]], format='csc')
     n_sign = 0 if hard else m                           # sign rows come first, then the LMIs
     P = sp.block_diag([2.0 * Q_u, sp.csc_matrix((n_sign, n_sign))], format='csc')
-    c = np.concatenate([M @ problem.linear, np.full(n_sign, problem.slack_penalty / max(m, 1))])
+    c = np.concatenate([problem.linear if M is None else M @ problem.linear,
+                        np.full(n_sign, problem.slack_penalty / max(m, 1))])
     data = {'P': sp.triu(P, format='csc'), 'A': A, 'b': b, 'c': c}
     settings = {'eps_abs': eps, 'eps_rel': eps, 'max_iters': max_iters, 'verbose': verbose,
                 'alpha': 1.8}
@@ -332,21 +331,20 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
     if start is None and ('s' in cone or not ridge):
         sol = solver.solve(warm_start=False)
     elif start is None:
-        u = np.linalg.solve(Q_u, -0.5 * (M @ problem.linear))        # the ridge solution
+        u = np.linalg.solve(Q_u, -0.5 * (c[:r]))        # the ridge solution
         x = np.concatenate([u, np.zeros(n_sign)])
         sol = solver.solve(warm_start=True, x=x, y=np.zeros(len(b)),
                            s=_project_onto_cones(b - A @ x, cone))
     else:
         q0, slack0, y_lmi, s_lmi = start
-        x = np.concatenate([M_inv @ q0, slack0[:n_sign]])
-        sign_dual = np.maximum(problem.slack_penalty / max(m, 1) - _dual_traces(problem, y_lmi),
-                               0.0)
-        y = np.concatenate([sign_dual[:n_sign], y_lmi])
+        x = np.concatenate([q0 if M_inv is None else M_inv @ q0, slack0[:n_sign]])
+        y = np.concatenate([_sign_duals(problem, y_lmi)[:n_sign], y_lmi])
         s = np.concatenate([np.maximum(slack0, 0.0)[:n_sign], s_lmi])
         sol = solver.solve(warm_start=True, x=x, y=y, s=s)
     x, y, s = (np.asarray(sol[k]) for k in ('x', 'y', 's'))
     slack = np.maximum(x[r:], 0.0) if not hard else np.zeros(m)
-    return M @ x[:r], slack, y[n_sign:], s[n_sign:], sol['info'], len(b)
+    q = x[:r] if M is None else M @ x[:r]
+    return q, slack, y[n_sign:], s[n_sign:], sol['info'], len(b)
 
 
 def _dual_traces(problem, y_lmi):
@@ -354,6 +352,12 @@ def _dual_traces(problem, y_lmi):
     E, _ = lmi_vectorisation(problem.n_dims)
     eye_vec = E @ np.eye(problem.n_dims).reshape(-1)
     return y_lmi.reshape(problem.n_points, -1) @ eye_vec
+
+
+def _sign_duals(problem, y_lmi):
+    """(m,) duals of the rows ``s_i >= 0`` that go with the LMI duals (KKT of ``s_i``)."""
+    return np.maximum(problem.slack_penalty / max(problem.n_points, 1)
+                      - _dual_traces(problem, y_lmi), 0.0)
 
 
 def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 20000,
@@ -376,7 +380,8 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
     t0 = time.perf_counter()
     r, m = problem.n_params, problem.n_points
     soft = problem.slack_penalty > 0
-    lam, V = np.linalg.eigh(0.5 * (problem.quadratic + problem.quadratic.T))
+    Q = 0.5 * (problem.quadratic + problem.quadratic.T)
+    lam, V = np.linalg.eigh(Q)
     lam = np.maximum(lam, 1e-12 * max(float(lam.max()), 1e-300))
     M = (V * lam ** -SCS_PRECONDITION) @ V.T
     M_inv = (V * lam ** SCS_PRECONDITION) @ V.T
@@ -397,13 +402,13 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
     if soft and not (str(info['status']) == 'solved' and np.all(
             _dual_traces(problem, y_lmi) <= problem.slack_penalty / m)):
         # The program with slacks as written, SCS's defaults: as good as before this fast path.
-        plain = (np.eye(r), np.eye(r), 0.5 * (problem.quadratic + problem.quadratic.T))
-        q, slack, y_lmi, s_lmi, info, cone_rows = _scs_once(problem, False, plain, start, eps,
-                                                            max_iters, verbose, ridge=False)
+        q, slack, y_lmi, s_lmi, info, cone_rows = _scs_once(problem, False, (None, None, Q),
+                                                            start, eps, max_iters, verbose,
+                                                            ridge=False)
         iterations += int(info['iter'])
     if soft:
-        sign_dual = np.maximum(problem.slack_penalty / m - _dual_traces(problem, y_lmi), 0.0)
-        warm_out = {'x': np.concatenate([q, slack]), 'y': np.concatenate([sign_dual, y_lmi]),
+        warm_out = {'x': np.concatenate([q, slack]),
+                    'y': np.concatenate([_sign_duals(problem, y_lmi), y_lmi]),
                     's': np.concatenate([slack, s_lmi])}
     else:
         warm_out = {'x': q.copy(), 'y': y_lmi, 's': s_lmi}

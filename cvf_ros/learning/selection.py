@@ -173,7 +173,7 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
                       for piece, times in zip(scored.demo_slices, scored.times)]
             stage2.append(dict(c, trajectory_error=float(np.mean(errors))))
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
-                           f'lambda={c["regularization"]:g}: held-out rollout error '
+                           f'lambda={c["regularization"]:g}: rollout error '
                            f'{stage2[-1]["trajectory_error"]:.4f}')
         best = min(stage2, key=lambda r: r['trajectory_error'])
     else:

@@ -43,13 +43,12 @@ from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import (check_dims, message_to_field, pose_to_position,
                                        pose_to_vector, rollout_to_path, velocity_to_twist)
 from cvf_ros.nodes.params import declare_or_exit, Spec
-from cvf_ros.nodes.runtime import event_executor_or_default, guarded, run
+from cvf_ros.nodes.runtime import (event_executor_or_default, guarded, model_qos, pose_qos,
+                                   run)
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
-                       ReliabilityPolicy)
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import SetBool, Trigger
 
@@ -168,12 +167,8 @@ class PolicyNode(Node):
         self._path_pub = self.create_publisher(Path, '~/predicted_path', 1)
         # Sensor-data QoS (best effort) with depth 1: under a flood the executor takes the
         # newest pose instead of working through a backlog of stale ones.
-        pose_qos = QoSProfile(depth=1, reliability=qos_profile_sensor_data.reliability,
-                              durability=qos_profile_sensor_data.durability)
-        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose), pose_qos)
-        model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.create_subscription(UInt8MultiArray, 'model', guarded(self._on_model), model_qos)
+        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose), pose_qos(1))
+        self.create_subscription(UInt8MultiArray, 'model', guarded(self._on_model), model_qos())
         self.create_subscription(PoseStamped, 'goal', guarded(self._on_goal), 10)
         self.create_service(SetBool, '~/enable', guarded(self._on_enable))
         self.create_service(Trigger, '~/reload', guarded(self._on_reload))

@@ -11,6 +11,8 @@ from typing import Callable, Optional
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
+                       ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 
 SPIN_TIMEOUT_S = 0.2
@@ -134,6 +136,18 @@ def event_executor_or_default():
     except ImportError:
         return SingleThreadedExecutor()
     return EventsExecutor()
+
+
+def pose_qos(depth: int) -> QoSProfile:
+    """Return the QoS of a ``pose`` subscription: sensor data (best effort, any publisher)."""
+    return QoSProfile(depth=depth, reliability=qos_profile_sensor_data.reliability,
+                      durability=qos_profile_sensor_data.durability)
+
+
+def model_qos() -> QoSProfile:
+    """Return the QoS of the ``model`` topic, both ends: reliable, transient local, depth 1."""
+    return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def guarded(callback: Callable) -> Callable:

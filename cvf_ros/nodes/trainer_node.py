@@ -39,15 +39,13 @@ from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.model_file import write_atomically
 from cvf_ros.nodes.conversions import path_to_arrays, pose_to_position, stamp_to_seconds
 from cvf_ros.nodes.params import declare_or_exit, Spec
-from cvf_ros.nodes.runtime import guarded, lower_priority, run
+from cvf_ros.nodes.runtime import guarded, lower_priority, model_qos, pose_qos, run
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
-                       ReliabilityPolicy)
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -68,6 +66,8 @@ XYZ = ('x', 'y', 'z')
 # Test hook: seconds to sleep inside the model write, after the new bytes are in the temporary
 # file and before it replaces model_path, so a test can kill -9 the trainer mid-write.
 WRITE_DELAY_ENV = 'CVF_TRAINER_TEST_WRITE_DELAY_S'
+
+POSE_QUEUE_DEPTH = 1000     # recorded poses queued while the node is busy
 
 
 PARAMETERS = (
@@ -114,9 +114,6 @@ def _one_line(text) -> str:
     return ' '.join(str(text).split())
 
 
-POSE_QUEUE_DEPTH = 1000     # recorded poses queued while the node is busy
-
-
 class TrainerNode(Node):
     """Holds demonstrations, learns fields on ~/retrain, publishes them; see module docstring."""
 
@@ -144,17 +141,13 @@ class TrainerNode(Node):
             _slow_model_writes(float(delay))
             self.get_logger().warn(f'{WRITE_DELAY_ENV}={delay}: model writes are slowed (test)')
 
-        model_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._model_pub = self.create_publisher(UInt8MultiArray, 'model', model_qos)
+        self._model_pub = self.create_publisher(UInt8MultiArray, 'model', model_qos())
         self.create_subscription(Path, 'demonstrations', guarded(self._on_path), 50)
         # Best effort (matches any pose publisher) but a deep queue: a recording keeps every
         # pose through a stall of this niced process (with depth 5 a loaded test run kept 49 of
         # 54 poses sent at 20 Hz); 1000 is 1 s at 1 kHz.
-        pose_qos = QoSProfile(depth=POSE_QUEUE_DEPTH,
-                              reliability=qos_profile_sensor_data.reliability,
-                              durability=qos_profile_sensor_data.durability)
-        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose), pose_qos)
+        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
+                                 pose_qos(POSE_QUEUE_DEPTH))
         self.create_service(Trigger, '~/start_recording', guarded(self._on_start_recording))
         self.create_service(Trigger, '~/stop_recording', guarded(self._on_stop_recording))
         self.create_service(Trigger, '~/clear_demonstrations', guarded(self._on_clear))
