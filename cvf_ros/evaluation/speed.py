@@ -4,12 +4,13 @@ Speed benchmark (``cvf benchmark --speed``): training, scaling and field evaluat
 Every figure is printed with its ratio to a baseline measured in the same run, because these
 machines are noisy:
 
-- training a LASA shape (4 x 1000 samples, 200 features, 250 contraction points, default solver
-  accuracy): the constrained fit (``fit_normalised``) with the compact cone program on SCS (the
-  estimator's default) and on Clarabel, against the paper's problem written the obvious way in
-  cvxpy (the least-squares sum over every sample as a cvxpy expression, one ``>>`` LMI per
-  point, SCS at the same tolerance); the estimator's whole ``fit`` and hyperparameter selection
-  are reported beside it;
+- training a LASA shape (200 features, 250 contraction points, default solver accuracy): the
+  constrained fit (``fit_normalised``) with the compact cone program on SCS (the estimator's
+  default) and on Clarabel, of the demonstrations' average with the contraction tube (the
+  estimator's default) and of all 4 x 1000 samples; the latter against the paper's problem
+  written the obvious way in cvxpy (the least-squares sum over every sample as a cvxpy
+  expression, one ``>>`` LMI per point, SCS at the same tolerance); the estimator's whole
+  ``fit`` and hyperparameter selection are reported beside it;
 - the scaling study of the paper: the S shape embedded in a random 2-D subspace of R^n, our
   solver (Clarabel, lazy LMIs from n = 20) against the paper's (SCS, 6000 iterations) where the
   latter finishes in reasonable time; each row runs in a fresh process so that its peak
@@ -37,7 +38,7 @@ import time
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
-from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.field import ContractingVectorField, DEFAULT_TUBE_RADIUS
 from cvf_ros.learning.fitting import fit_normalised, NormalisedData
 import numpy as np
 
@@ -85,15 +86,15 @@ def naive_cvxpy_fit(demos, kernel='curl_free', n_features=200, bandwidth=0.3, re
     return problem.status
 
 
-def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, average=False,
-                    **settings):
+def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, average=True,
+                    tube_radius=DEFAULT_TUBE_RADIUS, **settings):
     """
     One constrained fit as ``ContractingVectorField.fit`` does it, without the extras.
 
     Normalisation, contraction points and ``fit_normalised``; no selection, no certification.
-    ``average``: fit the demonstrations' phase-aligned average (``average=True`` of the
-    estimator, the paper's protocol) instead of all their samples. Returns the fit dict of
-    ``fit_normalised``.
+    ``average``: fit the demonstrations' phase-aligned average (the estimator's default for
+    repetitions of one motion, the paper's protocol); False fits all their samples.
+    ``tube_radius`` as the estimator's. Returns the fit dict of ``fit_normalised``.
     """
     s = dict(TRAINING, **settings)
     n = demos[0].n_dims
@@ -101,7 +102,8 @@ def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, aver
     data = NormalisedData.from_demonstrations(demos, goal)
     if average:
         data = data.averaged(demos)
-    points = data.contraction_points(s['n_contraction_points'], np.random.default_rng(seed))
+    points = data.contraction_points(s['n_contraction_points'], np.random.default_rng(seed),
+                                     tube_radius)
     return fit_normalised(data, np.zeros((1, n)), points, s['kernel'], s['n_features'],
                           s['bandwidth'], s['regularization'], 0.1, seed, solver=solver,
                           eps=eps, max_iters=max_iters)
@@ -111,17 +113,19 @@ def training_speed(progress=print, repeat=3) -> dict:
     """Training figures of issue 6 (seconds, iterations, ratio to naive cvxpy)."""
     demos = load_lasa('Angle')[:4]
     out = {}
-    for average in (False, True):
+    # The default protocol (the average, contraction tube), then all samples (average=False).
+    for prefix, average, tube in (('', True, DEFAULT_TUBE_RADIUS), ('all_samples_', False, 0.0)):
         for solver in ('scs', 'clarabel'):
-            seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver, average=average),
+            seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver, average=average,
+                                                          tube_radius=tube),
                                   repeat=repeat)
             r = fit['report']
-            out[f'average_{solver}' if average else solver] = {
+            out[prefix + solver] = {
                 'fit_seconds': seconds, 'iterations': r['solver_iterations'],
                 'status': r['solver_status'], 'fit_error': r['fit_error'],
                 'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
                 'max_slack': r['max_slack']}
-            progress(f'fit{" of their average" if average else ""} ({solver}): {seconds:.3f} s, '
+            progress(f'fit{" of all samples" if prefix else ""} ({solver}): {seconds:.3f} s, '
                      f'{r["solver_iterations"]} iterations, {r["solver_status"]}, fit error '
                      f'{r["fit_error"]:.4f}, max eig(Sym J) '
                      f'{r["max_constraint_eigenvalue"]:+.4f} (tau 0.1), max slack '
@@ -140,8 +144,9 @@ def training_speed(progress=print, repeat=3) -> dict:
         'estimator_fit_seconds': estimator, 'selection_seconds': selection,
         'selection_and_fit_seconds': select, 'naive_cvxpy_seconds': naive,
         'naive_cvxpy_status': status,
-        'speedup_vs_naive': naive / out['scs']['fit_seconds'],
-        'speedup_clarabel_vs_naive': naive / out['clarabel']['fit_seconds'],
+        # The naive program fits all samples: compared with our fit of the same program.
+        'speedup_vs_naive': naive / out['all_samples_scs']['fit_seconds'],
+        'speedup_clarabel_vs_naive': naive / out['all_samples_clarabel']['fit_seconds'],
         'paper_training_seconds': list(PAPER_TRAINING_SECONDS)})
     return out
 
@@ -160,8 +165,10 @@ def scaling_row(n: int, D: int, solver: str) -> dict:
     """Fit the embedded S shape once (run in a fresh process: peak RSS is this fit's)."""
     demos = s_shape_in(n)
     max_iters = 6000 if solver == 'scs' else 20000
+    # All samples, no tube: the program of the paper's scaling study, comparable across runs.
     seconds, fit = _timed(lambda: constrained_fit(
-        demos, solver=solver, max_iters=max_iters, n_features=D))
+        demos, solver=solver, max_iters=max_iters, n_features=D, average=False,
+        tube_radius=0.0))
     r = fit['report']
     return {'n': n, 'D': D, 'solver': solver, 'seconds': seconds,
             'iterations': r['solver_iterations'], 'rounds': r['solver_rounds'],
@@ -303,18 +310,22 @@ def format_table(results) -> str:
     t, e = results['training'], results['evaluation']
     lines = ['| figure | ours | baseline (same run) | ratio | target |',
              '|---|---|---|---|---|',
-             f'| LASA fit, SCS (default) | {t["fit_seconds"]:.3f} s, '
-             f'{t["scs"]["iterations"]} it | naive cvxpy {t["naive_cvxpy_seconds"]:.1f} s | '
-             f'{t["speedup_vs_naive"]:.0f}x | <= 0.5 s, >= 10x |',
-             f'| LASA fit, Clarabel | {t["fit_clarabel_seconds"]:.3f} s, '
-             f'{t["clarabel"]["iterations"]} it | naive cvxpy {t["naive_cvxpy_seconds"]:.1f} s '
-             f'| {t["speedup_clarabel_vs_naive"]:.0f}x | <= 0.5 s, >= 10x |',
-             f'| LASA fit of the average (average=True), SCS / Clarabel | '
-             f'{t["average_scs"]["fit_seconds"]:.3f} s, {t["average_scs"]["iterations"]} it / '
-             f'{t["average_clarabel"]["fit_seconds"]:.3f} s, '
-             f'{t["average_clarabel"]["iterations"]} it | all samples, SCS '
-             f'{t["fit_seconds"]:.3f} s | '
-             f'{t["average_scs"]["fit_seconds"] / t["fit_seconds"]:.1f}x the time | |',
+             f'| LASA fit, SCS (default: the average, tube) | {t["fit_seconds"]:.3f} s, '
+             f'{t["scs"]["iterations"]} it | all samples, SCS '
+             f'{t["all_samples_scs"]["fit_seconds"]:.3f} s | '
+             f'{t["fit_seconds"] / t["all_samples_scs"]["fit_seconds"]:.1f}x the time | '
+             f'<= 0.5 s |',
+             f'| LASA fit, Clarabel (the average, tube) | {t["fit_clarabel_seconds"]:.3f} s, '
+             f'{t["clarabel"]["iterations"]} it | all samples, Clarabel '
+             f'{t["all_samples_clarabel"]["fit_seconds"]:.3f} s | '
+             f'{t["fit_clarabel_seconds"] / t["all_samples_clarabel"]["fit_seconds"]:.1f}x '
+             f'the time | <= 0.5 s |',
+             f'| LASA fit of all samples, SCS / Clarabel | '
+             f'{t["all_samples_scs"]["fit_seconds"]:.3f} s, '
+             f'{t["all_samples_scs"]["iterations"]} it / '
+             f'{t["all_samples_clarabel"]["fit_seconds"]:.3f} s | naive cvxpy (all samples) '
+             f'{t["naive_cvxpy_seconds"]:.1f} s | {t["speedup_vs_naive"]:.0f}x / '
+             f'{t["speedup_clarabel_vs_naive"]:.0f}x | >= 10x |',
              f'| estimator fit (incl. extras) | {t["estimator_fit_seconds"]:.3f} s | paper '
              f'{PAPER_TRAINING_SECONDS[0]}-{PAPER_TRAINING_SECONDS[1]} s | '
              f'{PAPER_TRAINING_SECONDS[0] / t["estimator_fit_seconds"]:.0f}x | |',

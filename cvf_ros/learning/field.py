@@ -31,6 +31,7 @@ import numpy as np
 SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
 DEFAULT_TAU = 0.1
 AVERAGE_SPREAD = 0.3        # 'auto' averages demos that stay this close to their average
+DEFAULT_TUBE_RADIUS = 0.05  # contraction points around the fitted curve, normalised
 
 
 class ContractingVectorField:
@@ -59,12 +60,13 @@ class ContractingVectorField:
     n_contraction_points
         points where the LMI is imposed; 0 = plain regression.
     tube_radius
-        move every second demonstration sample among the contraction points by up to this
-        distance (units of the RMS distance to the goal), so that contraction is also imposed
-        near the demonstrations; 0 (default) = at the samples. Not the default: 0.1 changed
-        the LASA test errors (fitting all samples) by +18% (Angle), +45% (CShape), -24%
-        (GShape), +3% (JShape_2): the field must then also contract where the
-        demonstrations' velocities disagree.
+        move every second fitted sample among the contraction points by up to this
+        distance (units of the RMS distance to the goal), so that contraction is imposed on a
+        tube around the fitted curve, not only on it; 0 = at the samples. Default 0.05
+        (half the smallest bandwidth), chosen among 0-0.2 on the benchmark's four LASA shapes
+        (README). Fitted to the average, LASA test error over seeds 0-7: tube 0
+        Angle 3.2-11.8 mm, CShape 9.5-38.8; tube 0.05 2.9-3.3 and 10.5-11.7; medians on
+        GShape and JShape_2 5.7-6.0 and 5.1-5.3 for tubes 0 to 0.1 (README).
     seed
         seed of the random features and of the contraction point sample.
     slack_penalty
@@ -86,12 +88,14 @@ class ContractingVectorField:
         start before the correction may apply, in mean demonstration durations.
     average
         fit the phase-aligned average of the demonstrations instead of all their
-        samples (the paper's protocol): False (default), True, or 'auto' = when every
-        demonstration stays within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to
-        the goal) of the average. The individual demonstrations then validate the settings.
-        Not the default: off the one averaged curve the field is left to the random feature
-        draw, and the test error with it (LASA Angle, 8 seeds: 3.2-25.4 mm averaged,
-        3.4-4.8 mm on all samples; README).
+        samples (the paper's protocol): 'auto' (default) = when every demonstration stays
+        within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to the goal) of the
+        average, True, or False. The individual demonstrations then validate the settings
+        (data the fit never saw). With the contraction tube (``tube_radius``) the average
+        is the better default on LASA (seeds 0-7, median test error: Angle 3.1 mm against
+        3.6 on all samples, GShape 5.8 / 8.1, JShape_2 5.1 / 6.2; CShape 10.7 / 9.6 is
+        worse; README). Without the tube it is a lottery of the random feature draw: off
+        the one averaged curve nothing constrains the field (Angle 3.2-25.4 mm over 8 seeds).
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -109,8 +113,8 @@ class ContractingVectorField:
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
                  slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
-                 trust_time: float = DEFAULT_TRUST_TIME, average=False,
-                 tube_radius: float = 0.0, progress=None):
+                 trust_time: float = DEFAULT_TRUST_TIME, average='auto',
+                 tube_radius: float = DEFAULT_TUBE_RADIUS, progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -223,7 +227,7 @@ class ContractingVectorField:
         if kernel == 'auto' or bandwidth is None or reg is None:
             from cvf_ros.learning.selection import select_and_fit
             self._say('choosing settings from the data (held-out validation)')
-            fit, selection = select_and_fit(self, data, eq, points, fit_with)
+            fit, selection = select_and_fit(self, data, eq, fit_with)
             kernel, bandwidth, reg = (selection['kernel'], selection['bandwidth'],
                                       selection['regularization'])
         else:

@@ -9,11 +9,12 @@ grids are the same for every shape and unit:
    bandwidth, so every fold and every lambda costs one small linear solve; with a single
    demonstration, its two halves (alternate samples) are the folds. A fit to the
    demonstrations' average is scored on the demonstrations instead.
-2. Kernel and bandwidth by rollouts: each stage-1 winner is fitted with the contraction
-   constraints (a smaller constraint sample and a looser tolerance than the final fit, the
-   estimator's solver) and
-   integrated from every demonstration's start; the candidate whose rollouts stay closest to
-   the demonstrations (the paper's TrajectoryError, normalised units) is fitted again in full.
+2. Kernel and bandwidth by rollouts: each stage-1 winner is fitted exactly as the final fit
+   (every contraction point, the estimator's solver and tolerance) and integrated from every
+   demonstration's start; the candidate whose rollouts stay closest to the demonstrations (the
+   paper's TrajectoryError, normalised units) is kept as the fit. A cheaper screen (100
+   points, tolerance 1e-3) was used before: its ranking differed from the full fits' (LASA
+   GShape, seed 4: best screen, 12.9 mm full training error, 11.2 mm test error).
 
 Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
 will see, constrained rollouts. Stage 2 scores rollouts from each demonstration's start against
@@ -25,6 +26,7 @@ velocity fit, are not what the least squares optimises).
 
 import time
 
+from cvf_ros.learning.cone_program import is_solved
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -32,8 +34,6 @@ from scipy.integrate import solve_ivp
 BANDWIDTHS = (0.1, 0.15, 0.2, 0.3)
 REGULARIZATIONS = (1e-6, 1e-5, 1e-4, 1e-3)
 STAGE1_STRIDE = 2          # every second sample: the folds' ranking, not their fit, matters
-SCREEN_POINTS = 100        # stage 2 screens with fewer LMIs and a looser tolerance
-SCREEN_EPS = 1e-3
 
 
 def normalised_field(fit: dict, kernel: str):
@@ -119,7 +119,7 @@ def _held_out_error(train: tuple, test: tuple, reg: float) -> float:
     return max(q @ G_t @ q - 2 * h_t @ q + yy_t, 0.0)
 
 
-def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
+def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
     """
     Choose the free settings of ``estimator`` and return ``(final fit, selection report)``.
 
@@ -131,14 +131,11 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
         NormalisedData of the demonstrations.
     equilibria
         (k, n) normalised equilibria.
-    points
-        (m, n) normalised contraction points.
     fit_fn
-        callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``).
+        callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``), the
+        final fit's settings: stage 2 fits each candidate with it and keeps the winner's.
 
     """
-    from cvf_ros.learning.fitting import fit_normalised
-
     start = time.perf_counter()
     kernels = KERNELS if estimator.kernel == 'auto' else (estimator.kernel,)
     bandwidths = BANDWIDTHS if estimator.bandwidth is None else (estimator.bandwidth,)
@@ -153,34 +150,30 @@ def select_and_fit(estimator, data, equilibria, points, fit_fn) -> tuple:
         for bandwidth in bandwidths:
             rows = [r for r in stage1 if r['kernel'] == kernel and r['bandwidth'] == bandwidth]
             candidates.append(min(rows, key=lambda r: r['velocity_error']))
-    stage2 = []
+    stage2, fits = [], {}
     if len(candidates) > 1:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
         scored = data.validation if data.validation is not None else data
-        rng = np.random.default_rng(estimator.seed)
-        screen_points = data.contraction_points(min(SCREEN_POINTS, len(points)), rng,
-                                                estimator.tube_radius)
         for c in candidates:
-            fit = fit_normalised(data, equilibria, screen_points, c['kernel'],
-                                 estimator.n_features, c['bandwidth'], c['regularization'],
-                                 estimator.tau, estimator.seed, estimator.slack_penalty,
-                                 estimator.solver if estimator.solver != 'cvxpy-scs' else 'scs',
-                                 SCREEN_EPS, estimator.max_iters)
-            field = normalised_field(fit, c['kernel'])
+            key = (c['kernel'], c['bandwidth'])
+            fits[key] = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
+            field = normalised_field(fits[key], c['kernel'])
             errors = [rollout_error(field, scored.positions[piece.start],
                                     scored.positions[piece], times)
+                      if is_solved(fits[key]['result'].status) else np.inf   # a failed solve loses
                       for piece, times in zip(scored.demo_slices, scored.times)]
             stage2.append(dict(c, trajectory_error=float(np.mean(errors))))
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
                            f'lambda={c["regularization"]:g}: rollout error '
                            f'{stage2[-1]["trajectory_error"]:.4f}')
         best = min(stage2, key=lambda r: r['trajectory_error'])
+        fit = fits[(best['kernel'], best['bandwidth'])]
     else:
         best = candidates[0]
+        fit = fit_fn(best['kernel'], best['bandwidth'], best['regularization'])
     kernel = best['kernel']
-    fits = {kernel: fit_fn(kernel, best['bandwidth'], best['regularization'])}
     report = {'kernel': kernel, 'bandwidth': best['bandwidth'],
               'regularization': best['regularization'], 'velocity_cv': stage1,
-              'rollout_screen': stage2, 'time': time.perf_counter() - start}
-    return fits[kernel], report
+              'rollout_scores': stage2, 'time': time.perf_counter() - start}
+    return fit, report

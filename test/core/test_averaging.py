@@ -35,8 +35,10 @@ def test_auto_averages_repetitions_but_not_different_motions():
     mixed = ContractingVectorField(average='auto', **QUICK).fit(similar[:2] + mirrored[:2])
     assert not mixed.fit_report_['averaged'] and mixed.fit_report_['spread'] > 0.3
     assert not ContractingVectorField(average=False, **QUICK).fit(similar).fit_report_['averaged']
-    # The default fits all samples (the averaged field's test error hinged on the draw).
-    assert not ContractingVectorField(**QUICK).fit(similar).fit_report_['averaged']
+    # The default is 'auto': repetitions are averaged, different motions are not.
+    assert ContractingVectorField(**QUICK).fit(similar).fit_report_['averaged']
+    assert not ContractingVectorField(**QUICK).fit(similar[:2] + mirrored[:2]).fit_report_[
+        'averaged']
     assert ContractingVectorField(average=True, **QUICK).fit(similar).fit_report_['averaged']
 
 

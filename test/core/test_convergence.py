@@ -113,8 +113,9 @@ def test_moved_goal_moves_the_closed_loop(fitted):
     assert moved.global_field().inside(moved.goal_)
 
 
-# Cases hypothesis found whose closed loop takes longer than 30 T to the 1e-3 ball (f runs
-# unchanged inside the certified region, where only its contraction margin bounds the rate).
+# Cases hypothesis found whose closed loop took longer than 30 T to the 1e-3 ball with the
+# previous defaults (all samples, no contraction tube): f runs unchanged inside the certified
+# region, where only its contraction margin bounds the rate.
 SLOW_CASES = [(2, 163, 1e-3, 4.0, 'gaussian_separable'),     # 30.4 T
               (3, 876, 1e-3, 2.0, 'curl_free')]              # 27.9 / 17.5 / 47.9 T
 
@@ -170,9 +171,7 @@ def test_two_equilibria_each_demonstration_reaches_its_own():
 
 
 @pytest.mark.parametrize('case', SLOW_CASES)
-@pytest.mark.xfail(strict=True, reason=(
-    'known: inside the certified region the closed loop follows f unchanged, and f may '
-    'approach the goal slowly (only its contraction margin, 0.01/T, is certified there): '
-    'these starts reach the 1e-3 ball after 30 T (README)'))
 def test_slow_final_approach_found_by_the_property_test(case):
+    # With the average and the contraction tube both now arrive within the paper's 30 T; the
+    # design does not promise a time in general (README), so the property above allows 100 T.
     assert all(result.reached for result in far_start_results(*case, horizon=30))

@@ -163,10 +163,10 @@ def test_hyperparameters_are_selected_when_not_given():
     selection = field.fit_report_['selection']
     scores = selection['velocity_cv']
     assert {s['kernel'] for s in scores} == {'curl_free', 'gaussian_separable'}
-    screen = selection['rollout_screen']
+    screen = selection['rollout_scores']
     assert len(screen) == 2 * 4                       # both kernels x 4 bandwidths
-    # The chosen setting has the lowest rollout error of the screen, and each screened
-    # lambda was the best held-out velocity error of its kernel and bandwidth.
+    # The chosen setting has the lowest rollout error of stage 2, and each lambda there was
+    # the best held-out velocity error of its kernel and bandwidth.
     best = min(screen, key=lambda s: s['trajectory_error'])
     assert (field.kernel_, field.bandwidth_, field.regularization_) == (
         best['kernel'], best['bandwidth'], best['regularization'])

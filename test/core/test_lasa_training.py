@@ -12,7 +12,7 @@ import pytest
 
 # The issue's target: test trajectory error (demos 4-6) within 10% of the paper's better CVF.
 PAPER_BETTER_CVF_MM = {'Angle': 3.19, 'CShape': 8.13, 'GShape': 5.82, 'JShape_2': 4.89}
-MEASURED_MM = {'Angle': 3.59, 'GShape': 6.96, 'JShape_2': 6.38}     # seed 0, README
+MEASURED_MM = {'CShape': 10.45}     # seed 0, README
 
 
 def missed(shape):
@@ -26,9 +26,8 @@ def mean_test_error(field, demos):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('shape', [pytest.param('Angle', marks=missed('Angle')), 'CShape',
-                                   pytest.param('GShape', marks=missed('GShape')),
-                                   pytest.param('JShape_2', marks=missed('JShape_2'))])
+@pytest.mark.parametrize('shape', ['Angle', pytest.param('CShape', marks=missed('CShape')),
+                                   'GShape', 'JShape_2'])
 def test_default_field_reaches_the_goal_and_the_papers_test_error(shape):
     demos = load_lasa(shape)
     field = ContractingVectorField().fit(demos[:4])
@@ -45,9 +44,9 @@ def test_default_field_reaches_the_goal_and_the_papers_test_error(shape):
 @pytest.mark.parametrize('shape', list(PAPER_BETTER_CVF_MM))
 def test_test_error_does_not_hinge_on_the_random_draw(shape):
     # The seed draws the random features and the contraction points. Fitted to the
-    # demonstrations' average (the paper's protocol), the test error depended on it: Angle
-    # 3.2-25.4 mm, CShape 9.9-38.0 over 8 seeds; on all samples 3.4-4.8 and 7.3-13.0.
-    # Every draw must stay within twice the paper's figure.
+    # demonstrations' average without the contraction tube, the test error depended on it:
+    # Angle 3.2-11.8 mm, CShape 9.5-38.8 over 8 seeds; with the tube (the default) 2.9-3.3
+    # and 10.5-11.7. Every draw must stay within twice the paper's figure.
     demos = load_lasa(shape)
     errors = [mean_test_error(ContractingVectorField(seed=seed).fit(demos[:4]), demos[4:])
               for seed in range(4)]
