@@ -7,6 +7,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
+    cvf benchmark --protocols [--shapes S1,S2] [--seeds 0,1] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
 
 Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input.
@@ -111,6 +112,21 @@ def cmd_benchmark(args) -> int:
                 json.dump(rows, handle, indent=2)
             _say(f'[cvf] wrote {args.json}')
         return 0
+    if args.protocols:
+        import json
+        from cvf_ros.evaluation.protocol_survey import format_protocol_survey, run_protocol_survey
+        shapes = None if args.shapes in ('all', None) else _csv(args.shapes)
+        try:
+            seeds = [int(s) for s in _csv(args.seeds)]
+        except ValueError:
+            raise ValueError(f'--seeds must be comma-separated integers, got {args.seeds!r}')
+        rows = run_protocol_survey(shapes, seeds, progress=lambda m: _say('[cvf] ' + m))
+        print(format_protocol_survey(rows))
+        if args.json:
+            with open(args.json, 'w') as handle:
+                json.dump(rows, handle, indent=2)
+            _say(f'[cvf] wrote {args.json}')
+        return 0
     from cvf_ros.evaluation.benchmark import format_table, run_benchmark, write_json
     from cvf_ros.evaluation.benchmark import SHAPES
     shapes = _csv(args.shapes) if args.shapes else SHAPES
@@ -152,11 +168,15 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser('benchmark', help="the paper's LASA metrics table")
     bench.add_argument('--shapes', default=None,
                        help="comma-separated LASA shapes (default: the paper's four; with "
-                            '--convergence: all 30)')
+                            '--convergence: all 30; with --protocols: the other 26)')
     bench.add_argument('--json', help='write the results as JSON here')
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
     bench.add_argument('--convergence', action='store_true',
                        help='count the starts that reach the goal on every LASA shape')
+    bench.add_argument('--protocols', action='store_true',
+                       help='test errors of the default and other fitting protocols on the 26 '
+                            'LASA shapes outside the benchmark (--shapes, --seeds)')
+    bench.add_argument('--seeds', default='0,1', help='seeds for --protocols (default 0,1)')
     bench.set_defaults(func=cmd_benchmark)
 
     plot = sub.add_parser('plot', help='PNG of a 2-D field with its demonstrations')

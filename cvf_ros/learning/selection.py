@@ -150,25 +150,25 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         for bandwidth in bandwidths:
             rows = [r for r in stage1 if r['kernel'] == kernel and r['bandwidth'] == bandwidth]
             candidates.append(min(rows, key=lambda r: r['velocity_error']))
-    stage2, fits = [], {}
+    stage2 = []
     if len(candidates) > 1:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
         scored = data.validation if data.validation is not None else data
+        best, fit = None, None
         for c in candidates:
-            key = (c['kernel'], c['bandwidth'])
-            fits[key] = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
-            field = normalised_field(fits[key], c['kernel'])
+            candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
+            field = normalised_field(candidate_fit, c['kernel'])
             errors = [rollout_error(field, scored.positions[piece.start],
                                     scored.positions[piece], times)
-                      if is_solved(fits[key]['result'].status) else np.inf   # a failed solve loses
+                      if is_solved(candidate_fit['result'].status) else np.inf  # failed: loses
                       for piece, times in zip(scored.demo_slices, scored.times)]
             stage2.append(dict(c, trajectory_error=float(np.mean(errors))))
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
                            f'lambda={c["regularization"]:g}: rollout error '
                            f'{stage2[-1]["trajectory_error"]:.4f}')
-        best = min(stage2, key=lambda r: r['trajectory_error'])
-        fit = fits[(best['kernel'], best['bandwidth'])]
+            if best is None or stage2[-1]['trajectory_error'] < best['trajectory_error']:
+                best, fit = stage2[-1], candidate_fit      # only the best fit so far is kept
     else:
         best = candidates[0]
         fit = fit_fn(best['kernel'], best['bandwidth'], best['regularization'])
