@@ -97,36 +97,35 @@ def cmd_train(args) -> int:
     return 0
 
 
+def _print_and_save(table: str, rows, json_path) -> int:
+    """Print a survey's table; write its rows as JSON when asked."""
+    import json
+
+    print(table)
+    if json_path:
+        with open(json_path, 'w') as handle:
+            json.dump(rows, handle, indent=2)
+        _say(f'[cvf] wrote {json_path}')
+    return 0
+
+
 def cmd_benchmark(args) -> int:
     if args.speed:
         from cvf_ros.evaluation.speed import main as speed_main
         return speed_main(json_path=args.json)
+    surveyed = None if args.shapes in ('all', None) else _csv(args.shapes)
     if args.convergence:
-        import json
         from cvf_ros.evaluation.convergence_survey import format_survey, run_survey
-        shapes = None if args.shapes in ('all', None) else _csv(args.shapes)
-        rows = run_survey(shapes, progress=lambda m: _say('[cvf] ' + m))
-        print(format_survey(rows))
-        if args.json:
-            with open(args.json, 'w') as handle:
-                json.dump(rows, handle, indent=2)
-            _say(f'[cvf] wrote {args.json}')
-        return 0
+        rows = run_survey(surveyed, progress=lambda m: _say('[cvf] ' + m))
+        return _print_and_save(format_survey(rows), rows, args.json)
     if args.protocols:
-        import json
         from cvf_ros.evaluation.protocol_survey import format_protocol_survey, run_protocol_survey
-        shapes = None if args.shapes in ('all', None) else _csv(args.shapes)
         try:
             seeds = [int(s) for s in _csv(args.seeds)]
         except ValueError:
             raise ValueError(f'--seeds must be comma-separated integers, got {args.seeds!r}')
-        rows = run_protocol_survey(shapes, seeds, progress=lambda m: _say('[cvf] ' + m))
-        print(format_protocol_survey(rows))
-        if args.json:
-            with open(args.json, 'w') as handle:
-                json.dump(rows, handle, indent=2)
-            _say(f'[cvf] wrote {args.json}')
-        return 0
+        rows = run_protocol_survey(surveyed, seeds, progress=lambda m: _say('[cvf] ' + m))
+        return _print_and_save(format_protocol_survey(rows), rows, args.json)
     from cvf_ros.evaluation.benchmark import format_table, run_benchmark, write_json
     from cvf_ros.evaluation.benchmark import SHAPES
     shapes = _csv(args.shapes) if args.shapes else SHAPES
