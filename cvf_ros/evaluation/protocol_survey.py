@@ -25,7 +25,7 @@ PROTOCOLS = {
 
 
 def other_shapes() -> list:
-    """The 26 LASA shapes (Multi_Models included) outside the paper's benchmark four."""
+    """Return the 26 LASA shapes (Multi_Models included) outside the paper's benchmark four."""
     return [s for s in all_shapes() if s not in BENCHMARK_SHAPES]
 
 
