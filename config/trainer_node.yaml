@@ -35,6 +35,13 @@ cvf_trainer:
     # Ridge weight, relative to the mean squared demonstrated velocity (unitless);
     # negative = chosen from the data, 0.0 = no regularisation.
     regularization: -1.0
+    # Fit the demonstrations' phase-aligned average: 'auto' (when they repeat one motion: each
+    # within 0.3, RMS, of the average), 'true', or 'false' (all their samples).
+    average: 'auto'
+    # Every second contraction point is moved up to this far from the fitted samples (units of
+    # the demonstrations' RMS distance to the goal), so the field contracts on a tube around
+    # them; 0.0 = at the samples.
+    tube_radius: 0.05
     # Contraction rate, in units of 1 / (mean demonstration duration) (>= 0).
     tau: 0.1
     # Points where the contraction constraint is imposed; 0 = plain regression.

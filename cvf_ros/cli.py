@@ -123,7 +123,10 @@ def cmd_benchmark(args) -> int:
         try:
             seeds = [int(s) for s in _csv(args.seeds)]
         except ValueError:
-            raise ValueError(f'--seeds must be comma-separated integers, got {args.seeds!r}')
+            seeds = []
+        if not seeds or surveyed == []:
+            raise ValueError(f'--seeds must be comma-separated integers and --shapes name at '
+                             f'least one shape, got --seeds {args.seeds!r}')
         rows = run_protocol_survey(surveyed, seeds, progress=lambda m: _say('[cvf] ' + m))
         return _print_and_save(format_protocol_survey(rows), rows, args.json)
     from cvf_ros.evaluation.benchmark import format_table, run_benchmark, write_json

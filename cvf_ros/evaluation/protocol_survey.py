@@ -41,7 +41,7 @@ def run_protocol_survey(shapes=None, seeds=(0, 1), protocols=None, progress=None
     """Rows ``{'shape', 'seed', protocol name: {'test_error', 'kernel'}}`` for every pair."""
     protocols = PROTOCOLS if protocols is None else protocols
     rows = []
-    for shape in (shapes or other_shapes()):
+    for shape in (other_shapes() if shapes is None else shapes):
         for seed in seeds:
             row = {'shape': shape, 'seed': int(seed)}
             for name, settings in protocols.items():
@@ -55,6 +55,8 @@ def run_protocol_survey(shapes=None, seeds=(0, 1), protocols=None, progress=None
 
 def format_protocol_survey(rows: list) -> str:
     """Markdown: one line per shape and seed, then each protocol's summary against the first."""
+    if not rows:
+        raise ValueError('no survey rows: give at least one shape and one seed')
     names = [k for k in rows[0] if k not in ('shape', 'seed')]
     lines = ['| shape | seed | ' + ' | '.join(names) + ' |', '|---|---|' + '---|' * len(names)]
     for r in rows:

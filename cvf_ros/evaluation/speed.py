@@ -329,7 +329,7 @@ def format_table(results) -> str:
              f'| estimator fit (incl. extras) | {t["estimator_fit_seconds"]:.3f} s | paper '
              f'{PAPER_TRAINING_SECONDS[0]}-{PAPER_TRAINING_SECONDS[1]} s | '
              f'{PAPER_TRAINING_SECONDS[0] / t["estimator_fit_seconds"]:.0f}x | |',
-             f'| selection (+ fit) | {t["selection_seconds"]:.2f} s '
+             f'| selection with the kept fit (whole fit) | {t["selection_seconds"]:.2f} s '
              f'({t["selection_and_fit_seconds"]:.2f} s) | one fit {t["fit_seconds"]:.2f} s | '
              f'{t["selection_seconds"] / t["fit_seconds"]:.1f}x | <= 5 s |',
              f'| one state | {e["single_state_us"]:.2f} us | estimator '

@@ -93,9 +93,10 @@ class ContractingVectorField:
         average, True, or False. The individual demonstrations then validate the settings
         (data the fit never saw). With the contraction tube (``tube_radius``) the average
         is the better default on LASA (seeds 0-7, median test error: Angle 3.1 mm against
-        3.6 on all samples, GShape 5.8 / 8.1, JShape_2 5.1 / 6.2; CShape 10.7 / 9.6 is
-        worse; README). Without the tube it is a lottery of the random feature draw: off
-        the one averaged curve nothing constrains the field (Angle 3.2-25.4 mm over 8 seeds).
+        3.65 on all samples, GShape 5.8 / 8.0, JShape_2 5.1 / 6.2; CShape 10.7 / 10.35 is
+        worse; the 26 other shapes, seeds 0-1: median 4.95 / 5.79; README). Without the tube
+        it is a lottery of the random feature draw: off the one averaged curve nothing
+        constrains the field (Angle 3.2-11.8 mm, CShape 9.5-38.8 over 8 seeds).
     progress
         optional callable(str) told about long steps (selection, solve).
 

@@ -127,7 +127,8 @@ class NormalisedData:
         convex set around the equilibrium makes |x - goal| decrease there, so rollouts that
         come near the goal cannot stall short of it. With ``tube_radius`` > 0 every second
         sample is moved uniformly within that distance, so the LMIs cover a tube around the
-        demonstrations (same count, so the solve costs the same).
+        fitted samples (the demonstrations' average by default; same count, so the solve costs
+        the same).
         """
         if count <= 0:
             return np.zeros((0, self.positions.shape[1]))

@@ -19,14 +19,15 @@ grids are the same for every shape and unit:
 Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
 will see, constrained rollouts. Stage 2 scores rollouts from each demonstration's start against
 that demonstration: when the field is fitted to their average (``average``), the individual
-demonstrations are data the fit never saw; otherwise they are the fitted samples (holding one
-out, tried, made the choice noisier with four demonstrations, and the rollouts, unlike the
-velocity fit, are not what the least squares optimises).
+demonstrations are data the fit never saw; otherwise they are the fitted samples (the
+rollouts, unlike the velocity fit, are not what the least squares optimises). Holding one
+demonstration out of stage 2 costs four times the fits and chose no better on LASA shapes
+outside the benchmark (README).
 """
 
 import time
 
-from cvf_ros.learning.cone_program import is_solved
+from cvf_ros.learning.cone_program import is_solved, SolverError
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -155,20 +156,28 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
         scored = data.validation if data.validation is not None else data
-        best, fit = None, None
+        best, fit, failure = None, None, None
         for c in candidates:
-            candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
+            try:
+                candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
+            except SolverError as error:       # e.g. cvxpy returned no solution: this one loses
+                failure = error
+                stage2.append(dict(c, trajectory_error=float('inf')))
+                continue
             field = normalised_field(candidate_fit, c['kernel'])
             errors = [rollout_error(field, scored.positions[piece.start],
                                     scored.positions[piece], times)
                       if is_solved(candidate_fit['result'].status) else np.inf  # failed: loses
                       for piece, times in zip(scored.demo_slices, scored.times)]
-            stage2.append(dict(c, trajectory_error=float(np.mean(errors))))
+            score = float(np.mean(errors))
+            stage2.append(dict(c, trajectory_error=score if np.isfinite(score) else float('inf')))
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
                            f'lambda={c["regularization"]:g}: rollout error '
                            f'{stage2[-1]["trajectory_error"]:.4f}')
             if best is None or stage2[-1]['trajectory_error'] < best['trajectory_error']:
                 best, fit = stage2[-1], candidate_fit      # only the best fit so far is kept
+        if fit is None:                        # every candidate's solve raised
+            raise failure
     else:
         best = candidates[0]
         fit = fit_fn(best['kernel'], best['bandwidth'], best['regularization'])

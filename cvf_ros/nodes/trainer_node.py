@@ -50,6 +50,7 @@ from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
 KERNELS = ('auto', 'curl_free', 'gaussian_separable')
+AVERAGE_CHOICES = {'auto': 'auto', 'true': True, 'false': False}
 
 # The estimator's own defaults, so the node's defaults follow it (config/trainer_node.yaml is
 # checked against these by a test).
@@ -94,6 +95,12 @@ PARAMETERS = (
          'to the goal; 0 = chosen from the data.', minimum=0.0),
     Spec('regularization', -1.0, 'Ridge weight relative to the mean squared demonstrated '
          'velocity; negative = chosen from the data (0 is no regularisation).'),
+    Spec('average', str(_DEFAULTS['average']), "Fit the demonstrations' phase-aligned average: "
+         'auto (when they repeat one motion), true, or false (all their samples).',
+         choices=tuple(AVERAGE_CHOICES)),
+    Spec('tube_radius', float(_DEFAULTS['tube_radius']), 'Contraction points moved up to this '
+         'far from the fitted samples, in units of the RMS distance to the goal; 0 = at the '
+         'samples.', minimum=0.0),
     Spec('tau', float(_DEFAULTS['tau']), 'Contraction rate in units of 1 / (mean '
          'demonstration duration).', minimum=0.0),
     Spec('n_contraction_points', int(_DEFAULTS['n_contraction_points']), 'Points where the '
@@ -401,6 +408,7 @@ class TrainerNode(Node):
             'tau': p['tau'], 'n_contraction_points': p['n_contraction_points'],
             'seed': p['seed'] if p['seed'] >= 0 else None,
             'slack_penalty': p['slack_penalty'],
+            'average': AVERAGE_CHOICES[p['average']], 'tube_radius': p['tube_radius'],
         }
 
     def _retrain(self):

@@ -4,6 +4,7 @@ import io
 
 from conftest import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
+from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.model_file import MAX_EXPANDED_BYTES, ModelFileError
 import numpy as np
 import pytest
@@ -174,6 +175,33 @@ def test_hyperparameters_are_selected_when_not_given():
         same = [s for s in scores
                 if (s['kernel'], s['bandwidth']) == (row['kernel'], row['bandwidth'])]
         assert row['velocity_error'] == min(s['velocity_error'] for s in same)
+
+
+def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
+    import cvf_ros.learning.field as field_module
+
+    real, calls = field_module.fit_normalised, []
+
+    def flaky(data, eq, points, kernel, n_features, bandwidth, *args):
+        calls.append((kernel, bandwidth))
+        if (kernel, bandwidth) == ('gaussian_separable', 0.1):
+            raise SolverError('cvxpy returned no solution', 'infeasible')
+        return real(data, eq, points, kernel, n_features, bandwidth, *args)
+
+    monkeypatch.setattr(field_module, 'fit_normalised', flaky)
+    field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
+    scores = {(s['kernel'], s['bandwidth']): s['trajectory_error']
+              for s in field.fit_report_['selection']['rollout_scores']}
+    assert scores[('gaussian_separable', 0.1)] == float('inf')
+    assert len(calls) == 8                  # each candidate fitted once: the winner's is kept
+    assert (field.kernel_, field.bandwidth_) == min(scores, key=scores.get)
+    # Every candidate failing is the solver's error, not a silent fit.
+    def failing(*args):
+        raise SolverError('no solution', 'infeasible')
+
+    monkeypatch.setattr(field_module, 'fit_normalised', failing)
+    with pytest.raises(SolverError, match='no solution'):
+        ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
 
 
 def demo(pos, t):

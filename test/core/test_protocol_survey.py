@@ -7,6 +7,7 @@ from cvf_ros.evaluation.benchmark import SHAPES
 from cvf_ros.evaluation.protocol_survey import (format_protocol_survey, other_shapes,
                                                 PROTOCOLS, run_protocol_survey)
 import numpy as np
+import pytest
 
 
 def test_other_shapes_are_the_26_outside_the_benchmark():
@@ -29,9 +30,9 @@ def test_survey_rows_and_summary():
     assert f'| default | {np.median(errors[:1]):.2f} |' in table
 
 
-def test_bad_seeds_are_one_clear_line(tmp_path):
+@pytest.mark.parametrize('args', [['--seeds', '0,x'], ['--seeds', ','], ['--shapes', ',']])
+def test_bad_seeds_or_shapes_are_one_clear_line(args, tmp_path):
     done = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--protocols',
-                           '--seeds', '0,x'], capture_output=True, text=True, timeout=120,
-                          cwd=tmp_path)
+                           *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 2
     assert '--seeds must be' in done.stderr and 'Traceback' not in done.stderr

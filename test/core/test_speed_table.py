@@ -12,7 +12,7 @@ def test_table_from_the_committed_run():
     results = json.loads(RESULTS.read_text())
     table = format_table(results)
     for row in ('| LASA fit, SCS (default: the average, tube) |', '| LASA fit of all samples',
-                '| selection (+ fit) |', '| one state |',
+                '| selection with the kept fit', '| one state |',
                 '| batch', '| LASA rollout |', '| control loop, policy_node at 1000 Hz'):
         assert row in table, row
     assert table.count('\n| 4 | ') == 5        # the D sweep at n = 4, D = 100..500

@@ -97,7 +97,11 @@ def test_bags_topic_retrain_and_late_policy(bed, tmp_path):
         Parameter(name='n_features', value=ParameterValue(
             type=ParameterType.PARAMETER_INTEGER, integer_value=500)),
         Parameter(name='n_contraction_points', value=ParameterValue(
-            type=ParameterType.PARAMETER_INTEGER, integer_value=800))])
+            type=ParameterType.PARAMETER_INTEGER, integer_value=800)),
+        Parameter(name='average', value=ParameterValue(
+            type=ParameterType.PARAMETER_STRING, string_value='false')),
+        Parameter(name='tube_radius', value=ParameterValue(
+            type=ParameterType.PARAMETER_DOUBLE, double_value=0.0))])
     results = bed.call(SetParameters, '/cvf_trainer/set_parameters', request).results
     assert all(r.successful for r in results), results
     other_client = bed.client(Trigger, '/cvf_trainer/retrain')
@@ -111,6 +115,10 @@ def test_bags_topic_retrain_and_late_policy(bed, tmp_path):
     assert first.result().success, first.result().message
     assert 'rejected' not in first.result().message   # reasons are reported once
     assert 'D=500' in first.result().message
+    # average and tube_radius reach the estimator (saved with the model).
+    refit = ContractingVectorField.load(model_path)
+    assert refit.average is False and refit.tube_radius == 0.0
+    assert not refit.fit_report_['averaged'] and 'their average' not in first.result().message
 
 
 def test_recording_clear_and_failed_retrain(bed, tmp_path):
