@@ -195,6 +195,7 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
     assert scores[('gaussian_separable', 0.1)] == float('inf')
     assert len(calls) == 8                  # each candidate fitted once: the winner's is kept
     assert (field.kernel_, field.bandwidth_) == min(scores, key=scores.get)
+
     # Every candidate failing is the solver's error, not a silent fit.
     def failing(*args):
         raise SolverError('no solution', 'infeasible')

@@ -24,6 +24,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 LOCK_DIR = os.path.join('/tmp', 'cvf_ros_test_domains')
 # Domain ids 0..101 map to ports that cannot collide with the ephemeral range on Linux.
 DOMAIN_IDS = range(1, 102)
+# A ROS 2 service is two topics: a client is "ready" once it has matched the server's request
+# side, but the server may not have matched the client's response side yet, and a response
+# sent in that window is dropped ("failed to send response (timeout)", ros2/rclc#390). Seen
+# once here, on a retrain answered within 50 ms of the client becoming ready.
+SERVICE_MATCH_GRACE = 0.3      # s
 
 
 class DomainLease:
@@ -205,6 +210,7 @@ class TestBed:
     def client(self, srv_type, name: str, timeout: float = 30.0):
         client = self.node.create_client(srv_type, name)
         self.wait_for(lambda: client.service_is_ready(), timeout, f'service {name}')
+        time.sleep(SERVICE_MATCH_GRACE)
         return client
 
     def call(self, srv_type, name: str, request=None, timeout: float = 60.0, client=None):
