@@ -8,6 +8,8 @@ field provably converges, ``cvf_ros.learning.convergence``); for a curl-free fie
 its potential V.
 """
 
+import textwrap
+
 import numpy as np
 
 
@@ -102,8 +104,8 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect('equal')
-    if title:
-        fig.suptitle(title)
+    if title:       # a field's summary is one long line: wrapped so it fits the figure
+        fig.suptitle(textwrap.fill(title, 160), fontsize='medium')
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
