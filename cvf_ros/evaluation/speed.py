@@ -139,8 +139,6 @@ def training_speed(progress=print, repeat=3) -> dict:
     progress(f'naive cvxpy: {naive:.3f} s ({status})')
     out.update({
         'fit_seconds': out['scs']['fit_seconds'],
-        'fit_clarabel_seconds': out['clarabel']['fit_seconds'],
-        'solver_iterations': out['scs']['iterations'],
         'estimator_fit_seconds': estimator, 'selection_seconds': selection,
         'selection_and_fit_seconds': select, 'naive_cvxpy_seconds': naive,
         'naive_cvxpy_status': status,
@@ -308,50 +306,46 @@ def evaluation_speed(progress=print) -> dict:
 def format_table(results) -> str:
     """Markdown table of the figures and their same-run baselines."""
     t, e = results['training'], results['evaluation']
-    lines = ['| figure | ours | baseline (same run) | ratio | target |',
-             '|---|---|---|---|---|',
-             f'| LASA fit, SCS (default: the average, tube) | {t["fit_seconds"]:.3f} s, '
-             f'{t["scs"]["iterations"]} it | all samples, SCS '
-             f'{t["all_samples_scs"]["fit_seconds"]:.3f} s | '
-             f'{t["fit_seconds"] / t["all_samples_scs"]["fit_seconds"]:.1f}x the time | '
-             f'<= 0.5 s |',
-             f'| LASA fit, Clarabel (the average, tube) | {t["fit_clarabel_seconds"]:.3f} s, '
-             f'{t["clarabel"]["iterations"]} it | all samples, Clarabel '
-             f'{t["all_samples_clarabel"]["fit_seconds"]:.3f} s | '
-             f'{t["fit_clarabel_seconds"] / t["all_samples_clarabel"]["fit_seconds"]:.1f}x '
-             f'the time | <= 0.5 s |',
-             f'| LASA fit of all samples, SCS / Clarabel | '
-             f'{t["all_samples_scs"]["fit_seconds"]:.3f} s, '
-             f'{t["all_samples_scs"]["iterations"]} it / '
-             f'{t["all_samples_clarabel"]["fit_seconds"]:.3f} s | naive cvxpy (all samples) '
-             f'{t["naive_cvxpy_seconds"]:.1f} s | {t["speedup_vs_naive"]:.0f}x / '
-             f'{t["speedup_clarabel_vs_naive"]:.0f}x | >= 10x |',
-             f'| estimator fit (incl. extras) | {t["estimator_fit_seconds"]:.3f} s | paper '
-             f'{PAPER_TRAINING_SECONDS[0]}-{PAPER_TRAINING_SECONDS[1]} s | '
-             f'{PAPER_TRAINING_SECONDS[0] / t["estimator_fit_seconds"]:.0f}x | |',
-             f'| selection with the kept fit (whole fit) | {t["selection_seconds"]:.2f} s '
-             f'({t["selection_and_fit_seconds"]:.2f} s) | one fit {t["fit_seconds"]:.2f} s | '
-             f'{t["selection_seconds"] / t["fit_seconds"]:.1f}x | <= 5 s |',
-             f'| one state | {e["single_state_us"]:.2f} us | estimator '
-             f'{e["estimator_single_state_us"]:.2f} us | '
-             f'{e["estimator_single_state_us"] / e["single_state_us"]:.1f}x | <= 5 us |',
-             f'| batch{" (tan half-angle)" if e.get("batch_half_angle") else ""} | '
-             f'{e["batch_states_per_s"]:.3g} states/s ({e["batch_threads"]} threads; '
-             f'1 thread {e["batch_one_thread_states_per_s"]:.3g}; per CPU second '
-             f'{e["batch_states_per_cpu_second"]:.3g}; relative error '
-             f'{e["batch_max_relative_difference"]:.1e}) | estimator '
-             f'{e["estimator_batch_states_per_s"]:.3g}; libm cos '
-             f'{e.get("batch_libm_states_per_s", float("nan")):.3g} | '
-             f'{e["batch_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x | >= 1e6 |',
-             f'| batch, float32 | {e["batch_float32_states_per_s"]:.3g} states/s (relative '
-             f'error {e["batch_float32_max_relative_difference"]:.1e}) | estimator '
-             f'{e["estimator_batch_states_per_s"]:.3g} | '
-             f'{e["batch_float32_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x '
-             f'| >= 1e6 |',
-             f'| LASA rollout | {e["lasa_rollout_seconds"] * 1e3:.1f} ms | estimator '
-             f'{e["estimator_lasa_rollout_seconds"] * 1e3:.1f} ms; paper '
-             f'{PAPER_INTEGRATION_SECONDS * 1e3:.0f} ms | '
-             f'{e["estimator_lasa_rollout_seconds"] / e["lasa_rollout_seconds"]:.1f}x | |']
+    lines = ['| figure | ours | baseline (same run) | ratio | target |', '|---|---|---|---|---|']
+    for solver, label in (('scs', 'SCS (default: the average, tube)'),
+                          ('clarabel', 'Clarabel (the average, tube)')):
+        ours, every = t[solver], t['all_samples_' + solver]
+        lines.append(f'| LASA fit, {label} | {ours["fit_seconds"]:.3f} s, {ours["iterations"]} '
+                     f'it | all samples, {label.split()[0]} {every["fit_seconds"]:.3f} s | '
+                     f'{ours["fit_seconds"] / every["fit_seconds"]:.1f}x the time | <= 0.5 s |')
+    lines += [
+        f'| LASA fit of all samples, SCS / Clarabel | '
+        f'{t["all_samples_scs"]["fit_seconds"]:.3f} s, '
+        f'{t["all_samples_scs"]["iterations"]} it / '
+        f'{t["all_samples_clarabel"]["fit_seconds"]:.3f} s | naive cvxpy (all samples) '
+        f'{t["naive_cvxpy_seconds"]:.1f} s | {t["speedup_vs_naive"]:.0f}x / '
+        f'{t["speedup_clarabel_vs_naive"]:.0f}x | >= 10x |',
+        f'| estimator fit (incl. extras) | {t["estimator_fit_seconds"]:.3f} s | paper '
+        f'{PAPER_TRAINING_SECONDS[0]}-{PAPER_TRAINING_SECONDS[1]} s | '
+        f'{PAPER_TRAINING_SECONDS[0] / t["estimator_fit_seconds"]:.0f}x | |',
+        f'| selection with the kept fit (whole fit) | {t["selection_seconds"]:.2f} s '
+        f'({t["selection_and_fit_seconds"]:.2f} s) | one fit {t["fit_seconds"]:.2f} s | '
+        f'{t["selection_seconds"] / t["fit_seconds"]:.1f}x | <= 5 s |',
+        f'| one state | {e["single_state_us"]:.2f} us | estimator '
+        f'{e["estimator_single_state_us"]:.2f} us | '
+        f'{e["estimator_single_state_us"] / e["single_state_us"]:.1f}x | <= 5 us |',
+        f'| batch{" (tan half-angle)" if e.get("batch_half_angle") else ""} | '
+        f'{e["batch_states_per_s"]:.3g} states/s ({e["batch_threads"]} threads; '
+        f'1 thread {e["batch_one_thread_states_per_s"]:.3g}; per CPU second '
+        f'{e["batch_states_per_cpu_second"]:.3g}; relative error '
+        f'{e["batch_max_relative_difference"]:.1e}) | estimator '
+        f'{e["estimator_batch_states_per_s"]:.3g}; libm cos '
+        f'{e.get("batch_libm_states_per_s", float("nan")):.3g} | '
+        f'{e["batch_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x | >= 1e6 |',
+        f'| batch, float32 | {e["batch_float32_states_per_s"]:.3g} states/s (relative '
+        f'error {e["batch_float32_max_relative_difference"]:.1e}) | estimator '
+        f'{e["estimator_batch_states_per_s"]:.3g} | '
+        f'{e["batch_float32_states_per_s"] / e["estimator_batch_states_per_s"]:.1f}x '
+        f'| >= 1e6 |',
+        f'| LASA rollout | {e["lasa_rollout_seconds"] * 1e3:.1f} ms | estimator '
+        f'{e["estimator_lasa_rollout_seconds"] * 1e3:.1f} ms; paper '
+        f'{PAPER_INTEGRATION_SECONDS * 1e3:.0f} ms | '
+        f'{e["estimator_lasa_rollout_seconds"] / e["lasa_rollout_seconds"]:.1f}x | |']
     c = results.get('control_loop')
     if c:
         m = c.get('machine_stalls') or {}

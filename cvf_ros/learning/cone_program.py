@@ -388,13 +388,12 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
     Q_u = (V * lam ** (1.0 - 2.0 * SCS_PRECONDITION)) @ V.T
     precondition = (M, M_inv, Q_u)
     n_rows = m * lmi_vectorisation(problem.n_dims)[0].shape[0]
+    n_sign = m if soft else 0                 # warm vectors: slack / sign rows, then the LMIs
     start = None
     if warm and all(k in warm and len(warm[k]) == n for k, n in
-                    (('x', r + (m if soft else 0)), ('y', n_rows + (m if soft else 0)),
-                     ('s', n_rows + (m if soft else 0)))):
-        offset = m if soft else 0
+                    (('x', r + n_sign), ('y', n_rows + n_sign), ('s', n_rows + n_sign))):
         start = (np.asarray(warm['x'][:r]), np.asarray(warm['x'][r:]) if soft else np.zeros(m),
-                 np.asarray(warm['y'][offset:]), np.asarray(warm['s'][offset:]))
+                 np.asarray(warm['y'][n_sign:]), np.asarray(warm['s'][n_sign:]))
     setup = time.perf_counter() - t0
     q, slack, y_lmi, s_lmi, info, cone_rows = _scs_once(problem, True, precondition, start,
                                                         eps, max_iters, verbose)
@@ -645,8 +644,9 @@ def solve_cvxpy(problem: ContractionProblem, solver: str = 'CLARABEL',
     kwargs = {'eps_abs': eps, 'eps_rel': eps} if solver == 'SCS' else {}
     prob.solve(solver=solver, verbose=verbose, **kwargs)
     status = str(prob.status)
-    if q.value is None:
-        raise SolverError(f'{solver} via cvxpy returned no solution (status {status})', status)
+    if q.value is None:       # reported like the direct solvers' failures: by the status
+        return SolveResult(q=np.zeros(r), slack=np.zeros(m), status=status,
+                           solver=f'cvxpy-{solver.lower()}', solve_time=time.perf_counter() - t0)
     stats = prob.solver_stats
     return SolveResult(
         q=np.asarray(q.value), slack=(np.asarray(slack.value) if slack is not None

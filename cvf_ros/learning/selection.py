@@ -27,7 +27,7 @@ outside the benchmark (README).
 
 import time
 
-from cvf_ros.learning.cone_program import is_solved, SolverError
+from cvf_ros.learning.cone_program import is_solved
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -120,6 +120,17 @@ def _held_out_error(train: tuple, test: tuple, reg: float) -> float:
     return max(q @ G_t @ q - 2 * h_t @ q + yy_t, 0.0)
 
 
+def _rollout_score(fit: dict, kernel: str, scored) -> float:
+    """Stage 2's score of one fit: mean rollout error over ``scored``'s demos; inf if failed."""
+    if not is_solved(fit['result'].status):
+        return float('inf')
+    field = normalised_field(fit, kernel)
+    score = float(np.mean([rollout_error(field, scored.positions[piece.start],
+                                         scored.positions[piece], times)
+                           for piece, times in zip(scored.demo_slices, scored.times)]))
+    return score if np.isfinite(score) else float('inf')
+
+
 def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
     """
     Choose the free settings of ``estimator`` and return ``(final fit, selection report)``.
@@ -156,28 +167,16 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
         scored = data.validation if data.validation is not None else data
-        best, fit, failure = None, None, None
+        best, fit = None, None
         for c in candidates:
-            try:
-                candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
-            except SolverError as error:       # e.g. cvxpy returned no solution: this one loses
-                failure = error
-                stage2.append(dict(c, trajectory_error=float('inf')))
-                continue
-            field = normalised_field(candidate_fit, c['kernel'])
-            errors = [rollout_error(field, scored.positions[piece.start],
-                                    scored.positions[piece], times)
-                      if is_solved(candidate_fit['result'].status) else np.inf  # failed: loses
-                      for piece, times in zip(scored.demo_slices, scored.times)]
-            score = float(np.mean(errors))
-            stage2.append(dict(c, trajectory_error=score if np.isfinite(score) else float('inf')))
+            candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
+            stage2.append(dict(c, trajectory_error=_rollout_score(candidate_fit, c['kernel'],
+                                                                  scored)))
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
                            f'lambda={c["regularization"]:g}: rollout error '
                            f'{stage2[-1]["trajectory_error"]:.4f}')
             if best is None or stage2[-1]['trajectory_error'] < best['trajectory_error']:
                 best, fit = stage2[-1], candidate_fit      # only the best fit so far is kept
-        if fit is None:                        # every candidate's solve raised
-            raise failure
     else:
         best = candidates[0]
         fit = fit_fn(best['kernel'], best['bandwidth'], best['regularization'])

@@ -1,7 +1,7 @@
 """Tests of the cone program: factored Jacobians, Clarabel (full and lazy LMIs) against SCS."""
 
-from cvf_ros.learning.cone_program import (ContractionProblem, LowRankJacobians, solve_clarabel,
-                                           solve_scs)
+from cvf_ros.learning.cone_program import (ContractionProblem, is_solved, LowRankJacobians,
+                                           solve_clarabel, solve_cvxpy, solve_scs)
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 import numpy as np
 import pytest
@@ -91,6 +91,16 @@ def test_hard_constraints():
     lazy = solve_clarabel(problem, eps=1e-7, active_set=True)
     assert max_excess(problem, lazy) <= 1e-6
     assert objective(problem, lazy) == pytest.approx(objective(problem, result), rel=1e-5)
+
+
+def test_an_infeasible_program_is_a_status_from_every_solver():
+    # Hard constraints a 4-feature field cannot meet: each solver answers with its status
+    # (the estimator raises SolverError from it; selection lets that candidate lose).
+    problem, _ = make_problem(2, D=4, slack_penalty=0.0, tau=5.0)
+    for solve in (solve_scs, solve_clarabel, solve_cvxpy):
+        result = solve(problem)
+        assert not is_solved(result.status), (solve.__name__, result.status)
+        assert result.q.shape == (problem.n_params,)
 
 
 def test_no_points_is_the_closed_form():

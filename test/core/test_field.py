@@ -1,5 +1,6 @@
 """The estimator: vanishing at the goal, contraction, gradient flow, persistence, bad input."""
 
+import dataclasses
 import io
 
 from conftest import curved_demos
@@ -182,11 +183,13 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
 
     real, calls = field_module.fit_normalised, []
 
+    def failed(fit):
+        return dict(fit, result=dataclasses.replace(fit['result'], status='infeasible'))
+
     def flaky(data, eq, points, kernel, n_features, bandwidth, *args):
         calls.append((kernel, bandwidth))
-        if (kernel, bandwidth) == ('gaussian_separable', 0.1):
-            raise SolverError('cvxpy returned no solution', 'infeasible')
-        return real(data, eq, points, kernel, n_features, bandwidth, *args)
+        fit = real(data, eq, points, kernel, n_features, bandwidth, *args)
+        return failed(fit) if (kernel, bandwidth) == ('gaussian_separable', 0.1) else fit
 
     monkeypatch.setattr(field_module, 'fit_normalised', flaky)
     field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
@@ -195,13 +198,9 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
     assert scores[('gaussian_separable', 0.1)] == float('inf')
     assert len(calls) == 8                  # each candidate fitted once: the winner's is kept
     assert (field.kernel_, field.bandwidth_) == min(scores, key=scores.get)
-
     # Every candidate failing is the solver's error, not a silent fit.
-    def failing(*args):
-        raise SolverError('no solution', 'infeasible')
-
-    monkeypatch.setattr(field_module, 'fit_normalised', failing)
-    with pytest.raises(SolverError, match='no solution'):
+    monkeypatch.setattr(field_module, 'fit_normalised', lambda *args: failed(real(*args)))
+    with pytest.raises(SolverError, match='status infeasible'):
         ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
 
 
