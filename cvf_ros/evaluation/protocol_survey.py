@@ -21,7 +21,12 @@ PROTOCOLS = {
     'default': {},
     'all samples, no tube': {'average': False, 'tube_radius': 0.0},
     'Gaussian separable': {'kernel': 'gaussian_separable'},
+    'curl-free': {'kernel': 'curl_free'},
 }
+# Derived from the two fixed-kernel protocols (same seed, so the same fits as the default's
+# candidates): the kernel with the lower rollout score, as selection chose before the
+# one-standard-error rule (selection.py, stage 3).
+ROLLOUTS_ALONE = 'kernel by rollouts alone'
 
 
 def other_shapes() -> list:
@@ -30,26 +35,61 @@ def other_shapes() -> list:
 
 
 def held_out_error(shape: str, seed: int, settings: dict) -> dict:
-    """Fit ``settings`` on demonstrations 0-3 of ``shape``; test error (mm) on 4-6, kernel."""
+    """
+    Fit ``settings`` on demonstrations 0-3 of ``shape``; test error (mm) on 4-6.
+
+    Returns ``{'test_error', 'kernel', 'rollout_score'}``: the last is stage 2's best mean
+    rollout error on the training demonstrations (normalised; None if nothing was selected).
+    """
     demos = load_lasa(shape)
     field = ContractingVectorField(seed=seed, **settings).fit(demos[:4])
     errors = reproduce(FieldSystem(field), demos[4:]).trajectory_errors
-    return {'test_error': float(np.mean(errors)), 'kernel': field.kernel_}
+    selection = field.fit_report_.get('selection') or {}
+    scores = [r['trajectory_error'] for r in selection.get('rollout_scores', [])
+              if r['kernel'] == field.kernel_]
+    return {'test_error': float(np.mean(errors)), 'kernel': field.kernel_,
+            'rollout_score': float(min(scores)) if scores else None}
 
 
-def run_protocol_survey(shapes=None, seeds=(0, 1), protocols=None, progress=None) -> list:
-    """Rows ``{'shape', 'seed', protocol name: {'test_error', 'kernel'}}`` for every pair."""
+def _survey_row(task) -> dict:
+    shape, seed, protocols = task
+    row = {'shape': shape, 'seed': int(seed)}
+    for name, settings in protocols.items():
+        row[name] = held_out_error(shape, seed, settings)
+    fixed = [row[n] for n in ('Gaussian separable', 'curl-free') if n in row]
+    if len(fixed) == 2 and all(f['rollout_score'] is not None for f in fixed):
+        row[ROLLOUTS_ALONE] = dict(min(fixed, key=lambda f: f['rollout_score']))
+    return row
+
+
+def run_protocol_survey(shapes=None, seeds=(0, 1), protocols=None, progress=None,
+                        jobs: int = 1) -> list:
+    """
+    Rows ``{'shape', 'seed', protocol name: {'test_error', 'kernel', ...}}`` for every pair.
+
+    ``jobs`` > 1 spreads the (shape, seed) pairs over that many processes; the rows are the
+    same and in the same order.
+    """
     protocols = PROTOCOLS if protocols is None else protocols
+    tasks = [(shape, seed, protocols) for shape in (other_shapes() if shapes is None else shapes)
+             for seed in seeds]
+    if int(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        pool = ProcessPoolExecutor(max_workers=int(jobs))
+        results = pool.map(_survey_row, tasks)
+    else:
+        pool, results = None, map(_survey_row, tasks)
     rows = []
-    for shape in (other_shapes() if shapes is None else shapes):
-        for seed in seeds:
-            row = {'shape': shape, 'seed': int(seed)}
-            for name, settings in protocols.items():
-                row[name] = held_out_error(shape, seed, settings)
+    try:
+        for row in results:
             rows.append(row)
             if progress is not None:
-                progress(f'{shape} seed {seed}: ' + ', '.join(
-                    f'{name} {row[name]["test_error"]:.2f} mm' for name in protocols))
+                names = [k for k in row if k not in ('shape', 'seed')]
+                progress(f'{row["shape"]} seed {row["seed"]}: ' + ', '.join(
+                    f'{name} {row[name]["test_error"]:.2f} mm' for name in names))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return rows
 
 
@@ -63,11 +103,32 @@ def format_protocol_survey(rows: list) -> str:
         lines.append(f'| {r["shape"]} | {r["seed"]} | ' + ' | '.join(
             f'{r[n]["test_error"]:.2f} ({r[n]["kernel"][:2]})' for n in names) + ' |')
     reference = np.array([r[names[0]]['test_error'] for r in rows])
-    lines += ['', '| protocol | median mm | mean mm | max mm | better than '
-              f'{names[0]} | geometric mean ratio |', '|---|---|---|---|---|---|']
+    shapes = np.array([r['shape'] for r in rows])
+    lines += ['', f'| protocol | median mm | mean mm | max mm | better than {names[0]} | '
+              f'worse | geometric mean ratio to {names[0]} (95% interval) |',
+              '|---|---|---|---|---|---|---|']
     for n in names:
         e = np.array([r[n]['test_error'] for r in rows])
+        low, high = ratio_interval(np.log(e / reference), shapes)
         lines.append(f'| {n} | {np.median(e):.2f} | {e.mean():.2f} | {e.max():.2f} | '
                      f'{int(np.sum(e < reference - 1e-9))} of {len(e)} | '
-                     f'{np.exp(np.mean(np.log(e / reference))):.3f} |')
+                     f'{int(np.sum(e > reference + 1e-9))} | '
+                     f'{np.exp(np.mean(np.log(e / reference))):.3f} ({low:.3f}-{high:.3f}) |')
     return '\n'.join(lines)
+
+
+def ratio_interval(log_ratios: np.ndarray, groups: np.ndarray, n_boot: int = 2000,
+                   seed: int = 0) -> tuple:
+    """
+    95% bootstrap interval of ``exp(mean(log_ratios))``, resampling whole groups (shapes).
+
+    A shape's seeds share its demonstrations, so they are not independent trials: the
+    interval resamples shapes, each with all its rows.
+    """
+    names = np.unique(groups)
+    members = [log_ratios[groups == g] for g in names]
+    rng = np.random.default_rng(seed)
+    means = [np.mean(np.concatenate([members[i] for i in rng.integers(len(names), size=len(
+        names))])) for _ in range(n_boot)]
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(np.exp(low)), float(np.exp(high))

@@ -11,10 +11,17 @@ grids are the same for every shape and unit:
    demonstrations' average is scored on the demonstrations instead.
 2. Kernel and bandwidth by rollouts: each stage-1 winner is fitted exactly as the final fit
    (every contraction point, the estimator's solver and tolerance) and integrated from every
-   demonstration's start; the candidate whose rollouts stay closest to the demonstrations (the
-   paper's TrajectoryError, normalised units) is kept as the fit. A cheaper screen (100
-   points, tolerance 1e-3) was used before: its ranking differed from the full fits' (LASA
-   GShape, seed 4: best screen, 12.9 mm full training error, 11.2 mm test error).
+   demonstration's start; per kernel, the bandwidth whose rollouts stay closest to the
+   demonstrations (the paper's TrajectoryError, normalised units) is that kernel's candidate.
+   A cheaper screen (100 points, tolerance 1e-3) was used before: its ranking differed from the
+   full fits' (LASA GShape, seed 4: best screen, 12.9 mm full training error, 11.2 mm test).
+3. Kernel: the candidate with the lower rollout error, unless the two differ by no more than
+   one standard error of their paired per-demonstration difference (the one-standard-error
+   rule): the rollouts then do not tell the kernels apart and stage 1's held-out velocity error
+   decides. Taking the lower rollout error regardless chose curl-free on LASA CShape at every
+   seed on a difference within the demonstrations' scatter (8.4 vs 8.8 mm, test error 10.5 vs
+   7.9). On the 26 LASA shapes outside the benchmark (seeds 0-7) the rule lowers the test error
+   by 2.9% in geometric mean (95% interval over shapes 0.7-5.4%; README).
 
 Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
 will see, constrained rollouts. Stage 2 scores rollouts from each demonstration's start against
@@ -120,15 +127,39 @@ def _held_out_error(train: tuple, test: tuple, reg: float) -> float:
     return max(q @ G_t @ q - 2 * h_t @ q + yy_t, 0.0)
 
 
-def _rollout_score(fit: dict, kernel: str, scored) -> float:
-    """Stage 2's score of one fit: mean rollout error over ``scored``'s demos; inf if failed."""
+def rollout_errors(fit: dict, kernel: str, scored) -> np.ndarray:
+    """Stage 2's scores of one fit: (n_demos,) rollout errors on ``scored``; inf if failed."""
     if not is_solved(fit['result'].status):
-        return float('inf')
+        return np.full(scored.n_demos, np.inf)
     field = normalised_field(fit, kernel)
-    score = float(np.mean([rollout_error(field, scored.positions[piece.start],
-                                         scored.positions[piece], times)
-                           for piece, times in zip(scored.demo_slices, scored.times)]))
-    return score if np.isfinite(score) else float('inf')
+    errors = np.array([rollout_error(field, scored.positions[piece.start],
+                                     scored.positions[piece], times)
+                       for piece, times in zip(scored.demo_slices, scored.times)])
+    return np.where(np.isfinite(errors), errors, np.inf)
+
+
+def choose_kernel(best: dict) -> tuple:
+    """
+    Stage 3: ``(kernel, reason)`` from each kernel's best stage-2 row.
+
+    ``best`` maps kernel -> row with ``per_demo`` ((n_demos,) rollout errors),
+    ``trajectory_error`` (their mean) and ``velocity_error`` (the kernel's best stage-1
+    score). Rollouts decide unless their paired per-demonstration difference is within one
+    standard error of zero; then the lower held-out velocity error does.
+    """
+    ranked = sorted(best, key=lambda k: best[k]['trajectory_error'])
+    if len(ranked) == 1:
+        return ranked[0], 'the only kernel'
+    first, second = ranked[:2]
+    lower, higher = (np.asarray(best[k]['per_demo'], dtype=float) for k in (first, second))
+    if len(lower) < 2 or not (np.all(np.isfinite(lower)) and np.all(np.isfinite(higher))):
+        return first, 'rollouts'
+    diff = higher - lower
+    standard_error = float(np.std(diff, ddof=1) / np.sqrt(len(diff)))
+    if float(np.mean(diff)) > standard_error:
+        return first, 'rollouts'
+    by_velocity = min(ranked, key=lambda k: best[k]['velocity_error'])
+    return by_velocity, 'velocity error (rollouts tied within one standard error)'
 
 
 def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
@@ -162,26 +193,35 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         for bandwidth in bandwidths:
             rows = [r for r in stage1 if r['kernel'] == kernel and r['bandwidth'] == bandwidth]
             candidates.append(min(rows, key=lambda r: r['velocity_error']))
-    stage2 = []
+    stage2, reason = [], 'given'
     if len(candidates) > 1:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
         scored = data.validation if data.validation is not None else data
-        best, fit = None, None
+        best, fits = {}, {}     # per kernel: the best row and fit so far (only those are kept)
         for c in candidates:
             candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
-            stage2.append(dict(c, trajectory_error=_rollout_score(candidate_fit, c['kernel'],
-                                                                  scored)))
+            per_demo = rollout_errors(candidate_fit, c['kernel'], scored)
+            row = dict(c, trajectory_error=float(np.mean(per_demo)),
+                       per_demo=per_demo.tolist())
+            stage2.append(row)
             estimator._say(f'  {c["kernel"]} bandwidth={c["bandwidth"]:g} '
                            f'lambda={c["regularization"]:g}: rollout error '
-                           f'{stage2[-1]["trajectory_error"]:.4f}')
-            if best is None or stage2[-1]['trajectory_error'] < best['trajectory_error']:
-                best, fit = stage2[-1], candidate_fit      # only the best fit so far is kept
+                           f'{row["trajectory_error"]:.4f}')
+            k = c['kernel']
+            if k not in best or row['trajectory_error'] < best[k]['trajectory_error']:
+                best[k], fits[k] = row, candidate_fit
+        for k in best:      # the kernel's best held-out velocity error, whichever bandwidth
+            best[k] = dict(best[k], velocity_error=min(
+                r['velocity_error'] for r in candidates if r['kernel'] == k))
+        kernel, reason = choose_kernel(best)
+        best, fit = best[kernel], fits[kernel]
     else:
         best = candidates[0]
         fit = fit_fn(best['kernel'], best['bandwidth'], best['regularization'])
     kernel = best['kernel']
     report = {'kernel': kernel, 'bandwidth': best['bandwidth'],
-              'regularization': best['regularization'], 'velocity_cv': stage1,
-              'rollout_scores': stage2, 'time': time.perf_counter() - start}
+              'regularization': best['regularization'], 'kernel_chosen_by': reason,
+              'velocity_cv': stage1, 'rollout_scores': stage2,
+              'time': time.perf_counter() - start}
     return fit, report

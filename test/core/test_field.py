@@ -167,15 +167,48 @@ def test_hyperparameters_are_selected_when_not_given():
     assert {s['kernel'] for s in scores} == {'curl_free', 'gaussian_separable'}
     screen = selection['rollout_scores']
     assert len(screen) == 2 * 4                       # both kernels x 4 bandwidths
-    # The chosen setting has the lowest rollout error of stage 2, and each lambda there was
-    # the best held-out velocity error of its kernel and bandwidth.
-    best = min(screen, key=lambda s: s['trajectory_error'])
-    assert (field.kernel_, field.bandwidth_, field.regularization_) == (
-        best['kernel'], best['bandwidth'], best['regularization'])
+    # The chosen bandwidth has the lowest rollout error of its kernel in stage 2, and each
+    # lambda there was the best held-out velocity error of its kernel and bandwidth.
+    best = min((s for s in screen if s['kernel'] == field.kernel_),
+               key=lambda s: s['trajectory_error'])
+    assert (field.bandwidth_, field.regularization_) == (best['bandwidth'],
+                                                         best['regularization'])
+    assert selection['kernel_chosen_by'] in ('rollouts', KERNEL_TIE)
     for row in screen:
         same = [s for s in scores
                 if (s['kernel'], s['bandwidth']) == (row['kernel'], row['bandwidth'])]
         assert row['velocity_error'] == min(s['velocity_error'] for s in same)
+        assert len(row['per_demo']) == 3 and np.isclose(np.mean(row['per_demo']),
+                                                        row['trajectory_error'])
+
+
+KERNEL_TIE = 'velocity error (rollouts tied within one standard error)'
+
+
+def kernel_row(per_demo, velocity_error):
+    return {'per_demo': per_demo, 'trajectory_error': float(np.mean(per_demo)),
+            'velocity_error': velocity_error}
+
+
+@pytest.mark.parametrize('cf,gs,chosen,reason', [
+    # a difference larger than its standard error: the lower rollout error wins
+    (kernel_row([1.0, 1.1, 0.9, 1.0], 0.2), kernel_row([2.0, 2.2, 1.9, 2.1], 0.1),
+     'curl_free', 'rollouts'),
+    # lower on average but within one standard error (LASA CShape's case): velocity decides
+    (kernel_row([1.0, 1.6, 0.5, 1.1], 0.2), kernel_row([1.3, 1.0, 1.2, 1.0], 0.1),
+     'gaussian_separable', KERNEL_TIE),
+    (kernel_row([1.0, 1.6, 0.5, 1.1], 0.1), kernel_row([1.3, 1.0, 1.2, 1.0], 0.2),
+     'curl_free', KERNEL_TIE),
+    # one demonstration: no standard error, rollouts decide; a failed fit (inf) loses
+    (kernel_row([1.0], 0.2), kernel_row([1.1], 0.1), 'curl_free', 'rollouts'),
+    (kernel_row([np.inf] * 4, 0.1), kernel_row([3.0] * 4, 0.2), 'gaussian_separable',
+     'rollouts'),
+])
+def test_the_kernel_is_chosen_by_rollouts_unless_they_tie(cf, gs, chosen, reason):
+    from cvf_ros.learning.selection import choose_kernel
+
+    assert choose_kernel({'curl_free': cf, 'gaussian_separable': gs}) == (chosen, reason)
+    assert choose_kernel({'curl_free': cf}) == ('curl_free', 'the only kernel')
 
 
 def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
@@ -197,7 +230,9 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
               for s in field.fit_report_['selection']['rollout_scores']}
     assert scores[('gaussian_separable', 0.1)] == float('inf')
     assert len(calls) == 8                  # each candidate fitted once: the winner's is kept
-    assert (field.kernel_, field.bandwidth_) == min(scores, key=scores.get)
+    assert (field.kernel_, field.bandwidth_) != ('gaussian_separable', 0.1)
+    assert field.bandwidth_ == min((b for k, b in scores if k == field.kernel_),
+                                   key=lambda b: scores[(field.kernel_, b)])
     # Every candidate failing is the solver's error, not a silent fit.
     monkeypatch.setattr(field_module, 'fit_normalised', lambda *args: failed(real(*args)))
     with pytest.raises(SolverError, match='status infeasible'):

@@ -5,7 +5,8 @@ import sys
 
 from cvf_ros.evaluation.benchmark import SHAPES
 from cvf_ros.evaluation.protocol_survey import (format_protocol_survey, other_shapes,
-                                                PROTOCOLS, run_protocol_survey)
+                                                PROTOCOLS, ratio_interval, ROLLOUTS_ALONE,
+                                                run_protocol_survey)
 import numpy as np
 import pytest
 
@@ -28,11 +29,34 @@ def test_survey_rows_and_summary():
     assert '| Line | 0 |' in table and '| all samples, no tube |' in table
     errors = [rows[0][n]['test_error'] for n in protocols]
     assert f'| default | {np.median(errors[:1]):.2f} |' in table
+    assert '1.000 (1.000-1.000)' in table              # the reference against itself
 
 
-@pytest.mark.parametrize('args', [['--seeds', '0,x'], ['--seeds', ','], ['--shapes', ',']])
-def test_bad_seeds_or_shapes_are_one_clear_line(args, tmp_path):
+def test_rollouts_alone_is_the_fixed_kernel_with_the_lower_rollout_score():
+    protocols = {name: PROTOCOLS[name] for name in ('Gaussian separable', 'curl-free')}
+    serial = run_protocol_survey(['Line'], seeds=[0, 1], protocols=protocols)
+    for row in serial:
+        fixed = [row['Gaussian separable'], row['curl-free']]
+        assert [f['kernel'] for f in fixed] == ['gaussian_separable', 'curl_free']
+        assert row[ROLLOUTS_ALONE] == min(fixed, key=lambda f: f['rollout_score'])
+    # Two processes give the same rows in the same order.
+    assert run_protocol_survey(['Line'], seeds=[0, 1], protocols=protocols, jobs=2) == serial
+
+
+def test_the_ratio_interval_resamples_whole_shapes():
+    groups = np.array(['a', 'a', 'b', 'b'])
+    # Every shape has the same mean log ratio: any resample gives it exactly.
+    low, high = ratio_interval(np.log([0.5, 2.0, 0.5, 2.0]), groups)
+    assert np.isclose(low, 1.0) and np.isclose(high, 1.0)
+    low, high = ratio_interval(np.log([0.5, 0.5, 1.0, 1.0]), groups)
+    assert np.isclose(low, 0.5) and np.isclose(high, 1.0)
+
+
+@pytest.mark.parametrize('args,message', [
+    (['--seeds', '0,x'], '--seeds must be'), (['--seeds', ','], '--seeds must be'),
+    (['--shapes', ','], '--seeds must be'), (['--jobs', '0'], '--jobs must be >= 1')])
+def test_bad_seeds_shapes_or_jobs_are_one_clear_line(args, message, tmp_path):
     done = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--protocols',
                            *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 2
-    assert '--seeds must be' in done.stderr and 'Traceback' not in done.stderr
+    assert message in done.stderr and 'Traceback' not in done.stderr
