@@ -7,7 +7,8 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
-    cvf benchmark --protocols [--shapes S1,S2] [--seeds 0,1] [--jobs N] [--json OUT]
+    cvf benchmark --protocols [--set defaults|tube] [--shapes S1,S2] [--seeds 0,1] [--jobs N]
+                  [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
 
 Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input.
@@ -129,8 +130,9 @@ def cmd_benchmark(args) -> int:
                              f'least one shape, got --seeds {args.seeds!r}')
         if args.jobs < 1:
             raise ValueError(f'--jobs must be >= 1, got {args.jobs}')
-        rows = run_protocol_survey(surveyed, seeds, progress=lambda m: _say('[cvf] ' + m),
-                                   jobs=args.jobs)
+        from cvf_ros.evaluation.protocol_survey import PROTOCOL_SETS
+        rows = run_protocol_survey(surveyed, seeds, PROTOCOL_SETS[args.set],
+                                   progress=lambda m: _say('[cvf] ' + m), jobs=args.jobs)
         return _print_and_save(format_protocol_survey(rows), rows, args.json)
     from cvf_ros.evaluation.benchmark import format_table, run_benchmark, write_json
     from cvf_ros.evaluation.benchmark import SHAPES
@@ -182,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help='test errors of the default and other fitting protocols on the 26 '
                             'LASA shapes outside the benchmark (--shapes, --seeds)')
     bench.add_argument('--seeds', default='0,1', help='seeds for --protocols (default 0,1)')
+    bench.add_argument('--set', default='defaults', choices=('defaults', 'tube'),
+                       help='protocols for --protocols: the defaults against other kernels and '
+                            'all samples (default), or the contraction tube variants')
     bench.add_argument('--jobs', type=int, default=1,
                        help='processes for --protocols (default 1; the rows are the same)')
     bench.set_defaults(func=cmd_benchmark)

@@ -23,6 +23,15 @@ PROTOCOLS = {
     'Gaussian separable': {'kernel': 'gaussian_separable'},
     'curl-free': {'kernel': 'curl_free'},
 }
+# The contraction tube and what is fitted, on the benchmark's four shapes (README's seeds table).
+TUBE_PROTOCOLS = {
+    'default': {},
+    'the average, tube 0.1': {'tube_radius': 0.1},
+    'the average, no tube': {'tube_radius': 0.0},
+    'all samples, no tube': {'average': False, 'tube_radius': 0.0},
+    'all samples, tube 0.05': {'average': False},
+}
+PROTOCOL_SETS = {'defaults': PROTOCOLS, 'tube': TUBE_PROTOCOLS}
 # Derived from the two fixed-kernel protocols (same seed, so the same fits as the default's
 # candidates): the kernel with the lower rollout score, as selection chose before the
 # one-standard-error rule (selection.py, stage 3).
@@ -104,6 +113,14 @@ def format_protocol_survey(rows: list) -> str:
             f'{r[n]["test_error"]:.2f} ({r[n]["kernel"][:2]})' for n in names) + ' |')
     reference = np.array([r[names[0]]['test_error'] for r in rows])
     shapes = np.array([r['shape'] for r in rows])
+    lines += ['', '| shape: min-max (median) over seeds | ' + ' | '.join(names) + ' |',
+              '|---|' + '---|' * len(names)]
+    for shape in dict.fromkeys(shapes):
+        cells = []
+        for n in names:
+            e = np.array([r[n]['test_error'] for r in rows if r['shape'] == shape])
+            cells.append(f'{e.min():.2f}-{e.max():.2f} ({np.median(e):.2f})')
+        lines.append(f'| {shape} | ' + ' | '.join(cells) + ' |')
     lines += ['', f'| protocol | median mm | mean mm | max mm | better than {names[0]} | '
               f'worse | geometric mean ratio to {names[0]} (95% interval) |',
               '|---|---|---|---|---|---|---|']

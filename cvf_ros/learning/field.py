@@ -65,7 +65,7 @@ class ContractingVectorField:
         tube around the fitted curve, not only on it; 0 = at the samples. Default 0.05
         (half the smallest bandwidth), chosen among 0-0.2 on the benchmark's four LASA shapes
         (README). Fitted to the average, LASA test error over seeds 0-7: tube 0
-        Angle 3.2-11.8 mm, CShape 9.5-38.8; tube 0.05 2.9-3.3 and 10.5-11.7; medians on
+        Angle 3.2-11.8 mm, CShape 7.5-34.9; tube 0.05 2.9-3.3 and 7.8-10.1; medians on
         GShape and JShape_2 5.7-6.0 and 5.1-5.3 for tubes 0 to 0.1 (README).
     seed
         seed of the random features and of the contraction point sample.
@@ -93,10 +93,10 @@ class ContractingVectorField:
         average, True, or False. The individual demonstrations then validate the settings
         (data the fit never saw). With the contraction tube (``tube_radius``) the average
         is the better default on LASA (seeds 0-7, median test error: Angle 3.1 mm against
-        3.65 on all samples, GShape 5.8 / 8.0, JShape_2 5.1 / 6.2; CShape 10.7 / 10.35 is
-        worse; the 26 other shapes, seeds 0-1: median 4.95 / 5.79; README). Without the tube
-        it is a lottery of the random feature draw: off the one averaged curve nothing
-        constrains the field (Angle 3.2-11.8 mm, CShape 9.5-38.8 over 8 seeds).
+        3.65 on all samples, CShape 8.7 / 10.15, GShape 5.8 / 8.0, JShape_2 5.1 / 6.2; the
+        26 other shapes: median 4.79 / 5.50; README). Without the tube it is a lottery of
+        the random feature draw: off the one averaged curve nothing constrains the field
+        (Angle 3.2-11.8 mm, CShape 7.5-34.9 over 8 seeds).
     progress
         optional callable(str) told about long steps (selection, solve).
 

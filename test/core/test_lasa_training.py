@@ -12,13 +12,6 @@ import pytest
 
 # The issue's target: test trajectory error (demos 4-6) within 10% of the paper's better CVF.
 PAPER_BETTER_CVF_MM = {'Angle': 3.19, 'CShape': 8.13, 'GShape': 5.82, 'JShape_2': 4.89}
-MEASURED_MM = {'CShape': 10.45}     # seed 0, README
-
-
-def missed(shape):
-    return pytest.mark.xfail(strict=True, reason=(
-        f'measured {MEASURED_MM[shape]} mm against <= {1.1 * PAPER_BETTER_CVF_MM[shape]:.2f}; '
-        'the paper tuned per shape, on one random feature draw (README, benchmark section)'))
 
 
 def mean_test_error(field, demos):
@@ -26,8 +19,7 @@ def mean_test_error(field, demos):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('shape', ['Angle', pytest.param('CShape', marks=missed('CShape')),
-                                   'GShape', 'JShape_2'])
+@pytest.mark.parametrize('shape', list(PAPER_BETTER_CVF_MM))
 def test_default_field_reaches_the_goal_and_the_papers_test_error(shape):
     demos = load_lasa(shape)
     field = ContractingVectorField().fit(demos[:4])
@@ -46,7 +38,7 @@ def test_test_error_does_not_hinge_on_the_random_draw(shape):
     # The seed draws the random features and the contraction points. Fitted to the
     # demonstrations' average without the contraction tube, the test error depended on it:
     # Angle 3.2-11.8 mm, CShape 9.5-38.8 over 8 seeds; with the tube (the default) 2.9-3.3
-    # and 10.5-11.7. Every draw must stay within twice the paper's figure.
+    # and 7.8-10.1. Every draw must stay within twice the paper's figure.
     demos = load_lasa(shape)
     errors = [mean_test_error(ContractingVectorField(seed=seed).fit(demos[:4]), demos[4:])
               for seed in range(4)]

@@ -5,8 +5,8 @@ import sys
 
 from cvf_ros.evaluation.benchmark import SHAPES
 from cvf_ros.evaluation.protocol_survey import (format_protocol_survey, other_shapes,
-                                                PROTOCOLS, ratio_interval, ROLLOUTS_ALONE,
-                                                run_protocol_survey)
+                                                PROTOCOL_SETS, PROTOCOLS, ratio_interval,
+                                                ROLLOUTS_ALONE, run_protocol_survey)
 import numpy as np
 import pytest
 
@@ -15,6 +15,8 @@ def test_other_shapes_are_the_26_outside_the_benchmark():
     shapes = other_shapes()
     assert len(shapes) == 26 and not set(shapes) & set(SHAPES)
     assert 'Multi_Models_1' in shapes and list(PROTOCOLS)[0] == 'default'
+    assert all(list(p)[0] == 'default' and p['default'] == {}
+               for p in PROTOCOL_SETS.values())
 
 
 def test_survey_rows_and_summary():
@@ -30,6 +32,8 @@ def test_survey_rows_and_summary():
     errors = [rows[0][n]['test_error'] for n in protocols]
     assert f'| default | {np.median(errors[:1]):.2f} |' in table
     assert '1.000 (1.000-1.000)' in table              # the reference against itself
+    e = errors[0]
+    assert f'| Line | {e:.2f}-{e:.2f} ({e:.2f}) |' in table     # per shape over its seeds
 
 
 def test_rollouts_alone_is_the_fixed_kernel_with_the_lower_rollout_score():
