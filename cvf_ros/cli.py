@@ -115,6 +115,8 @@ def cmd_benchmark(args) -> int:
         from cvf_ros.evaluation.speed import main as speed_main
         return speed_main(json_path=args.json)
     surveyed = None if args.shapes in ('all', None) else _csv(args.shapes)
+    if not args.protocols and (args.set != 'defaults' or args.jobs != 1):
+        raise ValueError('--set and --jobs apply to --protocols only')
     if args.convergence:
         from cvf_ros.evaluation.convergence_survey import format_survey, run_survey
         rows = run_survey(surveyed, progress=lambda m: _say('[cvf] ' + m))
@@ -125,9 +127,10 @@ def cmd_benchmark(args) -> int:
             seeds = [int(s) for s in _csv(args.seeds)]
         except ValueError:
             seeds = []
-        if not seeds or surveyed == []:
-            raise ValueError(f'--seeds must be comma-separated integers and --shapes name at '
-                             f'least one shape, got --seeds {args.seeds!r}')
+        if not seeds:
+            raise ValueError(f'--seeds must be comma-separated integers, got {args.seeds!r}')
+        if surveyed == []:
+            raise ValueError(f'--shapes must name at least one shape, got {args.shapes!r}')
         if args.jobs < 1:
             raise ValueError(f'--jobs must be >= 1, got {args.jobs}')
         from cvf_ros.evaluation.protocol_survey import PROTOCOL_SETS
@@ -188,7 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help='protocols for --protocols: the defaults against other kernels and '
                             'all samples (default), or the contraction tube variants')
     bench.add_argument('--jobs', type=int, default=1,
-                       help='processes for --protocols (default 1; the rows are the same)')
+                       help='processes for --protocols (default 1; the rows are the same; each '
+                            'inherits the one BLAS thread)')
     bench.set_defaults(func=cmd_benchmark)
 
     plot = sub.add_parser('plot', help='PNG of a 2-D field with its demonstrations')

@@ -1,11 +1,13 @@
 """
 Do the defaults hold beyond the benchmark? Test errors of fitting protocols on other LASA shapes.
 
-The defaults of ``cvf train`` (the demonstrations' average with a contraction tube, the kernel
-and bandwidth chosen by rollouts) were measured on the paper's four benchmark shapes, whose
-test demonstrations therefore informed them. This survey is their check on data that did not:
-the other 26 LASA shapes, demonstrations 0-3 train, 4-6 test (the paper's TestTrajectoryError,
-mm), for several seeds, each protocol a set of estimator settings.
+The defaults of ``cvf train`` (the demonstrations' average with a contraction tube, the
+bandwidth chosen by rollouts, the kernel by the one-standard-error rule) were measured on the
+paper's four benchmark shapes, whose test demonstrations therefore informed them. This survey
+is their check on data that did not: the other 26 LASA shapes, demonstrations 0-3 train, 4-6
+test (the paper's TestTrajectoryError, mm), for several seeds, each protocol a set of
+estimator settings. ``PROTOCOL_SETS['tube']`` holds the tube variants run on the benchmark's
+own shapes (README's seeds table; not a held-out check).
 ``cvf benchmark --protocols`` prints the table.
 """
 
@@ -65,7 +67,8 @@ def _survey_row(task) -> dict:
     row = {'shape': shape, 'seed': int(seed)}
     for name, settings in protocols.items():
         row[name] = held_out_error(shape, seed, settings)
-    fixed = [row[n] for n in ('Gaussian separable', 'curl-free') if n in row]
+    # curl-free first: on an exact tie the old rule kept the first of KERNELS.
+    fixed = [row[n] for n in ('curl-free', 'Gaussian separable') if n in row]
     if len(fixed) == 2 and all(f['rollout_score'] is not None for f in fixed):
         row[ROLLOUTS_ALONE] = dict(min(fixed, key=lambda f: f['rollout_score']))
     return row
@@ -106,7 +109,8 @@ def format_protocol_survey(rows: list) -> str:
     """Markdown: one line per shape and seed, then each protocol's summary against the first."""
     if not rows:
         raise ValueError('no survey rows: give at least one shape and one seed')
-    names = [k for k in rows[0] if k not in ('shape', 'seed')]
+    # The protocols every row has (the derived one needs both fixed kernels' rollout scores).
+    names = [k for k in rows[0] if k not in ('shape', 'seed') and all(k in r for r in rows)]
     lines = ['| shape | seed | ' + ' | '.join(names) + ' |', '|---|---|' + '---|' * len(names)]
     for r in rows:
         lines.append(f'| {r["shape"]} | {r["seed"]} | ' + ' | '.join(

@@ -1,7 +1,7 @@
 """
 Defaults from the data: bandwidth, regularization and kernel chosen by validation.
 
-Two stages, both scale-free because the data are normalised (``field.py``), so the candidate
+Three stages, all scale-free because the data are normalised (``field.py``), so the candidate
 grids are the same for every shape and unit:
 
 1. Regularization, per kernel and bandwidth, by leave-one-demonstration-out velocity error of
@@ -18,10 +18,11 @@ grids are the same for every shape and unit:
 3. Kernel: the candidate with the lower rollout error, unless the two differ by no more than
    one standard error of their paired per-demonstration difference (the one-standard-error
    rule): the rollouts then do not tell the kernels apart and stage 1's held-out velocity error
-   decides. Taking the lower rollout error regardless chose curl-free on LASA CShape at every
-   seed on a difference within the demonstrations' scatter (8.4 vs 8.8 mm, test error 10.5 vs
-   7.9). On the 26 LASA shapes outside the benchmark (seeds 0-7) the rule lowers the test error
-   by 2.9% in geometric mean (95% interval over shapes 0.7-5.4%; README).
+   decides (each kernel's best, whichever bandwidth). Taking the lower rollout error regardless
+   chose curl-free on LASA CShape at every seed on a difference within the demonstrations'
+   scatter (seed 0: 8.4 vs 8.8 mm, test error 10.5 vs 7.9). On the 26 LASA shapes outside the
+   benchmark (seeds 0-7), choosing by the rollout error alone gives a 3.0% higher test error in
+   geometric mean (95% interval over resampled shapes 0.5-5.7%; README, docs/protocols.md).
 
 Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
 will see, constrained rollouts. Stage 2 scores rollouts from each demonstration's start against
@@ -147,10 +148,16 @@ def choose_kernel(best: dict) -> tuple:
     score). Rollouts decide unless their paired per-demonstration difference is within one
     standard error of zero; then the lower held-out velocity error does.
     """
-    ranked = sorted(best, key=lambda k: best[k]['trajectory_error'])
+    def score(k):     # NaN (a caller's) ranks as a failure, not first
+        e = float(best[k]['trajectory_error'])
+        return np.inf if np.isnan(e) else e
+
+    ranked = sorted(best, key=score)           # stable: ties keep the order of ``best``
     if len(ranked) == 1:
         return ranked[0], 'the only kernel'
     first, second = ranked[:2]
+    if not np.isfinite(score(first)):
+        return first, 'no candidate succeeded'
     lower, higher = (np.asarray(best[k]['per_demo'], dtype=float) for k in (first, second))
     if len(lower) < 2 or not (np.all(np.isfinite(lower)) and np.all(np.isfinite(higher))):
         return first, 'rollouts'
@@ -158,7 +165,7 @@ def choose_kernel(best: dict) -> tuple:
     standard_error = float(np.std(diff, ddof=1) / np.sqrt(len(diff)))
     if float(np.mean(diff)) > standard_error:
         return first, 'rollouts'
-    by_velocity = min(ranked, key=lambda k: best[k]['velocity_error'])
+    by_velocity = min((first, second), key=lambda k: best[k]['velocity_error'])
     return by_velocity, 'velocity error (rollouts tied within one standard error)'
 
 
@@ -176,7 +183,8 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         (k, n) normalised equilibria.
     fit_fn
         callable(kernel, bandwidth, regularization) -> fit dict (``fit_normalised``), the
-        final fit's settings: stage 2 fits each candidate with it and keeps the winner's.
+        final fit's settings: stage 2 fits each candidate with it and holds each kernel's best;
+        the chosen kernel's is returned (no refit).
 
     """
     start = time.perf_counter()

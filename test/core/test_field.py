@@ -7,6 +7,7 @@ from conftest import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.model_file import MAX_EXPANDED_BYTES, ModelFileError
+from cvf_ros.learning.selection import choose_kernel
 import numpy as np
 import pytest
 
@@ -173,7 +174,7 @@ def test_hyperparameters_are_selected_when_not_given():
                key=lambda s: s['trajectory_error'])
     assert (field.bandwidth_, field.regularization_) == (best['bandwidth'],
                                                          best['regularization'])
-    assert selection['kernel_chosen_by'] in ('rollouts', KERNEL_TIE)
+    assert (field.kernel_, selection['kernel_chosen_by']) == choose_kernel(kernel_bests(screen))
     for row in screen:
         same = [s for s in scores
                 if (s['kernel'], s['bandwidth']) == (row['kernel'], row['bandwidth'])]
@@ -183,6 +184,40 @@ def test_hyperparameters_are_selected_when_not_given():
 
 
 KERNEL_TIE = 'velocity error (rollouts tied within one standard error)'
+
+
+def kernel_bests(screen):
+    """Each kernel's best stage-2 row, with the kernel's best stage-1 velocity error."""
+    best = {}
+    for row in screen:
+        k = row['kernel']
+        if k not in best or row['trajectory_error'] < best[k]['trajectory_error']:
+            best[k] = row
+    return {k: dict(r, velocity_error=min(s['velocity_error'] for s in screen
+                                          if s['kernel'] == k)) for k, r in best.items()}
+
+
+def test_the_chosen_kernels_own_best_fit_is_kept_when_it_loses_on_rollouts(monkeypatch):
+    import cvf_ros.learning.selection as selection_module
+
+    # Force the tie branch's outcome: the kernel with the higher rollout error is chosen.
+    def worse(best):
+        return max(best, key=lambda k: best[k]['trajectory_error']), KERNEL_TIE
+
+    monkeypatch.setattr(selection_module, 'choose_kernel', worse)
+    field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
+    screen = field.fit_report_['selection']['rollout_scores']
+    chosen = worse(kernel_bests(screen))[0]
+    own = min((s for s in screen if s['kernel'] == chosen), key=lambda s: s['trajectory_error'])
+    assert (field.kernel_, field.bandwidth_) == (chosen, own['bandwidth'])
+    assert field.fit_report_['kernel'] == chosen        # the kept fit is that kernel's
+    # The kept fit is the one stage 2 scored: a fresh fit with its settings gives the same
+    # field.
+    again = ContractingVectorField(n_features=60, n_contraction_points=40, kernel=chosen,
+                                   bandwidth=own['bandwidth'],
+                                   regularization=own['regularization']).fit(curved_demos())
+    x = field.goal_ + np.array([0.3, -0.2])
+    assert np.allclose(field(x), again(x), rtol=1e-6, atol=1e-9)
 
 
 def kernel_row(per_demo, velocity_error):
@@ -205,10 +240,22 @@ def kernel_row(per_demo, velocity_error):
      'rollouts'),
 ])
 def test_the_kernel_is_chosen_by_rollouts_unless_they_tie(cf, gs, chosen, reason):
-    from cvf_ros.learning.selection import choose_kernel
-
     assert choose_kernel({'curl_free': cf, 'gaussian_separable': gs}) == (chosen, reason)
     assert choose_kernel({'curl_free': cf}) == ('curl_free', 'the only kernel')
+    # A third candidate clearly worse on rollouts cannot win the tie-break on velocity.
+    third = kernel_row([50.0, 60.0, 55.0, 52.0][:len(cf['per_demo'])], 0.0)
+    assert choose_kernel({'curl_free': cf, 'gaussian_separable': gs, 'other': third}) == (
+        chosen, reason)
+
+
+def test_nan_or_every_failure_never_wins_the_kernel_choice():
+    nan = {'per_demo': [np.nan] * 4, 'trajectory_error': np.nan, 'velocity_error': 0.0}
+    good = kernel_row([1.0, 1.1, 0.9, 1.0], 0.5)
+    assert choose_kernel({'curl_free': nan, 'gaussian_separable': good}) == (
+        'gaussian_separable', 'rollouts')
+    failed = kernel_row([np.inf] * 4, 0.1)
+    assert choose_kernel({'curl_free': failed, 'gaussian_separable': failed})[1] == (
+        'no candidate succeeded')
 
 
 def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
@@ -231,6 +278,8 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
     assert scores[('gaussian_separable', 0.1)] == float('inf')
     assert len(calls) == 8                  # each candidate fitted once: the winner's is kept
     assert (field.kernel_, field.bandwidth_) != ('gaussian_separable', 0.1)
+    screen = field.fit_report_['selection']['rollout_scores']
+    assert field.kernel_ == choose_kernel(kernel_bests(screen))[0]
     assert field.bandwidth_ == min((b for k, b in scores if k == field.kernel_),
                                    key=lambda b: scores[(field.kernel_, b)])
     # Every candidate failing is the solver's error, not a silent fit.

@@ -37,7 +37,7 @@ def test_default_field_reaches_the_goal_and_the_papers_test_error(shape):
 def test_test_error_does_not_hinge_on_the_random_draw(shape):
     # The seed draws the random features and the contraction points. Fitted to the
     # demonstrations' average without the contraction tube, the test error depended on it:
-    # Angle 3.2-11.8 mm, CShape 9.5-38.8 over 8 seeds; with the tube (the default) 2.9-3.3
+    # Angle 3.2-11.8 mm, CShape 7.5-34.9 over 8 seeds; with the tube (the default) 2.9-3.3
     # and 7.8-10.1. Every draw must stay within twice the paper's figure.
     demos = load_lasa(shape)
     errors = [mean_test_error(ContractingVectorField(seed=seed).fit(demos[:4]), demos[4:])

@@ -3,10 +3,12 @@
 import subprocess
 import sys
 
+from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.benchmark import SHAPES
 from cvf_ros.evaluation.protocol_survey import (format_protocol_survey, other_shapes,
                                                 PROTOCOL_SETS, PROTOCOLS, ratio_interval,
                                                 ROLLOUTS_ALONE, run_protocol_survey)
+from cvf_ros.learning.field import ContractingVectorField
 import numpy as np
 import pytest
 
@@ -43,6 +45,14 @@ def test_rollouts_alone_is_the_fixed_kernel_with_the_lower_rollout_score():
         fixed = [row['Gaussian separable'], row['curl-free']]
         assert [f['kernel'] for f in fixed] == ['gaussian_separable', 'curl_free']
         assert row[ROLLOUTS_ALONE] == min(fixed, key=lambda f: f['rollout_score'])
+        # A fixed kernel's fit is the default's candidate of that kernel (same seed, points):
+        # its best rollout score is the default's stage-2 best for that kernel.
+        demos = load_lasa('Line')
+        default = ContractingVectorField(seed=row['seed']).fit(demos[:4])
+        scores = default.fit_report_['selection']['rollout_scores']
+        for f in fixed:
+            assert f['rollout_score'] == min(r['trajectory_error'] for r in scores
+                                             if r['kernel'] == f['kernel'])
     # Two processes give the same rows in the same order.
     assert run_protocol_survey(['Line'], seeds=[0, 1], protocols=protocols, jobs=2) == serial
 
@@ -58,9 +68,16 @@ def test_the_ratio_interval_resamples_whole_shapes():
 
 @pytest.mark.parametrize('args,message', [
     (['--seeds', '0,x'], '--seeds must be'), (['--seeds', ','], '--seeds must be'),
-    (['--shapes', ','], '--seeds must be'), (['--jobs', '0'], '--jobs must be >= 1')])
+    (['--shapes', ','], '--shapes must name'), (['--jobs', '0'], '--jobs must be >= 1')])
 def test_bad_seeds_shapes_or_jobs_are_one_clear_line(args, message, tmp_path):
     done = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--protocols',
                            *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 2
     assert message in done.stderr and 'Traceback' not in done.stderr
+
+
+def test_protocol_flags_without_protocols_are_refused(tmp_path):
+    done = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--set', 'tube'],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode == 2
+    assert 'apply to --protocols only' in done.stderr and 'Traceback' not in done.stderr
