@@ -223,6 +223,7 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
             best[k] = dict(best[k], velocity_error=min(
                 r['velocity_error'] for r in candidates if r['kernel'] == k))
         kernel, reason = choose_kernel(best)
+        estimator._say(f'  kernel {kernel}, chosen by {reason}')
         best, fit = best[kernel], fits[kernel]
     else:
         best = candidates[0]
