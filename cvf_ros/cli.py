@@ -122,7 +122,8 @@ def cmd_benchmark(args) -> int:
         rows = run_survey(surveyed, progress=lambda m: _say('[cvf] ' + m))
         return _print_and_save(format_survey(rows), rows, args.json)
     if args.protocols:
-        from cvf_ros.evaluation.protocol_survey import format_protocol_survey, run_protocol_survey
+        from cvf_ros.evaluation.protocol_survey import (format_protocol_survey, PROTOCOL_SETS,
+                                                        run_protocol_survey)
         try:
             seeds = [int(s) for s in _csv(args.seeds)]
         except ValueError:
@@ -133,7 +134,8 @@ def cmd_benchmark(args) -> int:
             raise ValueError(f'--shapes must name at least one shape, got {args.shapes!r}')
         if args.jobs < 1:
             raise ValueError(f'--jobs must be >= 1, got {args.jobs}')
-        from cvf_ros.evaluation.protocol_survey import PROTOCOL_SETS
+        if args.set not in PROTOCOL_SETS:
+            raise ValueError(f'--set must be one of {", ".join(PROTOCOL_SETS)}, got {args.set!r}')
         rows = run_protocol_survey(surveyed, seeds, PROTOCOL_SETS[args.set],
                                    progress=lambda m: _say('[cvf] ' + m), jobs=args.jobs)
         return _print_and_save(format_protocol_survey(rows), rows, args.json)
@@ -187,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help='test errors of the default and other fitting protocols on the 26 '
                             'LASA shapes outside the benchmark (--shapes, --seeds)')
     bench.add_argument('--seeds', default='0,1', help='seeds for --protocols (default 0,1)')
-    bench.add_argument('--set', default='defaults', choices=('defaults', 'tube'),
+    bench.add_argument('--set', default='defaults',
                        help='protocols for --protocols: the defaults against other kernels and '
                             'all samples (default), or the contraction tube variants')
     bench.add_argument('--jobs', type=int, default=1,

@@ -381,9 +381,13 @@ def control_loop(progress=print, timeout: float = 300.0):
         out = os.path.join(work, 'loop.json')
         env = dict(os.environ)
         env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-        done = subprocess.run([sys.executable, '-m', 'cvf_ros.nodes.loop_benchmark',
-                               '--json', out], capture_output=True, text=True,
-                              timeout=timeout, env=env)
+        try:
+            done = subprocess.run([sys.executable, '-m', 'cvf_ros.nodes.loop_benchmark',
+                                   '--json', out], capture_output=True, text=True,
+                                  timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            progress(f'control loop: failed (no result after {timeout:g} s)')
+            return None
         if done.returncode != 0 or not os.path.exists(out):
             progress(f'control loop: failed ({done.returncode}): {done.stderr.strip()[-300:]}')
             return None

@@ -331,7 +331,7 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
     if start is None and ('s' in cone or not ridge):
         sol = solver.solve(warm_start=False)
     elif start is None:
-        u = np.linalg.solve(Q_u, -0.5 * (c[:r]))        # the ridge solution
+        u = np.linalg.solve(Q_u, -0.5 * c[:r])          # the ridge solution
         x = np.concatenate([u, np.zeros(n_sign)])
         sol = solver.solve(warm_start=True, x=x, y=np.zeros(len(b)),
                            s=_project_onto_cones(b - A @ x, cone))

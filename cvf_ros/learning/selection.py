@@ -227,8 +227,8 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         best, fit = best[kernel], fits[kernel]
     else:
         best = candidates[0]
-        fit = fit_fn(best['kernel'], best['bandwidth'], best['regularization'])
-    kernel = best['kernel']
+        kernel = best['kernel']
+        fit = fit_fn(kernel, best['bandwidth'], best['regularization'])
     report = {'kernel': kernel, 'bandwidth': best['bandwidth'],
               'regularization': best['regularization'], 'kernel_chosen_by': reason,
               'velocity_cv': stage1, 'rollout_scores': stage2,

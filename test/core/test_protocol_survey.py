@@ -68,7 +68,8 @@ def test_the_ratio_interval_resamples_whole_shapes():
 
 @pytest.mark.parametrize('args,message', [
     (['--seeds', '0,x'], '--seeds must be'), (['--seeds', ','], '--seeds must be'),
-    (['--shapes', ','], '--shapes must name'), (['--jobs', '0'], '--jobs must be >= 1')])
+    (['--shapes', ','], '--shapes must name'), (['--jobs', '0'], '--jobs must be >= 1'),
+    (['--set', 'nosuch'], '--set must be one of defaults, tube')])
 def test_bad_seeds_shapes_or_jobs_are_one_clear_line(args, message, tmp_path):
     done = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--protocols',
                            *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
