@@ -101,6 +101,14 @@ class FieldEvaluator:
             self._batch_weights = self._weights.astype(self._dtype)
             self._batch_bias = self._bias.astype(self._dtype)
         self._batch_out = self._out.astype(self._dtype)
+        # The speed profile s(x) (f = s g), folded into user units: exp(-|x W_s - c_s|^2).
+        profile = getattr(field, 'speed_profile_', None)
+        self._speed = None
+        if profile is not None and not profile.is_identity:
+            width = np.sqrt(2.0) * profile.bandwidth * field.length_scale_
+            self._speed = (np.ascontiguousarray((profile.centres * field.length_scale_
+                                                 + field.goal_) / width),
+                           1.0 / width, profile.ratios.copy(), profile.prior_weight)
 
     def one(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
         """
@@ -114,8 +122,19 @@ class FieldEvaluator:
         z += self._bias
         self._act(z, out=z)
         if out is None:
-            return z @ self._out
-        return np.dot(z, self._out, out=out)
+            out = z @ self._out
+        else:
+            np.dot(z, self._out, out=out)
+        if self._speed is not None:
+            out *= self._speed_ratio(x[None, :])[0]
+        return out
+
+    def _speed_ratio(self, x: np.ndarray) -> np.ndarray:
+        """s(x) (N,) for user-unit states (N, n), as ``SpeedProfile.__call__``."""
+        centres, inverse_width, ratios, prior = self._speed
+        diff = (x * inverse_width)[:, None, :] - centres[None, :, :]
+        w = np.exp(-np.einsum('nmk,nmk->nm', diff, diff))
+        return (w @ ratios + prior) / (w.sum(axis=1) + prior)
 
     def batch(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
         """Return f(x) for states x (N, n) float64, C-contiguous, unchecked; out (N, n)."""
@@ -138,6 +157,10 @@ class FieldEvaluator:
         for job in jobs:
             job.result()
         return out
+
+    def _modulate(self, x, out, start, stop) -> None:
+        if self._speed is not None:
+            out[start:stop] *= self._speed_ratio(x[start:stop])[:, None]
 
     def __call__(self, x) -> np.ndarray:
         """Return f(x) for (n,) or (N, n) states, like ``ContractingVectorField.__call__``."""
@@ -187,3 +210,4 @@ class FieldEvaluator:
             np.matmul(z, self._batch_out, out=out[start:stop])
         else:
             out[start:stop] = z @ self._batch_out
+        self._modulate(x, out, start, stop)

@@ -26,12 +26,17 @@ from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAU
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, NormalisedData
+from cvf_ros.learning.speed_profile import retime, SpeedProfile, without_rest
 import numpy as np
 
 SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
 DEFAULT_TAU = 0.1
 AVERAGE_SPREAD = 0.3        # 'auto' averages demos that stay this close to their average
 DEFAULT_TUBE_RADIUS = 0.05  # contraction points around the fitted curve, normalised
+BOX_MARGIN = 0.25           # the box of box_fraction: the demonstrations' box grown by this
+GUIDE_POINTS = 150          # guide samples per dimension (guide_weight)
+GUIDE_GAIN = 2.0            # guides close the gap to the motion at this rate, 1 / time_scale
+GUIDE_MIN_DISTANCE = 0.2    # guides only this far (normalised) from every fitted sample
 
 
 class ContractingVectorField:
@@ -97,13 +102,24 @@ class ContractingVectorField:
         26 other shapes: median 4.79 / 5.50; README). Without the tube it is a lottery of
         the random feature draw: off the one averaged curve nothing constrains the field
         (Angle 3.2-11.8 mm, CShape 7.5-34.9 over 8 seeds).
+    speed_profile
+        learn the speed along the path apart from the path (``speed_profile.py``): the
+        contracting path field ``g`` is fitted to the demonstrations retimed so that their
+        speed never increases, and ``f = s g`` restores the demonstrated speed with a
+        positive scalar ``s(x)``, which keeps ``g``'s paths, equilibria and certified region.
+        False: ``f = g`` fitted to the demonstrations' own timing.
+    box_fraction
+        fraction of the contraction points drawn uniformly in the demonstrations' bounding box
+        (grown by ``BOX_MARGIN`` of its size on each side) instead of on the fitted samples:
+        contraction between and around the demonstrations, where starts off them begin.
     progress
         optional callable(str) told about long steps (selection, solve).
 
     Attributes set by ``fit``: ``kernel_``, ``bandwidth_``, ``regularization_``, ``tau_``,
     ``goal_`` (n,), ``equilibria_`` (k, n) user units, ``length_scale_``, ``time_scale_``,
     ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``fit_report_`` (dict),
-    ``region_`` (the certified ConvergenceRegion, see ``convergence.py``).
+    ``region_`` (the certified ConvergenceRegion, see ``convergence.py``), ``speed_profile_``
+    (the SpeedProfile s, identity when ``speed_profile`` is False).
     ``annotations`` is a free dict of JSON-able extras (e.g. ``dims``, ``frame_id``) that is
     saved with the model.
 
@@ -115,7 +131,8 @@ class ContractingVectorField:
                  slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
                  trust_time: float = DEFAULT_TRUST_TIME, average='auto',
-                 tube_radius: float = DEFAULT_TUBE_RADIUS, progress=None):
+                 tube_radius: float = DEFAULT_TUBE_RADIUS, speed_profile: bool = True,
+                 box_fraction: float = 0.0, guide_weight: float = 0.0, progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -131,6 +148,9 @@ class ContractingVectorField:
         self.trust_time = trust_time
         self.average = average
         self.tube_radius = tube_radius
+        self.speed_profile = speed_profile
+        self.box_fraction = box_fraction
+        self.guide_weight = guide_weight
         self.progress = progress
         self.annotations = {}
 
@@ -141,7 +161,8 @@ class ContractingVectorField:
         return {name: getattr(self, name) for name in (
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
-            'max_iters', 'convergence_rate', 'trust_time', 'average', 'tube_radius')}
+            'max_iters', 'convergence_rate', 'trust_time', 'average', 'tube_radius',
+            'speed_profile', 'box_fraction', 'guide_weight')}
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS + ('auto',):
@@ -167,6 +188,12 @@ class ContractingVectorField:
             raise ValueError(f'tube_radius must be >= 0, got {self.tube_radius}')
         if self.average not in (True, False, 'auto'):
             raise ValueError(f"average must be True, False or 'auto', got {self.average!r}")
+        if not (np.isfinite(self.box_fraction) and 0 <= self.box_fraction < 1):
+            raise ValueError(f'box_fraction must be in [0, 1), got {self.box_fraction}')
+        if not (np.isfinite(self.guide_weight) and self.guide_weight >= 0):
+            raise ValueError(f'guide_weight must be >= 0, got {self.guide_weight}')
+        if self.speed_profile not in (True, False):
+            raise ValueError(f'speed_profile must be True or False, got {self.speed_profile!r}')
         if self.solver not in SOLVERS:
             raise ValueError(f'solver must be one of {SOLVERS}, got {self.solver!r}')
 
@@ -203,7 +230,16 @@ class ContractingVectorField:
         extra = (np.zeros((0, n)) if equilibria is None
                  else self._check_points(equilibria, n, 'equilibria'))
         data = NormalisedData.from_demonstrations(demos, goal)
+        timed_box = (data.positions.min(axis=0), data.positions.max(axis=0))
         spread = worst_spread(demos, data.length_scale) if len(demos) > 1 else 0.0
+        profile = SpeedProfile.identity(n)
+        if self.speed_profile:
+            timed = NormalisedData.from_demonstrations(
+                [without_rest(d) for d in demos], goal, (data.length_scale, data.time_scale))
+            demos, profile = self._retimed(demos, goal, data.length_scale, data.time_scale)
+            data = NormalisedData.from_demonstrations(demos, goal,
+                                                      (data.length_scale, data.time_scale))
+            data.scored, data.speed = timed, profile
         averaged = len(demos) > 1 and (self.average is True or (
             self.average == 'auto' and spread <= AVERAGE_SPREAD))
         demo_starts = np.array([data.positions[s.start] for s in data.demo_slices])
@@ -211,10 +247,19 @@ class ContractingVectorField:
             self._say(f'fitting the average of {len(demos)} demonstrations (worst spread '
                       f'{spread:.2f})')
             data = data.averaged(demos)
+        lower, upper = timed_box
+        margin = BOX_MARGIN * (upper - lower)
+        box = (lower - margin, upper + margin)
+        if self.guide_weight > 0:
+            rng_guides = np.random.default_rng([int(self.seed), 1])
+            positions, velocities = data.guide_samples(GUIDE_POINTS * n, rng_guides, box,
+                                                       GUIDE_GAIN, GUIDE_MIN_DISTANCE)
+            weight = float(self.guide_weight) * data.n_samples / max(len(positions), 1)
+            data.guides = (positions, velocities, weight)
         eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
         rng = np.random.default_rng(self.seed)
         points = data.contraction_points(int(self.n_contraction_points), rng,
-                                         float(self.tube_radius))
+                                         float(self.tube_radius), box, float(self.box_fraction))
 
         def fit_with(kernel, bandwidth, reg):
             self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '
@@ -244,6 +289,7 @@ class ContractingVectorField:
         self.length_scale_, self.time_scale_ = data.length_scale, data.time_scale
         self.omega_, self.phase_ = fit['omega'], fit['phase']
         self.theta_ = fit['theta']
+        self.speed_profile_ = profile
         self._warm = fit['result'].warm
         self.fit_report_ = fit['report']
         self._compile()
@@ -260,6 +306,19 @@ class ContractingVectorField:
                                 region=dict(self.region_.summary(), **stats,
                                             seconds=time.perf_counter() - tic))
         return self
+
+    def _retimed(self, demos, goal, length_scale: float, time_scale: float) -> tuple:
+        """Return the demonstrations retimed (speed never increasing) and the profile s."""
+        retimed, centres, ratios = [], [], []
+        for demo in demos:
+            new, points, ratio = retime(demo, float(self.tau) / time_scale)
+            retimed.append(new)
+            centres.append((points - goal) / length_scale)
+            ratios.append(ratio)
+        profile = SpeedProfile.from_samples(np.vstack(centres), np.concatenate(ratios))
+        self._say(f'speed along the path learned apart: {len(profile.ratios)} samples kept, '
+                  f'slowest ratio {np.min(np.concatenate(ratios)):.2f}')
+        return retimed, profile
 
     @staticmethod
     def _check_point(point, n: int, what: str) -> np.ndarray:
@@ -314,20 +373,61 @@ class ContractingVectorField:
         x2, single = self._as_states(x)
         z = x2 @ self._in.T + self._bias
         v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        if not self.speed_profile_.is_identity:
+            v *= self.speed_profile_((x2 - self.goal_) / self.length_scale_)[:, None]
         return v[0] if single else v
 
-    def jacobian(self, x) -> np.ndarray:
-        """Return the Jacobian ``df/dx`` at ``x``: (n, n) or (N, n, n), 1/second."""
+    def path_field(self, x) -> np.ndarray:
+        """Return ``g(x)``, the contracting field before the speed profile: f = s g."""
         self._require_fitted()
         x2, single = self._as_states(x)
         z = x2 @ self._in.T + self._bias
-        d = np.cos(z) if self._curl_free else -np.sin(z)                   # act'(z), (N, D)
-        J = np.einsum('nd,da,db->nab', d, self._out, self._in)
+        v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        return v[0] if single else v
+
+    def speed_ratio(self, x) -> np.ndarray:
+        """Return ``s(x)`` in (0, 1]: () for (n,), (N,) for (N, n)."""
+        self._require_fitted()
+        x2, single = self._as_states(x)
+        s = self.speed_profile_((x2 - self.goal_) / self.length_scale_)
+        return s[0] if single else s
+
+    def jacobian(self, x) -> np.ndarray:
+        """
+        Return the Jacobian ``df/dx`` at ``x``: (n, n) or (N, n, n), 1/second.
+
+        With a speed profile, ``J_f = s J_g + g (grad s)^T``; the contraction constraints hold
+        for ``path_jacobian`` (``J_g``).
+        """
+        self._require_fitted()
+        x2, single = self._as_states(x)
+        J = self._path_jacobian(x2)
+        if not self.speed_profile_.is_identity:
+            xn = (x2 - self.goal_) / self.length_scale_
+            z = x2 @ self._in.T + self._bias
+            g = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+            s = self.speed_profile_(xn)
+            grad = self.speed_profile_.gradient(xn) / self.length_scale_
+            J = s[:, None, None] * J + g[:, :, None] * grad[:, None, :]
         return J[0] if single else J
+
+    def path_jacobian(self, x) -> np.ndarray:
+        """Return ``dg/dx`` of the path field: (n, n) or (N, n, n), 1/second."""
+        self._require_fitted()
+        x2, single = self._as_states(x)
+        J = self._path_jacobian(x2)
+        return J[0] if single else J
+
+    def _path_jacobian(self, x2: np.ndarray) -> np.ndarray:
+        z = x2 @ self._in.T + self._bias
+        d = np.cos(z) if self._curl_free else -np.sin(z)                   # act'(z), (N, D)
+        return np.einsum('nd,da,db->nab', d, self._out, self._in)
 
     def potential(self, x) -> np.ndarray:
         """
-        Return the potential V of a curl-free field: f = -grad V, V(goal) = 0.
+        Return the potential V of a curl-free field: g = -grad V, V(goal) = 0.
+
+        With a speed profile ``f = -s grad V``: V still decreases along the flow.
 
         Shape () or (N,), units^2 per second.
         """
@@ -398,6 +498,8 @@ class ContractingVectorField:
         arrays = {'omega': self.omega_, 'phase': self.phase_, 'theta': self.theta_,
                   'goal': self.goal_, 'equilibria': (self.equilibria_ - self.goal_)
                   / self.length_scale_, **self.region_.to_arrays()}
+        if not self.speed_profile_.is_identity:
+            arrays.update(self.speed_profile_.to_arrays())
         return model_file.encode(arrays, metadata)
 
     @classmethod
@@ -436,6 +538,10 @@ class ContractingVectorField:
                              else ConvergenceRegion.empty(n))
         except (KeyError, ValueError) as error:
             raise model_file.ModelFileError(f'model region is unusable: {error}') from None
+        try:
+            field.speed_profile_ = SpeedProfile.from_arrays(arrays, n)
+        except (KeyError, ValueError) as error:
+            raise model_file.ModelFileError(f'model speed profile is unusable: {error}') from None
         field._compile()
         return field
 

@@ -34,10 +34,18 @@ class NormalisedData:
         times: list of (T_i,) normalised times, starting at 0.
         validation: optional NormalisedData (same scales) of the demonstrations that selection
             scores rollouts against, when these arrays hold their average instead.
+        scored: optional NormalisedData of the demonstrations in their own timing, when these
+            arrays are retimed (``speed_profile.py``): selection scores rollouts against it.
+        speed: optional SpeedProfile the fitted field is served with (f = s g).
+        guides: optional ``(positions (M, n), velocities (M, n), weight)``: off-demonstration
+            samples added to every least squares with that weight each (``guide_samples``).
 
     """
 
     validation = None
+    scored = None
+    speed = None
+    guides = None
 
     def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
                  time_scale):
@@ -116,9 +124,38 @@ class NormalisedData:
             [Demonstration(positions, times, name='average')], self.goal,
             (self.length_scale, self.time_scale))
         average.validation = self
+        average.scored, average.speed, average.guides = self.scored, self.speed, self.guides
         return average
 
-    def contraction_points(self, count: int, rng, tube_radius: float = 0.0) -> np.ndarray:
+    def guide_samples(self, count: int, rng, box, gain: float, tube_radius: float) -> tuple:
+        """
+        (M, n) points uniform in ``box`` off the tube, with the velocity that joins the motion.
+
+        At a point ``x`` whose nearest fitted sample is ``p`` (velocity ``v_p``) the target is
+        ``v_p + gain (p - x)``: keep moving as the demonstration does there while closing the
+        gap at ``gain`` (per normalised time). Points within ``tube_radius`` of a sample are
+        left to the data. Returns ``(positions (M, n), velocities (M, n))``, M <= count.
+        """
+        from scipy.spatial import cKDTree
+
+        n = self.positions.shape[1]
+        points = rng.uniform(box[0], box[1], (int(count), n))
+        distance, nearest = cKDTree(self.positions).query(points)
+        keep = distance > tube_radius
+        points, nearest = points[keep], nearest[keep]
+        return points, self.velocities[nearest] + gain * (self.positions[nearest] - points)
+
+    def with_guides(self, fmap, G, h, yy) -> tuple:
+        """The samples' normal equations ``(G, h, yy)`` with the guides' added."""
+        if self.guides is not None and len(self.guides[0]):
+            Gg, hg, yyg = fmap.normal_equations(self.guides[0], self.guides[1])
+            weight = self.guides[2]
+            G, h, yy = G + weight * Gg, h + weight * hg, yy + weight * yyg
+        return G, h, yy
+
+
+    def contraction_points(self, count: int, rng, tube_radius: float = 0.0,
+                           box=None, box_fraction: float = 0.0) -> np.ndarray:
         """
         (m, n) points where the LMIs are imposed.
 
@@ -128,13 +165,17 @@ class NormalisedData:
         come near the goal cannot stall short of it. With ``tube_radius`` > 0 every second
         sample is moved uniformly within that distance, so the LMIs cover a tube around the
         fitted samples (the demonstrations' average by default; same count, so the solve costs
-        the same).
+        the same). With ``box`` = (lower (n,), upper (n,)) and ``box_fraction`` > 0, that
+        fraction of the points is drawn uniformly in the box instead: contraction between the
+        demonstrations, where starts off them begin.
         """
         if count <= 0:
             return np.zeros((0, self.positions.shape[1]))
         n = self.positions.shape[1]
         n_ball = min(GOAL_BALL_POINTS, max(count // 5, 1))
-        idx = rng.choice(self.n_samples, size=min(count - n_ball, self.n_samples),
+        n_box = int(round(box_fraction * count)) if box is not None else 0
+        n_box = min(n_box, count - n_ball - 1)
+        idx = rng.choice(self.n_samples, size=min(count - n_ball - n_box, self.n_samples),
                          replace=False)
         direction = rng.standard_normal((n_ball, n))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
@@ -148,7 +189,9 @@ class NormalisedData:
             offset = rng.standard_normal(moved.shape)
             offset /= np.linalg.norm(offset, axis=1, keepdims=True)
             moved += offset * tube_radius * rng.uniform(0.0, 1.0, (len(moved), 1)) ** (1.0 / n)
-        return np.vstack([samples, radius * direction])
+        spread = (rng.uniform(box[0], box[1], (n_box, n)) if n_box > 0
+                  else np.zeros((0, n)))
+        return np.vstack([samples, radius * direction, spread])
 
 
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
@@ -170,8 +213,9 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
                          f'use more features')
     G, h, yy = fmap.normal_equations(data.positions, data.velocities)
     yy = max(yy, 1e-300)
-    quadratic = basis.T @ G @ basis / yy + regularization * np.eye(basis.shape[1])
-    linear = -2.0 * (basis.T @ h) / yy
+    Gt, ht, yyt = data.with_guides(fmap, G, h, yy)
+    quadratic = basis.T @ Gt @ basis / yyt + regularization * np.eye(basis.shape[1])
+    linear = -2.0 * (basis.T @ ht) / yyt
     factors = None
     if len(points) and kernel == 'curl_free' and n > 2:
         # J(x_i) = sum_j c cos(w_j . x_i + b_j) theta_j w_j w_j^T (features.jacobian_design):

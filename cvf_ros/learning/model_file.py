@@ -41,6 +41,9 @@ OPTIONAL_ARRAYS = {
     'region_radii': 1,         # (K,) their radii, normalised
     'region_equilibrium': 1,   # (K,) index of the equilibrium each ball converges to
     'region_scalars': 1,       # (2,) sample spacing, contraction margin
+    'speed_centres': 2,        # (M, n) speed profile samples, relative to the goal, normalised
+    'speed_ratios': 1,         # (M,) demonstrated / path-field speed there (without: s = 1)
+    'speed_bandwidth': 1,      # (1,) the profile's kernel width, normalised
 }
 
 

@@ -45,13 +45,19 @@ REGULARIZATIONS = (1e-6, 1e-5, 1e-4, 1e-3)
 STAGE1_STRIDE = 2          # every second sample: the folds' ranking, not their fit, matters
 
 
-def normalised_field(fit: dict, kernel: str):
-    """Return the fitted field of ``fit_normalised`` as a callable on normalised states (n,)."""
+def normalised_field(fit: dict, kernel: str, speed=None):
+    """
+    Return the fitted field of ``fit_normalised`` as a callable on normalised states (n,).
+
+    ``speed`` (a SpeedProfile) multiplies it: the field ``f = s g`` the user gets.
+    """
     fmap = RandomFeatureMap(kernel, fit['omega'], fit['phase'])
     out = fmap.output_weights(fit['theta'])
     omega, phase = fit['omega'], fit['phase']
     act = np.sin if kernel == 'curl_free' else np.cos
-    return lambda x: act(omega @ x + phase) @ out
+    if speed is None or speed.is_identity:
+        return lambda x: act(omega @ x + phase) @ out
+    return lambda x: (act(omega @ x + phase) @ out) * speed(x[None, :])[0]
 
 
 def rollout_error(field, start, positions, times) -> float:
@@ -88,18 +94,22 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
         fmap = RandomFeatureMap(kernel, omega, phase)
         basis = fmap.equilibrium_basis(equilibria)
 
-        def projected(x, v):
+        def projected(x, v, weight=1.0):
             G, h, yy = fmap.normal_equations(x, v)
-            return basis.T @ G @ basis, basis.T @ h, yy
+            return weight * (basis.T @ G @ basis), weight * (basis.T @ h), weight * yy
 
+        # Guide samples (off the demonstrations) are part of every training fold, never tested.
+        guides = (projected(*data.guides) if data.guides is not None and len(data.guides[0])
+                  else (0.0, 0.0, 0.0))
         if data.validation is not None:
             v = data.validation
             # (train, test) normal equations of the one split: the average against the demos.
-            splits = [(projected(data.positions, data.velocities),
+            train = projected(data.positions, data.velocities)
+            splits = [(tuple(a + b for a, b in zip(train, guides)),
                        projected(v.positions[::STAGE1_STRIDE], v.velocities[::STAGE1_STRIDE]))]
         else:
             parts = [projected(data.positions[g], data.velocities[g]) for g in groups]
-            total = tuple(sum(p[k] for p in parts) for k in range(3))
+            total = tuple(sum(p[k] for p in parts) + guides[k] for k in range(3))
             splits = [(tuple(a - b for a, b in zip(total, part)), part) for part in parts]
         tested = sum(test[2] for _, test in splits)
         for reg in regs:
@@ -128,11 +138,15 @@ def _held_out_error(train: tuple, test: tuple, reg: float) -> float:
     return max(q @ G_t @ q - 2 * h_t @ q + yy_t, 0.0)
 
 
-def rollout_errors(fit: dict, kernel: str, scored) -> np.ndarray:
-    """Stage 2's scores of one fit: (n_demos,) rollout errors on ``scored``; inf if failed."""
+def rollout_errors(fit: dict, kernel: str, scored, speed=None) -> np.ndarray:
+    """
+    Stage 2's scores of one fit: (n_demos,) rollout errors on ``scored``; inf if failed.
+
+    ``speed``: the SpeedProfile the field will be served with (``normalised_field``).
+    """
     if not is_solved(fit['result'].status):
         return np.full(scored.n_demos, np.inf)
-    field = normalised_field(fit, kernel)
+    field = normalised_field(fit, kernel, speed)
     errors = np.array([rollout_error(field, scored.positions[piece.start],
                                      scored.positions[piece], times)
                        for piece, times in zip(scored.demo_slices, scored.times)])
@@ -205,11 +219,14 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
     if len(candidates) > 1:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
-        scored = data.validation if data.validation is not None else data
+        # With the speed learned apart, the served field s g is scored against the
+        # demonstrations' own timing, not the retimed data g was fitted to.
+        scored = data.scored if data.scored is not None else (
+            data.validation if data.validation is not None else data)
         best, fits = {}, {}     # per kernel: the best row and fit so far (only those are kept)
         for c in candidates:
             candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
-            per_demo = rollout_errors(candidate_fit, c['kernel'], scored)
+            per_demo = rollout_errors(candidate_fit, c['kernel'], scored, data.speed)
             row = dict(c, trajectory_error=float(np.mean(per_demo)),
                        per_demo=per_demo.tolist())
             stage2.append(row)

@@ -25,7 +25,8 @@ def expanding():
 
 
 def sym_max_eig(field, x):
-    jac = field.jacobian(np.atleast_2d(x))
+    # The certificate is about the contracting path field g (f = s g has the same paths).
+    jac = field.path_jacobian(np.atleast_2d(x))
     return np.linalg.eigvalsh(0.5 * (jac + jac.transpose(0, 2, 1)))[:, -1]
 
 
@@ -42,9 +43,9 @@ def test_derivatives_match_finite_differences(contracting):
         for k in range(2):
             step = np.zeros(2)
             step[k] = eps
-            jp = contracting.jacobian((p + step) * contracting.length_scale_
+            jp = contracting.path_jacobian((p + step) * contracting.length_scale_
                                       + contracting.goal_) * contracting.time_scale_
-            jm = contracting.jacobian((p - step) * contracting.length_scale_
+            jm = contracting.path_jacobian((p - step) * contracting.length_scale_
                                       + contracting.goal_) * contracting.time_scale_
             dj = (jp - jm) / (2 * eps)
             parts.append(0.5 * (dj + dj.T))

@@ -72,9 +72,12 @@ def test_curl_free_field_is_minus_gradient_of_its_potential():
     eps = 1e-6
     grad = np.stack([(field.potential(X + eps * e) - field.potential(X - eps * e)) / (2 * eps)
                      for e in np.eye(3)], axis=1)
-    np.testing.assert_allclose(field(X), -grad, atol=1e-6)
+    # The path field is the gradient flow; the served field f = s g moves along it.
+    np.testing.assert_allclose(field.path_field(X), -grad, atol=1e-6)
+    np.testing.assert_allclose(field(X), field.speed_ratio(X)[:, None] * field.path_field(X),
+                               atol=1e-12)
     assert abs(field.potential(field.goal_)) < 1e-12
-    J = field.jacobian(X)
+    J = field.path_jacobian(X)
     np.testing.assert_allclose(J, J.transpose(0, 2, 1), atol=1e-12)
 
 

@@ -1,0 +1,217 @@
+"""
+The speed along the path, learned apart from the path: ``f(x) = s(x) g(x)``.
+
+Where ``Sym J_g <= -tau I`` holds, ``d/dt |g|^2 = 2 g^T J_g g <= -2 tau |g|^2``: the speed of a
+contracting field (identity metric) can only decay along its flow. Every real demonstration
+starts at rest and accelerates, so a field fitted to it directly must trade shape for that
+constraint. Instead:
+
+1. ``retime`` gives each demonstration a new timing along the same path in which the speed
+   never increases (the speed from the end backwards, raised to the running maximum, so that
+   it decays at least at the rate ``tau``): the path field ``g`` is fitted to these timings and
+   can follow them without violating its contraction constraints.
+2. ``SpeedProfile`` is the ratio of demonstrated to retimed speed, ``s(x)`` in
+   ``[MIN_RATIO, 1]``, a kernel-weighted average of the ratios at the demonstration samples
+   that falls back to 1 (the path field's own speed) away from them.
+
+Multiplying a field by a positive scalar function keeps its orbits: ``f`` and ``g`` have the same
+paths, equilibria, basins and certified region (a state moves along the same curve, at another
+speed); since ``s >= MIN_RATIO > 0`` every trajectory of ``g`` that reaches the goal is also one
+of ``f``, reached in at most ``1 / MIN_RATIO`` times the time. What ``f`` gives up is the
+contraction of neighbouring trajectories in time (two states on one path keep their distance
+where the speed rises); transverse to the flow they still converge onto the path.
+
+Lengths here are normalised (``field.py``): ``(x - goal) / length_scale``.
+"""
+
+from dataclasses import dataclass
+
+from cvf_ros.learning.demonstrations import Demonstration
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
+MIN_RATIO = 0.2        # s(x) >= this: the robot leaves its start at a fifth of the path speed
+THINNING = 0.005       # kept samples are this fraction of the path length apart (noise, pauses)
+BANDWIDTH = 0.08       # s(x)'s kernel width, normalised length
+PRIOR_DISTANCE = 3.0   # kernel widths from every sample beyond which s falls back to 1
+MAX_CENTRES = 600      # samples s(x) keeps (a stride over all of them)
+
+
+def thin(positions: np.ndarray, times: np.ndarray, spacing: float) -> tuple:
+    """
+    Keep samples at least ``spacing`` apart along the path, always the first and the last.
+
+    Rests (a pause before the motion) collapse into one sample and the noise of a slow start no
+    longer sets the direction. Returns ``(positions (K, n), times (K,))``, K >= 2.
+    """
+    keep = [0]
+    for i in range(1, len(positions) - 1):
+        if np.linalg.norm(positions[i] - positions[keep[-1]]) >= spacing:
+            keep.append(i)
+    last = len(positions) - 1
+    if np.linalg.norm(positions[last] - positions[keep[-1]]) < 0.5 * spacing and len(keep) > 1:
+        keep[-1] = last        # the end is the goal's neighbourhood: keep it, not a neighbour
+    else:
+        keep.append(last)
+    return positions[keep], times[keep]
+
+
+def without_rest(demo: Demonstration) -> Demonstration:
+    """
+    The demonstration from the last sample of its initial rest on (a pause before it moves).
+
+    A rest is a run of samples within the thinning spacing of the first. No field can rest
+    at its start and then leave it, so rollouts are scored against the motion after it.
+    """
+    steps = np.linalg.norm(np.diff(demo.positions, axis=0), axis=1)
+    spacing = THINNING * max(float(steps.sum()), 1e-300)
+    moved = np.linalg.norm(demo.positions - demo.positions[0], axis=1) >= spacing
+    first = int(np.argmax(moved)) if np.any(moved) else 0
+    start = max(first - 1, 0)
+    if start == 0 or demo.n_samples - start < 3:
+        return demo
+    velocities = None if demo.velocities is None else demo.velocities[start:]
+    return Demonstration(demo.positions[start:], demo.times[start:], velocities, demo.name)
+
+
+def retime(demo: Demonstration, decay_rate: float) -> tuple:
+    """
+    Retime one demonstration so that its speed never increases along the path.
+
+    Parameters
+    ----------
+    demo
+        a validated Demonstration (positions (T, n), times (T,) s).
+    decay_rate
+        the speed decays at least at this rate, 1/s (the fit's tau in seconds).
+
+    Returns
+    -------
+        ``(retimed Demonstration (same path, T samples evenly spaced in its new time),
+        centres (K, n) the thinned samples, ratios (K,) demonstrated / retimed speed there)``.
+
+    """
+    positions, times = demo.positions, demo.times
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    length = float(steps.sum())
+    points, stamps = thin(positions, times, THINNING * max(length, 1e-300))
+    if len(points) < 3:        # hardly moves: keep it as it is
+        return demo, points, np.ones(len(points))
+    arcs = np.linalg.norm(np.diff(points, axis=0), axis=1)               # (K-1,)
+    speed = arcs / np.maximum(np.diff(stamps), 1e-9)                     # per segment
+    envelope = speed.copy()
+    for k in range(len(speed) - 2, -1, -1):
+        # Backwards: at least the next segment's speed grown by exp(rate * its duration).
+        envelope[k] = max(speed[k], envelope[k + 1] * np.exp(decay_rate * arcs[k + 1]
+                                                              / envelope[k + 1]))
+    ratio_segment = np.clip(speed / envelope, MIN_RATIO, 1.0)
+    new_stamps = np.concatenate([[0.0], np.cumsum(arcs / envelope)])
+    # Samples evenly spaced in the new time, as many as the demonstration had.
+    count = max(demo.n_samples, 3)
+    even = np.linspace(0.0, new_stamps[-1], count)
+    retimed = PchipInterpolator(new_stamps, points, axis=0)(even)
+    ratios = np.concatenate([[ratio_segment[0]],
+                             0.5 * (ratio_segment[1:] + ratio_segment[:-1]),
+                             [ratio_segment[-1]]])
+    return Demonstration(retimed, even + demo.times[0], name=demo.name), points, ratios
+
+
+@dataclass(frozen=True)
+class SpeedProfile:
+    """
+    ``s(x)``: a kernel-weighted average of speed ratios, 1 far from every sample.
+
+    ``s(x) = (sum_i w_i(x) r_i + w_0) / (sum_i w_i(x) + w_0)``, ``w_i = exp(-|x - c_i|^2 / 2h^2)``,
+    ``w_0 = exp(-PRIOR_DISTANCE^2 / 2)``: smooth, and within ``[min r_i, 1]`` everywhere.
+
+    Attributes
+    ----------
+        centres: (M, n) sample positions, normalised.
+        ratios: (M,) demonstrated / path-field speed there, in [MIN_RATIO, 1].
+        bandwidth: h, normalised length.
+
+    """
+
+    centres: np.ndarray
+    ratios: np.ndarray
+    bandwidth: float
+
+    @classmethod
+    def identity(cls, n: int) -> 'SpeedProfile':
+        """The profile of a field with no speed modulation: s = 1."""
+        return cls(np.zeros((0, n)), np.zeros(0), BANDWIDTH)
+
+    @classmethod
+    def from_samples(cls, centres: np.ndarray, ratios: np.ndarray,
+                     bandwidth: float = BANDWIDTH) -> 'SpeedProfile':
+        """Keep at most MAX_CENTRES samples (an even stride), dropping those at ratio 1."""
+        slow = ratios < 1.0 - 1e-9
+        # A ratio-1 sample and the prior agree; keeping a ring of them around the slow ones
+        # stops the prior from pulling s towards 1 on the path just after the acceleration.
+        near = np.zeros(len(ratios), dtype=bool)
+        if np.any(slow):
+            distance = np.min(np.linalg.norm(centres[:, None] - centres[None, slow], axis=2),
+                              axis=1) if slow.sum() * len(ratios) < 4e6 else np.zeros(len(ratios))
+            near = distance < PRIOR_DISTANCE * bandwidth
+        keep = np.flatnonzero(slow | near)
+        stride = max(1, int(np.ceil(len(keep) / MAX_CENTRES)))
+        keep = keep[::stride]
+        return cls(np.asarray(centres[keep], dtype=float), np.asarray(ratios[keep], dtype=float),
+                   float(bandwidth))
+
+    @property
+    def is_identity(self) -> bool:
+        return len(self.ratios) == 0
+
+    @property
+    def prior_weight(self) -> float:
+        """w_0: the weight of s = 1 in the average."""
+        return float(np.exp(-0.5 * PRIOR_DISTANCE ** 2))
+
+    def _weights(self, x: np.ndarray) -> tuple:
+        diff = x[:, None, :] - self.centres[None, :, :]                 # (N, M, n)
+        w = np.exp(-0.5 * np.sum(diff * diff, axis=2) / self.bandwidth ** 2)
+        return diff, w
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """s at normalised states (N, n): (N,)."""
+        x = np.atleast_2d(x)
+        if self.is_identity:
+            return np.ones(len(x))
+        _, w = self._weights(x)
+        prior = self.prior_weight
+        return (w @ self.ratios + prior) / (w.sum(axis=1) + prior)
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """ds/dx at normalised states (N, n): (N, n), per normalised length."""
+        x = np.atleast_2d(x)
+        if self.is_identity:
+            return np.zeros_like(x)
+        diff, w = self._weights(x)
+        prior = self.prior_weight
+        num = w @ self.ratios + prior
+        den = w.sum(axis=1) + prior
+        dw = -w[:, :, None] * diff / self.bandwidth ** 2                # (N, M, n)
+        dnum = np.einsum('nmk,m->nk', dw, self.ratios)
+        dden = dw.sum(axis=1)
+        return (dnum * den[:, None] - num[:, None] * dden) / den[:, None] ** 2
+
+    def to_arrays(self) -> dict:
+        """Arrays for the model file."""
+        return {'speed_centres': self.centres, 'speed_ratios': self.ratios,
+                'speed_bandwidth': np.array([self.bandwidth])}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, n: int) -> 'SpeedProfile':
+        """Rebuild from ``to_arrays``; a model file without them has s = 1. ValueError if bad."""
+        if 'speed_ratios' not in arrays:
+            return cls.identity(n)
+        centres = np.asarray(arrays['speed_centres'], dtype=float)
+        ratios = np.asarray(arrays['speed_ratios'], dtype=float)
+        bandwidth = np.asarray(arrays['speed_bandwidth'], dtype=float).reshape(-1)
+        if (centres.ndim != 2 or centres.shape[1] != n or ratios.shape != (len(centres),)
+                or bandwidth.shape != (1,) or not np.all(np.isfinite(centres))
+                or not np.all((ratios > 0) & (ratios <= 1.0))
+                or not (np.isfinite(bandwidth[0]) and bandwidth[0] > 0)):
+            raise ValueError('speed profile arrays are inconsistent')
+        return cls(centres, ratios, float(bandwidth[0]))
