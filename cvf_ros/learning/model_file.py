@@ -110,8 +110,13 @@ def decode(data: bytes) -> tuple:
     return arrays, metadata
 
 
-def write_atomically(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` so readers see the old file or the new one, never a part."""
+def write_atomically(path: str, data: bytes, before_replace=None) -> None:
+    """
+    Write ``data`` to ``path`` so readers see the old file or the new one, never a part.
+
+    ``before_replace``, if given, is called with no arguments once the new bytes are synced in
+    the temporary file and before it replaces ``path`` (a seam for tests of interrupted writes).
+    """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
@@ -121,6 +126,8 @@ def write_atomically(path: str, data: bytes) -> None:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
+        if before_replace is not None:
+            before_replace()
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -1,0 +1,186 @@
+"""
+Model admission: a field may command only after it was built and checked completely.
+
+A model comes as a file, as the bytes of one (the ``model`` topic) or as a field object; it is
+refused, with the reason, if it cannot be decoded (corrupt, truncated, another format version),
+was trained on other axes or in another frame, or does not give a finite velocity of the right
+shape near its goal. An admitted model is an immutable :class:`AdmittedModel` swapped in by one
+reference assignment, so a reader never sees a half-built one, and a refused model leaves the
+current one in use.
+"""
+
+from dataclasses import dataclass
+import threading
+from typing import Optional, Sequence
+
+from cvf_ros.control.closed_loop import HybridLoop
+from cvf_ros.learning.fast_eval import FieldEvaluator
+from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.model_file import ModelFileError
+import numpy as np
+
+
+class AdmissionError(ValueError):
+    """A model that may not command; the message says why."""
+
+
+@dataclass(frozen=True)
+class AdmittedModel:
+    """
+    Everything the command loop needs about one model, swapped as one reference.
+
+    :param base: the field as loaded (its own attractor).
+    :param field: the field in use (``base`` moved to the goal override, if any).
+    :param goal: (n,) attractor of ``field``, in the pose's unit.
+    :param frame_id: the frame the model was trained in ('' if unknown).
+    :param source: where it came from, for logs.
+    :param loop: the closed loop around ``field`` (its own clock and mode: a new model or
+        goal is a new start).
+    """
+
+    base: object
+    field: object
+    goal: np.ndarray
+    frame_id: str
+    source: str
+    loop: HybridLoop
+
+
+def summary(field) -> str:
+    """Return one line describing ``field`` for logs (never raises)."""
+    try:
+        return field.summary()
+    except Exception:
+        return f'{getattr(field, "n_dims_", "?")}-D field'
+
+
+def field_from_bytes(data: bytes) -> ContractingVectorField:
+    """
+    Decode the bytes of a model file; raise ModelFileError (a ValueError) with the reason.
+
+    Whatever part of the decoder notices a bad blob (numpy's header parser raises TokenError on
+    a flipped bit), the error is a ModelFileError.
+    """
+    data = bytes(data)
+    try:
+        return ContractingVectorField.from_bytes(data)
+    except ModelFileError:
+        raise
+    except Exception as error:
+        raise ModelFileError(f'corrupt model data ({len(data)} bytes): '
+                             f'{type(error).__name__}: {error}') from None
+
+
+def _check_near_goal(velocity, goal: np.ndarray, what: str) -> None:
+    velocity = np.asarray(velocity, dtype=float).reshape(-1)
+    if velocity.shape != goal.shape or not np.isfinite(velocity).all():
+        raise AdmissionError(f'{what} gives {velocity.tolist()} near its goal')
+
+
+def admit(field, dims: Sequence[str], frame_id: str = '', goal: Optional[np.ndarray] = None,
+          closed_loop: bool = True, source: str = '') -> AdmittedModel:
+    """
+    Check ``field`` against the axes and frame it must command, and build everything it needs.
+
+    :param field: a fitted ContractingVectorField (or an object with its interface).
+    :param dims: the axis names the caller commands, e.g. ``['x', 'y']``.
+    :param frame_id: the frame the caller commands in; '' accepts any.
+    :param goal: (n,) attractor to move the field to, or None for its own.
+    :param closed_loop: build the globally convergent loop (else the learned field alone).
+    :param source: where the model came from, for logs.
+    :raises AdmissionError: the reason the model may not command.
+    """
+    dims = list(dims)
+    annotations = getattr(field, 'annotations', None) or {}
+    model_dims = annotations.get('dims')
+    if model_dims is not None and list(model_dims) != dims:
+        raise AdmissionError(f'the model was trained on dims {list(model_dims)}, this node '
+                             f'commands dims {dims}')
+    n_dims = int(getattr(field, 'n_dims_', len(dims)))
+    if n_dims != len(dims):
+        raise AdmissionError(f'the model has {n_dims} dimensions, dims is {dims}')
+    model_frame = str(annotations.get('frame_id', '') or '')
+    if frame_id and model_frame and model_frame != frame_id:
+        raise AdmissionError(f'the model was trained in frame {model_frame!r}, this node '
+                             f'commands in frame {frame_id!r}')
+    active = field if goal is None else field.with_goal(goal)
+    goal = np.asarray(active.goal_, dtype=float).reshape(-1)
+    try:
+        fast = FieldEvaluator(active, threads=1).one
+    except Exception:   # a model the fast path does not know: the field itself serves
+        fast = active
+    # One evaluation both checks the model works and warms it up before a tick uses it.
+    probe = np.asarray(fast(goal + 1e-3), dtype=float).reshape(-1)
+    expected = np.asarray(active(goal + 1e-3), dtype=float).reshape(-1)
+    _check_near_goal(probe, goal, 'the model')
+    if not np.allclose(probe, expected, rtol=1e-9, atol=1e-12 * (1 + abs(expected).max())):
+        fast = active   # the fast evaluator disagrees: use the field itself
+    global_field = None
+    if closed_loop:
+        global_field = active.global_field()
+        _check_near_goal(global_field.corrected(goal + 1e-3), goal, 'the corrected field')
+    return AdmittedModel(base=field, field=active, goal=goal, frame_id=model_frame,
+                         source=source, loop=HybridLoop(active, global_field, fast=fast))
+
+
+class ModelSlot:
+    """
+    The model in use and the goal override, changed only by complete swaps.
+
+    :attr:`current` is read without a lock (one reference); swaps are serialised by a lock so
+    that a goal change and a model arriving at the same time cannot lose one another.
+
+    :param dims: axis names commanded.
+    :param frame_id: required frame ('' accepts any).
+    :param closed_loop: build the globally convergent loop for each model.
+    """
+
+    def __init__(self, dims: Sequence[str], frame_id: str = '', closed_loop: bool = True):
+        self.dims = list(dims)
+        self.frame_id = frame_id
+        self.closed_loop = closed_loop
+        self.current: Optional[AdmittedModel] = None
+        self.goal_override: Optional[np.ndarray] = None
+        self._lock = threading.Lock()
+
+    def _keeping(self) -> str:
+        return 'the current model' if self.current is not None else 'no model'
+
+    def install(self, field, source: str) -> AdmittedModel:
+        """Admit ``field`` (at the goal override, if any) and swap it in; raise if refused."""
+        with self._lock:
+            model = admit(field, self.dims, self.frame_id, self.goal_override,
+                          self.closed_loop, source)
+            self.current = model   # the one assignment a reader can observe
+        return model
+
+    def install_bytes(self, data: bytes, source: str) -> AdmittedModel:
+        """Decode model-file bytes and :meth:`install` them; raise ValueError with the reason."""
+        return self.install(field_from_bytes(data), source)
+
+    def load(self, path: str):
+        """Load the model file at ``path`` and swap it in; return (ok, message)."""
+        try:
+            field = ContractingVectorField.load(path)
+            self.install(field, f'from {path}')
+        except FileNotFoundError:
+            return False, f'no model file at {path}; keeping {self._keeping()}'
+        except Exception as error:   # ModelFileError, AdmissionError, anything from a bad file
+            return False, f'cannot use model {path}: {error}; keeping {self._keeping()}'
+        return True, f'model loaded from {path}: {summary(field)}'
+
+    def move_goal(self, goal: np.ndarray) -> Optional[AdmittedModel]:
+        """
+        Move the attractor to ``goal`` (n,), now and for models installed later.
+
+        :returns: the model now in use at the new goal, or None when there is no model yet.
+        :raises ValueError: the current model cannot be moved there (it stays in use).
+        """
+        with self._lock:
+            self.goal_override = np.asarray(goal, dtype=float).reshape(-1)
+            model = self.current
+            if model is None:
+                return None
+            self.current = admit(model.base, self.dims, self.frame_id, self.goal_override,
+                                 self.closed_loop, model.source)
+            return self.current

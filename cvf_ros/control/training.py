@@ -1,0 +1,151 @@
+"""
+A retrain: fit a field on a snapshot of the demonstrations, save it atomically, report.
+
+:class:`ModelTrainer` runs one fit at a time (a second request meanwhile is answered "busy"),
+never raises out of :meth:`ModelTrainer.retrain` (the answer says what failed and the previous
+model stays), and writes ``model_path`` so that a kill at any moment leaves the old file or the
+new one, never a part (temporary files of an interrupted write are removed by
+:meth:`ModelTrainer.remove_stale_temporaries`).
+"""
+
+from dataclasses import dataclass
+import os
+import threading
+import time
+from typing import Callable, List, Optional, Sequence
+
+from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, one_line
+from cvf_ros.learning.cone_program import SolverError
+from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.model_file import write_atomically
+
+# Rejection reasons listed in full in a retrain answer; the rest are only counted.
+MAX_REASONS_IN_ANSWER = 20
+
+
+@dataclass(frozen=True)
+class RetrainResult:
+    """
+    The answer of one retrain.
+
+    :param success: whether a new model was fitted (and saved, with a model path).
+    :param message: one line: the fit's summary or why it failed, and the rejections.
+    :param data: the new model file's bytes (to publish), None on failure.
+    """
+
+    success: bool
+    message: str
+    data: Optional[bytes] = None
+
+
+def rejection_notes(rejected: Sequence[str], count: int) -> str:
+    """Return '; rejected N: r1 | r2 ...' for an answer ('' if nothing was rejected)."""
+    if not rejected:
+        return ''
+    notes = f'; rejected {count}: ' + ' | '.join(rejected[:MAX_REASONS_IN_ANSWER])
+    more = count - MAX_REASONS_IN_ANSWER
+    return notes + (f' | and {more} more' if more > 0 else '')
+
+
+class ModelTrainer:
+    """
+    Fits fields on the demonstrations of a buffer; see the module docstring.
+
+    :param buffer: where the demonstrations come from.
+    :param model_path: where each new model file is written; '' keeps it in memory only.
+    :param write_delay: seconds to wait inside each model write, after the new bytes are in
+        the temporary file and before it replaces ``model_path`` (lets a test kill the process
+        mid-write); 0 in normal use.
+    :param progress: called with progress messages of the fit.
+    """
+
+    def __init__(self, buffer: DemonstrationBuffer, model_path: str = '',
+                 write_delay: float = 0.0, progress: Optional[Callable[[str], None]] = None):
+        self.buffer = buffer
+        self.model_path = model_path
+        self.write_delay = float(write_delay)
+        self.field: Optional[ContractingVectorField] = None   # the last good model
+        self._progress = progress or (lambda message: None)
+        self._busy = threading.Lock()
+
+    def load_saved(self) -> Optional[bytes]:
+        """
+        Take the model already at ``model_path`` as the current one (after a restart).
+
+        :returns: its bytes to publish, or None when there is no file.
+        :raises Exception: the file is there but cannot be used (the reason).
+        """
+        if not self.model_path or not os.path.exists(self.model_path):
+            return None
+        self.field = ContractingVectorField.load(self.model_path)
+        return self.field.to_bytes()
+
+    def remove_stale_temporaries(self) -> List[str]:
+        """Delete temporary files left by a killed model write (never ``model_path``)."""
+        if not self.model_path:
+            return []
+        directory = os.path.dirname(os.path.abspath(self.model_path))
+        prefix = '.' + os.path.basename(self.model_path) + '.'
+        try:
+            names = [n for n in os.listdir(directory) if n.startswith(prefix)]
+        except OSError:
+            return []
+        removed = []
+        for name in names:
+            try:
+                os.unlink(os.path.join(directory, name))
+                removed.append(name)
+            except OSError:
+                pass
+        return removed
+
+    def retrain(self, settings: dict) -> RetrainResult:
+        """
+        Fit with estimator ``settings`` on a snapshot of the buffer, unless a fit is running.
+
+        Never raises: an unexpected error is the answer, and the previous model stays.
+        """
+        if not self._busy.acquire(blocking=False):
+            return RetrainResult(False, 'busy: a retrain is already running')
+        try:
+            return self._retrain(settings)
+        except Exception as error:  # never let a fit take the caller down
+            return RetrainResult(False, one_line(
+                f'retrain failed unexpectedly: {type(error).__name__}: {error}; '
+                'previous model kept'))
+        finally:
+            self._busy.release()
+
+    def _retrain(self, settings: dict) -> RetrainResult:
+        snapshot = self.buffer.snapshot()
+        notes = rejection_notes(snapshot.rejected, snapshot.n_rejected)
+        kept = 'previous model kept' if self.field is not None else 'no model yet'
+        if not snapshot.demos:
+            return RetrainResult(False, f'no demonstrations held; {kept}{notes}')
+        self._progress(f'fitting on {len(snapshot.demos)} demonstrations with {settings}')
+        started = time.monotonic()
+        try:
+            field = ContractingVectorField(progress=self._progress, **settings)
+            field.fit(snapshot.demos)
+        except (ValueError, SolverError) as error:
+            return RetrainResult(False, one_line(f'fit failed: {error}; {kept}{notes}'))
+        field.annotations['dims'] = list(self.buffer.dims)
+        field.annotations['frame_id'] = snapshot.frame_id
+        data = field.to_bytes()
+        saved = ''
+        if self.model_path:
+            try:
+                write_atomically(self.model_path, data, before_replace=self._before_replace)
+            except OSError as error:
+                return RetrainResult(False, one_line(
+                    f'fitted, but cannot write {self.model_path}: {error}; {kept}'))
+            saved = f', saved to {self.model_path}'
+        self.field = field
+        elapsed = time.monotonic() - started
+        return RetrainResult(True, one_line(
+            f'{field.summary()}; fitted in {elapsed:.2f} s{saved}, published {len(data)} bytes '
+            f'on model{notes}'), data)
+
+    def _before_replace(self) -> None:
+        if self.write_delay > 0.0:
+            time.sleep(self.write_delay)
