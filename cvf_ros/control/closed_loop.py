@@ -138,18 +138,18 @@ class HybridLoop:
 
     @property
     def state(self) -> Optional[LoopState]:
-        """The current start's state, None before the first call after a reset."""
+        """Return the current start's state; None before the first call after a reset."""
         token, state = self._token, self._state
         return state if state is not None and state.token is token else None
 
     def mode(self, x: np.ndarray, t: float) -> Mode:
-        """Update the state machine with the state ``x`` (n,) at time ``t`` (s); return the mode."""
+        """Update the state machine with the state ``x`` (n,) at ``t`` s; return the mode."""
         state = self.advance(self.state, x, t)
         self._state = state
         return state.mode
 
     def velocity(self, x: np.ndarray, t: float) -> np.ndarray:
-        """Update the mode at state ``x`` (n,) and time ``t`` (s); return the velocity (n,)."""
+        """Update the mode at the state ``x`` (n,) at ``t`` s; return what to command (n,)."""
         mode = self.mode(x, t)
         field = self._fast if mode is not Mode.CORRECTED else self.global_field.corrected
         return field(x)

@@ -99,7 +99,7 @@ class DemonstrationBuffer:
 
     @property
     def frame_id(self) -> str:
-        """The frame demonstrations must be in now ('' accepts any)."""
+        """Return the frame demonstrations must be in now ('' accepts any)."""
         return self._frame
 
     def reject(self, what: str, reason) -> str:
@@ -208,11 +208,11 @@ class DemonstrationBuffer:
 
     @property
     def recording(self) -> Optional[Recording]:
-        """The recording in progress, or None."""
+        """Return the recording in progress, or None."""
         return self._recording
 
     def recording_frame(self) -> str:
-        """The frame the next recorded pose must be in ('' accepts any)."""
+        """Return the frame the next recorded pose must be in ('' accepts any)."""
         recording = self._recording
         return (recording.frame_id if recording is not None else '') or self._frame
 

@@ -51,7 +51,7 @@ class VelocityLimiter:
 
     @property
     def command(self) -> np.ndarray:
-        """(n,) the current command."""
+        """Return the current command, (n,)."""
         return self._command
 
     def step(self, target: Optional[np.ndarray], max_speed: float,

@@ -38,7 +38,7 @@ class Limits:
 
     @property
     def max_change(self) -> float:
-        """The largest change of the command in one tick, unit per s."""
+        """Return the largest change of the command in one tick, unit per s."""
         return self.max_accel / self.rate_hz
 
 
@@ -66,7 +66,7 @@ class PolicyController:
 
     @property
     def last_command(self) -> np.ndarray:
-        """(n,) the command of the last tick."""
+        """Return the command of the last tick, (n,)."""
         return self._limiter.command
 
     def set_enabled(self, enabled: bool) -> None:
@@ -87,7 +87,7 @@ class PolicyController:
     def command(self, x: Optional[np.ndarray], received: Optional[float],
                 now: float) -> np.ndarray:
         """
-        Return this tick's command (n,), unit per s.
+        Return the velocity to command this tick, (n,) unit per s.
 
         :param x: (n,) the latest position on the commanded axes, or None (no pose yet).
         :param received: when that pose was received, s on the clock of ``now``.

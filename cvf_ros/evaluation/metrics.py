@@ -58,6 +58,7 @@ from dataclasses import dataclass
 import time
 from typing import Callable, List, Optional, Sequence
 
+from cvf_ros.control.closed_loop import HybridLoop, Mode
 from cvf_ros.evaluation.rollout import check_goal, Rollout, rollout
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstrations
 from dtaidistance import dtw_ndim
@@ -106,12 +107,13 @@ class FieldSystem:
 
 class GlobalFieldSystem:
     """
-    The globally convergent closed loop (``cvf_ros.learning.convergence``) as a system.
+    The globally convergent closed loop as a system: the policy's own :class:`HybridLoop`.
 
-    The learned field for the first ``trust_time`` seconds (or until the goal); then, from
-    outside the certified region, the corrected field until the state enters it (a terminal
-    event); then the learned field: the proof says the state stays in the region, so it is
-    not checked again.
+    Each mode of the loop is integrated with solve_ivp up to the event that ends it: the trust
+    time for ``TRUSTED`` (then :meth:`HybridLoop.next_mode` decides, as on the tick after it),
+    entering the certified region for ``CORRECTED`` and leaving the grown region for
+    ``LEARNED`` (:meth:`HybridLoop.boundary`, where the policy's tick switches). So the metrics
+    measure the state machine the robot runs, without the tick's sampling.
 
     Parameters
     ----------
@@ -122,26 +124,33 @@ class GlobalFieldSystem:
 
     """
 
+    # More switches than this in one rollout would be chattering on a region boundary, which
+    # the loop's hysteresis (the grown region) rules out; a bound keeps a bug from hanging.
+    MAX_PHASES = 1000
+
     def __init__(self, global_field, method: str = 'RK45', rtol: float = 1e-6,
                  atol: float = 1e-9, max_step: Optional[float] = None):
         self.global_field = global_field
+        self.loop = HybridLoop(global_field.field, global_field)
         self.options = {'method': method, 'rtol': rtol, 'atol': atol, 'max_step': max_step}
 
     def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None) -> Rollout:
         """Integrate from ``start`` (n,) for ``duration`` s; see :func:`rollout`."""
-        g = self.global_field
-        learned = g.field
+        loop = self.loop
         t_eval = None if t_eval is None else np.asarray(t_eval, dtype=float)
         pieces, t0, state = [], 0.0, np.asarray(start, dtype=float)
-        trust = min(g.trust_seconds, duration)
-        plan = [(learned, trust, None)] if trust > 0 else []
-        plan += [(g.corrected, duration, lambda x: -g.depth(x)), (learned, duration, None)]
-        for phase, (velocity, limit, stop) in enumerate(plan):
-            if stop is not None and g.inside(state):
-                continue                              # already in the region: skip F
+        mode = loop.advance(None, state, 0.0).mode
+        if mode is Mode.TRUSTED and loop.trust_seconds <= 0.0:
+            mode = loop.next_mode(mode, state)
+        for _ in range(self.MAX_PHASES):
+            limit = loop.trust_seconds if mode is Mode.TRUSTED else duration
             span = min(limit, duration) - t0
             if span <= 1e-12:
+                if mode is not Mode.TRUSTED:
+                    break
+                mode = loop.next_mode(mode, state)   # the trust time is over
                 continue
+            velocity, stop = loop.field_in(mode), loop.boundary(mode)
             local_eval = None
             if t_eval is not None:                    # requested times of this phase + its end
                 wanted = t_eval[(t_eval > t0 - (1e-12 if not pieces else 0.0))
@@ -158,12 +167,17 @@ class GlobalFieldSystem:
             elif t_eval is None and pieces:
                 times, states = times[1:], states[1:]   # the start was the last output
             pieces.append((times + t0, states, velocity))
-            end_time = float(part.times[-1])
             state = part.positions[-1]
             if part.reached or not part.success:
                 return self._merge(pieces, part.reached, part.time_to_goal + t0,
                                    part.success, part.message)
-            t0 += end_time
+            t0 += float(part.times[-1])
+            if part.message == 'stop event':
+                mode = loop.across(mode)
+            elif mode is Mode.TRUSTED:
+                mode = loop.next_mode(mode, state)   # the trust time is over
+            else:
+                break                                 # the horizon
         return self._merge(pieces, False, float('nan'), True, 'horizon')
 
     @staticmethod

@@ -14,10 +14,10 @@ import math
 from typing import Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time
+from cvf_ros.control.admission import field_from_bytes
 from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.learning.model_file import ModelFileError
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -130,14 +130,7 @@ def message_to_field(msg: UInt8MultiArray) -> ContractingVectorField:
     Raises ModelFileError (a ValueError) with the reason for any blob that is not a usable
     model file, whatever part of the decoder notices it.
     """
-    data = bytes(msg.data)
-    try:
-        return ContractingVectorField.from_bytes(data)
-    except ModelFileError:
-        raise
-    except Exception as error:   # e.g. numpy's header parser on a flipped bit: TokenError
-        raise ModelFileError(f'corrupt model data ({len(data)} bytes): '
-                             f'{type(error).__name__}: {error}') from None
+    return field_from_bytes(msg.data)
 
 
 def velocity_to_twist(velocity: np.ndarray, dims: Sequence[str], stamp: Time,

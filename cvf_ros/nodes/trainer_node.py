@@ -25,24 +25,18 @@ part of one (temporary files of an interrupted write are removed at start-up).
 import array
 import inspect
 import os
-import threading
-import time
-from typing import List, Optional
 
 from cvf_ros.blas_threads import limit_blas_threads
-from cvf_ros.data.axes import dims_rejection
-from cvf_ros.data.bags import DemonstrationStore, off_axis_rejection, read_bag_demonstrations
-from cvf_ros.learning import model_file
-from cvf_ros.learning.cone_program import SolverError
-from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.control.demonstration_buffer import DemonstrationBuffer
+from cvf_ros.control.training import ModelTrainer
+from cvf_ros.data.axes import AXES, dims_rejection
+from cvf_ros.data.bags import DemonstrationStore
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.learning.model_file import write_atomically
 from cvf_ros.nodes.conversions import path_to_arrays, pose_to_position, stamp_to_seconds
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import guarded, lower_priority, model_qos, pose_qos, run
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
-import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -56,13 +50,6 @@ AVERAGE_CHOICES = {'auto': 'auto', 'true': True, 'false': False}
 # checked against these by a test).
 _DEFAULTS = {name: p.default for name, p in
              inspect.signature(ContractingVectorField.__init__).parameters.items()}
-
-# Rejection reasons listed in full in a ~/retrain answer; the rest are only counted.
-MAX_REASONS_IN_ANSWER = 20
-# Reasons held between two answers (a flood of bad paths must not grow memory without bound).
-MAX_REASONS_HELD = 100
-
-XYZ = ('x', 'y', 'z')
 
 # Test hook: seconds to sleep inside the model write, after the new bytes are in the temporary
 # file and before it replaces model_path, so a test can kill -9 the trainer mid-write.
@@ -117,10 +104,6 @@ PARAMETERS = (
 )
 
 
-def _one_line(text) -> str:
-    return ' '.join(str(text).split())
-
-
 class TrainerNode(Node):
     """Holds demonstrations, learns fields on ~/retrain, publishes them; see module docstring."""
 
@@ -128,25 +111,17 @@ class TrainerNode(Node):
         super().__init__('cvf_trainer')
         self.params = declare_or_exit(self, PARAMETERS)
         self._dims = list(self.params['dims'])
-        self._lock = threading.Lock()            # guards the fields below
-        self._demos: List[Demonstration] = []
-        self._rejected: List[str] = []           # reasons since the last retrain answer
-        self._frame = self.params['frame_id']
         self._received = 0                       # Path messages seen, for names
-        self._recorded = 0                       # recordings kept, for names
-        self._recording: Optional[list] = None   # [(t s, (n,) position)] while recording
-        self._recording_frame = ''
-        self._n_rejected = 0                     # reasons dropped beyond MAX_REASONS_HELD
-        self._retraining = threading.Lock()      # held while a fit runs
-        self._field = None
-        self._store = None
         lower_priority(self.params['niceness'])
-        if self.params['data_dir']:
-            self._store = DemonstrationStore(self.params['data_dir'])
+        log = self.get_logger()
+        store = DemonstrationStore(self.params['data_dir']) if self.params['data_dir'] else None
+        self._buffer = DemonstrationBuffer(self._dims, self.params['frame_id'], store,
+                                           info=log.info, warn=log.warn)
         delay = os.environ.get(WRITE_DELAY_ENV, '')
+        self._trainer = ModelTrainer(self._buffer, self.params['model_path'],
+                                     write_delay=float(delay or 0.0), progress=log.info)
         if delay:
-            _slow_model_writes(float(delay))
-            self.get_logger().warn(f'{WRITE_DELAY_ENV}={delay}: model writes are slowed (test)')
+            log.warn(f'{WRITE_DELAY_ENV}={delay}: model writes are slowed (test)')
 
         self._model_pub = self.create_publisher(UInt8MultiArray, 'model', model_qos())
         self.create_subscription(Path, 'demonstrations', guarded(self._on_path), 50)
@@ -163,88 +138,40 @@ class TrainerNode(Node):
         self.create_service(Trigger, '~/retrain', guarded(self._on_retrain),
                             callback_group=self._retrain_group)
 
-        self._remove_stale_temporaries()
+        for name in self._trainer.remove_stale_temporaries():
+            log.warn(f'removed {name}, left by an interrupted model write')
         self._publish_saved_model()
-        self._load_bags()
-        self._load_store()
+        for path in self.params['bag_paths']:
+            loaded = self._buffer.load_bag(path, self.params['bag_topic'])
+            if loaded is not None:
+                log.info(loaded)
+        if store is not None:
+            try:
+                log.info(self._buffer.load_store())
+            except OSError as error:
+                log.error(f'cannot read data_dir {store.directory}: {error}')
         self._start_timer = None
         if self.params['train_on_start']:
             self._start_timer = self.create_timer(0.1, self._train_on_start,
                                                   callback_group=self._retrain_group)
-        self.get_logger().info(f'holding {len(self._demos)} demonstrations on {self._dims}; '
-                               'call ~/retrain to learn a field')
-
-    # -- start-up ------------------------------------------------------------------------------
+        log.info(f'holding {len(self._buffer)} demonstrations on {self._dims}; '
+                 'call ~/retrain to learn a field')
 
     def _publish_saved_model(self) -> None:
         """Re-publish the model already at model_path, so policies get it after a restart."""
         path = self.params['model_path']
-        if not path or not os.path.exists(path):
-            return
         try:
-            field = ContractingVectorField.load(path)
+            data = self._trainer.load_saved()
         except Exception as error:
             self.get_logger().warn(f'not publishing the existing {path}: {error}')
             return
-        self._field = field
-        self._publish(field.to_bytes())
-        self.get_logger().info(f'published the existing model {path}')
-
-    def _remove_stale_temporaries(self) -> None:
-        """Delete temporary model files left by a write that was killed (never model_path)."""
-        path = self.params['model_path']
-        if not path:
-            return
-        directory = os.path.dirname(os.path.abspath(path))
-        prefix = '.' + os.path.basename(path) + '.'
-        try:
-            names = [n for n in os.listdir(directory) if n.startswith(prefix)]
-        except OSError:
-            return
-        for name in names:
-            try:
-                os.unlink(os.path.join(directory, name))
-                self.get_logger().warn(f'removed {name}, left by an interrupted model write')
-            except OSError:
-                pass
-
-    def _load_bags(self) -> None:
-        for path in self.params['bag_paths']:
-            try:
-                # All three axes, so a motion outside dims can be told apart from one in them.
-                demos, rejected = read_bag_demonstrations(path, self.params['bag_topic'],
-                                                          dims=XYZ)
-            except ValueError as error:   # BagError, bad dims
-                self._reject(f'bag {path}', error)
-                continue
-            for reason in rejected:
-                self._reject(f'bag {path}', reason)
-            kept = 0
-            for demo in demos:
-                kept += self._accept(demo.positions, demo.times, '', f'bag {path}: {demo.name}',
-                                     persist=False)[0] is not None
-            self.get_logger().info(f'loaded {kept} demonstrations from {path} '
-                                   f'({len(demos) - kept + len(rejected)} rejected)')
-
-    def _load_store(self) -> None:
-        if self._store is None:
-            return
-        try:
-            stored, rejected = self._store.load()
-        except OSError as error:
-            self.get_logger().error(f'cannot read data_dir {self._store.directory}: {error}')
-            return
-        for reason in rejected:
-            self._reject(f'data_dir {self._store.directory}', reason)
-        kept = 0
-        for demo, frame in stored:
-            kept += self._accept(demo.positions, demo.times, frame, demo.name,
-                                 persist=False)[0] is not None
-        self.get_logger().info(f'reloaded {kept} demonstrations from {self._store.directory}')
+        if data is not None:
+            self._publish(data)
+            self.get_logger().info(f'published the existing model {path}')
 
     def _train_on_start(self) -> None:
         self._start_timer.cancel()
-        ok, message = self._guarded_retrain()
+        ok, message = self._retrain()
         if ok:
             self.get_logger().info(f'retrain on start: {message}')
         else:
@@ -252,67 +179,22 @@ class TrainerNode(Node):
 
     # -- demonstrations ------------------------------------------------------------------------
 
-    def _reject(self, what: str, reason) -> str:
-        message = _one_line(f'{what}: {reason}')
-        with self._lock:
-            if len(self._rejected) < MAX_REASONS_HELD:
-                self._rejected.append(message)
-            else:
-                self._n_rejected += 1
-        self.get_logger().warn(f'rejected {message}')
-        return message
-
-    def _accept(self, positions_xyz, times, frame: str, name: str, persist: bool = True):
-        """
-        Validate a (T, 3) demonstration and keep its projection on dims.
-
-        Returns ``(count held, None)``, or ``(None, reason)`` when it is rejected (the reason
-        is also logged and kept for the next answer). With ``persist`` it is written to
-        data_dir before it counts as kept.
-        """
-        try:
-            if frame and self._frame and frame != self._frame:
-                raise ValueError(f'it is in frame {frame!r}, expected {self._frame!r}')
-            full = validate_demonstration(Demonstration(positions_xyz, times, name=name))
-            reason = off_axis_rejection(full.positions, self._dims)
-            if reason is not None:
-                raise ValueError(reason)
-            index = [XYZ.index(d) for d in self._dims]
-            demo = validate_demonstration(
-                Demonstration(full.positions[:, index], full.times, name=name))
-        except ValueError as error:
-            return None, self._reject(name, error)
-        if persist and self._store is not None:
-            try:
-                stored = self._store.add(full.positions, full.times - full.times[0], frame)
-            except (OSError, ValueError) as error:
-                return None, self._reject(name, f'cannot be saved in data_dir: {error}')
-            name = f'{name} (saved as {stored})'
-        with self._lock:
-            if frame and not self._frame:
-                self._frame = frame
-            self._demos.append(demo)
-            count = len(self._demos)
-        self.get_logger().info(f'kept {name}: {demo.n_samples} samples over '
-                               f'{demo.duration:.3g} s ({count} held)')
-        return count, None
-
     def _on_path(self, msg: Path) -> None:
         name = f'demonstrations[{self._received}]'
         self._received += 1
         try:
-            positions, times = path_to_arrays(msg, XYZ, self._frame)
+            positions, times = path_to_arrays(msg, AXES, self._buffer.frame_id)
         except ValueError as error:
-            self._reject(name, error)
+            self._buffer.reject(name, error)
             return
-        self._accept(positions, times, msg.header.frame_id, name)
+        self._buffer.accept(positions, times, msg.header.frame_id, name)
 
     def _on_pose(self, msg: PoseStamped) -> None:
-        samples = self._recording
-        if samples is None:
+        recording = self._buffer.recording
+        if recording is None:
             return
         try:
-            position = pose_to_position(msg, self._recording_frame or self._frame)
+            position = pose_to_position(msg, self._buffer.recording_frame())
         except ValueError as error:
             self.get_logger().warn(f'recording: ignoring pose: {error}',
                                    throttle_duration_sec=2.0)
@@ -320,84 +202,30 @@ class TrainerNode(Node):
         stamp = stamp_to_seconds(msg.header.stamp)
         if stamp == 0.0:   # an unstamped pose: its arrival time is the best timing there is
             stamp = self.get_clock().now().nanoseconds * 1e-9
-        if samples and stamp <= samples[-1][0]:
-            self.get_logger().warn('recording: ignoring a pose whose stamp does not increase',
-                                   throttle_duration_sec=2.0)
-            return
-        if not samples:
-            self._recording_frame = msg.header.frame_id
-        samples.append((stamp, position))
+        problem = recording.add(stamp, position, msg.header.frame_id)
+        if problem is not None:
+            self.get_logger().warn(f'recording: ignoring {problem}', throttle_duration_sec=2.0)
 
     def _on_start_recording(self, _request, response):
-        if self._recording is not None:
-            response.success = False
-            response.message = f'already recording ({len(self._recording)} poses so far)'
-            return response
-        self._recording_frame = ''
-        self._recording = []
-        response.success = True
-        response.message = f'recording pose on {self._dims}'
-        self.get_logger().info(response.message)
+        response.success, response.message = self._buffer.start_recording()
+        if response.success:
+            self.get_logger().info(response.message)
         return response
 
     def _on_stop_recording(self, _request, response):
-        samples, self._recording = self._recording, None
-        if samples is None:
-            response.success, response.message = False, 'not recording'
-            return response
-        name = f'recording[{self._recorded}]'
-        if not samples:
-            self._reject(name, 'no valid pose arrived while recording')
-            response.success = False
-            response.message = f'{name} rejected: no valid pose arrived while recording'
-            return response
-        times = np.array([t for t, _ in samples])
-        positions = np.array([p for _, p in samples])
-        count, reason = self._accept(positions, times - times[0], self._recording_frame, name)
-        if count is None:
-            response.success, response.message = False, f'rejected {reason}'
-            return response
-        self._recorded += 1
-        response.success = True
-        response.message = (f'kept {name}: {len(samples)} poses over '
-                            f'{times[-1] - times[0]:.3g} s; {count} demonstrations held')
+        response.success, response.message = self._buffer.stop_recording()
         return response
 
     def _on_clear(self, _request, response):
-        with self._lock:
-            count = len(self._demos)
-            self._demos = []
-            self._rejected = []
-            self._n_rejected = 0
-            self._frame = self.params['frame_id']
-        response.success = True
-        response.message = f'forgot {count} demonstrations'
-        if self._store is not None:
-            try:
-                removed = self._store.clear()
-                response.message += f' (deleted {removed} from data_dir)'
-            except OSError as error:
-                response.success = False
-                response.message += f', but cannot delete them from data_dir: {error}'
+        response.success, response.message = self._buffer.clear()
         self.get_logger().info(response.message)
         return response
 
     # -- training ------------------------------------------------------------------------------
 
     def _on_retrain(self, _request, response):
-        response.success, response.message = self._guarded_retrain()
+        response.success, response.message = self._retrain()
         return response
-
-    def _guarded_retrain(self):
-        if not self._retraining.acquire(blocking=False):
-            return False, 'busy: a retrain is already running'
-        try:
-            return self._retrain()
-        except Exception as error:  # never let a fit take the node down
-            return False, _one_line(f'retrain failed unexpectedly: {type(error).__name__}: '
-                                    f'{error}; previous model kept')
-        finally:
-            self._retraining.release()
 
     def _settings(self) -> dict:
         p = self.params
@@ -412,67 +240,16 @@ class TrainerNode(Node):
         }
 
     def _retrain(self):
-        """Fit on a snapshot of the demonstrations; return (success, one-line message)."""
-        with self._lock:
-            demos = list(self._demos)
-            rejected, self._rejected = self._rejected, []
-            dropped, self._n_rejected = self._n_rejected, 0
-            frame = self._frame
-        notes = ''
-        if rejected:
-            notes = (f'; rejected {len(rejected) + dropped}: '
-                     + ' | '.join(rejected[:MAX_REASONS_IN_ANSWER]))
-            more = len(rejected) + dropped - MAX_REASONS_IN_ANSWER
-            if more > 0:
-                notes += f' | and {more} more'
-        kept = 'previous model kept' if self._field is not None else 'no model yet'
-        if not demos:
-            return False, f'no demonstrations held; {kept}{notes}'
-        settings = self._settings()
-        self.get_logger().info(f'fitting on {len(demos)} demonstrations with {settings}')
-        started = time.monotonic()
-        try:
-            field = ContractingVectorField(progress=self.get_logger().info, **settings)
-            field.fit(demos)
-        except (ValueError, SolverError) as error:
-            return False, _one_line(f'fit failed: {error}; {kept}{notes}')
-        field.annotations['dims'] = list(self._dims)
-        field.annotations['frame_id'] = frame
-        data = field.to_bytes()
-        saved = ''
-        path = self.params['model_path']
-        if path:
-            try:
-                write_atomically(path, data)
-            except OSError as error:
-                return False, _one_line(f'fitted, but cannot write {path}: {error}; {kept}')
-            saved = f', saved to {path}'
-        self._field = field
-        self._publish(data)
-        elapsed = time.monotonic() - started
-        return True, _one_line(f'{field.summary()}; fitted in {elapsed:.2f} s{saved}, '
-                               f'published {len(data)} bytes on model{notes}')
+        """Fit on a snapshot of the demonstrations, publish on success; (success, message)."""
+        result = self._trainer.retrain(self._settings())
+        if result.data is not None:
+            self._publish(result.data)
+        return result.success, result.message
 
     def _publish(self, data: bytes) -> None:
         msg = UInt8MultiArray()
         msg.data = array.array('B', data)
         self._model_pub.publish(msg)
-
-
-def _slow_model_writes(delay: float) -> None:
-    """Make model_file's fsync of the temporary model file sleep ``delay`` s first (test hook)."""
-    real = model_file.os
-
-    class SlowFsync:
-        def __getattr__(self, name):
-            return getattr(real, name)
-
-        @staticmethod
-        def fsync(fd):
-            time.sleep(delay)
-            real.fsync(fd)
-
-    model_file.os = SlowFsync()
 
 
 def main(args=None) -> int:
