@@ -163,8 +163,6 @@ class ModelSlot:
         try:
             field = ContractingVectorField.load(path)
             self.install(field, f'from {path}')
-        except FileNotFoundError:
-            return False, f'no model file at {path}; keeping {self._keeping()}'
         except Exception as error:   # ModelFileError, AdmissionError, anything from a bad file
             return False, f'cannot use model {path}: {error}; keeping {self._keeping()}'
         return True, f'model loaded from {path}: {summary(field)}'
