@@ -4,7 +4,10 @@ The closed-loop demo: LASA demonstrations -> trainer_node -> policy_node drives 
 Starts the three nodes as separate processes (real DDS, localhost discovery), publishes LASA
 Angle demonstrations 0-3 scaled to metres as ``nav_msgs/Path``, calls ``~/retrain``, and lets
 the policy drive the simulated end effector from held-out demonstration 5's start (a start it
-never saw) to the goal, printing the distance as it goes. Writes ``out/closed_loop.png``
+never saw) to the goal, printing the distance as it goes; then runs the policy's own controller
+(``cvf_ros.control``) in-process from the same start on a kinematic point with exact poses,
+so the DDS run can be compared with what the controller alone does. Writes
+``out/closed_loop.png``
 (demonstrations, field, the path the end effector took). Exit status 0 only if the end
 effector ended within ``REACH_TOLERANCE`` of the goal.
 """
@@ -28,6 +31,7 @@ from std_srvs.srv import Trigger
 MM = 1e-3                       # LASA is in millimetres; the robot in metres
 REACH_TOLERANCE = 2e-3          # m
 SHAPE = 'Angle'
+POLICY_RATE_HZ = 500.0
 
 
 def _stamp(seconds: float) -> Time:
@@ -56,6 +60,27 @@ def start_node(module: str, params: dict, log_dir: str) -> subprocess.Popen:
     return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
 
 
+def run_controller_offline(field, start: np.ndarray, timeout: float) -> np.ndarray:
+    """
+    Run the policy's controller, with the policy node's defaults, on a kinematic point.
+
+    :param field: the model the policy node serves.
+    :param start: (2,) start, m.
+    :param timeout: s to run at most.
+    :returns: (K, 2) positions, one per command period, until the demo's stopping distance.
+    """
+    from cvf_ros.control.admission import ModelSlot
+    from cvf_ros.control.policy import Limits, PolicyController, simulate
+    from cvf_ros.nodes.policy_node import PARAMETERS
+    defaults = {spec.name: spec.default for spec in PARAMETERS}
+    models = ModelSlot(['x', 'y'])
+    models.install(field, 'the trained model')
+    controller = PolicyController(models, Limits(
+        rate_hz=POLICY_RATE_HZ, max_speed=defaults['max_linear_speed'],
+        max_accel=defaults['max_linear_accel'], goal_tolerance=defaults['goal_tolerance']))
+    return simulate(controller, start, timeout, stop_within=REACH_TOLERANCE * 0.5)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--out', default='out', help='folder for the figure, model and logs')
@@ -78,7 +103,7 @@ def main(argv=None) -> int:
           f'trainer, policy and sim nodes (logs in {args.out}/)', flush=True)
     procs = [
         start_node('trainer_node', {'dims': "['x','y']", 'model_path': model_path}, args.out),
-        start_node('policy_node', {'dims': "['x','y']", 'rate_hz': 500.0}, args.out),
+        start_node('policy_node', {'dims': "['x','y']", 'rate_hz': POLICY_RATE_HZ}, args.out),
         start_node('sim_node', {'initial_position': f'[{float(start[0])!r}, '
                                                     f'{float(start[1])!r}, 0.0]',
                                 'rate_hz': 200.0}, args.out),
@@ -143,6 +168,10 @@ def main(argv=None) -> int:
         from cvf_ros.evaluation.plotting import plot_field
         from cvf_ros.learning.field import ContractingVectorField
         field = ContractingVectorField.load(model_path)
+        offline = run_controller_offline(field, start, args.timeout)
+        print(f'[demo] the same controller in-process (exact poses, no DDS): final distance '
+              f'{np.linalg.norm(offline[-1] - goal) * 1000:.2f} mm after '
+              f'{(len(offline) - 1) / POLICY_RATE_HZ:.1f} s', flush=True)
         with lock:
             path = np.array(trace) if trace else start[None]
         figure = os.path.join(args.out, 'closed_loop.png')
