@@ -73,7 +73,9 @@ class ContractingVectorField:
         Angle 3.2-11.8 mm, CShape 7.5-34.9; tube 0.05 2.9-3.3 and 7.8-10.1; medians on
         GShape and JShape_2 5.7-6.0 and 5.1-5.3 for tubes 0 to 0.1 (README).
     seed
-        seed of the random features and of the contraction point sample.
+        seed of the random features and of the contraction point sample (an integer >= 0);
+        None draws a new one per fit, kept as ``seed_`` (and in the model file) so that a fit
+        with ``seed=field.seed_`` and the same data reproduces the model exactly.
     slack_penalty
         weight of the mean LMI slack; <= 0 makes the LMIs hard constraints.
     solver
@@ -117,7 +119,8 @@ class ContractingVectorField:
 
     Attributes set by ``fit``: ``kernel_``, ``bandwidth_``, ``regularization_``, ``tau_``,
     ``goal_`` (n,), ``equilibria_`` (k, n) user units, ``length_scale_``, ``time_scale_``,
-    ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``fit_report_`` (dict),
+    ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``seed_`` (the seed used),
+    ``fit_report_`` (dict),
     ``region_`` (the certified ConvergenceRegion, see ``convergence.py``), ``speed_profile_``
     (the SpeedProfile s, identity when ``speed_profile`` is False).
     ``annotations`` is a free dict of JSON-able extras (e.g. ``dims``, ``frame_id``) that is
@@ -165,6 +168,9 @@ class ContractingVectorField:
             'speed_profile', 'box_fraction', 'guide_weight')}
 
     def _check_settings(self) -> None:
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(
+                self.seed, (int, np.integer)) or self.seed < 0):
+            raise ValueError(f'seed must be an integer >= 0 or None, got {self.seed!r}')
         if self.kernel not in KERNELS + ('auto',):
             raise ValueError(f'kernel must be one of {KERNELS + ("auto",)}, got {self.kernel!r}')
         if int(self.n_features) < 1:
@@ -223,6 +229,10 @@ class ContractingVectorField:
         """
         self._check_settings()
         start = time.perf_counter()
+        # One seed for every random draw of this fit (features of each candidate, points).
+        seed = (int(np.random.SeedSequence().generate_state(1)[0]) if self.seed is None
+                else int(self.seed))
+        self.seed_ = seed
         demos = validate_demonstrations(demonstrations)
         n = demos[0].n_dims
         goal = self._check_point(np.mean([d.positions[-1] for d in demos], axis=0)
@@ -251,13 +261,13 @@ class ContractingVectorField:
         margin = BOX_MARGIN * (upper - lower)
         box = (lower - margin, upper + margin)
         if self.guide_weight > 0:
-            rng_guides = np.random.default_rng([int(self.seed), 1])
+            rng_guides = np.random.default_rng([seed, 1])
             positions, velocities = data.guide_samples(GUIDE_POINTS * n, rng_guides, box,
                                                        GUIDE_GAIN, GUIDE_MIN_DISTANCE)
             weight = float(self.guide_weight) * data.n_samples / max(len(positions), 1)
             data.guides = (positions, velocities, weight)
         eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
-        rng = np.random.default_rng(self.seed)
+        rng = np.random.default_rng(seed)
         points = data.contraction_points(int(self.n_contraction_points), rng,
                                          float(self.tube_radius), box, float(self.box_fraction))
 
@@ -265,7 +275,7 @@ class ContractingVectorField:
             self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '
                       f'lambda={reg:.3g}, tau={self.tau:.3g}, {len(points)} contraction points')
             return fit_normalised(data, eq, points, kernel, self.n_features, bandwidth, reg,
-                                  self.tau, self.seed, self.slack_penalty, self.solver,
+                                  self.tau, seed, self.slack_penalty, self.solver,
                                   self.solver_eps, self.max_iters)
 
         selection = None
@@ -490,7 +500,7 @@ class ContractingVectorField:
             'settings': _jsonable(self.get_params()),
             'kernel': self.kernel_, 'bandwidth': self.bandwidth_,
             'regularization': self.regularization_, 'tau': self.tau_,
-            'n_dims': self.n_dims_, 'length_scale': self.length_scale_,
+            'n_dims': self.n_dims_, 'seed': self.seed_, 'length_scale': self.length_scale_,
             'time_scale': self.time_scale_,
             'fit_report': _jsonable(self.fit_report_),
             'annotations': _jsonable(self.annotations),
@@ -515,6 +525,8 @@ class ContractingVectorField:
             field.regularization_ = float(meta['regularization'])
             field.tau_ = float(meta['tau'])
             field.n_dims_ = int(meta['n_dims'])
+            # Files written before the seed was resolved per fit: their settings' seed.
+            field.seed_ = meta.get('seed', field.seed)
             field.length_scale_ = float(meta['length_scale'])
             field.time_scale_ = float(meta['time_scale'])
             field.fit_report_ = dict(meta.get('fit_report') or {})

@@ -208,7 +208,7 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
     stage1 = []
     for kernel in kernels:
         stage1.extend(velocity_cv_scores(data, equilibria, kernel, estimator.n_features,
-                                         bandwidths, regs, estimator.seed))
+                                         bandwidths, regs, estimator.seed_))
     # Stage 2 candidates: per kernel and bandwidth, the lambda with the best held-out velocity.
     candidates = []
     for kernel in kernels:

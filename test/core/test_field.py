@@ -335,3 +335,24 @@ def test_state_of_wrong_shape_is_refused(fitted):
     field, _ = fitted
     with pytest.raises(ValueError, match=r'states must have shape \(2,\)'):
         field(np.zeros(3))
+
+
+def test_a_random_seed_is_drawn_once_per_fit_and_reproduces_the_model():
+    demos = curved_demos(seed=4)
+    first = ContractingVectorField(kernel='auto', seed=None, n_features=60,
+                                   n_contraction_points=40).fit(demos)
+    second = ContractingVectorField(kernel='auto', seed=None, n_features=60,
+                                    n_contraction_points=40).fit(demos)
+    assert first.seed_ != second.seed_
+    again = ContractingVectorField(**dict(first.get_params(), seed=first.seed_)).fit(demos)
+    assert (again.kernel_, again.bandwidth_, again.regularization_) == (
+        first.kernel_, first.bandwidth_, first.regularization_)
+    np.testing.assert_array_equal(again.omega_, first.omega_)
+    np.testing.assert_array_equal(again.theta_, first.theta_)
+    assert ContractingVectorField.from_bytes(first.to_bytes()).seed_ == first.seed_
+
+
+@pytest.mark.parametrize('seed', [-1, 1.5, True, 'zero'])
+def test_bad_seeds_are_refused(seed):
+    with pytest.raises(ValueError, match='seed'):
+        ContractingVectorField(seed=seed).fit(curved_demos())
