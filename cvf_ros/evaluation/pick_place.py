@@ -171,7 +171,7 @@ def run_variant(variant: str, methods: List[Method], seed: int = 0,
 
 
 def default_methods(**settings) -> List[Method]:
-    """The default CVF (field alone and closed loop), plain regression and the DMP."""
+    """Return the default CVF (field alone and closed loop), plain regression and the DMP."""
     from cvf_ros.evaluation.baselines import DMPSystem, fit_dmp
     from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
     from cvf_ros.learning.field import ContractingVectorField
@@ -207,7 +207,7 @@ def run_benchmark(variants=VARIANTS, seed: int = 0, progress=print, **settings) 
 
 
 def format_table(results: dict) -> str:
-    """A markdown table of :func:`run_benchmark`'s results (mm, s)."""
+    """Return a markdown table of :func:`run_benchmark`'s results (mm, s)."""
     lines = ['| variant | method | mean deviation | max deviation | below place | reached '
              '| duration (demonstrated) | targets met |',
              '|---|---|---|---|---|---|---|---|']

@@ -53,6 +53,8 @@ class FieldDerivatives:
         self.phase = fmap.phase
         self.weights = fmap.output_weights(field.theta_)
         self.curl_free = field.kernel_ == 'curl_free'
+        # The goal pull -k x shifts every eigenvalue of S by -k; its second derivative is 0.
+        self.pull = float(getattr(field, 'goal_pull_', 0.0))
         w_norm = np.linalg.norm(self.omega, axis=1)
         u_norm = np.linalg.norm(self.weights, axis=1)
         self.lipschitz = float(np.sum(u_norm * w_norm ** 2))
@@ -67,7 +69,7 @@ class FieldDerivatives:
     def velocity(self, x: np.ndarray) -> np.ndarray:
         """(N, n) normalised velocities at (N, n) normalised states."""
         z = x @ self.omega.T + self.phase
-        return (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights
+        return (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights - self.pull * x
 
     def max_eigenvalue_and_slope(self, x: np.ndarray) -> tuple:
         """Return ``(lambda_max(S(x_i)) (N,), G(x_i) (N,))`` at (N, n) normalised states."""
@@ -80,7 +82,7 @@ class FieldDerivatives:
             a1, a2 = self._derivative_weights(block @ self.omega.T + self.phase)
             jac = (a1 @ uw).reshape(-1, n, n)
             lam[start:start + len(block)] = np.linalg.eigvalsh(0.5 * (jac + jac.swapaxes(1, 2)))[
-                :, -1]
+                :, -1] - self.pull
             # dJ/dx_k = sum_j a''_j w_jk u_j w_j^T, for every k at once: (N, n_k, n, n)
             djac = np.einsum('nj,jk,jc->nkc', a2, self.omega, uw).reshape(-1, n, n, n)
             dsym = 0.5 * (djac + djac.swapaxes(2, 3))

@@ -80,6 +80,9 @@ class FieldEvaluator:
         self._out = np.ascontiguousarray(fmap.output_weights(field.theta_)
                                          * (field.length_scale_ / field.time_scale_))
         self._act = np.sin if field.kernel_ == 'curl_free' else np.cos
+        # The goal pull -k (x - goal), k in 1/s (0 for fields without one).
+        self._pull = getattr(field, 'goal_pull_', 0.0) / field.time_scale_
+        self._goal = np.ascontiguousarray(field.goal_, dtype=float)
         self._angles = np.empty((1, self.n_features))
         self._chunk = max(16, int(CHUNK_BYTES // (8 * self.n_features)))
         if threads is None:
@@ -125,6 +128,8 @@ class FieldEvaluator:
             out = z @ self._out
         else:
             np.dot(z, self._out, out=out)
+        if self._pull:
+            out -= self._pull * (x - self._goal)
         if self._speed is not None:
             out *= self._speed_ratio(x[None, :])[0]
         return out
@@ -159,6 +164,8 @@ class FieldEvaluator:
         return out
 
     def _modulate(self, x, out, start, stop) -> None:
+        if self._pull:
+            out[start:stop] -= self._pull * (x[start:stop] - self._goal)
         if self._speed is not None:
             out[start:stop] *= self._speed_ratio(x[start:stop])[:, None]
 

@@ -33,10 +33,7 @@ SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
 DEFAULT_TAU = 0.1
 AVERAGE_SPREAD = 0.3        # 'auto' averages demos that stay this close to their average
 DEFAULT_TUBE_RADIUS = 0.05  # contraction points around the fitted curve, normalised
-BOX_MARGIN = 0.25           # the box of box_fraction: the demonstrations' box grown by this
-GUIDE_POINTS = 150          # guide samples per dimension (guide_weight)
-GUIDE_GAIN = 2.0            # guides close the gap to the motion at this rate, 1 / time_scale
-GUIDE_MIN_DISTANCE = 0.2    # guides only this far (normalised) from every fitted sample
+DEFAULT_GOAL_PULL = 2.0     # the field's own pull towards the goal, 1 / time_scale
 
 
 class ContractingVectorField:
@@ -110,10 +107,13 @@ class ContractingVectorField:
         speed never increases, and ``f = s g`` restores the demonstrated speed with a
         positive scalar ``s(x)``, which keeps ``g``'s paths, equilibria and certified region.
         False: ``f = g`` fitted to the demonstrations' own timing.
-    box_fraction
-        fraction of the contraction points drawn uniformly in the demonstrations' bounding box
-        (grown by ``BOX_MARGIN`` of its size on each side) instead of on the fitted samples:
-        contraction between and around the demonstrations, where starts off them begin.
+    goal_pull
+        rate (1 / mean demonstration duration) of a fixed pull towards the goal that the
+        field has on top of its random features, ``g = Phi^T theta - goal_pull (x - goal)``:
+        where the data say nothing (far from the demonstrations, where the features' part
+        fades to noise) the field still heads home and never escapes to infinity. The LMIs
+        keep ``Sym J_g <= -tau I``. Fits with further ``equilibria`` have none (a linear pull
+        cannot vanish at two points).
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -135,7 +135,7 @@ class ContractingVectorField:
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
                  trust_time: float = DEFAULT_TRUST_TIME, average='auto',
                  tube_radius: float = DEFAULT_TUBE_RADIUS, speed_profile: bool = True,
-                 box_fraction: float = 0.0, guide_weight: float = 0.0, progress=None):
+                 goal_pull: float = DEFAULT_GOAL_PULL, progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -152,8 +152,7 @@ class ContractingVectorField:
         self.average = average
         self.tube_radius = tube_radius
         self.speed_profile = speed_profile
-        self.box_fraction = box_fraction
-        self.guide_weight = guide_weight
+        self.goal_pull = goal_pull
         self.progress = progress
         self.annotations = {}
 
@@ -165,7 +164,7 @@ class ContractingVectorField:
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
             'max_iters', 'convergence_rate', 'trust_time', 'average', 'tube_radius',
-            'speed_profile', 'box_fraction', 'guide_weight')}
+            'speed_profile', 'goal_pull')}
 
     def _check_settings(self) -> None:
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(
@@ -194,10 +193,8 @@ class ContractingVectorField:
             raise ValueError(f'tube_radius must be >= 0, got {self.tube_radius}')
         if self.average not in (True, False, 'auto'):
             raise ValueError(f"average must be True, False or 'auto', got {self.average!r}")
-        if not (np.isfinite(self.box_fraction) and 0 <= self.box_fraction < 1):
-            raise ValueError(f'box_fraction must be in [0, 1), got {self.box_fraction}')
-        if not (np.isfinite(self.guide_weight) and self.guide_weight >= 0):
-            raise ValueError(f'guide_weight must be >= 0, got {self.guide_weight}')
+        if not (np.isfinite(self.goal_pull) and self.goal_pull >= 0):
+            raise ValueError(f'goal_pull must be >= 0, got {self.goal_pull}')
         if self.speed_profile not in (True, False):
             raise ValueError(f'speed_profile must be True or False, got {self.speed_profile!r}')
         if self.solver not in SOLVERS:
@@ -240,7 +237,6 @@ class ContractingVectorField:
         extra = (np.zeros((0, n)) if equilibria is None
                  else self._check_points(equilibria, n, 'equilibria'))
         data = NormalisedData.from_demonstrations(demos, goal)
-        timed_box = (data.positions.min(axis=0), data.positions.max(axis=0))
         spread = worst_spread(demos, data.length_scale) if len(demos) > 1 else 0.0
         profile = SpeedProfile.identity(n)
         if self.speed_profile:
@@ -257,26 +253,18 @@ class ContractingVectorField:
             self._say(f'fitting the average of {len(demos)} demonstrations (worst spread '
                       f'{spread:.2f})')
             data = data.averaged(demos)
-        lower, upper = timed_box
-        margin = BOX_MARGIN * (upper - lower)
-        box = (lower - margin, upper + margin)
-        if self.guide_weight > 0:
-            rng_guides = np.random.default_rng([seed, 1])
-            positions, velocities = data.guide_samples(GUIDE_POINTS * n, rng_guides, box,
-                                                       GUIDE_GAIN, GUIDE_MIN_DISTANCE)
-            weight = float(self.guide_weight) * data.n_samples / max(len(positions), 1)
-            data.guides = (positions, velocities, weight)
         eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
+        pull = float(self.goal_pull) if len(extra) == 0 else 0.0
         rng = np.random.default_rng(seed)
         points = data.contraction_points(int(self.n_contraction_points), rng,
-                                         float(self.tube_radius), box, float(self.box_fraction))
+                                         float(self.tube_radius))
 
         def fit_with(kernel, bandwidth, reg):
             self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '
                       f'lambda={reg:.3g}, tau={self.tau:.3g}, {len(points)} contraction points')
             return fit_normalised(data, eq, points, kernel, self.n_features, bandwidth, reg,
                                   self.tau, seed, self.slack_penalty, self.solver,
-                                  self.solver_eps, self.max_iters)
+                                  self.solver_eps, self.max_iters, pull=pull)
 
         selection = None
         kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization
@@ -299,6 +287,7 @@ class ContractingVectorField:
         self.length_scale_, self.time_scale_ = data.length_scale, data.time_scale
         self.omega_, self.phase_ = fit['omega'], fit['phase']
         self.theta_ = fit['theta']
+        self.goal_pull_ = pull
         self.speed_profile_ = profile
         self._warm = fit['result'].warm
         self.fit_report_ = fit['report']
@@ -363,6 +352,7 @@ class ContractingVectorField:
         self._bias = self.phase_ - self._in @ self.goal_                  # (D,)
         self._out = fmap.output_weights(self.theta_) * (self.length_scale_ / self.time_scale_)
         self._curl_free = self.kernel_ == 'curl_free'
+        self._pull = getattr(self, 'goal_pull_', 0.0) / self.time_scale_          # 1/s
 
     def _require_fitted(self) -> None:
         if not hasattr(self, 'theta_'):
@@ -381,18 +371,23 @@ class ContractingVectorField:
         """Return the velocity at ``x``: (n,) -> (n,) or (N, n) -> (N, n), units per second."""
         self._require_fitted()
         x2, single = self._as_states(x)
-        z = x2 @ self._in.T + self._bias
-        v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        v = self._path_velocity(x2)
         if not self.speed_profile_.is_identity:
             v *= self.speed_profile_((x2 - self.goal_) / self.length_scale_)[:, None]
         return v[0] if single else v
+
+    def _path_velocity(self, x2: np.ndarray) -> np.ndarray:
+        z = x2 @ self._in.T + self._bias
+        v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        if self._pull:
+            v -= self._pull * (x2 - self.goal_)
+        return v
 
     def path_field(self, x) -> np.ndarray:
         """Return ``g(x)``, the contracting field before the speed profile: f = s g."""
         self._require_fitted()
         x2, single = self._as_states(x)
-        z = x2 @ self._in.T + self._bias
-        v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        v = self._path_velocity(x2)
         return v[0] if single else v
 
     def speed_ratio(self, x) -> np.ndarray:
@@ -414,8 +409,7 @@ class ContractingVectorField:
         J = self._path_jacobian(x2)
         if not self.speed_profile_.is_identity:
             xn = (x2 - self.goal_) / self.length_scale_
-            z = x2 @ self._in.T + self._bias
-            g = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+            g = self._path_velocity(x2)
             s = self.speed_profile_(xn)
             grad = self.speed_profile_.gradient(xn) / self.length_scale_
             J = s[:, None, None] * J + g[:, :, None] * grad[:, None, :]
@@ -431,7 +425,10 @@ class ContractingVectorField:
     def _path_jacobian(self, x2: np.ndarray) -> np.ndarray:
         z = x2 @ self._in.T + self._bias
         d = np.cos(z) if self._curl_free else -np.sin(z)                   # act'(z), (N, D)
-        return np.einsum('nd,da,db->nab', d, self._out, self._in)
+        J = np.einsum('nd,da,db->nab', d, self._out, self._in)
+        if self._pull:
+            J -= self._pull * np.eye(self.n_dims_)
+        return J
 
     def potential(self, x) -> np.ndarray:
         """
@@ -450,6 +447,8 @@ class ContractingVectorField:
         weights = (np.sqrt(2.0 / self.omega_.shape[0]) * self.theta_
                    * self.length_scale_ ** 2 / self.time_scale_)
         v = (np.cos(z) - np.cos(self.phase_)) @ weights
+        if self._pull:
+            v = v + 0.5 * self._pull * np.sum((x2 - self.goal_) ** 2, axis=1)
         return v[0] if single else v
 
     def global_field(self, rate=None, trust_time=None) -> GlobalField:
@@ -500,7 +499,8 @@ class ContractingVectorField:
             'settings': _jsonable(self.get_params()),
             'kernel': self.kernel_, 'bandwidth': self.bandwidth_,
             'regularization': self.regularization_, 'tau': self.tau_,
-            'n_dims': self.n_dims_, 'seed': self.seed_, 'length_scale': self.length_scale_,
+            'n_dims': self.n_dims_, 'seed': self.seed_, 'goal_pull': self.goal_pull_,
+            'length_scale': self.length_scale_,
             'time_scale': self.time_scale_,
             'fit_report': _jsonable(self.fit_report_),
             'annotations': _jsonable(self.annotations),
@@ -527,6 +527,9 @@ class ContractingVectorField:
             field.n_dims_ = int(meta['n_dims'])
             # Files written before the seed was resolved per fit: their settings' seed.
             field.seed_ = meta.get('seed', field.seed)
+            field.goal_pull_ = float(meta.get('goal_pull', 0.0))    # none before it existed
+            if not (np.isfinite(field.goal_pull_) and field.goal_pull_ >= 0):
+                raise ValueError(f'goal_pull {field.goal_pull_}')
             field.length_scale_ = float(meta['length_scale'])
             field.time_scale_ = float(meta['time_scale'])
             field.fit_report_ = dict(meta.get('fit_report') or {})

@@ -37,15 +37,12 @@ class NormalisedData:
         scored: optional NormalisedData of the demonstrations in their own timing, when these
             arrays are retimed (``speed_profile.py``): selection scores rollouts against it.
         speed: optional SpeedProfile the fitted field is served with (f = s g).
-        guides: optional ``(positions (M, n), velocities (M, n), weight)``: off-demonstration
-            samples added to every least squares with that weight each (``guide_samples``).
 
     """
 
     validation = None
     scored = None
     speed = None
-    guides = None
 
     def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
                  time_scale):
@@ -124,38 +121,10 @@ class NormalisedData:
             [Demonstration(positions, times, name='average')], self.goal,
             (self.length_scale, self.time_scale))
         average.validation = self
-        average.scored, average.speed, average.guides = self.scored, self.speed, self.guides
+        average.scored, average.speed = self.scored, self.speed
         return average
 
-    def guide_samples(self, count: int, rng, box, gain: float, tube_radius: float) -> tuple:
-        """
-        (M, n) points uniform in ``box`` off the tube, with the velocity that joins the motion.
-
-        At a point ``x`` whose nearest fitted sample is ``p`` (velocity ``v_p``) the target is
-        ``v_p + gain (p - x)``: keep moving as the demonstration does there while closing the
-        gap at ``gain`` (per normalised time). Points within ``tube_radius`` of a sample are
-        left to the data. Returns ``(positions (M, n), velocities (M, n))``, M <= count.
-        """
-        from scipy.spatial import cKDTree
-
-        n = self.positions.shape[1]
-        points = rng.uniform(box[0], box[1], (int(count), n))
-        distance, nearest = cKDTree(self.positions).query(points)
-        keep = distance > tube_radius
-        points, nearest = points[keep], nearest[keep]
-        return points, self.velocities[nearest] + gain * (self.positions[nearest] - points)
-
-    def with_guides(self, fmap, G, h, yy) -> tuple:
-        """The samples' normal equations ``(G, h, yy)`` with the guides' added."""
-        if self.guides is not None and len(self.guides[0]):
-            Gg, hg, yyg = fmap.normal_equations(self.guides[0], self.guides[1])
-            weight = self.guides[2]
-            G, h, yy = G + weight * Gg, h + weight * hg, yy + weight * yyg
-        return G, h, yy
-
-
-    def contraction_points(self, count: int, rng, tube_radius: float = 0.0,
-                           box=None, box_fraction: float = 0.0) -> np.ndarray:
+    def contraction_points(self, count: int, rng, tube_radius: float = 0.0) -> np.ndarray:
         """
         (m, n) points where the LMIs are imposed.
 
@@ -165,17 +134,13 @@ class NormalisedData:
         come near the goal cannot stall short of it. With ``tube_radius`` > 0 every second
         sample is moved uniformly within that distance, so the LMIs cover a tube around the
         fitted samples (the demonstrations' average by default; same count, so the solve costs
-        the same). With ``box`` = (lower (n,), upper (n,)) and ``box_fraction`` > 0, that
-        fraction of the points is drawn uniformly in the box instead: contraction between the
-        demonstrations, where starts off them begin.
+        the same).
         """
         if count <= 0:
             return np.zeros((0, self.positions.shape[1]))
         n = self.positions.shape[1]
         n_ball = min(GOAL_BALL_POINTS, max(count // 5, 1))
-        n_box = int(round(box_fraction * count)) if box is not None else 0
-        n_box = min(n_box, count - n_ball - 1)
-        idx = rng.choice(self.n_samples, size=min(count - n_ball - n_box, self.n_samples),
+        idx = rng.choice(self.n_samples, size=min(count - n_ball, self.n_samples),
                          replace=False)
         direction = rng.standard_normal((n_ball, n))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
@@ -189,16 +154,18 @@ class NormalisedData:
             offset = rng.standard_normal(moved.shape)
             offset /= np.linalg.norm(offset, axis=1, keepdims=True)
             moved += offset * tube_radius * rng.uniform(0.0, 1.0, (len(moved), 1)) ** (1.0 / n)
-        spread = (rng.uniform(box[0], box[1], (n_box, n)) if n_box > 0
-                  else np.zeros((0, n)))
-        return np.vstack([samples, radius * direction, spread])
+        return np.vstack([samples, radius * direction])
 
 
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
                    regularization, tau, seed, slack_penalty=10.0, solver='scs', eps=1e-4,
-                   max_iters=20000, warm=None) -> dict:
+                   max_iters=20000, warm=None, pull=0.0) -> dict:
     """
     One fit with fixed settings in normalised coordinates.
+
+    The field is ``g(x) = Phi(x)^T theta - pull x``: the random features fit the residual of
+    a fixed pull towards the goal (rate ``pull``), so where the data say nothing g still
+    heads home, and the LMIs on the features' part are ``Sym J <= (pull - tau) I``.
 
     Returns a dict with ``omega``, ``phase``, ``theta`` (full parameters), ``result``
     (SolveResult) and ``report`` (JSON-able numbers for the fit report).
@@ -211,11 +178,11 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
         raise ValueError(f'n_features={n_features} leaves no free parameters once the field '
                          f'must vanish at the {len(equilibria)} equilibria (goal included): '
                          f'use more features')
-    G, h, yy = fmap.normal_equations(data.positions, data.velocities)
+    G, h, yy = fmap.normal_equations(data.positions, data.velocities + pull * data.positions)
     yy = max(yy, 1e-300)
-    Gt, ht, yyt = data.with_guides(fmap, G, h, yy)
-    quadratic = basis.T @ Gt @ basis / yyt + regularization * np.eye(basis.shape[1])
-    linear = -2.0 * (basis.T @ ht) / yyt
+    speed2 = max(float(np.sum(data.velocities ** 2)), 1e-300)
+    quadratic = basis.T @ G @ basis / yy + regularization * np.eye(basis.shape[1])
+    linear = -2.0 * (basis.T @ h) / yy
     factors = None
     if len(points) and kernel == 'curl_free' and n > 2:
         # J(x_i) = sum_j c cos(w_j . x_i + b_j) theta_j w_j w_j^T (features.jacobian_design):
@@ -228,7 +195,8 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
         sym_q = sym @ basis                                              # (m, n, n, r)
     else:
         sym_q = np.zeros((0, n, n, basis.shape[1]))
-    problem = ContractionProblem(quadratic, linear, sym_q, float(tau), float(slack_penalty),
+    problem = ContractionProblem(quadratic, linear, sym_q, float(tau) - float(pull),
+                                 float(slack_penalty),
                                  factors)
     if len(points) == 0:
         result = solve_closed_form(problem)
@@ -240,14 +208,15 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
         result = solve_cvxpy(problem, solver='SCS', eps=eps)
     theta = basis @ result.q
     # Relative RMS velocity error from the normal equations: no (N, n, p) design tensor.
-    fit_error = float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / yy))
+    fit_error = float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / speed2))
     max_eig = float('nan')
     if len(points):
         eig = np.linalg.eigvalsh(problem.jacobians_at(result.q))
-        max_eig = float(eig.max())
+        max_eig = float(eig.max()) - float(pull)
     report = {
         'kernel': kernel, 'bandwidth': float(bandwidth), 'regularization': float(regularization),
-        'tau': float(tau), 'n_features': int(n_features), 'n_contraction_points': len(points),
+        'tau': float(tau), 'pull': float(pull), 'n_features': int(n_features),
+        'n_contraction_points': len(points),
         'solver': result.solver, 'solver_status': result.status,
         'solver_iterations': result.iterations, 'solve_time': result.solve_time,
         'solver_rounds': result.rounds, 'cone_rows': result.cone_rows,
@@ -255,4 +224,5 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
         'fit_error': fit_error, 'max_slack': float(result.slack.max()) if result.slack.size
         else 0.0, 'max_constraint_eigenvalue': max_eig,
     }
-    return {'omega': omega, 'phase': phase, 'theta': theta, 'result': result, 'report': report}
+    return {'omega': omega, 'phase': phase, 'theta': theta, 'pull': float(pull),
+            'result': result, 'report': report}

@@ -54,10 +54,11 @@ def normalised_field(fit: dict, kernel: str, speed=None):
     fmap = RandomFeatureMap(kernel, fit['omega'], fit['phase'])
     out = fmap.output_weights(fit['theta'])
     omega, phase = fit['omega'], fit['phase']
+    pull = fit.get('pull', 0.0)
     act = np.sin if kernel == 'curl_free' else np.cos
     if speed is None or speed.is_identity:
-        return lambda x: act(omega @ x + phase) @ out
-    return lambda x: (act(omega @ x + phase) @ out) * speed(x[None, :])[0]
+        return lambda x: act(omega @ x + phase) @ out - pull * x
+    return lambda x: (act(omega @ x + phase) @ out - pull * x) * speed(x[None, :])[0]
 
 
 def rollout_error(field, start, positions, times) -> float:
@@ -69,7 +70,8 @@ def rollout_error(field, start, positions, times) -> float:
     return float(np.mean(np.linalg.norm(sol.y.T - positions, axis=1)))
 
 
-def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, seed) -> list:
+def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, seed,
+                       pull: float = 0.0) -> list:
     """
     Stage 1: held-out relative velocity error for each (bandwidth, lambda).
 
@@ -94,22 +96,19 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
         fmap = RandomFeatureMap(kernel, omega, phase)
         basis = fmap.equilibrium_basis(equilibria)
 
-        def projected(x, v, weight=1.0):
-            G, h, yy = fmap.normal_equations(x, v)
-            return weight * (basis.T @ G @ basis), weight * (basis.T @ h), weight * yy
+        def projected(x, v):
+            # The features fit what the goal pull leaves: v + pull x (fit_normalised).
+            G, h, yy = fmap.normal_equations(x, v + pull * x)
+            return basis.T @ G @ basis, basis.T @ h, yy
 
-        # Guide samples (off the demonstrations) are part of every training fold, never tested.
-        guides = (projected(*data.guides) if data.guides is not None and len(data.guides[0])
-                  else (0.0, 0.0, 0.0))
         if data.validation is not None:
             v = data.validation
             # (train, test) normal equations of the one split: the average against the demos.
-            train = projected(data.positions, data.velocities)
-            splits = [(tuple(a + b for a, b in zip(train, guides)),
+            splits = [(projected(data.positions, data.velocities),
                        projected(v.positions[::STAGE1_STRIDE], v.velocities[::STAGE1_STRIDE]))]
         else:
             parts = [projected(data.positions[g], data.velocities[g]) for g in groups]
-            total = tuple(sum(p[k] for p in parts) + guides[k] for k in range(3))
+            total = tuple(sum(p[k] for p in parts) for k in range(3))
             splits = [(tuple(a - b for a, b in zip(total, part)), part) for part in parts]
         tested = sum(test[2] for _, test in splits)
         for reg in regs:
@@ -205,10 +204,12 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
     kernels = KERNELS if estimator.kernel == 'auto' else (estimator.kernel,)
     bandwidths = BANDWIDTHS if estimator.bandwidth is None else (estimator.bandwidth,)
     regs = REGULARIZATIONS if estimator.regularization is None else (estimator.regularization,)
+    pull = float(estimator.goal_pull) if len(equilibria) == 1 else 0.0     # as field.fit
     stage1 = []
     for kernel in kernels:
         stage1.extend(velocity_cv_scores(data, equilibria, kernel, estimator.n_features,
-                                         bandwidths, regs, estimator.seed_))
+                                         bandwidths, regs, estimator.seed_,
+                                         pull))
     # Stage 2 candidates: per kernel and bandwidth, the lambda with the best held-out velocity.
     candidates = []
     for kernel in kernels:

@@ -58,7 +58,7 @@ def thin(positions: np.ndarray, times: np.ndarray, spacing: float) -> tuple:
 
 def without_rest(demo: Demonstration) -> Demonstration:
     """
-    The demonstration from the last sample of its initial rest on (a pause before it moves).
+    Return the demonstration from the last sample of its initial rest on.
 
     A rest is a run of samples within the thinning spacing of the first. No field can rest
     at its start and then leave it, so rollouts are scored against the motion after it.
@@ -102,8 +102,8 @@ def retime(demo: Demonstration, decay_rate: float) -> tuple:
     envelope = speed.copy()
     for k in range(len(speed) - 2, -1, -1):
         # Backwards: at least the next segment's speed grown by exp(rate * its duration).
-        envelope[k] = max(speed[k], envelope[k + 1] * np.exp(decay_rate * arcs[k + 1]
-                                                              / envelope[k + 1]))
+        growth = np.exp(decay_rate * arcs[k + 1] / envelope[k + 1])
+        envelope[k] = max(speed[k], envelope[k + 1] * growth)
     ratio_segment = np.clip(speed / envelope, MIN_RATIO, 1.0)
     new_stamps = np.concatenate([[0.0], np.cumsum(arcs / envelope)])
     # Samples evenly spaced in the new time, as many as the demonstration had.
@@ -138,7 +138,7 @@ class SpeedProfile:
 
     @classmethod
     def identity(cls, n: int) -> 'SpeedProfile':
-        """The profile of a field with no speed modulation: s = 1."""
+        """Return the profile of a field with no speed modulation: s = 1."""
         return cls(np.zeros((0, n)), np.zeros(0), BANDWIDTH)
 
     @classmethod
@@ -165,7 +165,7 @@ class SpeedProfile:
 
     @property
     def prior_weight(self) -> float:
-        """w_0: the weight of s = 1 in the average."""
+        """Return w_0, the weight of s = 1 in the average."""
         return float(np.exp(-0.5 * PRIOR_DISTANCE ** 2))
 
     def _weights(self, x: np.ndarray) -> tuple:
@@ -174,7 +174,7 @@ class SpeedProfile:
         return diff, w
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        """s at normalised states (N, n): (N,)."""
+        """Return s at normalised states (N, n): (N,)."""
         x = np.atleast_2d(x)
         if self.is_identity:
             return np.ones(len(x))
@@ -183,7 +183,7 @@ class SpeedProfile:
         return (w @ self.ratios + prior) / (w.sum(axis=1) + prior)
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
-        """ds/dx at normalised states (N, n): (N, n), per normalised length."""
+        """Return ds/dx at normalised states (N, n): (N, n), per normalised length."""
         x = np.atleast_2d(x)
         if self.is_identity:
             return np.zeros_like(x)
@@ -197,7 +197,7 @@ class SpeedProfile:
         return (dnum * den[:, None] - num[:, None] * dden) / den[:, None] ** 2
 
     def to_arrays(self) -> dict:
-        """Arrays for the model file."""
+        """Return the arrays for the model file."""
         return {'speed_centres': self.centres, 'speed_ratios': self.ratios,
                 'speed_bandwidth': np.array([self.bandwidth])}
 

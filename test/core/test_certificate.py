@@ -44,9 +44,9 @@ def test_derivatives_match_finite_differences(contracting):
             step = np.zeros(2)
             step[k] = eps
             jp = contracting.path_jacobian((p + step) * contracting.length_scale_
-                                      + contracting.goal_) * contracting.time_scale_
+                                           + contracting.goal_) * contracting.time_scale_
             jm = contracting.path_jacobian((p - step) * contracting.length_scale_
-                                      + contracting.goal_) * contracting.time_scale_
+                                           + contracting.goal_) * contracting.time_scale_
             dj = (jp - jm) / (2 * eps)
             parts.append(0.5 * (dj + dj.T))
         assert slope[i] == pytest.approx(np.sqrt(sum(np.sum(a ** 2) for a in parts)), rel=1e-5)

@@ -269,9 +269,9 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
     def failed(fit):
         return dict(fit, result=dataclasses.replace(fit['result'], status='infeasible'))
 
-    def flaky(data, eq, points, kernel, n_features, bandwidth, *args):
+    def flaky(data, eq, points, kernel, n_features, bandwidth, *args, **kwargs):
         calls.append((kernel, bandwidth))
-        fit = real(data, eq, points, kernel, n_features, bandwidth, *args)
+        fit = real(data, eq, points, kernel, n_features, bandwidth, *args, **kwargs)
         return failed(fit) if (kernel, bandwidth) == ('gaussian_separable', 0.1) else fit
 
     monkeypatch.setattr(field_module, 'fit_normalised', flaky)
@@ -286,7 +286,8 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
     assert field.bandwidth_ == min((b for k, b in scores if k == field.kernel_),
                                    key=lambda b: scores[(field.kernel_, b)])
     # Every candidate failing is the solver's error, not a silent fit.
-    monkeypatch.setattr(field_module, 'fit_normalised', lambda *args: failed(real(*args)))
+    monkeypatch.setattr(field_module, 'fit_normalised',
+                        lambda *args, **kwargs: failed(real(*args, **kwargs)))
     with pytest.raises(SolverError, match='status infeasible'):
         ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
 
