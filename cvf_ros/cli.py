@@ -7,6 +7,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
+    cvf benchmark --pick-place [--shapes lift,swerve,pause] [--json OUT]
     cvf benchmark --protocols [--set defaults|tube] [--shapes S1,S2] [--seeds 0,1] [--jobs N]
                   [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
@@ -117,6 +118,15 @@ def cmd_benchmark(args) -> int:
     surveyed = None if args.shapes in ('all', None) else _csv(args.shapes)
     if not args.protocols and (args.set != 'defaults' or args.jobs != 1):
         raise ValueError('--set and --jobs apply to --protocols only')
+    if args.pick_place:
+        from cvf_ros.evaluation import pick_place
+        variants = _csv(args.shapes) if args.shapes else list(pick_place.VARIANTS)
+        unknown = [v for v in variants if v not in pick_place.VARIANTS]
+        if unknown:
+            raise ValueError(f'--shapes for --pick-place are variants out of '
+                             f'{", ".join(pick_place.VARIANTS)}, got {", ".join(unknown)}')
+        results = pick_place.run_benchmark(variants, progress=lambda m: _say('[cvf] ' + m))
+        return _print_and_save(pick_place.format_table(results), results, args.json)
     if args.convergence:
         from cvf_ros.evaluation.convergence_survey import format_survey, run_survey
         rows = run_survey(surveyed, progress=lambda m: _say('[cvf] ' + m))
@@ -183,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
                             '--convergence: all 30; with --protocols: the other 26)')
     bench.add_argument('--json', help='write the results as JSON here')
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
+    bench.add_argument('--pick-place', action='store_true',
+                       help='the generated 3-D pick-to-place benchmark (--shapes: its variants)')
     bench.add_argument('--convergence', action='store_true',
                        help='count the starts that reach the goal on every LASA shape')
     bench.add_argument('--protocols', action='store_true',

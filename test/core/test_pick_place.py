@@ -1,0 +1,25 @@
+"""The generated 3-D pick-to-place: the default field from a held-out start, as the policy runs it."""
+
+from cvf_ros import ContractingVectorField
+from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
+from cvf_ros.evaluation.pick_place import make_variant, passes, RATE_HZ, score
+import numpy as np
+import pytest
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('variant', ['lift', 'pause'])
+def test_default_field_reproduces_the_held_out_motion(variant):
+    train, held_out = make_variant(variant, seed=0)
+    goal = np.mean([d.positions[-1] for d in train], axis=0)
+    field = ContractingVectorField().fit(train, goal=goal)
+    t_eval = np.arange(0.0, 15.0, 1.0 / RATE_HZ)
+    for system in (FieldSystem(field), GlobalFieldSystem(field.global_field())):
+        rollout = system.simulate(held_out.positions[0], 15.0, t_eval=t_eval)
+        result = score(rollout.positions, rollout.times, train, held_out, goal)
+        print(variant, type(system).__name__, {k: round(v, 4) if isinstance(v, float) else v
+                                               for k, v in result.items()})
+        # Within 10 mm of the held-out path on average, no more than 2 mm below the place
+        # height, at the goal, in 0.8-1.2x the demonstrated durations.
+        assert passes(result) == {'deviation': True, 'table': True, 'reached': True,
+                                  'duration': True}

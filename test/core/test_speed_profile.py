@@ -1,0 +1,130 @@
+"""The speed along the path learned apart from it: retiming, the profile s(x), f = s g."""
+
+from conftest import curved_demos
+from cvf_ros import ContractingVectorField, Demonstration
+from cvf_ros.evaluation.pick_place import make_variant, minimum_jerk
+from cvf_ros.learning.model_file import decode, encode
+from cvf_ros.learning.speed_profile import (MIN_RATIO, retime, SpeedProfile, thin,
+                                            without_rest)
+import numpy as np
+import pytest
+
+
+def from_rest(pause: float = 0.0, n: int = 400) -> Demonstration:
+    t = np.linspace(0.0, 2.0 + pause, n)
+    s = minimum_jerk(np.clip((t - pause) / 2.0, 0.0, 1.0))
+    positions = np.stack([np.cos(np.pi * s), np.sin(np.pi * s)], axis=1)
+    return Demonstration(positions, t)
+
+
+def segment_speeds(demo: Demonstration) -> np.ndarray:
+    steps = np.linalg.norm(np.diff(demo.positions, axis=0), axis=1)
+    return steps / np.diff(demo.times)
+
+
+def test_retimed_speed_never_increases_and_the_path_is_kept():
+    demo = from_rest()
+    new, centres, ratios = retime(demo, decay_rate=0.0)
+    speed = segment_speeds(new)
+    # The retimed demonstration starts at its peak speed and only slows down (to the
+    # interpolation's resolution), along the same curve: every point is on the unit circle.
+    assert speed[0] > 0.9 * speed.max()
+    assert np.all(np.diff(speed) <= 5e-3 * speed.max())
+    np.testing.assert_allclose(np.linalg.norm(new.positions, axis=1), 1.0, atol=2e-3)
+    assert new.duration < demo.duration
+    assert np.all((ratios >= MIN_RATIO) & (ratios <= 1.0))
+    assert ratios[0] == pytest.approx(MIN_RATIO) and ratios[-1] == pytest.approx(1.0)
+
+
+def test_a_decay_rate_makes_the_retimed_speed_decay_at_least_that_fast():
+    new, _, _ = retime(from_rest(), decay_rate=0.5)
+    speed = segment_speeds(new)
+    mid = slice(5, len(speed) // 3)       # the part the envelope raised
+    rate = -np.diff(np.log(speed[mid])) / np.diff(new.times[mid])
+    assert np.median(rate) >= 0.45
+
+
+def test_a_pause_collapses_and_is_trimmed_for_scoring():
+    demo = from_rest(pause=1.0)
+    points, _ = thin(demo.positions, demo.times, 0.01)
+    assert np.sum(np.linalg.norm(points - demo.positions[0], axis=1) < 1e-9) == 1
+    trimmed = without_rest(demo)
+    assert trimmed.times[0] > 0.9                      # the second of rest is gone
+    assert trimmed.n_samples < demo.n_samples
+    # Without a pause only the samples that stay within the thinning spacing of the start go.
+    plain = from_rest()
+    kept = without_rest(plain)
+    assert np.linalg.norm(kept.positions[0] - plain.positions[0]) < 0.005 * np.pi
+    assert kept.times[0] < 0.25
+
+
+def test_profile_is_bounded_smooth_and_one_far_away():
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(50, 2))
+    ratios = rng.uniform(MIN_RATIO, 1.0, 50)
+    profile = SpeedProfile.from_samples(centres, ratios)
+    x = rng.normal(scale=2.0, size=(200, 2))
+    s = profile(x)
+    assert np.all((s >= ratios.min() - 1e-12) & (s <= 1.0 + 1e-12))
+    assert profile(np.array([[50.0, 50.0]]))[0] == pytest.approx(1.0)
+    eps = 1e-6
+    numeric = np.stack([(profile(x + eps * e) - profile(x - eps * e)) / (2 * eps)
+                        for e in np.eye(2)], axis=1)
+    np.testing.assert_allclose(profile.gradient(x), numeric, atol=1e-6)
+
+
+@pytest.mark.parametrize('arrays', [
+    {'speed_centres': np.zeros((2, 3)), 'speed_ratios': np.ones(2),
+     'speed_bandwidth': np.ones(1)},                       # wrong dimension
+    {'speed_centres': np.zeros((2, 2)), 'speed_ratios': np.array([0.5, 1.5]),
+     'speed_bandwidth': np.ones(1)},                       # ratio above 1
+    {'speed_centres': np.zeros((2, 2)), 'speed_ratios': np.array([0.5, 0.5]),
+     'speed_bandwidth': np.array([0.0])},                  # no width
+])
+def test_bad_profile_arrays_are_refused(arrays):
+    with pytest.raises(ValueError, match='speed profile'):
+        SpeedProfile.from_arrays(arrays, 2)
+
+
+def test_field_is_the_path_field_times_the_profile_and_old_files_have_none():
+    field = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-4, n_features=80,
+                                   n_contraction_points=60).fit(curved_demos())
+    assert not field.speed_profile_.is_identity
+    x = np.random.default_rng(1).normal(scale=0.5, size=(20, 2))
+    np.testing.assert_allclose(field(x), field.speed_ratio(x)[:, None] * field.path_field(x))
+    eps = 1e-6
+    numeric = np.stack([(field(x + eps * e) - field(x - eps * e)) / (2 * eps)
+                        for e in np.eye(2)], axis=2)
+    np.testing.assert_allclose(field.jacobian(x), numeric, atol=1e-5)
+    again = ContractingVectorField.from_bytes(field.to_bytes())
+    np.testing.assert_array_equal(again(x), field(x))
+    # A file written before the speed profile (no such arrays) loads with s = 1.
+    arrays, meta = decode(field.to_bytes())
+    old = {k: v for k, v in arrays.items() if not k.startswith('speed_')}
+    legacy = ContractingVectorField.from_bytes(encode(old, meta))
+    assert legacy.speed_profile_.is_identity
+    np.testing.assert_allclose(legacy(x), field.path_field(x))
+
+
+def test_without_the_profile_the_field_is_fitted_to_the_demonstrated_timing():
+    demos = curved_demos()
+    plain = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-4, n_features=80, n_contraction_points=60,
+                                   speed_profile=False).fit(demos)
+    assert plain.speed_profile_.is_identity
+    x = demos[0].positions[::25]
+    np.testing.assert_array_equal(plain(x), plain.path_field(x))
+
+
+def test_pick_place_generator_starts_and_ends_at_rest_and_holds_one_out():
+    train, held_out = make_variant('lift', seed=0)
+    assert len(train) == 4
+    for demo in train + [held_out]:
+        # Speeds over 0.1 s (10 samples), above the 0.5 mm noise: from rest, to rest.
+        step = np.linalg.norm(demo.positions[10:] - demo.positions[:-10], axis=1)
+        speed = step / (demo.times[10:] - demo.times[:-10])
+        assert speed[0] < 0.1 * speed.max() and speed[-1] < 0.1 * speed.max()
+        assert 2.5 <= demo.duration <= 4.0
+    starts = np.array([d.positions[0] for d in train])
+    assert np.linalg.norm(held_out.positions[0] - starts.mean(axis=0)) > 0.03
