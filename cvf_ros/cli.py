@@ -43,7 +43,8 @@ def _add_settings(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--n-contraction-points', type=int, default=250,
                         help='points where the contraction LMI is imposed (250)')
     parser.add_argument('--seed', type=int, default=0, help='random feature seed (0)')
-    parser.add_argument('--solver', default='scs', choices=['scs', 'clarabel', 'cvxpy-scs'])
+    parser.add_argument('--solver', default='auto',
+                        choices=['auto', 'scs', 'clarabel', 'cvxpy-scs'])
 
 
 def _load_demos(args) -> list:

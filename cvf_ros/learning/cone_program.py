@@ -260,6 +260,21 @@ def contraction_constraints(problem: ContractionProblem) -> tuple:
     return A, b, cone
 
 
+# solver='auto': SCS up to this dimension, Clarabel above. n = 2 LMIs are 3-dimensional
+# second-order cones, where SCS's cheap iterations win (docs/speed.md); from n = 3 on they are
+# PSD cones, where SCS needs thousands of iterations and still misses the LMIs by more than
+# its tolerance, and Clarabel's 10-25 interior-point iterations are faster at every measured D.
+AUTO_SCS_MAX_DIMS = 2
+SOLVER_NAMES = ('auto', 'scs', 'clarabel', 'cvxpy-scs')
+
+
+def resolve_solver(solver: str, problem: ContractionProblem) -> str:
+    """Return the solver ``solver`` stands for on ``problem``: 'auto' picks by dimension."""
+    if solver != 'auto':
+        return solver
+    return 'scs' if problem.n_dims <= AUTO_SCS_MAX_DIMS else 'clarabel'
+
+
 def solve_closed_form(problem: ContractionProblem) -> SolveResult:
     """Unconstrained regularised least squares (the paper's 'plain regression')."""
     start = time.perf_counter()

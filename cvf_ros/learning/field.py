@@ -20,16 +20,17 @@ from typing import Optional
 
 from cvf_ros.learning import model_file
 from cvf_ros.learning.averaging import worst_spread
-from cvf_ros.learning.cone_program import is_solved, SolverError
+from cvf_ros.learning.cone_program import is_solved, SOLVER_NAMES, SolverError
 from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAULT_RATE,
                                           DEFAULT_TRUST_TIME, GlobalField, region_starts)
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, NormalisedData
+from cvf_ros.learning.selection import CandidateFit
 from cvf_ros.learning.speed_profile import retime, SpeedProfile, without_rest
 import numpy as np
 
-SOLVERS = ('scs', 'clarabel', 'cvxpy-scs')
+SOLVERS = SOLVER_NAMES
 DEFAULT_TAU = 0.1
 AVERAGE_SPREAD = 0.3        # 'auto' averages demos that stay this close to their average
 DEFAULT_TUBE_RADIUS = 0.05  # contraction points around the fitted curve, normalised
@@ -79,10 +80,11 @@ class ContractingVectorField:
     slack_penalty
         weight of the mean LMI slack; <= 0 makes the LMIs hard constraints.
     solver
-        'scs' (SCS called directly, the paper's solver, default), 'clarabel'
-        (Clarabel called directly: an interior-point method, about 2x faster here and its
-        LMIs hold to ~1e-7 where SCS at 1e-4 misses them by up to ~4e-3) or 'cvxpy-scs'
-        (the same program through cvxpy).
+        'auto' (default: SCS for n <= 2, Clarabel above; ``cone_program.resolve_solver``),
+        'scs' (SCS called directly, the paper's solver), 'clarabel' (Clarabel called
+        directly: an interior-point method whose LMIs hold to ~1e-7 where SCS at 1e-4 can
+        miss them by more than its tolerance) or 'cvxpy-scs' (the same program through
+        cvxpy).
     solver_eps
         the solver's absolute and relative tolerance.
     max_iters
@@ -131,7 +133,7 @@ class ContractingVectorField:
     def __init__(self, kernel: str = 'auto', n_features: int = 200,
                  bandwidth: Optional[float] = None, regularization: Optional[float] = None,
                  tau: float = DEFAULT_TAU, n_contraction_points: int = 250, seed: int = 0,
-                 slack_penalty: float = 10.0, solver: str = 'scs', solver_eps: float = 1e-4,
+                 slack_penalty: float = 10.0, solver: str = 'auto', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
                  trust_time: float = DEFAULT_TRUST_TIME, average='auto',
                  tube_radius: float = DEFAULT_TUBE_RADIUS, speed_profile: bool = True,
@@ -271,12 +273,10 @@ class ContractingVectorField:
         points = data.contraction_points(int(self.n_contraction_points), rng,
                                          float(self.tube_radius), box, float(self.box_fraction))
 
-        def fit_with(kernel, bandwidth, reg):
-            self._say(f'fitting {kernel} field: D={self.n_features}, bandwidth={bandwidth:.3g}, '
-                      f'lambda={reg:.3g}, tau={self.tau:.3g}, {len(points)} contraction points')
-            return fit_normalised(data, eq, points, kernel, self.n_features, bandwidth, reg,
-                                  self.tau, seed, self.slack_penalty, self.solver,
-                                  self.solver_eps, self.max_iters)
+        fit_with = CandidateFit(fit_normalised, data, eq, points, {
+            'n_features': self.n_features, 'tau': self.tau, 'seed': seed,
+            'slack_penalty': self.slack_penalty, 'solver': self.solver,
+            'eps': self.solver_eps, 'max_iters': self.max_iters}, say=self._say)
 
         selection = None
         kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization

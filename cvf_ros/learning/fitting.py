@@ -7,8 +7,8 @@ and calls ``fit_normalised`` once per setting tried (``selection.py``) and for t
 
 from cvf_ros.learning.averaging import average_demonstration
 from cvf_ros.learning.cone_program import (ContractionProblem, LowRankJacobians,
-                                           solve_clarabel, solve_closed_form, solve_cvxpy,
-                                           solve_scs)
+                                           resolve_solver, solve_clarabel, solve_closed_form,
+                                           solve_cvxpy, solve_scs)
 from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 import numpy as np
@@ -195,7 +195,7 @@ class NormalisedData:
 
 
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
-                   regularization, tau, seed, slack_penalty=10.0, solver='scs', eps=1e-4,
+                   regularization, tau, seed, slack_penalty=10.0, solver='auto', eps=1e-4,
                    max_iters=20000, warm=None) -> dict:
     """
     One fit with fixed settings in normalised coordinates.
@@ -230,6 +230,7 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
         sym_q = np.zeros((0, n, n, basis.shape[1]))
     problem = ContractionProblem(quadratic, linear, sym_q, float(tau), float(slack_penalty),
                                  factors)
+    solver = resolve_solver(solver, problem)
     if len(points) == 0:
         result = solve_closed_form(problem)
     elif solver == 'scs':

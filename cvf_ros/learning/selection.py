@@ -33,7 +33,16 @@ demonstration out of stage 2 costs four times the fits and chose no better on LA
 outside the benchmark (README).
 """
 
+import atexit
+from concurrent.futures import ProcessPoolExecutor
+import contextlib
+from concurrent.futures.process import BrokenProcessPool
+import multiprocessing
+import os
+import pickle
+import sys
 import time
+import types
 
 from cvf_ros.learning.cone_program import is_solved
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
@@ -43,6 +52,10 @@ from scipy.integrate import solve_ivp
 BANDWIDTHS = (0.1, 0.15, 0.2, 0.3)
 REGULARIZATIONS = (1e-6, 1e-5, 1e-4, 1e-3)
 STAGE1_STRIDE = 2          # every second sample: the folds' ranking, not their fit, matters
+# Stage 2's candidates run on worker processes from this dimension on (n = 2 fits take ~0.1 s,
+# less than handing a candidate to a worker and back costs the first time; docs/speed.md).
+PARALLEL_MIN_DIMS = 3
+MAX_WORKERS = None         # worker processes for stage 2; None = the CPUs this process may use
 
 
 def normalised_field(fit: dict, kernel: str, speed=None):
@@ -224,9 +237,9 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         scored = data.scored if data.scored is not None else (
             data.validation if data.validation is not None else data)
         best, fits = {}, {}     # per kernel: the best row and fit so far (only those are kept)
-        for c in candidates:
-            candidate_fit = fit_fn(c['kernel'], c['bandwidth'], c['regularization'])
-            per_demo = rollout_errors(candidate_fit, c['kernel'], scored, data.speed)
+        for c, (candidate_fit, per_demo) in zip(candidates, fit_candidates(
+                fit_fn, candidates, scored, data.positions.shape[1], estimator._say,
+                speed=data.speed)):
             row = dict(c, trajectory_error=float(np.mean(per_demo)),
                        per_demo=per_demo.tolist())
             stage2.append(row)
@@ -251,3 +264,170 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
               'velocity_cv': stage1, 'rollout_scores': stage2,
               'time': time.perf_counter() - start}
     return fit, report
+
+
+class CandidateFit:
+    """
+    Stage 2's ``fit_fn`` in a form worker processes can run: ``fit`` with all but 3 settings.
+
+    ``CandidateFit(fit, data, equilibria, points, settings)(kernel, bandwidth, lambda)`` is
+    ``fit(data, equilibria, points, kernel, n_features, bandwidth, lambda, tau, seed,
+    slack_penalty, solver, eps, max_iters)`` with those from the ``settings`` dict. It pickles
+    (without ``say``, the progress callable) when ``fit`` does, i.e. when ``fit`` is a module's
+    function such as ``fitting.fit_normalised``; otherwise the candidates run in this process.
+    """
+
+    SETTINGS = ('n_features', 'tau', 'seed', 'slack_penalty', 'solver', 'eps', 'max_iters')
+
+    def __init__(self, fit, data, equilibria, points, settings: dict, say=None):
+        self.fit = fit
+        self.data, self.equilibria, self.points = data, equilibria, points
+        self.settings = {name: settings[name] for name in self.SETTINGS}
+        self.say = say
+
+    def describe(self, kernel, bandwidth, regularization) -> str:
+        """Return the progress line of one fit."""
+        return (f'fitting {kernel} field: D={self.settings["n_features"]}, '
+                f'bandwidth={bandwidth:.3g}, lambda={regularization:.3g}, '
+                f'tau={self.settings["tau"]:.3g}, {len(self.points)} contraction points')
+
+    def __call__(self, kernel, bandwidth, regularization) -> dict:
+        """Fit one candidate; returns ``fit``'s dict."""
+        if self.say is not None:
+            self.say(self.describe(kernel, bandwidth, regularization))
+        s = self.settings
+        return self.fit(self.data, self.equilibria, self.points, kernel, s['n_features'],
+                        bandwidth, regularization, s['tau'], s['seed'], s['slack_penalty'],
+                        s['solver'], s['eps'], s['max_iters'])
+
+    def __getstate__(self) -> dict:
+        return dict(self.__dict__, say=None)
+
+
+def _fit_and_score(fit_fn, candidate: dict, scored, speed=None) -> tuple:
+    """``(fit, per-demonstration rollout errors)`` of one stage-2 candidate."""
+    fit = fit_fn(candidate['kernel'], candidate['bandwidth'], candidate['regularization'])
+    return fit, rollout_errors(fit, candidate['kernel'], scored, speed)
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+_POOL = {'executor': None, 'workers': 0}
+
+
+def _limit_worker_blas() -> None:
+    """Worker initialiser: one BLAS thread, the workers themselves are the parallelism."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return
+    threadpool_limits(limits=1, user_api='blas')
+
+
+def _worker_pool(workers: int) -> ProcessPoolExecutor:
+    """
+    The process-wide pool of ``workers`` processes, started on first use and kept.
+
+    Its processes come from a fork server (``multiprocessing``'s 'forkserver'), which imports
+    the fitting modules once: forked from a process with no other threads, unlike forking
+    this one (a ROS node's executor threads, BLAS and solver thread pools), and without each
+    worker importing numpy, scipy and the solvers again as 'spawn' would.
+    """
+    if _POOL['executor'] is None or _POOL['workers'] < workers:
+        if _POOL['executor'] is not None:
+            _POOL['executor'].shutdown(wait=False)
+        methods = multiprocessing.get_all_start_methods()
+        context = multiprocessing.get_context('forkserver' if 'forkserver' in methods
+                                              else 'spawn')
+        if 'forkserver' in methods:
+            context.set_forkserver_preload(['cvf_ros.learning.fitting',
+                                            'cvf_ros.learning.selection', 'clarabel', 'scs'])
+        executor = ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                       initializer=_limit_worker_blas)
+        with _main_module_hidden():     # processes start on the first submissions
+            for ready in [executor.submit(int) for _ in range(workers)]:
+                ready.result()
+        _POOL['executor'], _POOL['workers'] = executor, workers
+    return _POOL['executor']
+
+
+@contextlib.contextmanager
+def _main_module_hidden():
+    """
+    Start processes without them importing this program's ``__main__`` module.
+
+    'forkserver' and 'spawn' children import the parent's main script first (to unpickle
+    objects defined there), which runs a script's unguarded top-level code again, a fit
+    included. The workers only run this package's functions, so they are started with a
+    main module that has no file.
+    """
+    main = sys.modules.get('__main__')
+    sys.modules['__main__'] = types.ModuleType('__main__')
+    try:
+        yield
+    finally:
+        if main is not None:
+            sys.modules['__main__'] = main
+
+
+def shutdown_workers() -> None:
+    """Stop the worker processes (they are started again when needed)."""
+    if _POOL['executor'] is not None:
+        _POOL['executor'].shutdown(wait=True, cancel_futures=True)
+    _POOL['executor'], _POOL['workers'] = None, 0
+
+
+atexit.register(shutdown_workers)
+
+
+def _picklable(value) -> bool:
+    try:
+        pickle.dumps(value)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        return False
+    return True
+
+
+def fit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
+                   workers=None, speed=None) -> list:
+    """
+    ``[(fit, per-demonstration rollout errors)]`` of every stage-2 candidate, in their order.
+
+    The same fits and scores whether they run here or on worker processes: each candidate
+    is fitted by ``fit_fn`` alone, from the same inputs, and the list keeps the candidates'
+    order, so the choice made from it does not depend on how it was computed. ``speed``: the
+    SpeedProfile the rollouts are scored with (``rollout_errors``). Worker processes (up to
+    ``workers``, default ``MAX_WORKERS`` or the usable CPUs) are used for ``n_dims >=
+    PARALLEL_MIN_DIMS`` when ``fit_fn``, ``scored`` and ``speed`` pickle; if the pool cannot
+    run (e.g. no process can be started), the candidates run here. A candidate's own error
+    (e.g. too few features) is raised as if it had run here.
+    """
+    if workers is None:
+        workers = MAX_WORKERS if MAX_WORKERS is not None else usable_cpus()
+    workers = min(int(workers), len(candidates))
+    if workers > 1 and n_dims >= PARALLEL_MIN_DIMS and _picklable((fit_fn, scored, speed)):
+        say_each = getattr(fit_fn, 'describe', None)
+        if say is not None:
+            say(f'fitting {len(candidates)} candidates on {workers} worker processes')
+        try:
+            pool = _worker_pool(workers)
+            futures = [pool.submit(_fit_and_score, fit_fn, c, scored, speed)
+                       for c in candidates]
+            results = []
+            for c, future in zip(candidates, futures):
+                results.append(future.result())
+                if say is not None and say_each is not None:
+                    say('  ' + say_each(c['kernel'], c['bandwidth'], c['regularization']))
+            return results
+        except (BrokenProcessPool, OSError, pickle.PicklingError) as error:
+            shutdown_workers()
+            if say is not None:
+                say(f'worker processes unavailable ({type(error).__name__}: {error}): '
+                    'fitting here')
+    return [_fit_and_score(fit_fn, c, scored, speed) for c in candidates]
