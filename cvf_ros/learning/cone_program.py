@@ -260,19 +260,40 @@ def contraction_constraints(problem: ContractionProblem) -> tuple:
     return A, b, cone
 
 
-# solver='auto': SCS up to this dimension, Clarabel above. n = 2 LMIs are 3-dimensional
-# second-order cones, where SCS's cheap iterations win (docs/speed.md); from n = 3 on they are
-# PSD cones, where SCS needs thousands of iterations and still misses the LMIs by more than
-# its tolerance, and Clarabel's 10-25 interior-point iterations are faster at every measured D.
+# solver='auto': SCS up to this dimension, the interior-point method ``solve_ipm`` above. n = 2
+# LMIs are 3-dimensional second-order cones, where SCS's cheap iterations win; from n = 3 on
+# they are PSD cones, where SCS needs thousands of iterations and still misses the LMIs by
+# more than its tolerance (docs/speed.md).
 AUTO_SCS_MAX_DIMS = 2
-SOLVER_NAMES = ('auto', 'scs', 'clarabel', 'cvxpy-scs')
+SOLVER_NAMES = ('auto', 'scs', 'ipm', 'clarabel', 'cvxpy-scs')
 
 
-def resolve_solver(solver: str, problem: ContractionProblem) -> str:
+def resolve_solver(solver: str, problem: 'ContractionProblem') -> str:
     """Return the solver ``solver`` stands for on ``problem``: 'auto' picks by dimension."""
     if solver != 'auto':
         return solver
-    return 'scs' if problem.n_dims <= AUTO_SCS_MAX_DIMS else 'clarabel'
+    return 'scs' if problem.n_dims <= AUTO_SCS_MAX_DIMS else 'ipm'
+
+
+def solve(problem: 'ContractionProblem', solver: str = 'auto', eps: float = 1e-4,
+          max_iters: int = 20000, warm: Optional[dict] = None) -> 'SolveResult':
+    """
+    Solve ``problem`` with ``solver`` (one of ``SOLVER_NAMES``); closed form without LMIs.
+
+    ``max_iters`` and ``warm`` are SCS's. An interior-point solve that stops short of its
+    tolerance is repeated by Clarabel.
+    """
+    solver = resolve_solver(solver, problem)
+    if problem.n_points == 0:
+        return solve_closed_form(problem)
+    if solver == 'scs':
+        return solve_scs(problem, eps=eps, max_iters=max_iters, warm=warm)
+    if solver == 'ipm':
+        result = solve_ipm(problem, eps=eps)
+        return result if is_solved(result.status) else solve_clarabel(problem, eps=eps)
+    if solver == 'clarabel':
+        return solve_clarabel(problem, eps=eps)
+    return solve_cvxpy(problem, solver='SCS', eps=eps)
 
 
 def solve_closed_form(problem: ContractionProblem) -> SolveResult:
@@ -668,3 +689,193 @@ def solve_cvxpy(problem: ContractionProblem, solver: str = 'CLARABEL',
                                       else np.zeros(m)),
         status=status, solver=f'cvxpy-{solver.lower()}',
         iterations=int(stats.num_iters or 0), solve_time=time.perf_counter() - t0)
+
+
+IPM_MAX_ITERS = 60
+IPM_STEP = 0.98             # fraction of the step to the cones' boundary
+IPM_CHUNK_BYTES = 32e6      # bound of the (g, D, D) temporaries of the factored Schur matrix
+IPM_FACTORED_MIN_DIMS = 10  # factored Schur matrix from here (tensor GEMM faster to n = 8)
+
+
+class _LmiOperators:
+    """
+    The LMI map ``q -> (Sym J(x_i))_i``, its adjoint and the Schur matrix of ``solve_ipm``.
+
+    From the (m, n, n, r) tensor, or, for curl-free Jacobians given in factored form (``W^T
+    diag(a) W``: constraint matrices that are sums of rank-one terms ``c_ij w_j w_j^T``) from
+    ``IPM_FACTORED_MIN_DIMS`` on, from the factors: the tensor's Schur matrix is one GEMM of
+    m n^2 r^2 operations, the factored one ``L^T (sum_i diag(c_i) (W Z_i^-1 W^T) o (W Y_i
+    W^T) diag(c_i)) L``, m D^2 (2 n + 2) operations in memory-bound passes, and no (m, n, n,
+    r) tensor (0.6 GB at n = 32).
+    """
+
+    def __init__(self, problem: ContractionProblem):
+        self.problem = problem
+        n, f = problem.n_dims, problem.factors
+        self.factored = False
+        if f is not None and problem.sym_jacobians is None:
+            self.factored = n >= IPM_FACTORED_MIN_DIMS
+        if self.factored:
+            self.W, self.C, self.L = f.omega, f.weights, f.basis
+        else:
+            T = problem.jacobian_tensor()
+            self.T = np.ascontiguousarray(T.transpose(0, 3, 1, 2))        # (m, r, n, n)
+
+    def apply(self, q: np.ndarray) -> np.ndarray:
+        """(m, n, n) ``B_i(q) = Sym J(x_i)``."""
+        if self.factored:
+            return self.problem.factors.matrices(q)
+        return np.einsum('mrab,r->mab', self.T, q)
+
+    def _quadratic_forms(self, Y: np.ndarray) -> np.ndarray:
+        """(m, D) ``w_j^T Y_i w_j``."""
+        return np.einsum('da,mab,db->md', self.W, Y, self.W, optimize=True)
+
+    def adjoint(self, Y: np.ndarray) -> np.ndarray:
+        """(r,) ``sum_i <A_ir, Y_i>`` of (m, n, n) matrices Y (any, symmetric part used)."""
+        if self.factored:
+            return self.L.T @ np.sum(self.C * self._quadratic_forms(Y), axis=0)
+        return np.einsum('mrab,mab->r', self.T, Y)
+
+    def schur(self, Z_inv: np.ndarray, Y: np.ndarray) -> tuple:
+        """
+        ``(H (r, r), g (m, r))``: ``H_rt = sum_i tr(A_ir Z_i^-1 A_it Y_i)``,
+        ``g_ir = tr(A_ir Z_i^-1 Y_i)`` (the HKM direction's reduced system).
+        """
+        if self.factored:
+            W, C = self.W, self.C
+            m, D = C.shape
+            K = np.zeros((D, D))
+            step = max(1, int(IPM_CHUNK_BYTES // (8.0 * D * D)))
+            for start in range(0, m, step):
+                sl = slice(start, start + step)
+                P = W @ Z_inv[sl] @ W.T                              # (g, D, D)
+                P *= W @ Y[sl] @ W.T
+                P *= C[sl, :, None]
+                P *= C[sl, None, :]
+                K += P.sum(axis=0)
+            H = self.L.T @ K @ self.L
+            g = (C * self._quadratic_forms(Z_inv @ Y)) @ self.L
+            return H, g
+        m, r, n = self.T.shape[:3]
+        LY = np.linalg.cholesky(Y)
+        LZ = np.linalg.cholesky(Z_inv)
+        M = LY.transpose(0, 2, 1)[:, None] @ self.T @ LZ[:, None]        # (m, r, n, n)
+        M = M.reshape(m, r, n * n)
+        X = M.transpose(1, 0, 2).reshape(r, m * n * n)
+        H = X @ X.T
+        g = np.einsum('mrk,mk->mr', M, (LY.transpose(0, 2, 1) @ LZ).reshape(m, n * n))
+        return H, g
+
+
+def _max_step(L_inv: np.ndarray, dZ: np.ndarray) -> float:
+    """Largest alpha <= 1 / IPM_STEP with Z + alpha dZ >= 0, Z = L L^T (L_inv = L^-1)."""
+    lam = np.linalg.eigvalsh(L_inv @ dZ @ L_inv.transpose(0, 2, 1))[:, 0]
+    low = float(lam.min()) if lam.size else 0.0
+    return 1.0 / IPM_STEP if low >= -IPM_STEP else -1.0 / low
+
+
+def solve_ipm(problem: ContractionProblem, eps: float = 1e-4,
+              max_iters: int = IPM_MAX_ITERS) -> SolveResult:
+    """
+    Solve the program with slacks by a primal-dual interior-point method written for it.
+
+    Mehrotra predictor-corrector with the HKM direction, in the parameters q, the slacks s
+    and the duals (Y_i >= 0 of the LMIs, y_i >= 0 of ``s_i >= 0``). The primal iterate is
+    feasible from the start (q = 0, s_i = tau + 1) and stays so: ``Z_i = (s_i - tau) I - Sym
+    J_i`` is positive definite at every iterate, so every LMI with its slack holds exactly at
+    the returned solution, whatever the accuracy reached. The Newton system is reduced to one
+    r x r Cholesky factorisation per iteration (``_LmiOperators.schur``), no sparse KKT matrix.
+    Stops when the duality gap is below ``eps`` relative to the objective and the dual
+    residuals below ``eps`` relative to the data: status 'solved'; 'max_iters' otherwise.
+    Hard constraints (``slack_penalty <= 0``) have no such feasible start: they go to Clarabel.
+    """
+    import scipy.linalg as sla
+
+    if problem.n_points == 0:
+        return solve_closed_form(problem)
+    if problem.slack_penalty <= 0:
+        return solve_clarabel(problem, eps=eps)
+    t0 = time.perf_counter()
+    ops = _LmiOperators(problem)
+    m, n, r, tau = problem.n_points, problem.n_dims, problem.n_params, problem.tau
+    Q2 = problem.quadratic + problem.quadratic.T                     # 2 Q, symmetric
+    c = problem.linear
+    p = problem.slack_penalty / m
+    eye = np.eye(n)
+    q = np.zeros(r)
+    s = np.full(m, tau + 1.0)
+    Y = np.tile(eye * (p / (n + 1)), (m, 1, 1))
+    y = np.full(m, p / (n + 1))
+    scale_q = 1.0 + float(np.linalg.norm(c))
+    setup = time.perf_counter() - t0
+    status, it = 'max_iters', 0
+    B = ops.apply(q)
+    for it in range(1, max_iters + 1):
+        Z = (s - tau)[:, None, None] * eye - B
+        LZ = np.linalg.cholesky(Z)
+        LZ_inv = np.linalg.inv(LZ)
+        Z_inv = LZ_inv.transpose(0, 2, 1) @ LZ_inv
+        gap = float(np.einsum('mab,mab->', Z, Y) + s @ y)
+        mu = gap / (m * (n + 1))
+        r_q = Q2 @ q + c + ops.adjoint(Y)
+        r_s = p - np.trace(Y, axis1=1, axis2=2) - y
+        objective = 0.5 * q @ Q2 @ q + c @ q + p * s.sum()
+        if (gap <= eps * (1.0 + abs(objective)) and np.linalg.norm(r_q) <= eps * scale_q
+                and np.abs(r_s).max() <= eps * p):
+            status = 'solved'
+            break
+        H, g = ops.schur(Z_inv, Y)
+        h = np.einsum('mab,mba->m', Z_inv, Y)                         # tr(Z^-1 Y)
+        d = h + y / s
+        S = Q2 + H - (g / d[:, None]).T @ g
+        try:
+            factor = sla.cho_factor(S, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            S[np.diag_indices(r)] += 1e-12 * np.trace(S) / r
+            factor = sla.cho_factor(S, lower=True, check_finite=False)
+
+        def direction(R, rho):
+            # R (m, n, n), rho (m,): dY = R - Z^-1 dZ Y, dy = rho - (y / s) ds.
+            e = np.trace(R, axis1=1, axis2=2) + rho - r_s
+            dq = sla.cho_solve(factor, -r_q - ops.adjoint(R) + g.T @ (e / d),
+                               check_finite=False)
+            ds = (e + g @ dq) / d
+            dB = ops.apply(dq)
+            dZ = ds[:, None, None] * eye - dB
+            dY = R - Z_inv @ dZ @ Y
+            dY = 0.5 * (dY + dY.transpose(0, 2, 1))
+            dy = rho - y / s * ds
+            return dq, ds, dB, dZ, dY, dy
+
+        def step_length(ds, dZ, dY, dy):
+            LY_inv = np.linalg.inv(np.linalg.cholesky(Y))
+            alpha = min(_max_step(LZ_inv, dZ), _max_step(LY_inv, dY))
+            for v, dv in ((s, ds), (y, dy)):
+                neg = dv < 0
+                if np.any(neg):
+                    alpha = min(alpha, float(np.min(-v[neg] / dv[neg])))
+            return min(1.0, IPM_STEP * alpha)
+
+        # Predictor (affine scaling), then Mehrotra's centring and second-order corrector.
+        dq, ds, dB, dZ, dY, dy = direction(-Y, -y)
+        a = step_length(ds, dZ, dY, dy)
+        gap_aff = float(np.einsum('mab,mab->', Z + a * dZ, Y + a * dY)
+                        + (s + a * ds) @ (y + a * dy))
+        sigma = min(1.0, (gap_aff / gap) ** 3)
+        R = sigma * mu * Z_inv - Y - Z_inv @ dZ @ dY
+        rho = sigma * mu / s - y - ds * dy / s
+        dq, ds, dB, dZ, dY, dy = direction(R, rho)
+        a = step_length(ds, dZ, dY, dy)
+        q = q + a * dq
+        s = s + a * ds
+        B = B + a * dB
+        Y = Y + a * dY
+        y = y + a * dy
+    B = ops.apply(q)
+    # s_i >= lambda_max(B_i) + tau holds at every iterate; the smallest such slack is as good.
+    s = np.maximum(np.linalg.eigvalsh(B)[:, -1] + tau, 0.0)
+    return SolveResult(q=q, slack=s, status=status, solver='ipm', iterations=it,
+                       solve_time=time.perf_counter() - t0, setup_time=setup,
+                       primal_residual=0.0, dual_residual=float(np.linalg.norm(r_q) / scale_q),
+                       duality_gap=gap, cone_rows=m * n * (n + 1) // 2)

@@ -6,9 +6,7 @@ and calls ``fit_normalised`` once per setting tried (``selection.py``) and for t
 """
 
 from cvf_ros.learning.averaging import average_demonstration
-from cvf_ros.learning.cone_program import (ContractionProblem, LowRankJacobians,
-                                           resolve_solver, solve_clarabel, solve_closed_form,
-                                           solve_cvxpy, solve_scs)
+from cvf_ros.learning.cone_program import ContractionProblem, LowRankJacobians, solve
 from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 import numpy as np
@@ -230,15 +228,7 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
         sym_q = np.zeros((0, n, n, basis.shape[1]))
     problem = ContractionProblem(quadratic, linear, sym_q, float(tau), float(slack_penalty),
                                  factors)
-    solver = resolve_solver(solver, problem)
-    if len(points) == 0:
-        result = solve_closed_form(problem)
-    elif solver == 'scs':
-        result = solve_scs(problem, eps=eps, max_iters=max_iters, warm=warm)
-    elif solver == 'clarabel':
-        result = solve_clarabel(problem, eps=eps)
-    else:
-        result = solve_cvxpy(problem, solver='SCS', eps=eps)
+    result = solve(problem, solver, eps=eps, max_iters=max_iters, warm=warm)
     theta = basis @ result.q
     # Relative RMS velocity error from the normal equations: no (N, n, p) design tensor.
     fit_error = float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / yy))
