@@ -27,6 +27,7 @@ import numpy as np
 
 DEFAULT_MARGIN = 0.01       # certify lambda_max(S) <= -margin, in 1 / time_scale_
 _CHUNK = 4096               # points per vectorised block (bounds the temporary arrays)
+_BLOCK_BYTES = 32e6         # and the derivative block's bytes (n^3 per point)
 
 
 class FieldDerivatives:
@@ -69,22 +70,36 @@ class FieldDerivatives:
         z = x @ self.omega.T + self.phase
         return (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights
 
+    def _symmetric_terms(self) -> tuple:
+        """
+        ``(S (D, n^2), dS (D, n^3))``: Sym J(x) = a'(z) @ S, d Sym J / dx_k = a''(z) @ dS.
+
+        ``S_j = Sym(u_j w_j^T)`` and ``dS_j = w_jk S_j`` for every k, so both bounds are one
+        matrix product per block of points (built once per field).
+        """
+        if getattr(self, '_terms', None) is None:
+            n = self.omega.shape[1]
+            uw = self.weights[:, :, None] * self.omega[:, None, :]              # (D, n, n)
+            sym = 0.5 * (uw + uw.transpose(0, 2, 1))
+            self._terms = (sym.reshape(-1, n * n),
+                           (self.omega[:, :, None, None] * sym[:, None]).reshape(-1, n ** 3))
+        return self._terms
+
     def max_eigenvalue_and_slope(self, x: np.ndarray) -> tuple:
         """Return ``(lambda_max(S(x_i)) (N,), G(x_i) (N,))`` at (N, n) normalised states."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
         n = x.shape[1]
-        uw = np.einsum('ja,jb->jab', self.weights, self.omega).reshape(-1, n * n)   # (D, n^2)
+        sym, dsym = self._symmetric_terms()
         lam, slope = np.empty(len(x)), np.empty(len(x))
-        for start in range(0, len(x), _CHUNK):
-            block = x[start:start + _CHUNK]
+        # Blocks of points whose (block, n^3) derivative array stays within _BLOCK_BYTES.
+        step = int(max(1, min(_CHUNK, _BLOCK_BYTES // (8 * n ** 3))))
+        for start in range(0, len(x), step):
+            block = x[start:start + step]
             a1, a2 = self._derivative_weights(block @ self.omega.T + self.phase)
-            jac = (a1 @ uw).reshape(-1, n, n)
-            lam[start:start + len(block)] = np.linalg.eigvalsh(0.5 * (jac + jac.swapaxes(1, 2)))[
-                :, -1]
-            # dJ/dx_k = sum_j a''_j w_jk u_j w_j^T, for every k at once: (N, n_k, n, n)
-            djac = np.einsum('nj,jk,jc->nkc', a2, self.omega, uw).reshape(-1, n, n, n)
-            dsym = 0.5 * (djac + djac.swapaxes(2, 3))
-            slope[start:start + len(block)] = np.sqrt(np.sum(dsym ** 2, axis=(1, 2, 3)))
+            lam[start:start + len(block)] = np.linalg.eigvalsh(
+                (a1 @ sym).reshape(-1, n, n))[:, -1]
+            # G^2 = sum_k |d Sym J / dx_k|_F^2, every k at once.
+            slope[start:start + len(block)] = np.linalg.norm(a2 @ dsym, axis=1)
         return lam, slope
 
     def certified_radii(self, x: np.ndarray, margin: float = DEFAULT_MARGIN) -> np.ndarray:
