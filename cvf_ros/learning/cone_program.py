@@ -719,13 +719,17 @@ class _LmiOperators:
             self.W, self.C, self.L = f.omega, f.weights, f.basis
         else:
             T = problem.jacobian_tensor()
+            m, r = T.shape[0], T.shape[3]
             self.T = np.ascontiguousarray(T.transpose(0, 3, 1, 2))        # (m, r, n, n)
+            # (r, m n^2): the map and its adjoint are one matrix-vector product each.
+            self.T_flat = np.ascontiguousarray(T.transpose(3, 0, 1, 2)).reshape(r, m * n * n)
 
     def apply(self, q: np.ndarray) -> np.ndarray:
         """(m, n, n) ``B_i(q) = Sym J(x_i)``."""
         if self.factored:
             return self.problem.factors.matrices(q)
-        return np.einsum('mrab,r->mab', self.T, q)
+        n = self.T.shape[2]
+        return (q @ self.T_flat).reshape(-1, n, n)
 
     def _quadratic_forms(self, Y: np.ndarray) -> np.ndarray:
         """(m, D) ``w_j^T Y_i w_j``."""
@@ -735,7 +739,7 @@ class _LmiOperators:
         """(r,) ``sum_i <A_ir, Y_i>`` of (m, n, n) matrices Y (any, symmetric part used)."""
         if self.factored:
             return self.L.T @ np.sum(self.C * self._quadratic_forms(Y), axis=0)
-        return np.einsum('mrab,mab->r', self.T, Y)
+        return self.T_flat @ Y.reshape(-1)
 
     def schur(self, Z_inv: np.ndarray, Y: np.ndarray) -> tuple:
         """

@@ -55,7 +55,7 @@ STAGE1_STRIDE = 2          # every second sample: the folds' ranking, not their 
 # Stage 2's candidates run on worker processes from this dimension on (n = 2 fits take ~0.1 s,
 # less than handing a candidate to a worker and back costs the first time; docs/speed.md).
 PARALLEL_MIN_DIMS = 3
-MAX_WORKERS = None         # worker processes for stage 2; None = the CPUs this process may use
+MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
 
 
 def normalised_field(fit: dict, kernel: str, speed=None):
@@ -311,11 +311,22 @@ def _fit_and_score(fit_fn, candidate: dict, scored, speed=None) -> tuple:
 
 
 def usable_cpus() -> int:
-    """CPUs this process may run on (its affinity mask, not the machine's count)."""
+    """
+    CPUs this process may run on (its affinity mask) that other processes leave idle.
+
+    The 1-minute load average counts this process too: on a machine already running as many
+    processes as it has CPUs, more workers only share the same CPUs (slower than one after
+    the other, with the pickling on top).
+    """
     try:
-        return len(os.sched_getaffinity(0))
+        cpus = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        return os.cpu_count() or 1
+        cpus = os.cpu_count() or 1
+    try:
+        busy = max(0, int(round(os.getloadavg()[0])) - 1)
+    except (AttributeError, OSError):
+        busy = 0
+    return max(1, cpus - busy)
 
 
 _POOL = {'executor': None, 'workers': 0}

@@ -124,3 +124,44 @@ def test_scs_fast_path_and_fallback_match_clarabel(n, tau):
     again = solve_scs(problem, eps=1e-6, max_iters=100000, warm=result.warm)
     assert again.status == 'solved' and again.iterations <= result.iterations
     assert objective(problem, again) == pytest.approx(objective(problem, reference), rel=1e-5)
+
+
+@pytest.mark.parametrize('kernel,n', [('curl_free', 3), ('gaussian_separable', 3),
+                                      ('curl_free', 12)])
+def test_the_interior_point_method_solves_the_program_clarabel_solves(kernel, n):
+    """solve_ipm: Clarabel's optimum, and every LMI with its slack holds exactly."""
+    from cvf_ros.learning import fitting
+    from cvf_ros.learning.cone_program import solve_clarabel, solve_ipm
+    from cvf_ros.learning.demonstrations import Demonstration
+
+    rng = np.random.default_rng(1)
+    basis, _ = np.linalg.qr(rng.standard_normal((n, 2)))
+    t = np.linspace(0.0, 1.0, 60)
+    curve = np.stack([np.cos(2 * t) * (1 - t), np.sin(2 * t) * (1 - t)], axis=1) @ basis.T
+    demos = [Demonstration(curve + 0.01 * rng.standard_normal(curve.shape), t)
+             for _ in range(2)]
+    captured = {}
+
+    def capture(problem, *args, **kwargs):
+        captured['problem'] = problem
+        return solve_clarabel(problem)
+
+    data = fitting.NormalisedData.from_demonstrations(demos, curve[-1])
+    points = data.contraction_points(40, np.random.default_rng(0), 0.05)
+    original = fitting.solve
+    fitting.solve = capture
+    try:
+        fitting.fit_normalised(data, np.zeros((1, n)), points, kernel, 60, 0.3, 1e-4, 0.1, 0)
+    finally:
+        fitting.solve = original
+    problem = captured['problem']
+    ours, theirs = solve_ipm(problem, eps=1e-7), solve_clarabel(problem, eps=1e-9)
+    assert ours.status == 'solved'
+
+    def objective(result):
+        return (result.q @ problem.quadratic @ result.q + problem.linear @ result.q
+                + problem.slack_penalty / problem.n_points * result.slack.sum())
+
+    assert objective(ours) <= objective(theirs) + 1e-6 * (1 + abs(objective(theirs)))
+    worst = np.linalg.eigvalsh(problem.jacobians_at(ours.q))[:, -1] - (ours.slack - 0.1)
+    assert worst.max() <= 1e-9 and ours.slack.min() >= 0

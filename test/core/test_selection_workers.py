@@ -1,0 +1,64 @@
+"""Stage 2 on worker processes: the same fits, scores and choice as one after another."""
+
+from cvf_ros.learning import selection
+from cvf_ros.learning.demonstrations import Demonstration
+from cvf_ros.learning.field import ContractingVectorField
+import numpy as np
+
+
+def lifted_demos(count=3, seed=0):
+    """Small 3-D pick-to-place motions: a minimum-jerk path with a lift."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 2.0, 80)
+    s = t / t[-1]
+    phase = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+    demos = []
+    for _ in range(count):
+        start = np.array([0.3, -0.3, 0.1]) + 0.02 * rng.standard_normal(3)
+        path = start + (np.array([0.5, 0.2, 0.1]) - start) * phase[:, None]
+        path[:, 2] += 0.2 * np.sin(np.pi * phase) ** 2
+        demos.append(Demonstration(path + 5e-4 * rng.standard_normal(path.shape), t))
+    return demos
+
+
+def test_candidates_on_workers_give_the_same_selection(monkeypatch):
+    demos = lifted_demos()
+    reports = []
+    for workers in (1, 2):
+        monkeypatch.setattr(selection, 'MAX_WORKERS', workers)
+        field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(demos)
+        reports.append((field.fit_report_['selection'], field.theta_))
+    (one, theta_one), (two, theta_two) = reports
+    assert two['rollout_scores'] == one['rollout_scores']
+    assert (two['kernel'], two['bandwidth'], two['regularization'], two['kernel_chosen_by']) == (
+        one['kernel'], one['bandwidth'], one['regularization'], one['kernel_chosen_by'])
+    np.testing.assert_array_equal(theta_two, theta_one)
+    selection.shutdown_workers()
+
+
+def test_a_candidate_fit_that_does_not_pickle_runs_here():
+    calls = []
+
+    def local_fit(*args):          # a closure: not picklable, so no worker can run it
+        calls.append(args[3])
+        from cvf_ros.learning.fitting import fit_normalised
+        return fit_normalised(*args)
+
+    demos = lifted_demos(count=2)
+    field = ContractingVectorField(n_features=40, n_contraction_points=20)
+    fit_fn = selection.CandidateFit(local_fit, *_normalised(field, demos), dict(
+        n_features=40, tau=0.1, seed=0, slack_penalty=10.0, solver='auto', eps=1e-4,
+        max_iters=2000))
+    candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
+                  for b in (0.2, 0.3)]
+    data = fit_fn.data
+    results = selection.fit_candidates(fit_fn, candidates, data, 3, workers=2)
+    assert len(results) == 2 and calls == ['curl_free', 'curl_free']
+
+
+def _normalised(field, demos):
+    from cvf_ros.learning.fitting import NormalisedData
+
+    data = NormalisedData.from_demonstrations(demos, demos[0].positions[-1])
+    points = data.contraction_points(20, np.random.default_rng(0))
+    return data, np.zeros((1, 3)), points
