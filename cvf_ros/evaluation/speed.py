@@ -12,12 +12,18 @@ machines are noisy:
   expression, one ``>>`` LMI per point, SCS at the same tolerance); the estimator's whole
   ``fit`` and hyperparameter selection are reported beside it;
 - the scaling study of the paper: the S shape embedded in a random 2-D subspace of R^n, our
-  solver (Clarabel, lazy LMIs from n = 20) against the paper's (SCS, 6000 iterations) where the
-  latter finishes in reasonable time; each row runs in a fresh process so that its peak
-  memory is its own;
+  interior-point method (``solve_ipm``) against Clarabel (lazy LMIs from n = 20) and the
+  paper's solver (SCS, 6000 iterations) where the latter finishes in reasonable time; each
+  row runs in a fresh process so that its peak memory is its own;
 - field evaluation, one state and batches: ``FieldEvaluator`` against the estimator's own
   ``__call__`` and a textbook design-matrix evaluation; a LASA rollout with each, beside the
   paper's IntegrationSpeed;
+- training in 3-D and 6-D, the default selection included: a 3-D pick-to-place motion
+  (``pick_and_place``) and LASA shapes embedded in R^n (``lasa_in``); the estimator's defaults
+  (``solver='auto'``, stage 2 on worker processes) against the previous ones (SCS, stage 2
+  in this process), the region's share of the fit, and the selection's time against its
+  number of candidates; ``cvf train`` as a whole process on a bag of the 3-D motion and on
+  LASA Angle, against ``--solver scs``;
 - the control loop: ``python -m cvf_ros.nodes.loop_benchmark`` in a subprocess (policy_node at
   1 kHz across processes over DDS, a retrain running, with its same-run busy-loop baseline of
   the machine's stalls); skipped with a message where rclpy is not installed. This module does
@@ -149,14 +155,44 @@ def training_speed(progress=print, repeat=3) -> dict:
     return out
 
 
-def s_shape_in(n: int, seed: int = 0) -> list:
-    """Return LASA's S shape in a random 2-D subspace of R^n (the paper's scaling study)."""
+def lasa_in(shape: str, n: int, seed: int = 0) -> list:
+    """Return a LASA shape's first 4 demonstrations in a random 2-D subspace of R^n."""
     from cvf_ros.learning.demonstrations import Demonstration
 
     rng = np.random.default_rng(seed)
     basis, _ = np.linalg.qr(rng.standard_normal((n, 2)))
     return [Demonstration(d.positions @ basis.T, d.times, d.velocities @ basis.T)
-            for d in load_lasa('Sshape')[:4]]
+            for d in load_lasa(shape)[:4]]
+
+
+def s_shape_in(n: int, seed: int = 0) -> list:
+    """Return LASA's S shape in a random 2-D subspace of R^n (the paper's scaling study)."""
+    return lasa_in('Sshape', n, seed)
+
+
+def pick_and_place(n_demos: int = 4, seed: int = 0, rate_hz: float = 100.0,
+                   duration: float = 3.3, noise: float = 5e-4) -> list:
+    """
+    Minimum-jerk pick-to-place motions in metres: 0.65 m from start to goal, a 0.25 m lift.
+
+    ``n_demos`` demonstrations at ``rate_hz`` of ``duration`` s each (331 samples at the
+    defaults), start points scattered by 2 cm (s.d.), the lift by 3 %, ``noise`` m (s.d.)
+    of sensor noise on every coordinate.
+    """
+    from cvf_ros.learning.demonstrations import Demonstration
+
+    rng = np.random.default_rng(seed)
+    goal = np.array([0.55, 0.25, 0.10])
+    t = np.arange(0.0, duration + 1e-9, 1.0 / rate_hz)
+    s = t / duration
+    phase = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+    demos = []
+    for _ in range(n_demos):
+        start = np.array([0.30, -0.35, 0.12]) + rng.normal(0.0, 0.02, 3)
+        path = start + (goal - start) * phase[:, None]
+        path[:, 2] += 0.25 * np.sin(np.pi * phase) ** 2 * (1.0 + rng.normal(0.0, 0.03))
+        demos.append(Demonstration(path + rng.normal(0.0, noise, path.shape), t))
+    return demos
 
 
 def scaling_row(n: int, D: int, solver: str) -> dict:
@@ -195,27 +231,154 @@ def _in_fresh_process(fn, *args):
         return pool.submit(fn, *args).result()
 
 
-def scaling(dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500), progress=print,
+SCALING_DIMS = (2, 3, 4, 6, 8, 16, 32)
+SCALING_FEATURES = (100, 200, 300, 400, 500)
+
+
+def scaling(dims=SCALING_DIMS, features=SCALING_FEATURES, progress=print,
             baseline_max_dims=BASELINE_MAX_DIMS) -> list:
-    """Scaling rows: Clarabel for every (n, D), SCS (the default solver) up to n = 8."""
+    """Scaling rows: ours (``solve_ipm``) and Clarabel for every (n, D), SCS up to n = 8."""
     rows = []
     sweep = [(4, D) for D in features if not (D == 300 and 4 in dims)]
     for n, D in [(n, 300) for n in dims] + sweep:
-        row = _in_fresh_process(scaling_row, n, D, 'clarabel')
+        row = _in_fresh_process(scaling_row, n, D, 'ipm')
+        row['clarabel'] = _in_fresh_process(scaling_row, n, D, 'clarabel')
+        row['speedup_vs_clarabel'] = row['clarabel']['seconds'] / row['seconds']
         if n <= baseline_max_dims:
-            base = _in_fresh_process(scaling_row, n, D, 'scs')
-            row['baseline'] = base
-            row['speedup_vs_scs'] = base['seconds'] / row['seconds']
+            row['baseline'] = _in_fresh_process(scaling_row, n, D, 'scs')
+            row['speedup_vs_scs'] = row['baseline']['seconds'] / row['seconds']
         rows.append(row)
-        base = row.get('baseline')
+        cl, base = row['clarabel'], row.get('baseline')
         against = (f'; SCS {base["seconds"]:.2f} s, {base["iterations"]} it, '
                    f'{base["peak_rss_mb"]:.0f} MB ({row["speedup_vs_scs"]:.1f}x)' if base
                    else '')
-        progress(f'n={n:2d} D={D}: {row["seconds"]:.2f} s, {row["iterations"]} iterations in '
-                 f'{row["rounds"]} rounds, {row["cone_rows"]} cone rows, {row["status"]}, '
-                 f'residuals {row["primal_residual"]:.1e} / {row["dual_residual"]:.1e}, fit '
-                 f'error {row["fit_error"]:.3f}, peak RSS {row["peak_rss_mb"]:.0f} MB{against}')
+        progress(f'n={n:2d} D={D}: {row["seconds"]:.2f} s, {row["iterations"]} iterations, '
+                 f'{row["status"]}, fit error {row["fit_error"]:.3f}, max eig(Sym J) '
+                 f'{row["max_constraint_eigenvalue"]:+.4f}, max slack {row["max_slack"]:.3f} '
+                 f'(tau 0.1), peak RSS '
+                 f'{row["peak_rss_mb"]:.0f} MB; Clarabel {cl["seconds"]:.2f} s, '
+                 f'{cl["iterations"]} it in {cl["rounds"]} rounds, {cl["peak_rss_mb"]:.0f} MB '
+                 f'({row["speedup_vs_clarabel"]:.1f}x){against}')
     return rows
+
+
+DIMENSION_CASES = (('pick_and_place', 3), ('Sshape', 3), ('Sshape', 6), ('Sshape', 8))
+PREVIOUS_DEFAULT_MAX_DIMS = 3     # SCS baselines beyond: 141 s at n = 6 (not run here)
+FIXED_8D = {'kernel': 'curl_free', 'bandwidth': 0.15, 'regularization': 1e-6,
+            'n_features': 300}
+
+
+def demonstrations_for(name: str, n: int) -> list:
+    """``pick_and_place()`` for 'pick_and_place' (n = 3), else ``lasa_in(name, n)``."""
+    return pick_and_place() if name == 'pick_and_place' else lasa_in(name, n)
+
+
+def estimator_fit(demos, workers=None, **settings) -> dict:
+    """One ``ContractingVectorField(**settings).fit`` with its timings and LMI figures."""
+    from cvf_ros.learning import selection
+
+    saved = selection.MAX_WORKERS
+    selection.MAX_WORKERS = workers
+    try:
+        seconds, field = _timed(lambda: ContractingVectorField(**settings).fit(demos))
+    finally:
+        selection.MAX_WORKERS = saved
+    r = field.fit_report_
+    chosen = r.get('selection') or {}
+    return {'seconds': seconds, 'selection_seconds': chosen.get('time', 0.0),
+            'candidates': len(chosen.get('rollout_scores') or []) or 1,
+            'region_seconds': r['region']['seconds'], 'solver': r['solver'],
+            'kernel': field.kernel_, 'bandwidth': field.bandwidth_,
+            'regularization': field.regularization_, 'fit_error': r['fit_error'],
+            'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
+            'max_slack': r['max_slack'], 'solve_seconds': r['solve_time'],
+            'rollout_errors': [row['trajectory_error'] for row in
+                               chosen.get('rollout_scores') or []]}
+
+
+def dimension_speed(progress=print, cases=DIMENSION_CASES) -> dict:
+    """
+    Default fits (selection included) in 3-D to 8-D, each beside the previous defaults.
+
+    Ours: the estimator's defaults. Baseline, same run: SCS (the previous default) with stage
+    2 in this process up to ``PREVIOUS_DEFAULT_MAX_DIMS``, beyond it ``solver='clarabel'``
+    (the previous advice for large n), also in this process. Then one 8-D fit with fixed
+    settings (``FIXED_8D``) against SCS, and the 3-D selection's time against its number of
+    candidates (1, 4 and 8: all settings given, the kernel given, all chosen).
+    """
+    from cvf_ros.learning.selection import usable_cpus
+
+    out = {'usable_cpus': usable_cpus(), 'cases': []}
+    progress(f'CPUs idle for stage 2 workers now: {out["usable_cpus"]}')
+
+    def say(label, r):
+        progress(f'{label}: {r["seconds"]:.2f} s (selection {r["selection_seconds"]:.2f} s, '
+                 f'{r["candidates"]} candidates; region {r["region_seconds"]:.2f} s = '
+                 f'{100 * r["region_seconds"] / r["seconds"]:.0f} %), {r["solver"]}, '
+                 f'{r["kernel"]} {r["bandwidth"]:g} {r["regularization"]:g}, max eig(Sym J) '
+                 f'{r["max_constraint_eigenvalue"]:+.4f}, max slack {r["max_slack"]:.1e}')
+
+    for name, n in cases:
+        demos = demonstrations_for(name, n)
+        ours = estimator_fit(demos)
+        previous = 'scs' if n <= PREVIOUS_DEFAULT_MAX_DIMS else 'clarabel'
+        base = estimator_fit(demos, workers=1, solver=previous)
+        case = {'name': name, 'n': n, 'ours': ours, 'baseline': base,
+                'baseline_solver': previous, 'speedup': base['seconds'] / ours['seconds']}
+        out['cases'].append(case)
+        say(f'{name} n={n} default fit', ours)
+        say(f'  previous ({previous}, one process)', base)
+    demos = lasa_in('Sshape', 8)
+    out['fixed_8d'] = {'ours': estimator_fit(demos, **FIXED_8D),
+                       'baseline': estimator_fit(demos, solver='scs', **FIXED_8D)}
+    say('Sshape n=8 D=300 fixed settings', out['fixed_8d']['ours'])
+    say('  SCS', out['fixed_8d']['baseline'])
+    demos = pick_and_place()
+    counts = []
+    for settings in ({'kernel': 'gaussian_separable', 'bandwidth': 0.1, 'regularization': 1e-4},
+                     {'kernel': 'gaussian_separable'}, {}):
+        r = estimator_fit(demos, **settings)
+        counts.append(r)
+        progress(f'3-D selection, {r["candidates"]} candidates: {r["selection_seconds"]:.2f} s '
+                 f'({r["selection_seconds"] / r["candidates"]:.2f} s a candidate)')
+    out['candidates'] = counts
+    return out
+
+
+def whole_process(progress=print) -> dict:
+    """
+    ``cvf train`` as a user runs it, in a subprocess: a 3-D bag and LASA Angle.
+
+    Baselines in the same run: ``--solver scs`` (the previous default; 3-D) and the process
+    doing only its imports (what any ``cvf train`` costs before it reads data).
+    """
+    from cvf_ros.data.bags import write_path_bag
+
+    out = {}
+    with tempfile.TemporaryDirectory() as work:
+        bag = os.path.join(work, 'pick_and_place')
+        write_path_bag(bag, '/demonstrations', pick_and_place(), dims=('x', 'y', 'z'))
+        train = [sys.executable, '-m', 'cvf_ros.cli', 'train', '--out',
+                 os.path.join(work, 'model.npz')]
+        runs = {
+            'imports': [sys.executable, '-c', 'import cvf_ros.cli, cvf_ros.learning.field, '
+                        'cvf_ros.data.bags'],
+            'bag_3d': train + ['--bag', bag, '--topic', '/demonstrations'],
+            'bag_3d_scs': train + ['--bag', bag, '--topic', '/demonstrations', '--solver',
+                                   'scs'],
+            'lasa_angle': train + ['--lasa', 'Angle']}
+        for key, command in runs.items():
+            start = time.perf_counter()
+            done = subprocess.run(command, capture_output=True, text=True)
+            out[key] = time.perf_counter() - start
+            if done.returncode != 0:
+                progress(f'{key}: failed ({done.returncode}): {done.stderr.strip()[-300:]}')
+                out[key] = float('nan')
+    progress(f'cvf train --bag (3-D, {sum(d.n_samples for d in pick_and_place())} samples): '
+             f'{out["bag_3d"]:.2f} s whole process (--solver scs {out["bag_3d_scs"]:.2f} s, '
+             f'{out["bag_3d_scs"] / out["bag_3d"]:.1f}x); cvf train --lasa Angle '
+             f'{out["lasa_angle"]:.2f} s; imports alone {out["imports"]:.2f} s')
+    return out
 
 
 def _cpu_seconds(fn) -> float:
@@ -357,19 +520,94 @@ def format_table(results) -> str:
             f'(same run): {100 * m.get("stalled_fraction", float("nan")):.1f} % of the time in '
             f'gaps > 1 ms, largest {m.get("max_gap_ms", float("nan")):.0f} ms | | '
             f'p99 <= 2 ms |')
+    lines += _dimension_lines(results)
     if results.get('scaling'):
-        lines += ['', '| n | D | Clarabel | iterations / rounds | cone rows | status | '
-                  'fit error | peak RSS | SCS (default), 6000 it cap | SCS time / Clarabel |',
-                  '|---|---|---|---|---|---|---|---|---|---|']
+        lines += ['', '| n | D | ours (interior point) | iterations | status | fit error | '
+                  'max eig(Sym J) / max slack | peak RSS | Clarabel (same run) | '
+                  'Clarabel / ours | SCS, 6000 it cap | SCS / ours |',
+                  '|---|---|---|---|---|---|---|---|---|---|---|---|']
         for r in results['scaling']:
-            b = r.get('baseline')
+            b, cl = r.get('baseline'), r.get('clarabel')
             base = (f'{b["seconds"]:.2f} s, {b["iterations"]} it, {b["status"]}, '
                     f'{b["peak_rss_mb"]:.0f} MB' if b else 'not run')
             ratio = f'{r["speedup_vs_scs"]:.1f}x' if b else '-'
-            lines.append(f'| {r["n"]} | {r["D"]} | {r["seconds"]:.2f} s | {r["iterations"]} / '
-                         f'{r["rounds"]} | {r["cone_rows"]} | {r["status"]} | '
-                         f'{r["fit_error"]:.3f} | {r["peak_rss_mb"]:.0f} MB | {base} | {ratio} |')
+            clar = (f'{cl["seconds"]:.2f} s, {cl["iterations"]} it / {cl["rounds"]} rounds, '
+                    f'{cl["peak_rss_mb"]:.0f} MB' if cl else 'not run')
+            clar_ratio = f'{r["speedup_vs_clarabel"]:.1f}x' if cl else '-'
+            lines.append(f'| {r["n"]} | {r["D"]} | {r["seconds"]:.2f} s | {r["iterations"]} | '
+                         f'{r["status"]} | {r["fit_error"]:.3f} | '
+                         f'{r["max_constraint_eigenvalue"]:+.4f} / {r["max_slack"]:.3f} | '
+                         f'{r["peak_rss_mb"]:.0f} MB | {clar} | {clar_ratio} | {base} | '
+                         f'{ratio} |')
     return '\n'.join(lines)
+
+
+def _dimension_lines(results) -> list:
+    """Tables of ``dimension_speed`` and ``whole_process`` (none if they were not run)."""
+    lines = []
+    w, d = results.get('whole_process'), results.get('dimensions')
+    if w:
+        lines += ['', '| cvf train, whole process | ours | baseline (same run) | ratio | '
+                  'target |', '|---|---|---|---|---|',
+                  f'| 3-D bag (pick-to-place, 4 demonstrations) | {w["bag_3d"]:.2f} s | '
+                  f'--solver scs {w["bag_3d_scs"]:.2f} s | '
+                  f'{w["bag_3d_scs"] / w["bag_3d"]:.1f}x | <= 3 s |',
+                  f'| --lasa Angle | {w["lasa_angle"]:.2f} s | imports alone '
+                  f'{w["imports"]:.2f} s | | <= 3 s |']
+    if not d:
+        return lines
+    lines += ['', f'| default fit (stage 2 workers: {d["usable_cpus"]}) | ours | solver | '
+              'selection | region (share) | max eig(Sym J) | baseline (same run) | ratio |',
+              '|---|---|---|---|---|---|---|---|']
+
+    def row(label, r, base, base_label):
+        return (f'| {label} | {r["seconds"]:.2f} s | {r["solver"]} | '
+                f'{r["selection_seconds"]:.2f} s, {r["candidates"]} candidates | '
+                f'{r["region_seconds"]:.2f} s ({100 * r["region_seconds"] / r["seconds"]:.0f} '
+                f'%) | {r["max_constraint_eigenvalue"]:+.4f} | {base_label} '
+                f'{base["seconds"]:.2f} s, region {base["region_seconds"]:.2f} s, max eig '
+                f'{base["max_constraint_eigenvalue"]:+.4f} | '
+                f'{base["seconds"] / r["seconds"]:.1f}x |')
+
+    for c in d['cases']:
+        label = ('pick-to-place, n = 3' if c['name'] == 'pick_and_place'
+                 else f'{c["name"]} in R^{c["n"]}')
+        lines.append(row(label, c['ours'], c['baseline'],
+                         f'{c["baseline_solver"]}, one process:'))
+    f = d['fixed_8d']
+    lines.append(row('Sshape in R^8, D = 300, settings given', f['ours'], f['baseline'], 'SCS:'))
+    lines += ['', '| 3-D selection: candidates | selection | per candidate |', '|---|---|---|']
+    for r in d['candidates']:
+        lines.append(f'| {r["candidates"]} | {r["selection_seconds"]:.2f} s | '
+                     f'{r["selection_seconds"] / r["candidates"]:.2f} s |')
+    return lines
+
+
+def plot_scaling(results, path: str) -> None:
+    """Log-log plot of the scaling rows: seconds against n (D = 300) and against D (n = 4)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    rows = results['scaling']
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, pick, key, label in ((axes[0], lambda r: r['D'] == 300, 'n', 'dimension n (D = 300)'),
+                                 (axes[1], lambda r: r['n'] == 4, 'D', 'features D (n = 4)')):
+        chosen = sorted((r for r in rows if pick(r)), key=lambda r: r[key])
+        for name, get in (('ours (interior point)', lambda r: r),
+                          ('Clarabel', lambda r: r.get('clarabel')),
+                          ('SCS', lambda r: r.get('baseline'))):
+            points = [(r[key], get(r)['seconds']) for r in chosen if get(r)]
+            if points:
+                ax.loglog(*zip(*points), 'o-', label=name)
+        ax.set_xlabel(label)
+        ax.set_ylabel('one fit, s')
+        ax.grid(True, which='both', alpha=0.3)
+        ax.legend()
+    fig.suptitle('One fit of the embedded S shape, all samples (docs/speed.md)')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def control_loop(progress=print, timeout: float = 300.0):
@@ -397,14 +635,17 @@ def control_loop(progress=print, timeout: float = 300.0):
     return figures
 
 
-def main(json_path=None, dims=(2, 4, 8, 16, 32), features=(100, 200, 300, 400, 500)) -> int:
-    """Run every part, print the figures and the table, write the JSON if asked."""
+def main(json_path=None, dims=SCALING_DIMS, features=SCALING_FEATURES, plot_path=None) -> int:
+    """Run every part, print the figures and the table, write the JSON and plot if asked."""
     say = lambda m: print('[speed] ' + m, flush=True)  # noqa: E731
     results = {'training': training_speed(say), 'evaluation': evaluation_speed(say)}
+    results['dimensions'] = dimension_speed(say)
+    results['whole_process'] = whole_process(say)
     results['scaling'] = scaling(dims, features, progress=say)
     results['control_loop'] = control_loop(say)
     print('\n' + format_table(results))
     if json_path:
         with open(json_path, 'w') as handle:
             json.dump(results, handle, indent=2)
+        plot_scaling(results, plot_path or os.path.splitext(json_path)[0] + '_scaling.png')
     return 0
