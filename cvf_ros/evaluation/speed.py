@@ -298,7 +298,7 @@ def estimator_fit(demos, workers=None, **settings) -> dict:
 
 def dimension_speed(progress=print, cases=DIMENSION_CASES) -> dict:
     """
-    Default fits (selection included) in 3-D to 8-D, each beside the previous defaults.
+    Time default fits (selection included) in 3-D to 8-D, each beside the previous defaults.
 
     Ours: the estimator's defaults. Baseline, same run: SCS (the previous default) with stage
     2 in this process up to ``PREVIOUS_DEFAULT_MAX_DIMS``, beyond it ``solver='clarabel'``

@@ -743,8 +743,9 @@ class _LmiOperators:
 
     def schur(self, Z_inv: np.ndarray, Y: np.ndarray) -> tuple:
         """
-        ``(H (r, r), g (m, r))``: ``H_rt = sum_i tr(A_ir Z_i^-1 A_it Y_i)``,
-        ``g_ir = tr(A_ir Z_i^-1 Y_i)`` (the HKM direction's reduced system).
+        Return ``(H (r, r), g (m, r))`` of the HKM direction's reduced system.
+
+        ``H_rt = sum_i tr(A_ir Z_i^-1 A_it Y_i)``, ``g_ir = tr(A_ir Z_i^-1 Y_i)``.
         """
         if self.factored:
             W, C = self.W, self.C

@@ -35,8 +35,8 @@ outside the benchmark (README).
 
 import atexit
 from concurrent.futures import ProcessPoolExecutor
-import contextlib
 from concurrent.futures.process import BrokenProcessPool
+import contextlib
 import multiprocessing
 import os
 import pickle
@@ -312,7 +312,7 @@ def _fit_and_score(fit_fn, candidate: dict, scored, speed=None) -> tuple:
 
 def usable_cpus() -> int:
     """
-    CPUs this process may run on (its affinity mask) that other processes leave idle.
+    Return how many CPUs this process may run on (affinity mask) that others leave idle.
 
     The 1-minute load average counts this process too: on a machine already running as many
     processes as it has CPUs, more workers only share the same CPUs (slower than one after
@@ -343,7 +343,7 @@ def _limit_worker_blas() -> None:
 
 def _worker_pool(workers: int) -> ProcessPoolExecutor:
     """
-    The process-wide pool of ``workers`` processes, started on first use and kept.
+    Return the process-wide pool of ``workers`` processes, started on first use and kept.
 
     Its processes come from a fork server (``multiprocessing``'s 'forkserver'), which imports
     the fitting modules once: forked from a process with no other threads, unlike forking

@@ -46,9 +46,9 @@ def test_a_candidate_fit_that_does_not_pickle_runs_here():
 
     demos = lifted_demos(count=2)
     field = ContractingVectorField(n_features=40, n_contraction_points=20)
-    fit_fn = selection.CandidateFit(local_fit, *_normalised(field, demos), dict(
-        n_features=40, tau=0.1, seed=0, slack_penalty=10.0, solver='auto', eps=1e-4,
-        max_iters=2000))
+    settings = {'n_features': 40, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
+                'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000}
+    fit_fn = selection.CandidateFit(local_fit, *_normalised(field, demos), settings)
     candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
                   for b in (0.2, 0.3)]
     data = fit_fn.data
