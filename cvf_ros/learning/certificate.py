@@ -27,7 +27,6 @@ import numpy as np
 
 DEFAULT_MARGIN = 0.01       # certify lambda_max(S) <= -margin, in 1 / time_scale_
 _CHUNK = 4096               # points per vectorised block (bounds the temporary arrays)
-_BLOCK_BYTES = 32e6         # and the derivative block's bytes (n^3 per point)
 
 
 class FieldDerivatives:
@@ -72,34 +71,32 @@ class FieldDerivatives:
 
     def _symmetric_terms(self) -> tuple:
         """
-        ``(S (D, n^2), dS (D, n^3))``: Sym J(x) = a'(z) @ S, d Sym J / dx_k = a''(z) @ dS.
+        ``(S (D, n^2), M (D, D))``: Sym J(x) = a'(z) @ S and G(x)^2 = a''(z)^T M a''(z).
 
-        ``S_j = Sym(u_j w_j^T)`` and ``dS_j = w_jk S_j`` for every k, so both bounds are one
-        matrix product per block of points (built once per field).
+        ``S_j = Sym(u_j w_j^T)``; d Sym J / dx_k = sum_j a''_j w_jk S_j, so ``G^2 = sum_k
+        |d Sym J / dx_k|_F^2 = sum_jl a''_j a''_l (w_j . w_l) <S_j, S_l>_F``: M is
+        ``(W W^T) o (S S^T)``, built once per field, and no (N, n, n, n) derivative exists.
         """
         if getattr(self, '_terms', None) is None:
             n = self.omega.shape[1]
             uw = self.weights[:, :, None] * self.omega[:, None, :]              # (D, n, n)
-            sym = 0.5 * (uw + uw.transpose(0, 2, 1))
-            self._terms = (sym.reshape(-1, n * n),
-                           (self.omega[:, :, None, None] * sym[:, None]).reshape(-1, n ** 3))
+            sym = (0.5 * (uw + uw.transpose(0, 2, 1))).reshape(-1, n * n)
+            self._terms = (sym, (self.omega @ self.omega.T) * (sym @ sym.T))
         return self._terms
 
     def max_eigenvalue_and_slope(self, x: np.ndarray) -> tuple:
         """Return ``(lambda_max(S(x_i)) (N,), G(x_i) (N,))`` at (N, n) normalised states."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
         n = x.shape[1]
-        sym, dsym = self._symmetric_terms()
+        sym, gram = self._symmetric_terms()
         lam, slope = np.empty(len(x)), np.empty(len(x))
-        # Blocks of points whose (block, n^3) derivative array stays within _BLOCK_BYTES.
-        step = int(max(1, min(_CHUNK, _BLOCK_BYTES // (8 * n ** 3))))
-        for start in range(0, len(x), step):
-            block = x[start:start + step]
+        for start in range(0, len(x), _CHUNK):
+            block = x[start:start + _CHUNK]
             a1, a2 = self._derivative_weights(block @ self.omega.T + self.phase)
             lam[start:start + len(block)] = np.linalg.eigvalsh(
                 (a1 @ sym).reshape(-1, n, n))[:, -1]
-            # G^2 = sum_k |d Sym J / dx_k|_F^2, every k at once.
-            slope[start:start + len(block)] = np.linalg.norm(a2 @ dsym, axis=1)
+            slope[start:start + len(block)] = np.sqrt(np.maximum(
+                np.einsum('nj,nj->n', a2 @ gram, a2), 0.0))
         return lam, slope
 
     def certified_radii(self, x: np.ndarray, margin: float = DEFAULT_MARGIN) -> np.ndarray:
