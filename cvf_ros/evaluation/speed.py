@@ -588,6 +588,7 @@ def plot_scaling(results, path: str) -> None:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     rows = results['scaling']
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
@@ -600,6 +601,9 @@ def plot_scaling(results, path: str) -> None:
             points = [(r[key], get(r)['seconds']) for r in chosen if get(r)]
             if points:
                 ax.loglog(*zip(*points), 'o-', label=name)
+        ax.set_xticks([r[key] for r in chosen])
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(label)
         ax.set_ylabel('one fit, s')
         ax.grid(True, which='both', alpha=0.3)
