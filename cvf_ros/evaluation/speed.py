@@ -576,9 +576,10 @@ def _dimension_lines(results) -> list:
                          f'{c["baseline_solver"]}, one process:'))
     f = d['fixed_8d']
     lines.append(row('Sshape in R^8, D = 300, settings given', f['ours'], f['baseline'], 'SCS:'))
-    lines += ['', '| 3-D selection: candidates | selection | per candidate |', '|---|---|---|']
+    lines += ['', '| 3-D selection | selection | per candidate |', '|---|---|---|']
     for r in d['candidates']:
-        lines.append(f'| {r["candidates"]} | {r["selection_seconds"]:.2f} s | '
+        lines.append(f'| {r["candidates"]} candidate{"s" * (r["candidates"] > 1)} | '
+                     f'{r["selection_seconds"]:.2f} s | '
                      f'{r["selection_seconds"] / r["candidates"]:.2f} s |')
     return lines
 
