@@ -45,10 +45,9 @@ def test_a_candidate_fit_that_does_not_pickle_runs_here():
         return fit_normalised(*args)
 
     demos = lifted_demos(count=2)
-    field = ContractingVectorField(n_features=40, n_contraction_points=20)
     settings = {'n_features': 40, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
                 'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000}
-    fit_fn = selection.CandidateFit(local_fit, *_normalised(field, demos), settings)
+    fit_fn = selection.CandidateFit(local_fit, *_normalised(demos), settings)
     candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
                   for b in (0.2, 0.3)]
     data = fit_fn.data
@@ -56,7 +55,7 @@ def test_a_candidate_fit_that_does_not_pickle_runs_here():
     assert len(results) == 2 and calls == ['curl_free', 'curl_free']
 
 
-def _normalised(field, demos):
+def _normalised(demos):
     from cvf_ros.learning.fitting import NormalisedData
 
     data = NormalisedData.from_demonstrations(demos, demos[0].positions[-1])
