@@ -71,22 +71,34 @@ class FieldDerivatives:
         z = x @ self.omega.T + self.phase
         return (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights - self.pull * x
 
+    def _symmetric_terms(self) -> tuple:
+        """
+        ``(S (D, n^2), M (D, D))``: Sym J(x) = a'(z) @ S and G(x)^2 = a''(z)^T M a''(z).
+
+        ``S_j = Sym(u_j w_j^T)``; d Sym J / dx_k = sum_j a''_j w_jk S_j, so ``G^2 = sum_k
+        |d Sym J / dx_k|_F^2 = sum_jl a''_j a''_l (w_j . w_l) <S_j, S_l>_F``: M is
+        ``(W W^T) o (S S^T)``, built once per field, and no (N, n, n, n) derivative exists.
+        """
+        if getattr(self, '_terms', None) is None:
+            n = self.omega.shape[1]
+            uw = self.weights[:, :, None] * self.omega[:, None, :]              # (D, n, n)
+            sym = (0.5 * (uw + uw.transpose(0, 2, 1))).reshape(-1, n * n)
+            self._terms = (sym, (self.omega @ self.omega.T) * (sym @ sym.T))
+        return self._terms
+
     def max_eigenvalue_and_slope(self, x: np.ndarray) -> tuple:
         """Return ``(lambda_max(S(x_i)) (N,), G(x_i) (N,))`` at (N, n) normalised states."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
         n = x.shape[1]
-        uw = np.einsum('ja,jb->jab', self.weights, self.omega).reshape(-1, n * n)   # (D, n^2)
+        sym, gram = self._symmetric_terms()
         lam, slope = np.empty(len(x)), np.empty(len(x))
         for start in range(0, len(x), _CHUNK):
             block = x[start:start + _CHUNK]
             a1, a2 = self._derivative_weights(block @ self.omega.T + self.phase)
-            jac = (a1 @ uw).reshape(-1, n, n)
-            lam[start:start + len(block)] = np.linalg.eigvalsh(0.5 * (jac + jac.swapaxes(1, 2)))[
-                :, -1] - self.pull
-            # dJ/dx_k = sum_j a''_j w_jk u_j w_j^T, for every k at once: (N, n_k, n, n)
-            djac = np.einsum('nj,jk,jc->nkc', a2, self.omega, uw).reshape(-1, n, n, n)
-            dsym = 0.5 * (djac + djac.swapaxes(2, 3))
-            slope[start:start + len(block)] = np.sqrt(np.sum(dsym ** 2, axis=(1, 2, 3)))
+            lam[start:start + len(block)] = np.linalg.eigvalsh(
+                (a1 @ sym).reshape(-1, n, n))[:, -1] - self.pull
+            slope[start:start + len(block)] = np.sqrt(np.maximum(
+                np.einsum('nj,nj->n', a2 @ gram, a2), 0.0))
         return lam, slope
 
     def certified_radii(self, x: np.ndarray, margin: float = DEFAULT_MARGIN) -> np.ndarray:

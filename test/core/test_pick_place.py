@@ -1,4 +1,4 @@
-"""The generated 3-D pick-to-place: the default field from a held-out start, as the policy runs it."""
+"""The generated 3-D pick-to-place: the default field from a held-out start, as the policy runs."""
 
 from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
