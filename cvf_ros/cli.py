@@ -8,8 +8,8 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
     cvf benchmark --pick-place [--shapes lift,swerve,pause] [--json OUT]
-    cvf benchmark --protocols [--set defaults|tube] [--shapes S1,S2] [--seeds 0,1] [--jobs N]
-                  [--json OUT]
+    cvf benchmark --protocols [--set defaults|tube|learning] [--shapes S1,S2] [--seeds 0,1]
+                  [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
 
 Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input.
@@ -203,8 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
                             'LASA shapes outside the benchmark (--shapes, --seeds)')
     bench.add_argument('--seeds', default='0,1', help='seeds for --protocols (default 0,1)')
     bench.add_argument('--set', default='defaults',
-                       help='protocols for --protocols: the defaults against other kernels and '
-                            'all samples (default), or the contraction tube variants')
+                       help='protocols for --protocols: the defaults against other kernels, '
+                            'all samples and the DMP (defaults), the contraction tube variants '
+                            '(tube), or the speed profile and goal pull ablation (learning)')
     bench.add_argument('--jobs', type=int, default=1,
                        help='processes for --protocols (default 1; the rows are the same; each '
                             'inherits the one BLAS thread)')

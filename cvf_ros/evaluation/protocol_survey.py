@@ -18,12 +18,23 @@ from cvf_ros.evaluation.metrics import FieldSystem, reproduce
 from cvf_ros.learning.field import ContractingVectorField
 import numpy as np
 
+# The DMP baseline (baselines.py) as a protocol: trained on the average, independent of seed.
+DMP = {'baseline': 'dmp'}
 # name -> estimator settings; the first is the reference the others are compared with.
 PROTOCOLS = {
     'default': {},
     'all samples, no tube': {'average': False, 'tube_radius': 0.0},
     'Gaussian separable': {'kernel': 'gaussian_separable'},
     'curl-free': {'kernel': 'curl_free'},
+    'DMP baseline': DMP,
+}
+# What the speed profile and the goal pull each bring (docs/learning.md).
+LEARNING_PROTOCOLS = {
+    'default': {},
+    'timing as demonstrated': {'speed_profile': False},
+    'no goal pull': {'goal_pull': 0.0},
+    'neither (the previous default)': {'speed_profile': False, 'goal_pull': 0.0},
+    'DMP baseline': DMP,
 }
 # The contraction tube and what is fitted, on the benchmark's four shapes (README's seeds table).
 TUBE_PROTOCOLS = {
@@ -33,7 +44,7 @@ TUBE_PROTOCOLS = {
     'all samples, no tube': {'average': False, 'tube_radius': 0.0},
     'all samples, tube 0.05': {'average': False},
 }
-PROTOCOL_SETS = {'defaults': PROTOCOLS, 'tube': TUBE_PROTOCOLS}
+PROTOCOL_SETS = {'defaults': PROTOCOLS, 'tube': TUBE_PROTOCOLS, 'learning': LEARNING_PROTOCOLS}
 # Derived from the two fixed-kernel protocols (same seed, so the same fits as the default's
 # candidates): the kernel with the lower rollout score, as selection chose before the
 # one-standard-error rule (selection.py, stage 3).
@@ -53,6 +64,11 @@ def held_out_error(shape: str, seed: int, settings: dict) -> dict:
     rollout error on the training demonstrations (normalised; None if nothing was selected).
     """
     demos = load_lasa(shape)
+    if settings == DMP:
+        from cvf_ros.evaluation.baselines import DMPSystem, fit_dmp
+        errors = reproduce(DMPSystem(fit_dmp(demos[:4], np.zeros(2)).dmp),
+                           demos[4:]).trajectory_errors
+        return {'test_error': float(np.mean(errors)), 'kernel': 'dmp', 'rollout_score': None}
     field = ContractingVectorField(seed=seed, **settings).fit(demos[:4])
     errors = reproduce(FieldSystem(field), demos[4:]).trajectory_errors
     selection = field.fit_report_.get('selection') or {}

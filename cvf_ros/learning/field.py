@@ -39,10 +39,11 @@ DEFAULT_GOAL_PULL = 2.0     # the field's own pull towards the goal, 1 / time_sc
 
 class ContractingVectorField:
     """
-    A vector field ``x' = f(x)`` learned from demonstrations.
+    A vector field ``x' = f(x) = s(x) g(x)`` learned from demonstrations.
 
-    It vanishes at the goal and is contracting (symmetric Jacobian <= -tau I) at the
-    constraint points.
+    The path field ``g`` vanishes at the goal and is contracting (symmetric Jacobian
+    <= -tau I) at the constraint points; the speed profile ``s > 0`` (``speed_profile``)
+    sets the speed along g's paths without changing them.
 
     Parameters
     ----------
@@ -65,11 +66,8 @@ class ContractingVectorField:
     tube_radius
         move every second fitted sample among the contraction points by up to this
         distance (units of the RMS distance to the goal), so that contraction is imposed on a
-        tube around the fitted curve, not only on it; 0 = at the samples. Default 0.05
-        (half the smallest bandwidth), chosen among 0-0.2 on the benchmark's four LASA shapes
-        (README). Fitted to the average, LASA test error over seeds 0-7: tube 0
-        Angle 3.2-11.8 mm, CShape 7.5-34.9; tube 0.05 2.9-3.3 and 7.8-10.1; medians on
-        GShape and JShape_2 5.7-6.0 and 5.1-5.3 for tubes 0 to 0.1 (README).
+        tube around the fitted curve, not only on it; 0 = at the samples. Default 0.05,
+        half the smallest bandwidth of the selection (docs/learning.md).
     seed
         seed of the random features and of the contraction point sample (an integer >= 0);
         None draws a new one per fit, kept as ``seed_`` (and in the model file) so that a fit
@@ -77,11 +75,11 @@ class ContractingVectorField:
     slack_penalty
         weight of the mean LMI slack; <= 0 makes the LMIs hard constraints.
     solver
-        'auto' (default: SCS for n <= 2, Clarabel above; ``cone_program.resolve_solver``),
-        'scs' (SCS called directly, the paper's solver), 'clarabel' (Clarabel called
-        directly: an interior-point method whose LMIs hold to ~1e-7 where SCS at 1e-4 can
-        miss them by more than its tolerance) or 'cvxpy-scs' (the same program through
-        cvxpy).
+        'auto' (default: by the dimension, ``cone_program.resolve_solver``), 'scs' (SCS
+        called directly, the paper's solver), 'ipm' (the interior-point method written for
+        this program: every LMI with its slack holds exactly), 'clarabel' (Clarabel called
+        directly) or 'cvxpy-scs' (the same program through cvxpy). docs/speed.md compares
+        them.
     solver_eps
         the solver's absolute and relative tolerance.
     max_iters
@@ -97,12 +95,8 @@ class ContractingVectorField:
         samples (the paper's protocol): 'auto' (default) = when every demonstration stays
         within ``AVERAGE_SPREAD`` (RMS, in units of the RMS distance to the goal) of the
         average, True, or False. The individual demonstrations then validate the settings
-        (data the fit never saw). With the contraction tube (``tube_radius``) the average
-        is the better default on LASA (seeds 0-7, median test error: Angle 3.1 mm against
-        3.65 on all samples, CShape 8.7 / 10.15, GShape 5.8 / 8.0, JShape_2 5.1 / 6.2; the
-        26 other shapes: median 4.79 / 5.50; README). Without the tube it is a lottery of
-        the random feature draw: off the one averaged curve nothing constrains the field
-        (Angle 3.2-11.8 mm, CShape 7.5-34.9 over 8 seeds).
+        (data the fit never saw). Off the one averaged curve only the contraction tube
+        (``tube_radius``) constrains the field, so the two go together (docs/learning.md).
     speed_profile
         learn the speed along the path apart from the path (``speed_profile.py``): the
         contracting path field ``g`` is fitted to the demonstrations retimed so that their
@@ -290,7 +284,6 @@ class ContractingVectorField:
         self.theta_ = fit['theta']
         self.goal_pull_ = pull
         self.speed_profile_ = profile
-        self._warm = fit['result'].warm
         self.fit_report_ = fit['report']
         self._compile()
         self._say('certifying the region where the field is kept as learned')

@@ -94,20 +94,6 @@ class NormalisedData:
                    velocities * (time_scale / length_scale), slices, times, goal,
                    length_scale, time_scale)
 
-    def subset(self, keep) -> 'NormalisedData':
-        """Return the same normalisation restricted to the demonstrations indexed by ``keep``."""
-        slices, start = [], 0
-        pos, vel = [], []
-        for i in keep:
-            s = self.demo_slices[i]
-            pos.append(self.positions[s])
-            vel.append(self.velocities[s])
-            slices.append(slice(start, start + s.stop - s.start))
-            start += s.stop - s.start
-        return NormalisedData(np.vstack(pos), np.vstack(vel), slices,
-                              [self.times[i] for i in keep], self.goal, self.length_scale,
-                              self.time_scale)
-
     def averaged(self, demos) -> 'NormalisedData':
         """
         Return the phase-aligned average of ``demos`` (those these data hold), same scales.
@@ -157,7 +143,7 @@ class NormalisedData:
 
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
                    regularization, tau, seed, slack_penalty=10.0, solver='auto', eps=1e-4,
-                   max_iters=20000, warm=None, pull=0.0) -> dict:
+                   max_iters=20000, pull=0.0) -> dict:
     """
     One fit with fixed settings in normalised coordinates.
 
@@ -196,7 +182,7 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     problem = ContractionProblem(quadratic, linear, sym_q, float(tau) - float(pull),
                                  float(slack_penalty),
                                  factors)
-    result = solve(problem, solver, eps=eps, max_iters=max_iters, warm=warm)
+    result = solve(problem, solver, eps=eps, max_iters=max_iters)
     theta = basis @ result.q
     # Relative RMS velocity error from the normal equations: no (N, n, p) design tensor.
     fit_error = float(np.sqrt(max(theta @ G @ theta - 2 * h @ theta + yy, 0.0) / speed2))
