@@ -8,7 +8,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
     cvf benchmark --pick-place [--shapes lift,swerve,pause] [--json OUT]
-    cvf benchmark --protocols [--set defaults|tube|learning] [--shapes S1,S2] [--seeds 0,1]
+    cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
 
@@ -205,7 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument('--set', default='defaults',
                        help='protocols for --protocols: the defaults against other kernels, '
                             'all samples and the DMP (defaults), the contraction tube variants '
-                            '(tube), or the speed profile and goal pull ablation (learning)')
+                            '(tube), the speed profile and goal pull ablation (learning), or '
+                            'the default beside the DMP alone (dmp)')
     bench.add_argument('--jobs', type=int, default=1,
                        help='processes for --protocols (default 1; the rows are the same; each '
                             'inherits the one BLAS thread)')

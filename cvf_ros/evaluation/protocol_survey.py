@@ -44,7 +44,10 @@ TUBE_PROTOCOLS = {
     'all samples, no tube': {'average': False, 'tube_radius': 0.0},
     'all samples, tube 0.05': {'average': False},
 }
-PROTOCOL_SETS = {'defaults': PROTOCOLS, 'tube': TUBE_PROTOCOLS, 'learning': LEARNING_PROTOCOLS}
+# The default beside the DMP alone: the cheapest survey over many seeds.
+DMP_PROTOCOLS = {'default': {}, 'DMP baseline': DMP}
+PROTOCOL_SETS = {'defaults': PROTOCOLS, 'tube': TUBE_PROTOCOLS, 'learning': LEARNING_PROTOCOLS,
+                 'dmp': DMP_PROTOCOLS}
 # Derived from the two fixed-kernel protocols (same seed, so the same fits as the default's
 # candidates): the kernel with the lower rollout score, as selection chose before the
 # one-standard-error rule (selection.py, stage 3).
