@@ -7,6 +7,11 @@ was trained on other axes or in another frame, or does not give a finite velocit
 shape near its goal. An admitted model is an immutable :class:`AdmittedModel` swapped in by one
 reference assignment, so a reader never sees a half-built one, and a refused model leaves the
 current one in use.
+
+With a key (``cvf_ros.learning.signing``), model bytes are also refused, before they are
+decoded, unless they are signed with that key and their model counter is newer than that of
+the model in use (:class:`UntrustedModel`): a forged model and a replayed old one are refused
+alike. The same model again (same signed content) is no change.
 """
 
 from dataclasses import dataclass
@@ -16,12 +21,26 @@ from typing import Optional, Sequence
 from cvf_ros.control.closed_loop import HybridLoop
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning import model_file
 from cvf_ros.learning.model_file import ModelFileError
+from cvf_ros.learning.signing import ModelKey, SignatureError, SignedModel, verify_model
 import numpy as np
 
 
 class AdmissionError(ValueError):
     """A model that may not command; the message says why."""
+
+
+class UntrustedModel(AdmissionError):
+    """A model not signed by the configured key, or older than the model in use (a replay)."""
+
+
+def check_signature(data: bytes, key: ModelKey) -> SignedModel:
+    """Verify model bytes against ``key``; raise UntrustedModel with the reason."""
+    try:
+        return verify_model(data, key)
+    except SignatureError as error:
+        raise UntrustedModel(str(error)) from None
 
 
 @dataclass(frozen=True)
@@ -133,39 +152,79 @@ class ModelSlot:
     :param dims: axis names commanded.
     :param frame_id: required frame ('' accepts any).
     :param closed_loop: build the globally convergent loop for each model.
+    :param key: model bytes must be signed with this key (None: no signature is checked).
     """
 
-    def __init__(self, dims: Sequence[str], frame_id: str = '', closed_loop: bool = True):
+    def __init__(self, dims: Sequence[str], frame_id: str = '', closed_loop: bool = True,
+                 key: Optional[ModelKey] = None):
         self.dims = list(dims)
         self.frame_id = frame_id
         self.closed_loop = closed_loop
+        self.key = key
         self.current: Optional[AdmittedModel] = None
+        self.signed: Optional[SignedModel] = None   # the signature of ``current``, with a key
         self.goal_override: Optional[np.ndarray] = None
         self._lock = threading.Lock()
 
     def _keeping(self) -> str:
         return 'the current model' if self.current is not None else 'no model'
 
-    def install(self, field, source: str) -> AdmittedModel:
-        """Admit ``field`` (at the goal override, if any) and swap it in; raise if refused."""
+    def install(self, field, source: str, signed: Optional[SignedModel] = None) -> AdmittedModel:
+        """
+        Admit ``field`` (at the goal override, if any) and swap it in; raise if refused.
+
+        :param signed: its verified signature (with a key: refused unless newer than the one
+            in use). A field object handed in directly is trusted as the caller's own.
+        """
         with self._lock:
+            if signed is not None:
+                self._check_newer(signed)
             model = admit(field, self.dims, self.frame_id, self.goal_override,
                           self.closed_loop, source)
             self.current = model   # the one assignment a reader can observe
+            self.signed = signed
         return model
 
-    def install_bytes(self, data: bytes, source: str) -> AdmittedModel:
-        """Decode model-file bytes and :meth:`install` them; raise ValueError with the reason."""
-        return self.install(field_from_bytes(data), source)
+    def _check_newer(self, signed: SignedModel) -> None:
+        running = self.signed
+        if running is None or self.current is None or signed.counter > running.counter:
+            return
+        if signed.counter == running.counter and signed.digest != running.digest:
+            raise UntrustedModel(f'its model counter {signed.counter} is that of the model in '
+                                 'use but its content differs')
+        raise UntrustedModel(f'its model counter {signed.counter} is not newer than '
+                             f'{running.counter} of the model in use (a replayed old model)')
+
+    def is_current(self, signed: SignedModel) -> bool:
+        """Whether ``signed`` is the model already in use (the same signed content)."""
+        running = self.signed
+        return running is not None and self.current is not None and running == signed
+
+    def install_bytes(self, data: bytes, source: str) -> Optional[AdmittedModel]:
+        """
+        Verify (with a key), decode and :meth:`install` model-file bytes.
+
+        :returns: the model now in use, or None when these bytes are the model already in use.
+        :raises ValueError: the reason (UntrustedModel for a signature or counter refusal).
+        """
+        if self.key is None:
+            return self.install(field_from_bytes(data), source)
+        signed = check_signature(data, self.key)
+        if self.is_current(signed):
+            return None
+        with self._lock:
+            self._check_newer(signed)   # refused before decoding; checked again when swapping
+        return self.install(field_from_bytes(data), source, signed)
 
     def load(self, path: str):
         """Load the model file at ``path`` and swap it in; return (ok, message)."""
         try:
-            field = ContractingVectorField.load(path)
-            self.install(field, f'from {path}')
+            model = self.install_bytes(model_file.read(path), f'from {path}')
         except Exception as error:   # ModelFileError, AdmissionError, anything from a bad file
             return False, f'cannot use model {path}: {error}; keeping {self._keeping()}'
-        return True, f'model loaded from {path}: {summary(field)}'
+        if model is None:
+            return True, f'model {path} is the one in use'
+        return True, f'model loaded from {path}: {summary(model.base)}'
 
     def move_goal(self, goal: np.ndarray) -> Optional[AdmittedModel]:
         """

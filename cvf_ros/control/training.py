@@ -6,6 +6,11 @@ never raises out of :meth:`ModelTrainer.retrain` (the answer says what failed an
 model stays), and writes ``model_path`` so that a kill at any moment leaves the old file or the
 new one, never a part (temporary files of an interrupted write are removed by
 :meth:`ModelTrainer.remove_stale_temporaries`).
+
+With a signing key, every model it saves and publishes is signed with a model counter that only
+grows (kept in ``<model_path>.counter``, written before the model, so a model once published is
+never outnumbered by a later one after a restart), and a saved model is taken back after a
+restart only if its signature verifies.
 """
 
 from dataclasses import dataclass
@@ -17,7 +22,10 @@ from typing import Callable, List, Optional, Sequence
 from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, one_line
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning import model_file
 from cvf_ros.learning.model_file import write_atomically
+from cvf_ros.learning.signing import (counter_path, ModelCounter, ModelKey, sign_model,
+                                      verify_model)
 
 # Rejection reasons listed in full in a retrain answer; the rest are only counted.
 MAX_REASONS_IN_ANSWER = 20
@@ -57,16 +65,20 @@ class ModelTrainer:
         the temporary file and before it replaces ``model_path`` (lets a test kill the process
         mid-write); 0 in normal use.
     :param progress: called with progress messages of the fit.
+    :param key: sign every model with this (private) key; None: models are not signed.
     """
 
     def __init__(self, buffer: DemonstrationBuffer, model_path: str = '',
-                 write_delay: float = 0.0, progress: Optional[Callable[[str], None]] = None):
+                 write_delay: float = 0.0, progress: Optional[Callable[[str], None]] = None,
+                 key: Optional[ModelKey] = None):
         self.buffer = buffer
         self.model_path = model_path
         self.write_delay = float(write_delay)
         self.field: Optional[ContractingVectorField] = None   # the last good model
         self._progress = progress or (lambda message: None)
         self._busy = threading.Lock()
+        self.key = key
+        self.counter = ModelCounter(counter_path(model_path)) if key is not None else None
 
     def load_saved(self) -> Optional[bytes]:
         """
@@ -77,8 +89,15 @@ class ModelTrainer:
         """
         if not self.model_path or not os.path.exists(self.model_path):
             return None
-        self.field = ContractingVectorField.load(self.model_path)
-        return self.field.to_bytes()
+        if self.key is None:
+            self.field = ContractingVectorField.load(self.model_path)
+            return self.field.to_bytes()
+        data = model_file.read(self.model_path)
+        signed = verify_model(data, self.key)    # published as signed, byte for byte
+        field = ContractingVectorField.from_bytes(data)
+        self.counter.observe(signed.counter)
+        self.field = field
+        return data
 
     def remove_stale_temporaries(self) -> List[str]:
         """Delete temporary files left by a killed model write (never ``model_path``)."""
@@ -132,6 +151,16 @@ class ModelTrainer:
         field.annotations['dims'] = list(self.buffer.dims)
         field.annotations['frame_id'] = snapshot.frame_id
         data = field.to_bytes()
+        signed = ''
+        if self.key is not None:
+            try:
+                counter = self.counter.next()   # persisted before any model carries it
+            except OSError as error:
+                return RetrainResult(False, one_line(
+                    f'fitted, but cannot write the model counter {self.counter.path}: {error}; '
+                    f'{kept}'))
+            data = sign_model(data, self.key, counter)
+            signed = f', signed (model counter {counter})'
         saved = ''
         if self.model_path:
             try:
@@ -144,7 +173,7 @@ class ModelTrainer:
         elapsed = time.monotonic() - started
         return RetrainResult(True, one_line(
             f'{field.summary()}; fitted in {elapsed:.2f} s{saved}, published {len(data)} bytes '
-            f'on model{notes}'), data)
+            f'on model{signed}{notes}'), data)
 
     def _before_replace(self) -> None:
         if self.write_delay > 0.0:

@@ -8,8 +8,14 @@ code when loaded. Layout (format version 1):
 - ``metadata``: a 0-d unicode array holding a JSON object (training settings, the fit report,
   the normalisation and free-form annotations such as ``dims`` and ``frame_id``);
 - one array per learned quantity, listed with its expected dimensions in ``ARRAYS``, and the
-  certified convergence region in ``OPTIONAL_ARRAYS``.
+  certified convergence region in ``OPTIONAL_ARRAYS``;
+- in a signed file (see ``cvf_ros.learning.signing``) also ``model_counter`` (int64 scalar,
+  grows with every model its signer makes) and ``signature`` (a 0-d unicode array naming the
+  algorithm, the key and the signature of every other member). Readers that do not check
+  signatures ignore both, so a signed file loads anywhere an unsigned one does.
 """
+
+import hashlib
 
 import io
 import json
@@ -17,6 +23,7 @@ import os
 import tempfile
 import tokenize
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -47,8 +54,96 @@ OPTIONAL_ARRAYS = {
 }
 
 
+# The members a signature adds (zip member names, as numpy.savez writes them).
+COUNTER_MEMBER = 'model_counter.npy'
+SIGNATURE_MEMBER = 'signature.npy'
+SIGNED_CONTENT_TAG = b'cvf_ros model file, signed content v1\0'
+
+
 class ModelFileError(ValueError):
     """A model file or blob that cannot be used: corrupt, truncated, or of another version."""
+
+
+def read_members(data: bytes) -> dict:
+    """
+    Return the zip members of model-file bytes, name -> bytes, in archive order.
+
+    Refused (ModelFileError) before anything is decompressed when the members would expand to
+    more than MAX_EXPANDED_BYTES, and when a name occurs twice (a reader could then see another
+    member than the one a signature covered).
+    """
+    data = _as_bytes(data)
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            infos = archive.infolist()
+            _check_expanded(infos)
+            names = [info.filename for info in infos]
+            if len(set(names)) != len(names):
+                raise ModelFileError('model data holds a member name twice: refused')
+            return {info.filename: archive.read(info) for info in infos}
+    except ModelFileError:
+        raise
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, RuntimeError,
+            NotImplementedError, zlib.error) as error:   # (RuntimeError: an encrypted member)
+        raise ModelFileError(f'corrupt or truncated model data: {error}') from None
+
+
+def signed_content(members: dict) -> bytes:
+    """
+    The bytes a signature covers: a tag, then per member (sorted by name, the signature left out)
+    its name and the SHA-256 of its bytes.
+
+    Independent of how the zip is laid out, so re-packing a file keeps its signature valid, and
+    every member (arrays, metadata, counter, and any member a later version adds) is covered.
+    """
+    parts = [SIGNED_CONTENT_TAG]
+    for name in sorted(members):
+        if name == SIGNATURE_MEMBER:
+            continue
+        encoded = name.encode('utf-8')
+        parts += [len(encoded).to_bytes(4, 'big'), encoded,
+                  hashlib.sha256(members[name]).digest()]
+    return b''.join(parts)
+
+
+def npy_bytes(value) -> bytes:
+    """The bytes of ``value`` as a ``.npy`` member (what numpy.savez writes)."""
+    buffer = io.BytesIO()
+    np.lib.format.write_array(buffer, np.asanyarray(value), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def read_npy(member: bytes):
+    """Parse one ``.npy`` member (no pickles); ModelFileError if it is not one."""
+    try:
+        return np.lib.format.read_array(io.BytesIO(member), allow_pickle=False)
+    except (ValueError, OSError, EOFError, SyntaxError, tokenize.TokenError) as error:
+        raise ModelFileError(f'corrupt model member: {error}') from None
+
+
+def with_members(members: dict, extra: dict) -> bytes:
+    """Model-file bytes holding ``members`` then ``extra`` (name -> bytes), uncompressed."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, 'w', zipfile.ZIP_STORED) as archive:
+        for name, value in list(members.items()) + list(extra.items()):
+            archive.writestr(name, value)
+    return buffer.getvalue()
+
+
+def _as_bytes(data) -> bytes:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ModelFileError(f'model data must be bytes, got {type(data).__name__}')
+    data = bytes(data)
+    if not data:
+        raise ModelFileError('model data is empty')
+    return data
+
+
+def _check_expanded(infos) -> None:
+    expanded = sum(info.file_size for info in infos)
+    if expanded > MAX_EXPANDED_BYTES:
+        raise ModelFileError(f'model data would expand to {expanded} bytes, more than the '
+                             f'{MAX_EXPANDED_BYTES} a model file may hold: refused')
 
 
 def encode(arrays: dict, metadata: dict) -> bytes:
@@ -64,19 +159,13 @@ def encode(arrays: dict, metadata: dict) -> bytes:
 
 def decode(data: bytes) -> tuple:
     """Parse model-file bytes into ``(arrays, metadata)``; raise ModelFileError if unusable."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise ModelFileError(f'model data must be bytes, got {type(data).__name__}')
-    data = bytes(data)
-    if not data:
-        raise ModelFileError('model data is empty')
+    data = _as_bytes(data)
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as members:
-            expanded = sum(info.file_size for info in members.infolist())
+            infos = members.infolist()
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as error:
         raise ModelFileError(f'corrupt or truncated model data: {error}') from None
-    if expanded > MAX_EXPANDED_BYTES:
-        raise ModelFileError(f'model data would expand to {expanded} bytes, more than the '
-                             f'{MAX_EXPANDED_BYTES} a model file may hold: refused')
+    _check_expanded(infos)
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as archive:
             names = set(archive.files)
