@@ -37,3 +37,10 @@ cvf_policy:
     prediction_horizon: 10.0
     # Integration steps of the ~/predicted_path rollout (2 to 2000).
     prediction_steps: 100
+    # Ed25519 key (PEM: the public key, or the private one) every model must be signed with,
+    # with a model counter newer than that of the model in use; '' = models are not checked:
+    # anyone who can publish on model commands the robot. Read-only. See docs/security.md.
+    model_key_file: ''
+    # Model messages larger than this (bytes, serialized) are refused before they are
+    # decoded; the default fits the largest model the trainer is sized for (n = 32, D = 300).
+    max_model_bytes: 5829880

@@ -56,3 +56,10 @@ cvf_trainer:
     # Added to the nice value of every trainer thread at start-up (0-19), so fits yield the CPU
     # to a control loop on the same machine; 0 = unchanged. Read-only.
     niceness: 10
+    # Ed25519 private key (PEM, chmod 600) that every model saved and published is signed
+    # with, with a model counter kept in <model_path>.counter; '' = models are not signed.
+    # Read-only. See docs/security.md.
+    model_key_file: ''
+    # A Path on demonstrations with more poses is rejected, with the reason, before it is
+    # deserialized (100000: 100 s at 1 kHz).
+    max_demonstration_poses: 100000

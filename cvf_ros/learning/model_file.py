@@ -130,6 +130,30 @@ def with_members(members: dict, extra: dict) -> bytes:
     return buffer.getvalue()
 
 
+def largest_model_bytes(n_dims: int, n_features: int, region_balls: int = 20000,
+                        speed_centres: int = 600, equilibria: int = 16,
+                        metadata_bytes: int = 64 * 1024) -> int:
+    """
+    An upper bound on the size of a signed model file, bytes (for a message size limit).
+
+    :param n_dims: n, the field's dimensions.
+    :param n_features: D, its random features (a gaussian_separable field has D n parameters).
+    :param region_balls: K, balls of the certified region (about 300 per demonstration of a
+        few hundred samples measured; 20000 leaves room for long demonstrations).
+    :param speed_centres: M, samples of the speed profile (``speed_profile.MAX_CENTRES``).
+    :param equilibria: equilibria found besides the goal.
+    :param metadata_bytes: the JSON metadata (settings and fit report: a few KB).
+    """
+    n, D = int(n_dims), int(n_features)
+    floats = (D * n + D + D * n + n + equilibria * n              # omega, phase, theta, goal, eq.
+              + region_balls * (n + 2) + 2                        # region
+              + speed_centres * (n + 1) + 1)                      # speed profile
+    members = len(ARRAYS) + len(OPTIONAL_ARRAYS) + 4
+    per_member = 128 + 2 * (46 + 32)     # .npy header, zip local and central entries
+    signature = 1024
+    return 8 * floats + members * per_member + metadata_bytes + signature
+
+
 def _as_bytes(data) -> bytes:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ModelFileError(f'model data must be bytes, got {type(data).__name__}')

@@ -12,7 +12,10 @@ pose is older than ``pose_timeout``, the pose is within ``goal_tolerance`` of th
 ``~/enable`` was called with false. Poses and goals with non-finite values, a zero-norm
 quaternion or (with ``frame_id`` set) another frame are ignored with a throttled warning; a
 model that is corrupt, truncated, of another format version, dims or frame is refused with the
-reason logged, and the previous model keeps running.
+reason logged, and the previous model keeps running. With ``model_key_file`` set, a model is
+also refused, with one warning naming its publisher, unless it is signed with that key and its
+model counter is newer than that of the model in use (``cvf_ros.learning.signing``); model
+messages larger than ``max_model_bytes`` are refused before they are deserialized.
 
 A model comes from ``model_path`` at start-up and on ``~/reload``, or as bytes on the
 transient-local ``model`` topic; each is built and checked completely, then swapped in with one
@@ -38,7 +41,7 @@ import sys
 import threading
 import time
 
-from cvf_ros.control.admission import ModelSlot, summary
+from cvf_ros.control.admission import ModelSlot, summary, UntrustedModel
 from cvf_ros.control.policy import Limits, PolicyController
 from cvf_ros.data.axes import dims_rejection
 from cvf_ros.nodes.conversions import (check_dims, pose_to_position, pose_to_vector,
@@ -46,9 +49,12 @@ from cvf_ros.nodes.conversions import (check_dims, pose_to_position, pose_to_vec
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import (event_executor_or_default, guarded, model_qos, pose_qos,
                                    run)
+from cvf_ros.nodes.trust import (DEFAULT_MAX_MODEL_BYTES, key_or_exit, MODEL_MESSAGE_FRAMING,
+                                 publishers_of, RefusalLog)
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import SetBool, Trigger
 
@@ -83,6 +89,14 @@ PARAMETERS = (
          positive=True),
     Spec('prediction_steps', 100, 'Integration steps of the ~/predicted_path rollout.',
          minimum=2, maximum=2000),
+    Spec('model_key_file', '', 'Ed25519 key (PEM; the public key, or the private one) that '
+         'every model must be signed with, from the model topic, model_path and ~/reload, '
+         'with a model counter newer than that of the model in use; empty: models are not '
+         'checked (anyone who can publish on model commands the robot).', read_only=True),
+    Spec('max_model_bytes', DEFAULT_MAX_MODEL_BYTES, 'Model messages larger than this '
+         '(bytes, serialized) are refused before they are decoded; the default fits the '
+         'largest model the trainer is sized for (32 dimensions, 300 features).',
+         minimum=1024),
 )
 
 # Periods missed in a stall of up to this many seconds are made up (published back to back, each
@@ -113,7 +127,9 @@ class PolicyNode(Node):
         # (position (3,), frame_id, monotonic receipt time); replaced, never mutated.
         self._pose = None
         self._models = ModelSlot(self._dims, self.params['frame_id'],
-                                 self.params['global_convergence'])
+                                 self.params['global_convergence'],
+                                 key=key_or_exit(self, self.params['model_key_file']))
+        self._refusals = RefusalLog(self.get_logger().warn)
         self._controller = PolicyController(
             self._models, self._make_limits(),
             report=lambda message: self.get_logger().error(message, throttle_duration_sec=2.0))
@@ -127,7 +143,11 @@ class PolicyNode(Node):
         # Sensor-data QoS (best effort) with depth 1: under a flood the executor takes the
         # newest pose instead of working through a backlog of stale ones.
         self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose), pose_qos(1))
-        self.create_subscription(UInt8MultiArray, 'model', guarded(self._on_model), model_qos())
+        # Serialized (raw): an oversize message is refused from its length, before it is
+        # deserialized or decoded.
+        self._model_sub = self.create_subscription(UInt8MultiArray, 'model',
+                                                   guarded(self._on_model), model_qos(),
+                                                   raw=True)
         self.create_subscription(PoseStamped, 'goal', guarded(self._on_goal), 10)
         self.create_service(SetBool, '~/enable', guarded(self._on_enable))
         self.create_service(Trigger, '~/reload', guarded(self._on_reload))
@@ -223,14 +243,31 @@ class PolicyNode(Node):
             return
         self._pose = (position, msg.header.frame_id, time.monotonic())
 
-    def _on_model(self, msg: UInt8MultiArray) -> None:
+    def _on_model(self, raw: bytes) -> None:
+        keeping = 'the current one' if self._models.current else 'no model'
+        limit = self.params['max_model_bytes']
+        if len(raw) > limit + MODEL_MESSAGE_FRAMING:
+            self._refusals.refuse('oversize', lambda: (
+                f'refused a model message of {len(raw)} bytes from '
+                f'{publishers_of(self, self._model_sub.topic_name)}: larger than '
+                f'max_model_bytes {limit}; keeping {keeping}'))
+            return
         try:
-            model = self._models.install_bytes(msg.data, f'from the model topic '
-                                               f'({len(msg.data)} bytes)')
+            data = bytes(deserialize_message(raw, UInt8MultiArray).data)
+            model = self._models.install_bytes(data, f'from the model topic '
+                                               f'({len(data)} bytes)')
+        except UntrustedModel as error:
+            self._refusals.refuse('untrusted ' + _KIND.sub('', str(error)), lambda: (
+                f'refused untrusted model from the model topic, from '
+                f'{publishers_of(self, self._model_sub.topic_name)}: {error}; keeping '
+                f'{keeping}'))
+            return
         except Exception as error:  # ModelFileError, AdmissionError, anything from a bad file
             self.get_logger().error(f'rejected model from the model topic: {error}; keeping '
-                                    + ('the current one' if self._models.current
-                                       else 'no model'))
+                                    + keeping)
+            return
+        if model is None:
+            self.get_logger().info('the model from the model topic is the one in use')
             return
         self.get_logger().info(f'model {model.source} in use: {summary(model.base)}')
 

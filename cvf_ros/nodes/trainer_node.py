@@ -20,6 +20,10 @@ model is written atomically to ``model_path`` and its bytes are published on ``m
 reason (the solver's status for a failed solve) and the previous model stays saved and
 published. A kill -9 at any moment leaves ``model_path`` as the old or the new file, never a
 part of one (temporary files of an interrupted write are removed at start-up).
+
+With ``model_key_file`` (an Ed25519 private key) every model saved and published is signed,
+with a model counter that only grows (``cvf_ros.learning.signing``). A Path with more than
+``max_demonstration_poses`` poses is rejected from its first bytes, before it is deserialized.
 """
 
 import array
@@ -35,11 +39,13 @@ from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import path_to_arrays, pose_to_position, stamp_to_seconds
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import guarded, lower_priority, model_qos, pose_qos, run
+from cvf_ros.nodes.trust import DEFAULT_MAX_DEMONSTRATION_POSES, key_or_exit, path_pose_count
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -101,6 +107,12 @@ PARAMETERS = (
     Spec('niceness', 10, 'Added to the nice value of every trainer thread at start-up, so fits '
          'yield the CPU to a control loop on the same machine; 0 = unchanged.', minimum=0,
          maximum=19, read_only=True),
+    Spec('model_key_file', '', 'Ed25519 private key (PEM, readable by its owner only) that '
+         'every model saved and published is signed with, with a model counter kept in '
+         '<model_path>.counter; empty: models are not signed.', read_only=True),
+    Spec('max_demonstration_poses', DEFAULT_MAX_DEMONSTRATION_POSES, 'A demonstrations Path '
+         'with more poses is rejected (with the reason) before it is deserialized.',
+         minimum=3),
 )
 
 
@@ -118,13 +130,21 @@ class TrainerNode(Node):
         self._buffer = DemonstrationBuffer(self._dims, self.params['frame_id'], store,
                                            info=log.info, warn=log.warn)
         delay = os.environ.get(WRITE_DELAY_ENV, '')
+        key = key_or_exit(self, self.params['model_key_file'])
+        if key is not None and not key.can_sign:
+            log.fatal(f'invalid model_key_file: {key.path} is a public key; the trainer needs '
+                      'the private key to sign models')
+            raise SystemExit(2)
         self._trainer = ModelTrainer(self._buffer, self.params['model_path'],
-                                     write_delay=float(delay or 0.0), progress=log.info)
+                                     write_delay=float(delay or 0.0), progress=log.info,
+                                     key=key)
         if delay:
             log.warn(f'{WRITE_DELAY_ENV}={delay}: model writes are slowed (test)')
 
         self._model_pub = self.create_publisher(UInt8MultiArray, 'model', model_qos())
-        self.create_subscription(Path, 'demonstrations', guarded(self._on_path), 50)
+        # Serialized (raw): the pose count is read before a Path is deserialized.
+        self.create_subscription(Path, 'demonstrations', guarded(self._on_raw_path), 50,
+                                 raw=True)
         # Best effort (matches any pose publisher) but a deep queue: a recording keeps every
         # pose through a stall of this niced process (with depth 5 a loaded test run kept 49 of
         # 54 poses sent at 20 Hz); 1000 is 1 s at 1 kHz.
@@ -178,6 +198,21 @@ class TrainerNode(Node):
             self.get_logger().error(f'retrain on start: {message}')
 
     # -- demonstrations ------------------------------------------------------------------------
+
+    def _on_raw_path(self, raw: bytes) -> None:
+        limit = self.params['max_demonstration_poses']
+        try:
+            count = path_pose_count(raw)
+        except ValueError as error:
+            problem = str(error)
+        else:
+            problem = (f'{count} poses, more than max_demonstration_poses {limit}'
+                       if count > limit else None)
+        if problem is not None:
+            self._buffer.reject(f'demonstrations[{self._received}]', problem)
+            self._received += 1
+            return
+        self._on_path(deserialize_message(raw, Path))
 
     def _on_path(self, msg: Path) -> None:
         name = f'demonstrations[{self._received}]'
