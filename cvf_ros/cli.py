@@ -12,6 +12,9 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
                   [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
 
+``--key KEY`` (train, plot): an Ed25519 key (docs/security.md); train signs the model with it,
+plot refuses a model that is not signed with it.
+
 Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input.
 """
 
@@ -94,7 +97,12 @@ def cmd_train(args) -> int:
     field.fit(demos)
     if getattr(args, 'bag', None):
         field.annotations['dims'] = _csv(args.dims)
-    field.save(args.out)
+    if args.key:
+        from cvf_ros.learning.signing import ModelKey, write_signed
+        counter = write_signed(args.out, field.to_bytes(), ModelKey(args.key))
+        _say(f'[cvf] signed with {args.key} (model counter {counter})')
+    else:
+        field.save(args.out)
     _say(f'[cvf] saved {args.out} in {time.perf_counter() - start:.2f} s')
     print(field.summary())
     return 0
@@ -165,7 +173,9 @@ def cmd_plot(args) -> int:
     from cvf_ros.evaluation.plotting import plot_field
     from cvf_ros.learning.field import ContractingVectorField
 
-    field = ContractingVectorField.load(args.model)
+    from cvf_ros.learning.signing import load_key, read_verified
+
+    field = ContractingVectorField.from_bytes(read_verified(args.model, load_key(args.key)))
     demos = _load_demos(args) if (args.lasa or args.bag) else []
     if not demos:
         raise ValueError('cvf plot needs the demonstrations: --lasa SHAPE or --bag BAG --topic T')
@@ -185,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument('--topic', help='bag topic: nav_msgs/Path or geometry_msgs/PoseStamped')
     train.add_argument('--dims', default='x,y,z', help='position axes from the bag (x,y,z)')
     train.add_argument('--out', required=True, help='model file to write')
+    train.add_argument('--key', default='', help='Ed25519 private key: sign the model')
     _add_settings(train)
     train.set_defaults(func=cmd_train)
 
@@ -218,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument('--topic')
     plot.add_argument('--dims', default='x,y')
     plot.add_argument('--out', required=True)
+    plot.add_argument('--key', default='', help='Ed25519 key the model must be signed with')
     plot.set_defaults(func=cmd_plot)
     return parser
 

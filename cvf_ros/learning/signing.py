@@ -229,3 +229,18 @@ class ModelCounter:
 def counter_path(model_path: str) -> str:
     """Where a trainer writing ``model_path`` keeps its model counter ('' for no file)."""
     return model_path + '.counter' if model_path else ''
+
+
+def write_signed(path: str, data: bytes, key: ModelKey) -> int:
+    """Sign model bytes with the next counter kept beside ``path``, write them; return it."""
+    counter = ModelCounter(counter_path(path)).next()
+    model_file.write_atomically(path, sign_model(data, key, counter))
+    return counter
+
+
+def read_verified(path: str, key: Optional[ModelKey]) -> bytes:
+    """The bytes of the model file at ``path``; SignatureError unless signed with ``key``."""
+    data = model_file.read(path)
+    if key is not None:
+        verify_model(data, key)
+    return data

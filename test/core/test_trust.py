@@ -195,3 +195,22 @@ def test_retrain_signs_with_a_growing_counter_that_survives_a_restart(tmp_path, 
     # A saved file that is not signed by the key is not re-published.
     with pytest.raises(SignatureError):
         ModelTrainer(buffer, str(tmp_path / 'plain.npz'), key=key).load_saved()
+
+
+def test_cvf_train_signs_and_cvf_plot_checks_with_key(tmp_path, keys, capsys):
+    from cvf_ros.cli import main
+    out = str(tmp_path / 'angle.npz')
+    common = ['--lasa', 'Angle', '--demos', '0,1', '--n-features', '40',
+              '--n-contraction-points', '40']
+    assert main(['train'] + common + ['--out', out, '--key', keys[0]]) == 0
+    with open(out, 'rb') as handle:
+        first = verify_model(handle.read(), ModelKey(keys[1])).counter
+    assert main(['train'] + common + ['--out', out, '--key', keys[0]]) == 0
+    with open(out, 'rb') as handle:
+        assert verify_model(handle.read(), ModelKey(keys[1])).counter > first
+    figure = str(tmp_path / 'angle.png')
+    assert main(['plot', out, '--lasa', 'Angle', '--out', figure, '--key', keys[1]]) == 0
+    assert os.path.getsize(figure) > 0
+    capsys.readouterr()
+    assert main(['plot', out, '--lasa', 'Angle', '--out', figure, '--key', keys[3]]) == 2
+    assert 'signed with key' in capsys.readouterr().err

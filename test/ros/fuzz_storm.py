@@ -2,9 +2,14 @@
 A DDS fuzz storm: random and malformed poses, goals, paths and model blobs, from its own process.
 
 Run by test_ros_fuzz_storm.py as a separate process (so the test's cmd_vel reader is not slowed
-by it): ``python fuzz_storm.py SEED N_POSES N_GOALS N_PATHS N_MODELS MODEL_FILE``. It waits
-until the nodes have subscribed, publishes everything in bursts, and prints one JSON line with
-the counts sent.
+by it): ``python fuzz_storm.py SEED N_POSES N_GOALS N_PATHS N_MODELS MODEL_FILE [OLD_MODEL_FILE
+STRANGER_KEY OVERSIZE_BYTES]``. It waits until the nodes have subscribed, publishes everything
+in bursts, and prints one JSON line with the counts sent.
+
+With the last three arguments, half the model messages are forgeries of a signed MODEL_FILE:
+valid model files without a signature, signed with STRANGER_KEY, with a member changed after
+signing, replays of OLD_MODEL_FILE (validly signed, older, another goal), and messages of
+OVERSIZE_BYTES and more.
 """
 
 import array
@@ -13,6 +18,8 @@ import sys
 import time
 
 from builtin_interfaces.msg import Time
+from cvf_ros.learning import model_file
+from cvf_ros.learning.signing import ModelKey, sign_model
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -29,9 +36,15 @@ BURST = 200
 class Fuzzer:
     """Makes malformed messages from one seeded generator."""
 
-    def __init__(self, seed: int, model: bytes):
+    def __init__(self, seed: int, model: bytes, old_model: bytes = b'', stranger=None,
+                 oversize: int = 0):
         self.rng = np.random.default_rng(seed)
         self.model = model
+        self.old_model = old_model
+        self.stranger = stranger
+        self.oversize = oversize
+        self.forged = {'unsigned': 0, 'stranger': 0, 'tampered': 0, 'replayed': 0,
+                       'oversize': 0}
 
     def value(self) -> float:
         r = self.rng.random()
@@ -78,7 +91,35 @@ class Fuzzer:
             msg.poses.append(pose)
         return msg
 
+    def forgery(self) -> bytes:
+        """A well-formed model file that a policy with the key must refuse, or an oversize one."""
+        kind = list(self.forged)[int(self.rng.integers(0, len(self.forged)))]
+        self.forged[kind] += 1
+        members = model_file.read_members(self.model)
+        if kind == 'unsigned':
+            members.pop(model_file.SIGNATURE_MEMBER)
+            members.pop(model_file.COUNTER_MEMBER)
+            return model_file.with_members(members, {})
+        if kind == 'stranger':
+            counter = int(self.rng.integers(0, 2 ** 62))
+            return sign_model(self.old_model if self.rng.random() < 0.5 else self.model,
+                              self.stranger, counter)
+        if kind == 'tampered':
+            name = str(self.rng.choice(['goal.npy', 'theta.npy', model_file.COUNTER_MEMBER]))
+            value = model_file.read_npy(members[name])
+            if name == model_file.COUNTER_MEMBER:
+                value = np.int64(int(value) + int(self.rng.integers(1, 2 ** 40)))
+            else:
+                value = value + self.rng.normal(0.0, 0.05, value.shape)
+            members[name] = model_file.npy_bytes(value)
+            return model_file.with_members(members, {})
+        if kind == 'replayed':
+            return self.old_model
+        return self.model + self.rng.bytes(self.oversize + int(self.rng.integers(0, 10000)))
+
     def model_blob(self) -> bytes:
+        if self.stranger is not None and self.rng.random() < 0.5:
+            return self.forgery()
         blob = bytearray(self.model)
         kind = self.rng.integers(0, 6)
         if kind == 0:
@@ -107,7 +148,13 @@ def wait_for_subscribers(publishers, deadline: float) -> None:
 def main(argv) -> int:
     seed, n_poses, n_goals, n_paths, n_models = (int(v) for v in argv[1:6])
     with open(argv[6], 'rb') as handle:
-        fuzzer = Fuzzer(seed, handle.read())
+        model = handle.read()
+    if len(argv) > 7:
+        with open(argv[7], 'rb') as handle:
+            old_model = handle.read()
+        fuzzer = Fuzzer(seed, model, old_model, ModelKey(argv[8]), int(argv[9]))
+    else:
+        fuzzer = Fuzzer(seed, model)
     rclpy.init()
     node = rclpy.create_node('cvf_fuzzer')
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -139,7 +186,8 @@ def main(argv) -> int:
             time.sleep(0.01)   # bursts: give the readers time, as a real flood would not
     elapsed = time.monotonic() - started
     time.sleep(1.0)   # reliable samples still in flight
-    sent.update(total=sum(sent.values()), seconds=round(elapsed, 2), seed=seed)
+    sent.update(total=sum(sent.values()), seconds=round(elapsed, 2), seed=seed,
+                forged=fuzzer.forged)
     print(json.dumps(sent), flush=True)
     node.destroy_node()
     rclpy.try_shutdown()

@@ -6,6 +6,10 @@ policy and a trainer (each its own process). Afterwards both are alive, every tw
 published is finite and within the speed and acceleration limits, and a valid loop still works:
 the trainer learns from good demonstrations, the policy takes the new model and drives a
 simulated end effector to the goal.
+
+The policy and the trainer hold a model key, and half the storm's models are forgeries of the
+policy's signed model (no signature, another key, changed after signing, a replayed older model
+with another goal, oversize messages): the policy keeps its trusted model through all of them.
 """
 
 import json
@@ -13,7 +17,9 @@ import os
 import random
 import sys
 
+from cvf_ros.learning import model_file
 from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.signing import ModelKey, sign_model
 from cvf_ros.nodes.conversions import demonstration_to_path
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
@@ -21,6 +27,7 @@ import numpy as np
 import pytest
 from ros_harness import fit_test_field, synthetic_demonstrations
 from std_srvs.srv import Trigger
+from test_ros_trust import make_key
 
 pytestmark = pytest.mark.ros
 
@@ -29,6 +36,7 @@ RATE, MAX_SPEED, MAX_ACCEL = 500.0, 0.05, 0.5
 QUICK = {'kernel': 'curl_free', 'n_features': 100, 'bandwidth': 0.5, 'regularization': 1e-3,
          'n_contraction_points': 100, 'seed': 0}
 HERE = os.path.dirname(os.path.abspath(__file__))
+OVERSIZE = 200000    # the policy's max_model_bytes in the storm (bytes); the model is ~40 KB
 
 
 def stamp(msg):
@@ -37,14 +45,22 @@ def stamp(msg):
 
 def test_nodes_survive_a_fuzz_storm_and_the_loop_still_works(bed, tmp_path):
     field = fit_test_field(dims=['x', 'y'], frame_id='world')
+    private, public = make_key(tmp_path, 'trainer')
+    stranger, _ = make_key(tmp_path, 'stranger')
+    key = ModelKey(private)
     model_path = str(tmp_path / 'policy_model.npz')
-    field.save(model_path)
+    model_file.write_atomically(model_path, sign_model(field.to_bytes(), key, 2))
+    old_path = str(tmp_path / 'old_model.npz')     # signed, older, another goal
+    model_file.write_atomically(old_path, sign_model(
+        field.with_goal(field.goal_ + [0.05, -0.03]).to_bytes(), key, 1))
     trained_path = str(tmp_path / 'trained.npz')
     commands = bed.collect(TwistStamped, 'cmd_vel', keep=10 ** 7)
     policy = bed.start('policy_node', model_path=model_path, dims=['x', 'y'], rate_hz=RATE,
                        max_linear_speed=MAX_SPEED, max_linear_accel=MAX_ACCEL,
-                       pose_timeout=0.2, goal_tolerance=0.001)
-    trainer = bed.start('trainer_node', dims=['x', 'y'], model_path=trained_path, **QUICK)
+                       pose_timeout=0.2, goal_tolerance=0.001, model_key_file=public,
+                       max_model_bytes=OVERSIZE)
+    trainer = bed.start('trainer_node', dims=['x', 'y'], model_path=trained_path,
+                        model_key_file=private, **QUICK)
     bed.client(Trigger, '/cvf_trainer/retrain')
     bed.wait_for(lambda: len(commands) > 50, 30.0, 'cmd_vel before the storm')
     # Poses also go into a recording while the storm lasts.
@@ -53,7 +69,7 @@ def test_nodes_survive_a_fuzz_storm_and_the_loop_still_works(bed, tmp_path):
     seed = random.SystemRandom().randrange(2 ** 31)
     storm = bed.start('storm', argv=[sys.executable, os.path.join(HERE, 'fuzz_storm.py'),
                                      str(seed)] + [str(v) for v in COUNTS.values()]
-                      + [model_path])
+                      + [model_path, old_path, stranger, str(OVERSIZE)])
     bed.wait_for(lambda: storm.proc.poll() is not None, 240.0, 'the storm to end')
     assert storm.proc.returncode == 0, storm.output()
     sent = json.loads(storm.output().strip().splitlines()[-1])
@@ -85,6 +101,13 @@ def test_nodes_survive_a_fuzz_storm_and_the_loop_still_works(bed, tmp_path):
     print('retrain after the storm:', answer.message[:300])
     assert 'rejected' in answer.message
     assert 'rejected model from the model topic' in policy.output()
+    # Not one of the storm's models was taken: the signed model from model_path still runs.
+    log = policy.output()
+    assert 'model from the model topic (' not in log
+    for refusal in ('the model is not signed', 'signed with key', 'does not match its content',
+                    'a replayed old model', 'refused a model message of'):
+        assert refusal in log, refusal
+    assert sent['forged']['replayed'] > 0 and sent['forged']['oversize'] > 0
     assert 'ignoring pose' in policy.output()
 
     # A valid loop: good demonstrations -> retrain -> the policy drives the sim to the goal.
