@@ -244,3 +244,86 @@ def read_verified(path: str, key: Optional[ModelKey]) -> bytes:
     if key is not None:
         verify_model(data, key)
     return data
+
+
+def _timing(function, repeats: int) -> dict:
+    """Median and best of ``repeats`` calls of ``function``, ms."""
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append((time.perf_counter() - started) * 1e3)
+    return {'median_ms': float(np.median(times)), 'best_ms': float(np.min(times))}
+
+
+def benchmark(repeats: int = 50) -> list:
+    """
+    Verification time of signed models of three sizes, beside HMAC-SHA256 over the same bytes.
+
+    The sizes: a 2-D field as the trainer makes it (curl_free, D = 100, certified region), a
+    model of n = 32, D = 300 with 2000 region balls, and one of the policy's default
+    ``max_model_bytes`` (the largest it admits). Each row also gives decoding the model
+    (``from_bytes``, for the real field only) as the cost a signature adds to.
+    """
+    import hmac
+    import tempfile
+    from cvf_ros.learning.demonstrations import Demonstration
+    from cvf_ros.learning.field import ContractingVectorField
+    from cryptography.hazmat.primitives.asymmetric import ed25519
+    from cryptography.hazmat.primitives import serialization
+    rng = np.random.default_rng(0)
+    times = np.linspace(0.0, 3.0, 200)
+    demos = [Demonstration(0.1 * np.array([np.cos(a), np.sin(a)]) * np.exp(-1.6 * times)[:, None],
+                           times) for a in (2.6, 2.95, 3.3)]
+    field = ContractingVectorField(kernel='curl_free', n_features=100, bandwidth=0.5,
+                                   regularization=1e-3, n_contraction_points=100,
+                                   seed=0).fit(demos)
+
+    def synthetic(n, D, balls):
+        arrays = {'omega': rng.normal(size=(D, n)), 'phase': rng.random(D),
+                  'theta': rng.normal(size=D * n), 'goal': np.zeros(n),
+                  'equilibria': np.zeros((1, n)), 'region_centres': rng.normal(size=(balls, n)),
+                  'region_radii': rng.random(balls), 'region_equilibrium': np.zeros(balls),
+                  'region_scalars': np.ones(2)}
+        return model_file.encode(arrays, {'n_dims': n})
+
+    largest = synthetic(32, 300, 2000)
+    limit = model_file.largest_model_bytes(32, 300)     # the policy's default max_model_bytes
+    balls = int((limit - len(largest)) / (8 * 34)) + 2000
+    models = [('2-D field, D = 100 (the tests)', field.to_bytes()),
+              ('n = 32, D = 300, 2000 balls', largest),
+              ('max_model_bytes default', synthetic(32, 300, balls))]
+    with tempfile.TemporaryDirectory() as directory:
+        path = os.path.join(directory, 'bench.key')
+        pem = ed25519.Ed25519PrivateKey.generate().private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption())
+        with open(os.open(path, os.O_WRONLY | os.O_CREAT, 0o600), 'wb') as handle:
+            handle.write(pem)
+        key = ModelKey(path)
+    secret = rng.bytes(32)
+    rows = []
+    for name, data in models:
+        signed = sign_model(data, key, 1)
+        row = {'model': name, 'bytes': len(signed),
+               'ed25519_verify': _timing(lambda: verify_model(signed, key), repeats),
+               'hmac_sha256': _timing(lambda: hmac.new(secret, signed, 'sha256').digest(),
+                                      repeats)}
+        if name.startswith('2-D'):
+            row['decode'] = _timing(lambda: ContractingVectorField.from_bytes(signed), repeats)
+        rows.append(row)
+    return rows
+
+
+if __name__ == '__main__':
+    import json
+    results = benchmark()
+    print(f'{"model":<34} {"bytes":>9} {"Ed25519 verify ms":>18} {"HMAC-SHA256 ms":>15} '
+          f'{"decode ms":>10}')
+    for result in results:
+        decode = result.get('decode', {}).get('median_ms')
+        print(f'{result["model"]:<34} {result["bytes"]:9d} '
+              f'{result["ed25519_verify"]["median_ms"]:18.3f} '
+              f'{result["hmac_sha256"]["median_ms"]:15.3f} '
+              f'{"" if decode is None else f"{decode:.3f}":>10}')
+    print(json.dumps(results))

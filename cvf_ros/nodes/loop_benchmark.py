@@ -2,7 +2,7 @@
 Control-loop benchmark: policy_node at 1 kHz fed 1 kHz poses while another process retrains.
 
 ``python -m cvf_ros.nodes.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 1000]
-[--no-retrain] [--trainer-niceness N] [--json OUT]`` starts, each as its own process over DDS
+[--no-retrain] [--trainer-niceness N] [--oversize] [--json OUT]`` starts, each as its own process over DDS
 (localhost): a ``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node``
 that this process asks to ``~/retrain`` again and again (default settings, chosen from the
 data, so each retrain is a full model selection), and a flooder publishing poses at
@@ -16,6 +16,12 @@ data, so each retrain is a full model selection), and a flooder publishing poses
   and matched to within 1e-9 m/s); latency is the stamp of the first command computed from a
   pose minus that pose's send time (pose in -> command out, p50/p99), and that command's
   arrival here minus the same send time (end to end, three processes).
+
+``--oversize`` instead compares, in one run, the loop with no model traffic (the baseline),
+under a flood of oversize messages on ``model`` (``--model-flood-hz``, default 10 kHz asked, of
+``--model-flood-bytes``) refused by ``max_model_bytes`` from their length, and under the same
+flood with ``max_model_bytes`` raised above the message size, so that every message is
+deserialized and decoded before it is refused: the achieved rate and the period error of each.
 
 Before any node starts, a lone busy loop runs for ``--probe`` seconds (default 5) and reports
 the gaps in its own clock readings longer than 1 ms: the baseline of this run, what the machine
@@ -94,6 +100,35 @@ def flood(flood_hz: float, duration: float, out: str) -> int:
     return 0
 
 
+def model_flood(flood_hz: float, duration: float, size: int, out: str) -> int:
+    """Publish random ``size``-byte messages on ``model`` at flood_hz for duration s."""
+    import array
+    import rclpy
+    from cvf_ros.nodes.runtime import model_qos
+    from std_msgs.msg import UInt8MultiArray
+    rclpy.init()
+    node = rclpy.create_node('cvf_model_flood')
+    pub = node.create_publisher(UInt8MultiArray, 'model', model_qos())
+    deadline = time.monotonic() + 20.0
+    while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    rng = np.random.default_rng(0)
+    messages = [UInt8MultiArray(data=array.array('B', rng.bytes(size))) for _ in range(4)]
+    start = time.monotonic()
+    sent = 0
+    while time.monotonic() - start < duration:
+        due = int((time.monotonic() - start) * flood_hz) + 1
+        while sent < due and time.monotonic() - start < duration:
+            pub.publish(messages[sent % len(messages)])
+            sent += 1
+        time.sleep(FLOOD_SLEEP_S)
+    with open(out, 'w') as handle:
+        json.dump({'sent': sent, 'seconds': time.monotonic() - start}, handle)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
 def _start(args, env, log):
     return subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT)
 
@@ -140,7 +175,8 @@ def percentiles(values) -> dict:
 
 def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.0,
         retrain: bool = True, work_dir: str = '', trainer_niceness: int = -1,
-        probe: float = 5.0) -> dict:
+        probe: float = 5.0, model_flood_hz: float = 0.0, model_flood_bytes: int = 0,
+        max_model_bytes: int = 0) -> dict:
     """Run the benchmark; return the figures (see the module docstring)."""
     import rclpy
     from cvf_ros.data.bags import write_path_bag
@@ -170,13 +206,15 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
     env = dict(os.environ, PYTHONUNBUFFERED='1')
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     logs = {name: open(os.path.join(work, f'{name}.log'), 'w')
-            for name in ('policy', 'trainer', 'flood')}
+            for name in ('policy', 'trainer', 'flood', 'model_flood')}
     python = sys.executable
     processes = {
         'policy': _start([python, '-m', 'cvf_ros.nodes.policy_node', '--ros-args',
                           '-p', f'model_path:={model_path}', '-p', "dims:=['x', 'y']",
                           '-p', f'rate_hz:={float(rate_hz)}', '-p', 'max_linear_speed:=100.0',
-                          '-p', 'max_linear_accel:=1000000.0', '-p', 'pose_timeout:=0.5'],
+                          '-p', 'max_linear_accel:=1000000.0', '-p', 'pose_timeout:=0.5']
+                         + (['-p', f'max_model_bytes:={int(max_model_bytes)}']
+                            if max_model_bytes else []),
                          env, logs['policy']),
     }
     if retrain:
@@ -220,6 +258,13 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
         processes['flood'] = _start([python, '-m', 'cvf_ros.nodes.loop_benchmark', '--flood',
                                      '--flood-hz', str(flood_hz), '--duration', str(duration),
                                      '--out', flood_out], env, logs['flood'])
+        model_flood_out = os.path.join(work, 'model_flood.json')
+        if model_flood_hz > 0:
+            processes['model_flood'] = _start(
+                [python, '-m', 'cvf_ros.nodes.loop_benchmark', '--model-flood',
+                 '--model-flood-hz', str(model_flood_hz), '--model-flood-bytes',
+                 str(model_flood_bytes), '--duration', str(duration), '--out',
+                 model_flood_out], env, logs['model_flood'])
         started = time.monotonic()
         while processes['flood'].poll() is None and time.monotonic() - started < duration + 60:
             if retrain and (retrains['future'] is None or retrains['future'].done()):
@@ -238,8 +283,13 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
         if processes['flood'].returncode != 0:
             raise RuntimeError('the pose flood failed; see ' + logs['flood'].name)
         sent = np.load(flood_out)
+        model_flood_figures = None
+        if model_flood_hz > 0:
+            processes['model_flood'].wait(30)
+            with open(model_flood_out) as handle:
+                model_flood_figures = json.load(handle)
     finally:
-        for name in ('flood', 'trainer', 'policy'):
+        for name in ('model_flood', 'flood', 'trainer', 'policy'):
             if name in processes:
                 _stop(processes[name])
         executor.shutdown(timeout_sec=1.0)
@@ -277,7 +327,62 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
         'retrains_failed': retrains['failed'],
         'retrain_busy_fraction': retrains['busy_s'] / flood_s if retrain else 0.0,
         'machine_stalls': stalls, 'work_dir': work,
+        'model_flood': None if model_flood_figures is None else {
+            'asked_hz': model_flood_hz, 'bytes': model_flood_bytes,
+            'max_model_bytes': max_model_bytes,
+            'sent_hz': model_flood_figures['sent'] / model_flood_figures['seconds'],
+            'policy_refusals': _refusals(os.path.join(work, 'policy.log'))},
     }
+
+
+def _refusals(policy_log: str) -> dict:
+    """Count the policy's model refusals in its log (throttled lines carry the rest's count)."""
+    import re
+    counts = {'oversize': 0, 'decoded': 0}
+    with open(policy_log) as handle:
+        for line in handle:
+            kind = ('oversize' if 'refused a model message of' in line else
+                    'decoded' if 'rejected model from the model topic' in line
+                    or 'refused untrusted model' in line else None)
+            if kind is not None:
+                more = re.search(r'\((\d+) more refused', line)
+                counts[kind] += 1 + (int(more.group(1)) if more else 0)
+    return counts
+
+
+def oversize(duration: float, rate_hz: float, flood_hz: float, model_flood_hz: float,
+             size: int, probe: float) -> dict:
+    """The loop without model traffic, then under the oversize flood with and without the limit."""
+    limit = size // 2
+    runs = {'baseline: no model messages': run(duration, rate_hz, flood_hz, retrain=False,
+                                                 probe=probe),
+            f'flood, max_model_bytes {limit} (refused by length)': run(
+                duration, rate_hz, flood_hz, retrain=False, probe=0.0,
+                model_flood_hz=model_flood_hz, model_flood_bytes=size, max_model_bytes=limit),
+            f'flood, max_model_bytes {4 * size} (decoded, then refused)': run(
+                duration, rate_hz, flood_hz, retrain=False, probe=0.0,
+                model_flood_hz=model_flood_hz, model_flood_bytes=size,
+                max_model_bytes=4 * size)}
+    return runs
+
+
+def oversize_report(runs: dict) -> str:
+    """Format the runs of :func:`oversize` as one table, the baseline first."""
+    lines = [f'{"":<52} {"rate Hz":>9} {"p99 err ms":>11} {"max err ms":>11} '
+             f'{"model msgs/s":>13} {"refused":>8}']
+    for name, figures in runs.items():
+        flood = figures['model_flood']
+        refused = (sum(flood['policy_refusals'].values()) if flood else 0)
+        lines.append(f'{name:<52} {figures["achieved_rate_hz"]:9.1f} '
+                     f'{figures["period_error_ms"]["p99"]:11.3f} '
+                     f'{figures["period_error_ms"]["max"]:11.3f} '
+                     f'{(flood["sent_hz"] if flood else 0.0):13.0f} {refused:8d}')
+    stalls = next(iter(runs.values())).get('machine_stalls')
+    if stalls:
+        lines.append(f'machine baseline, a lone busy loop for {stalls["seconds"]:.0f} s: '
+                     f'{stalls["gaps_over_1ms"]} gaps > 1 ms, largest '
+                     f'{stalls["max_gap_ms"]:.1f} ms')
+    return '\n'.join(lines)
 
 
 def report(figures: dict) -> str:
@@ -318,11 +423,29 @@ def main(argv=None) -> int:
     parser.add_argument('--json', default='', help='also write the figures to this file')
     parser.add_argument('--probe', type=float, default=5.0,
                         help='seconds of the busy-loop baseline before the run (0: none)')
+    parser.add_argument('--oversize', action='store_true',
+                        help='compare the loop under an oversize model flood, limit on/off')
+    parser.add_argument('--model-flood-hz', type=float, default=10000.0,
+                        help='oversize model messages per second asked (--oversize)')
+    parser.add_argument('--model-flood-bytes', type=int, default=200000,
+                        help='size of each oversize model message (--oversize)')
+    parser.add_argument('--model-flood', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--flood', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--out', default='', help=argparse.SUPPRESS)
     args, _ros_args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     if args.flood:
         return flood(args.flood_hz, args.duration, args.out)
+    if args.model_flood:
+        return model_flood(args.model_flood_hz, args.duration, args.model_flood_bytes, args.out)
+    if args.oversize:
+        runs = oversize(args.duration, args.rate_hz, args.flood_hz, args.model_flood_hz,
+                        args.model_flood_bytes, args.probe)
+        print(oversize_report(runs))
+        print(json.dumps(runs))
+        if args.json:
+            with open(args.json, 'w') as handle:
+                json.dump(runs, handle, indent=2)
+        return 0
     figures = run(args.duration, args.rate_hz, args.flood_hz, retrain=not args.no_retrain,
                   trainer_niceness=args.trainer_niceness, probe=args.probe)
     print(report(figures))

@@ -93,6 +93,14 @@ def test_nodes_survive_a_fuzz_storm_and_the_loop_still_works(bed, tmp_path):
     assert steps.max() <= MAX_ACCEL / RATE * (1 + 1e-6)
     assert np.count_nonzero(speeds) > 0, 'the valid poses of the storm never moved the policy'
 
+    # Not one of the storm's models was taken: the signed model from model_path still runs.
+    log = policy.output()
+    assert 'model from the model topic (' not in log
+    for refusal in ('the model is not signed', 'signed with key', 'does not match its content',
+                    'a replayed old model', 'refused a model message of'):
+        assert refusal in log, refusal
+    assert sent['forged']['replayed'] > 0 and sent['forged']['oversize'] > 0
+
     # The nodes answered and said why they refused things.
     answer = bed.call(Trigger, '/cvf_trainer/stop_recording')
     print('stop_recording after the storm:', answer.message)
@@ -101,13 +109,6 @@ def test_nodes_survive_a_fuzz_storm_and_the_loop_still_works(bed, tmp_path):
     print('retrain after the storm:', answer.message[:300])
     assert 'rejected' in answer.message
     assert 'rejected model from the model topic' in policy.output()
-    # Not one of the storm's models was taken: the signed model from model_path still runs.
-    log = policy.output()
-    assert 'model from the model topic (' not in log
-    for refusal in ('the model is not signed', 'signed with key', 'does not match its content',
-                    'a replayed old model', 'refused a model message of'):
-        assert refusal in log, refusal
-    assert sent['forged']['replayed'] > 0 and sent['forged']['oversize'] > 0
     assert 'ignoring pose' in policy.output()
 
     # A valid loop: good demonstrations -> retrain -> the policy drives the sim to the goal.
