@@ -19,9 +19,9 @@ import threading
 from typing import Optional, Sequence
 
 from cvf_ros.control.closed_loop import HybridLoop
+from cvf_ros.learning import model_file
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.learning import model_file
 from cvf_ros.learning.model_file import ModelFileError
 from cvf_ros.learning.signing import ModelKey, SignatureError, SignedModel, verify_model
 import numpy as np

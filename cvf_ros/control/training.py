@@ -20,9 +20,9 @@ import time
 from typing import Callable, List, Optional, Sequence
 
 from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, one_line
+from cvf_ros.learning import model_file
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.learning import model_file
 from cvf_ros.learning.model_file import write_atomically
 from cvf_ros.learning.signing import (counter_path, ModelCounter, ModelKey, sign_model,
                                       verify_model)
@@ -154,7 +154,7 @@ class ModelTrainer:
         signed = ''
         if self.key is not None:
             try:
-                counter = self.counter.next()   # persisted before any model carries it
+                counter = self.counter.advance()   # persisted before any model carries it
             except OSError as error:
                 return RetrainResult(False, one_line(
                     f'fitted, but cannot write the model counter {self.counter.path}: {error}; '

@@ -90,8 +90,10 @@ def read_members(data: bytes) -> dict:
 
 def signed_content(members: dict) -> bytes:
     """
-    The bytes a signature covers: a tag, then per member (sorted by name, the signature left out)
-    its name and the SHA-256 of its bytes.
+    Return the bytes a signature covers.
+
+    A tag, then per member (sorted by name, the signature left out) its name and the SHA-256
+    of its bytes.
 
     Independent of how the zip is laid out, so re-packing a file keeps its signature valid, and
     every member (arrays, metadata, counter, and any member a later version adds) is covered.
@@ -107,7 +109,7 @@ def signed_content(members: dict) -> bytes:
 
 
 def npy_bytes(value) -> bytes:
-    """The bytes of ``value`` as a ``.npy`` member (what numpy.savez writes)."""
+    """Return the bytes of ``value`` as a ``.npy`` member (what numpy.savez writes)."""
     buffer = io.BytesIO()
     np.lib.format.write_array(buffer, np.asanyarray(value), allow_pickle=False)
     return buffer.getvalue()
@@ -134,7 +136,7 @@ def largest_model_bytes(n_dims: int, n_features: int, region_balls: int = 20000,
                         speed_centres: int = 600, equilibria: int = 16,
                         metadata_bytes: int = 64 * 1024) -> int:
     """
-    An upper bound on the size of a signed model file, bytes (for a message size limit).
+    Return an upper bound on the size of a signed model file, bytes (for a size limit).
 
     :param n_dims: n, the field's dimensions.
     :param n_features: D, its random features (a gaussian_separable field has D n parameters).

@@ -193,7 +193,7 @@ def load_key(path: str) -> Optional[ModelKey]:
 
 class ModelCounter:
     """
-    The signer's model counter: every :meth:`next` is larger than any value given before.
+    The signer's model counter: every :meth:`advance` is larger than any value given before.
 
     The next value is the larger of (the last one + 1) and the wall clock in microseconds, and
     it is written to ``path`` (atomically) before it is returned. The file keeps the counter
@@ -217,7 +217,7 @@ class ModelCounter:
         """Make sure the next value exceeds ``counter`` (e.g. that of a model already saved)."""
         self.last = max(self.last, int(counter))
 
-    def next(self) -> int:
+    def advance(self) -> int:
         """Return a new, larger counter value, persisted first; OSError if it cannot be."""
         value = max(self.last + 1, time.time_ns() // 1000)
         if self.path:
@@ -233,13 +233,13 @@ def counter_path(model_path: str) -> str:
 
 def write_signed(path: str, data: bytes, key: ModelKey) -> int:
     """Sign model bytes with the next counter kept beside ``path``, write them; return it."""
-    counter = ModelCounter(counter_path(path)).next()
+    counter = ModelCounter(counter_path(path)).advance()
     model_file.write_atomically(path, sign_model(data, key, counter))
     return counter
 
 
 def read_verified(path: str, key: Optional[ModelKey]) -> bytes:
-    """The bytes of the model file at ``path``; SignatureError unless signed with ``key``."""
+    """Return the model file at ``path``'s bytes; SignatureError unless signed with ``key``."""
     data = model_file.read(path)
     if key is not None:
         verify_model(data, key)
@@ -247,7 +247,7 @@ def read_verified(path: str, key: Optional[ModelKey]) -> bytes:
 
 
 def _timing(function, repeats: int) -> dict:
-    """Median and best of ``repeats`` calls of ``function``, ms."""
+    """Return the median and best of ``repeats`` calls of ``function``, ms."""
     times = []
     for _ in range(repeats):
         started = time.perf_counter()
@@ -258,7 +258,7 @@ def _timing(function, repeats: int) -> dict:
 
 def benchmark(repeats: int = 50) -> list:
     """
-    Verification time of signed models of three sizes, beside HMAC-SHA256 over the same bytes.
+    Time the verification of signed models of three sizes, beside HMAC-SHA256.
 
     The sizes: a 2-D field as the trainer makes it (curl_free, D = 100, certified region), a
     model of n = 32, D = 300 with 2000 region balls, and one of the policy's default

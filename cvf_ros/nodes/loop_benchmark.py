@@ -2,7 +2,8 @@
 Control-loop benchmark: policy_node at 1 kHz fed 1 kHz poses while another process retrains.
 
 ``python -m cvf_ros.nodes.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 1000]
-[--no-retrain] [--trainer-niceness N] [--oversize] [--json OUT]`` starts, each as its own process over DDS
+[--no-retrain] [--trainer-niceness N] [--oversize] [--json OUT]`` starts, each as its own
+process over DDS
 (localhost): a ``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node``
 that this process asks to ``~/retrain`` again and again (default settings, chosen from the
 data, so each retrain is a full model selection), and a flooder publishing poses at
@@ -352,10 +353,10 @@ def _refusals(policy_log: str) -> dict:
 
 def oversize(duration: float, rate_hz: float, flood_hz: float, model_flood_hz: float,
              size: int, probe: float) -> dict:
-    """The loop without model traffic, then under the oversize flood with and without the limit."""
+    """Run the loop without model traffic, then under the oversize flood, limit on and off."""
     limit = size // 2
     runs = {'baseline: no model messages': run(duration, rate_hz, flood_hz, retrain=False,
-                                                 probe=probe),
+                                               probe=probe),
             f'flood, max_model_bytes {limit} (refused by length)': run(
                 duration, rate_hz, flood_hz, retrain=False, probe=0.0,
                 model_flood_hz=model_flood_hz, model_flood_bytes=size, max_model_bytes=limit),
@@ -440,18 +441,18 @@ def main(argv=None) -> int:
     if args.oversize:
         runs = oversize(args.duration, args.rate_hz, args.flood_hz, args.model_flood_hz,
                         args.model_flood_bytes, args.probe)
-        print(oversize_report(runs))
-        print(json.dumps(runs))
-        if args.json:
-            with open(args.json, 'w') as handle:
-                json.dump(runs, handle, indent=2)
-        return 0
+        return _emit(oversize_report(runs), runs, args.json)
     figures = run(args.duration, args.rate_hz, args.flood_hz, retrain=not args.no_retrain,
                   trainer_niceness=args.trainer_niceness, probe=args.probe)
-    print(report(figures))
+    return _emit(report(figures), figures, args.json)
+
+
+def _emit(table: str, figures, json_path: str) -> int:
+    """Print the table and the figures as one JSON line; also write them to ``json_path``."""
+    print(table)
     print(json.dumps(figures))
-    if args.json:
-        with open(args.json, 'w') as handle:
+    if json_path:
+        with open(json_path, 'w') as handle:
             json.dump(figures, handle, indent=2)
     return 0
 

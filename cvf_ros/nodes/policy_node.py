@@ -257,9 +257,10 @@ class PolicyNode(Node):
             model = self._models.install_bytes(data, f'from the model topic '
                                                f'({len(data)} bytes)')
         except UntrustedModel as error:
-            self._refusals.refuse('untrusted ' + _KIND.sub('', str(error)), lambda: (
+            reason = str(error)
+            self._refusals.refuse('untrusted ' + _KIND.sub('', reason), lambda: (
                 f'refused untrusted model from the model topic, from '
-                f'{publishers_of(self, self._model_sub.topic_name)}: {error}; keeping '
+                f'{publishers_of(self, self._model_sub.topic_name)}: {reason}; keeping '
                 f'{keeping}'))
             return
         except Exception as error:  # ModelFileError, AdmissionError, anything from a bad file

@@ -40,7 +40,7 @@ def key_or_exit(node, path: str) -> Optional[ModelKey]:
 
 def path_pose_count(raw: bytes) -> int:
     """
-    The number of poses of a serialized nav_msgs/Path, read from its first bytes.
+    Return the number of poses of a serialized nav_msgs/Path, read from its first bytes.
 
     CDR: a 4-byte encapsulation header (byte 1 odd: little endian), then the header's stamp
     (int32, uint32), frame_id (uint32 length with its NUL, the characters) and, aligned to 4

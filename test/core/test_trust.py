@@ -120,15 +120,15 @@ def test_unsigned_forged_and_foreign_models_are_refused(keys, fields):
 def test_the_counter_only_grows_across_restarts_and_clock_jumps(tmp_path, monkeypatch):
     path = str(tmp_path / 'model.npz.counter')
     counter = ModelCounter(path)
-    first, second = counter.next(), counter.next()
+    first, second = counter.advance(), counter.advance()
     assert second > first
     import cvf_ros.learning.signing as signing
     monkeypatch.setattr(signing.time, 'time_ns', lambda: 0)   # the clock went back to 1970
     restarted = ModelCounter(path)
-    assert restarted.next() == second + 1
+    assert restarted.advance() == second + 1
     memory_only = ModelCounter('')
     memory_only.observe(10 ** 18)
-    assert memory_only.next() == 10 ** 18 + 1
+    assert memory_only.advance() == 10 ** 18 + 1
 
 
 def test_slot_with_a_key_refuses_forgeries_and_replays_and_keeps_the_model(keys, fields):

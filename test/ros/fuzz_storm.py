@@ -92,7 +92,7 @@ class Fuzzer:
         return msg
 
     def forgery(self) -> bytes:
-        """A well-formed model file that a policy with the key must refuse, or an oversize one."""
+        """Return a well-formed model file that a keyed policy must refuse, or an oversize blob."""
         kind = list(self.forged)[int(self.rng.integers(0, len(self.forged)))]
         self.forged[kind] += 1
         members = model_file.read_members(self.model)

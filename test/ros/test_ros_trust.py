@@ -36,7 +36,7 @@ GOAL_A, GOAL_B = np.array([0.0, 0.0]), np.array([-0.16, -0.02])
 
 
 def make_key(directory, name, mode=0o600):
-    """An Ed25519 key pair made with openssl (docs/security.md); return (private, public)."""
+    """Make an Ed25519 key pair with openssl (docs/security.md); return (private, public)."""
     private, public = (os.path.join(str(directory), name + ext) for ext in ('.key', '.pub'))
     subprocess.run(['openssl', 'genpkey', '-algorithm', 'ed25519', '-out', private], check=True,
                    capture_output=True)
