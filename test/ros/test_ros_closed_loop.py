@@ -76,12 +76,12 @@ def test_held_out_start_reaches_the_goal_along_the_demonstration(bed):
 
 
 def test_start_where_the_learned_field_stalls_still_reaches_the_goal(bed, tmp_path):
-    # Far from the demonstrations the learned field alone stalls; the policy's closed loop
-    # (global_convergence, the default) must still bring the sim to the goal.
+    # Far from the demonstrations a field without the goal pull stalls; the policy's closed
+    # loop (global_convergence, the default) must still bring the sim to the goal.
     from cvf_ros.evaluation.metrics import FieldSystem
     from ros_harness import fit_test_field
 
-    field = fit_test_field(trust_time=0.5)          # 1.5 s of trusted learned field
+    field = fit_test_field(trust_time=0.5, goal_pull=0.0)   # 1.5 s of trusted learned field
     start = field.goal_ + np.array([0.2, 0.0])
     alone = FieldSystem(field).simulate(start, 30 * field.time_scale_, goal=field.goal_,
                                         goal_radius=REACH)

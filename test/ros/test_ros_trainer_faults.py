@@ -156,8 +156,9 @@ def test_infeasible_solve_keeps_the_previous_model_saved_and_published(bed, tmp_
     assert answer.success, answer.message
     before = open(model_path, 'rb').read()
 
-    # Hard contraction constraints on 4 features: no field of that span satisfies them.
-    set_parameters(bed, slack_penalty=0.0, n_features=4)
+    # Hard contraction constraints on 4 features, at a rate above the goal pull's (which alone
+    # contracts at 2 per mean duration): no field of that span satisfies them.
+    set_parameters(bed, slack_penalty=0.0, n_features=4, tau=10.0)
     answer = bed.call(Trigger, '/cvf_trainer/retrain')
     print('infeasible retrain:', answer.message)
     assert not answer.success
