@@ -102,7 +102,9 @@ class ContractingVectorField:
         contracting path field ``g`` is fitted to the demonstrations retimed so that their
         speed never increases, and ``f = s g`` restores the demonstrated speed with a
         positive scalar ``s(x)``, which keeps ``g``'s paths, equilibria and certified region.
-        False: ``f = g`` fitted to the demonstrations' own timing.
+        False: ``f = g`` fitted to the demonstrations' own timing. 'auto' (default): both, at
+        the settings selection chose with the profile, and the one whose rollouts follow the
+        demonstrations (in their own timing) closer is kept (``fit_report_['speed_profile']``).
     goal_pull
         rate (1 / mean demonstration duration) of a fixed pull towards the goal that the
         field has on top of its random features, ``g = Phi^T theta - goal_pull (x - goal)``:
@@ -130,7 +132,7 @@ class ContractingVectorField:
                  slack_penalty: float = 10.0, solver: str = 'auto', solver_eps: float = 1e-4,
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
                  trust_time: float = DEFAULT_TRUST_TIME, average='auto',
-                 tube_radius: float = DEFAULT_TUBE_RADIUS, speed_profile: bool = True,
+                 tube_radius: float = DEFAULT_TUBE_RADIUS, speed_profile='auto',
                  goal_pull: float = DEFAULT_GOAL_PULL, progress=None):
         self.kernel = kernel
         self.n_features = n_features
@@ -191,8 +193,9 @@ class ContractingVectorField:
             raise ValueError(f"average must be True, False or 'auto', got {self.average!r}")
         if not (np.isfinite(self.goal_pull) and self.goal_pull >= 0):
             raise ValueError(f'goal_pull must be >= 0, got {self.goal_pull}')
-        if self.speed_profile not in (True, False):
-            raise ValueError(f'speed_profile must be True or False, got {self.speed_profile!r}')
+        if self.speed_profile not in (True, False, 'auto'):
+            raise ValueError("speed_profile must be True, False or 'auto', got "
+                             f'{self.speed_profile!r}')
         if self.solver not in SOLVERS:
             raise ValueError(f'solver must be one of {SOLVERS}, got {self.solver!r}')
 
@@ -234,46 +237,35 @@ class ContractingVectorField:
                  else self._check_points(equilibria, n, 'equilibria'))
         data = NormalisedData.from_demonstrations(demos, goal)
         spread = worst_spread(demos, data.length_scale) if len(demos) > 1 else 0.0
-        profile = SpeedProfile.identity(n)
-        if self.speed_profile:
-            timed = NormalisedData.from_demonstrations(
-                [without_rest(d) for d in demos], goal, (data.length_scale, data.time_scale))
-            demos, profile = self._retimed(demos, goal, data.length_scale, data.time_scale)
-            data = NormalisedData.from_demonstrations(demos, goal,
-                                                      (data.length_scale, data.time_scale))
-            data.scored, data.speed = timed, profile
         averaged = len(demos) > 1 and (self.average is True or (
             self.average == 'auto' and spread <= AVERAGE_SPREAD))
-        demo_starts = np.array([data.positions[s.start] for s in data.demo_slices])
         if averaged:
             self._say(f'fitting the average of {len(demos)} demonstrations (worst spread '
                       f'{spread:.2f})')
-            data = data.averaged(demos)
+        # The demonstrations in their own timing, an initial rest trimmed: what rollouts of
+        # the served field are scored against when the speed is learned apart.
+        timed = NormalisedData.from_demonstrations(
+            [without_rest(d) for d in demos], goal, (data.length_scale, data.time_scale))
         eq = np.vstack([np.zeros((1, n)), (extra - goal) / data.length_scale])
         pull = float(self.goal_pull) if len(extra) == 0 else 0.0
-        rng = np.random.default_rng(seed)
-        points = data.contraction_points(int(self.n_contraction_points), rng,
-                                         float(self.tube_radius))
-
-        fit_with = CandidateFit(fit_normalised, data, eq, points, {
-            'n_features': self.n_features, 'tau': self.tau, 'seed': seed,
-            'slack_penalty': self.slack_penalty, 'solver': self.solver,
-            'eps': self.solver_eps, 'max_iters': self.max_iters,
-            'pull': pull}, say=self._say)
-
-        selection = None
-        kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization
-        if kernel == 'auto' or bandwidth is None or reg is None:
-            from cvf_ros.learning.selection import select_and_fit
-            self._say('choosing settings from the data (held-out validation)')
-            fit, selection = select_and_fit(self, data, eq, fit_with)
-            kernel, bandwidth, reg = (selection['kernel'], selection['bandwidth'],
-                                      selection['regularization'])
-        else:
-            fit = fit_with(kernel, bandwidth, reg)
-        if not is_solved(fit['result'].status):
-            raise SolverError(f'solver {fit["result"].solver} failed: status '
-                              f'{fit["result"].status}', fit['result'].status)
+        settings = {'n_features': self.n_features, 'tau': self.tau, 'seed': seed,
+                    'slack_penalty': self.slack_penalty, 'solver': self.solver,
+                    'eps': self.solver_eps, 'max_iters': self.max_iters, 'pull': pull}
+        modes = (True, False) if self.speed_profile == 'auto' else (bool(self.speed_profile),)
+        tried = [self._fit_variant(self._variant(demos, goal, data, timed, averaged, seed, mode),
+                                   eq, settings, timed if len(modes) > 1 else None)
+                 for mode in modes]
+        best = min(tried, key=lambda t: t['score'])
+        fit, selection, (data, profile, _, demo_starts) = (best['fit'], best['selection'],
+                                                           best['variant'])
+        kernel, bandwidth, reg = best['settings']
+        speed_choice = None
+        if len(tried) > 1:
+            speed_choice = {'used': not profile.is_identity,
+                            'rollout_error_with': tried[0]['score'],
+                            'rollout_error_without': tried[1]['score']}
+            self._say(f'speed profile {"kept" if speed_choice["used"] else "dropped"}: rollout '
+                      f'error {tried[0]["score"]:.4f} with it, {tried[1]["score"]:.4f} without')
         self.kernel_, self.bandwidth_, self.regularization_ = kernel, float(bandwidth), float(reg)
         self.tau_ = float(self.tau)
         self.n_dims_ = n
@@ -288,17 +280,69 @@ class ContractingVectorField:
         self._compile()
         self._say('certifying the region where the field is kept as learned')
         tic = time.perf_counter()
-        starts = region_starts(data.positions, demo_starts, rng)
+        starts = region_starts(data.positions, demo_starts, np.random.default_rng([seed, 1]))
         self.region_, stats = build_region(self, starts)
         self.fit_report_.update(n_demonstrations=len(demos),
                                 n_samples=int(sum(d.n_samples for d in demos)),
                                 n_fitted_samples=data.n_samples,
                                 averaged=bool(averaged), spread=float(spread),
                                 training_time=time.perf_counter() - start,
-                                selection=selection,
+                                selection=selection, speed_profile=speed_choice,
                                 region=dict(self.region_.summary(), **stats,
                                             seconds=time.perf_counter() - tic))
         return self
+
+    def _variant(self, demos, goal, data, timed, averaged: bool, seed: int,
+                 retimed: bool) -> tuple:
+        """
+        Return ``(data, profile, contraction points, demonstration starts)`` of one fit.
+
+        ``retimed``: the demonstrations retimed with their speed profile; else as
+        demonstrated, with no profile. Either is scored against ``timed``.
+        """
+        profile = SpeedProfile.identity(data.positions.shape[1])
+        if retimed:
+            demos, profile = self._retimed(demos, goal, data.length_scale, data.time_scale)
+            data = NormalisedData.from_demonstrations(demos, goal,
+                                                      (data.length_scale, data.time_scale))
+            data.speed = profile
+        data.scored = timed
+        demo_starts = np.array([data.positions[s.start] for s in data.demo_slices])
+        if averaged:
+            data = data.averaged(demos)
+        points = data.contraction_points(int(self.n_contraction_points),
+                                         np.random.default_rng(seed), float(self.tube_radius))
+        return data, profile, points, demo_starts
+
+    def _fit_variant(self, variant: tuple, eq, settings: dict, scored) -> dict:
+        """
+        Choose the settings (or take the given ones) and fit one variant of ``_variant``.
+
+        Returns ``{'fit', 'selection', 'variant', 'settings' (kernel, bandwidth, lambda),
+        'score'}``: the mean rollout error on ``scored`` (inf if the solve failed; 0 when
+        ``scored`` is None: nothing to compare).
+        """
+        from cvf_ros.learning.selection import rollout_errors, select_and_fit
+
+        data, profile, points, _ = variant
+        fit_with = CandidateFit(fit_normalised, data, eq, points, settings, say=self._say)
+        selection = None
+        kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization
+        if kernel == 'auto' or bandwidth is None or reg is None:
+            self._say('choosing settings from the data (held-out validation)'
+                      + ('' if profile.is_identity else ', speed learned apart'))
+            fit, selection = select_and_fit(self, data, eq, fit_with)
+            kernel, bandwidth, reg = (selection['kernel'], selection['bandwidth'],
+                                      selection['regularization'])
+        else:
+            fit = fit_with(kernel, bandwidth, reg)
+        if not is_solved(fit['result'].status):
+            raise SolverError(f'solver {fit["result"].solver} failed: status '
+                              f'{fit["result"].status}', fit['result'].status)
+        score = 0.0 if scored is None else float(np.mean(rollout_errors(
+            fit, kernel, scored, None if profile.is_identity else profile)))
+        return {'fit': fit, 'selection': selection, 'variant': variant,
+                'settings': (kernel, bandwidth, reg), 'score': score}
 
     def _retimed(self, demos, goal, length_scale: float, time_scale: float) -> tuple:
         """Return the demonstrations retimed (speed never increasing) and the profile s."""

@@ -275,7 +275,9 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
         return failed(fit) if (kernel, bandwidth) == ('gaussian_separable', 0.1) else fit
 
     monkeypatch.setattr(field_module, 'fit_normalised', flaky)
-    field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
+    # One variant (speed profile on): 'auto' would run the selection once per variant.
+    field = ContractingVectorField(n_features=60, n_contraction_points=40,
+                                   speed_profile=True).fit(curved_demos())
     scores = {(s['kernel'], s['bandwidth']): s['trajectory_error']
               for s in field.fit_report_['selection']['rollout_scores']}
     assert scores[('gaussian_separable', 0.1)] == float('inf')
@@ -289,7 +291,8 @@ def test_a_failed_candidate_loses_and_the_winners_fit_is_kept(monkeypatch):
     monkeypatch.setattr(field_module, 'fit_normalised',
                         lambda *args, **kwargs: failed(real(*args, **kwargs)))
     with pytest.raises(SolverError, match='status infeasible'):
-        ContractingVectorField(n_features=60, n_contraction_points=40).fit(curved_demos())
+        ContractingVectorField(n_features=60, n_contraction_points=40,
+                               speed_profile=True).fit(curved_demos())
 
 
 def demo(pos, t):
@@ -357,3 +360,16 @@ def test_a_random_seed_is_drawn_once_per_fit_and_reproduces_the_model():
 def test_bad_seeds_are_refused(seed):
     with pytest.raises(ValueError, match='seed'):
         ContractingVectorField(seed=seed).fit(curved_demos())
+
+
+def test_auto_speed_profile_keeps_the_variant_whose_rollouts_follow_closer():
+    demos = curved_demos(seed=5)
+    field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(demos)
+    choice = field.fit_report_['speed_profile']
+    assert choice['used'] == (choice['rollout_error_with'] <= choice['rollout_error_without'])
+    assert choice['used'] == (not field.speed_profile_.is_identity)
+    # Each variant alone gives the same field as the one 'auto' kept.
+    alone = ContractingVectorField(n_features=60, n_contraction_points=40,
+                                   speed_profile=choice['used']).fit(demos)
+    np.testing.assert_array_equal(alone.theta_, field.theta_)
+    assert alone.fit_report_['speed_profile'] is None
