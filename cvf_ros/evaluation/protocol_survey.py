@@ -28,9 +28,10 @@ PROTOCOLS = {
     'curl-free': {'kernel': 'curl_free'},
     'DMP baseline': DMP,
 }
-# What the speed profile and the goal pull each bring (docs/learning.md).
+# What the speed profile (chosen, always, never) and the goal pull each bring (docs/learning.md).
 LEARNING_PROTOCOLS = {
     'default': {},
+    'speed profile always': {'speed_profile': True},
     'timing as demonstrated': {'speed_profile': False},
     'no goal pull': {'goal_pull': 0.0},
     'neither (the previous default)': {'speed_profile': False, 'goal_pull': 0.0},
