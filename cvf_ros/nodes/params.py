@@ -184,3 +184,33 @@ def declare_or_exit(node, specs: Sequence[Spec]) -> ParameterTable:
     except (InvalidParameterValueException, InvalidParameterTypeException) as error:
         node.get_logger().fatal(f'invalid parameter: {error}')
         raise SystemExit(2) from None
+
+
+def markdown_table(specs: Sequence[Spec]) -> str:
+    """Return the markdown table of ``specs``: name, default, meaning (with unit), restart."""
+    lines = ['| parameter | default | meaning | |', '|---|---|---|---|']
+    for spec in specs:
+        default = repr(spec.default) if isinstance(spec.default, str) else spec.default
+        lines.append(f'| `{spec.name}` | `{default}` | {spec.description} '
+                     f'| {"restart" if spec.read_only else ""} |')
+    return '\n'.join(lines)
+
+
+def parameters_page() -> str:
+    """Return docs/parameters.md: every node's parameters from their Specs."""
+    from cvf_ros.nodes import policy_node, sim_node, trainer_node
+
+    parts = ['# Node parameters', '',
+             'Generated from the parameter declarations by `python -m cvf_ros.nodes.params > '
+             'docs/parameters.md`', '(a test checks it is current). "restart": read at '
+             'start-up only; the others apply at once', '(`ros2 param set`). Defaults are '
+             'also in `config/*.yaml`.', '']
+    for title, module in (('trainer_node (`cvf_trainer`)', trainer_node),
+                          ('policy_node (`cvf_policy`)', policy_node),
+                          ('sim_node (`cvf_sim`)', sim_node)):
+        parts += [f'## {title}', '', markdown_table(module.PARAMETERS), '']
+    return '\n'.join(parts)
+
+
+if __name__ == '__main__':
+    print(parameters_page(), end='')

@@ -51,3 +51,18 @@ def test_nodes_start_from_their_params_files(bed):
     assert poses[-1][1].header.frame_id == 'world'
     answer = bed.call(Trigger, '/cvf_trainer/retrain')
     assert not answer.success and 'no demonstrations held' in answer.message
+
+
+def test_parameters_page_is_generated_from_the_declarations():
+    from cvf_ros.nodes.params import parameters_page
+    with open(os.path.join(REPO, 'docs', 'parameters.md')) as handle:
+        assert handle.read() == parameters_page(), (
+            'docs/parameters.md is stale: python -m cvf_ros.nodes.params > docs/parameters.md')
+
+
+@pytest.mark.parametrize('file_name, node_name, specs', NODES)
+def test_readme_names_every_parameter(file_name, node_name, specs):
+    with open(os.path.join(REPO, 'README.md')) as handle:
+        readme = handle.read()
+    missing = [spec.name for spec in specs if f'`{spec.name}`' not in readme]
+    assert not missing, f'README.md does not name {node_name} parameters {missing}'
