@@ -133,12 +133,16 @@ class ModelSlot:
     :param dims: axis names commanded.
     :param frame_id: required frame ('' accepts any).
     :param closed_loop: build the globally convergent loop for each model.
+    :param keep_goal: a goal override applies to models swapped in later too (else a swap
+        drops it and the new model brings its own goal).
     """
 
-    def __init__(self, dims: Sequence[str], frame_id: str = '', closed_loop: bool = True):
+    def __init__(self, dims: Sequence[str], frame_id: str = '', closed_loop: bool = True,
+                 keep_goal: bool = True):
         self.dims = list(dims)
         self.frame_id = frame_id
         self.closed_loop = closed_loop
+        self.keep_goal = keep_goal
         self.current: Optional[AdmittedModel] = None
         self.goal_override: Optional[np.ndarray] = None
         self._lock = threading.Lock()
@@ -149,8 +153,11 @@ class ModelSlot:
     def install(self, field, source: str) -> AdmittedModel:
         """Admit ``field`` (at the goal override, if any) and swap it in; raise if refused."""
         with self._lock:
-            model = admit(field, self.dims, self.frame_id, self.goal_override,
-                          self.closed_loop, source)
+            # Without keep_goal a swap drops the override; a goal sent before the first model
+            # still applies to it.
+            goal = self.goal_override if self.keep_goal or self.current is None else None
+            model = admit(field, self.dims, self.frame_id, goal, self.closed_loop, source)
+            self.goal_override = goal
             self.current = model   # the one assignment a reader can observe
         return model
 

@@ -54,13 +54,15 @@ class PolicyController:
     :param limits: the initial :class:`Limits`.
     :param report: called with a message when the field fails at a pose (the caller
         throttles it); the tick then ramps to zero.
+    :param enabled: whether it commands from the start (else zero until enabled).
     """
 
     def __init__(self, models: ModelSlot, limits: Limits,
-                 report: Optional[Callable[[str], None]] = None):
+                 report: Optional[Callable[[str], None]] = None, enabled: bool = True):
         self.models = models
         self.limits = limits
-        self.enabled = True
+        self.enabled = bool(enabled)
+        self.state = 'starting'    # what the last tick did, for diagnostics
         self._report = report or (lambda message: None)
         self._limiter = VelocityLimiter(len(models.dims))
 
@@ -98,8 +100,15 @@ class PolicyController:
         if self.enabled and model is not None and x is not None and self.is_fresh(received, now):
             if math.dist(x, model.goal) > limits.goal_tolerance:
                 target = self._velocity(model.loop, x, now)
+                self.state = 'commanding' if target is not None else 'field failed'
+            else:
+                self.state = 'at the goal'
         elif model is not None:
             model.loop.reset()   # no pose, stale, or disabled: the next command is a new start
+            self.state = ('disabled' if not self.enabled else
+                          'no pose yet' if x is None else 'pose stale')
+        else:
+            self.state = 'no model'
         return self._limiter.step(target, limits.max_speed, limits.max_change)
 
     def _velocity(self, loop, x: np.ndarray, now: float) -> Optional[np.ndarray]:

@@ -6,6 +6,14 @@ never raises out of :meth:`ModelTrainer.retrain` (the answer says what failed an
 model stays), and writes ``model_path`` so that a kill at any moment leaves the old file or the
 new one, never a part (temporary files of an interrupted write are removed by
 :meth:`ModelTrainer.remove_stale_temporaries`).
+
+A new fit goes through the gate of :mod:`~cvf_ros.control.gate` before it is saved: refused
+(invalid, or much worse than the current model on the new fit's demonstrations), it is neither
+saved nor published and the answer gives both scores. Each model carries its frame, dims and
+the demonstrations' peak speed and acceleration in its annotations
+(:func:`~cvf_ros.control.speed_limits.demonstrated_peaks`), so a policy can check its limits.
+:meth:`ModelTrainer.cancel` ends a running fit at its next progress step (a node shutting
+down does not wait for a long fit).
 """
 
 from dataclasses import dataclass
@@ -15,6 +23,8 @@ import time
 from typing import Callable, List, Optional, Sequence
 
 from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, one_line
+from cvf_ros.control.gate import judge
+from cvf_ros.control.speed_limits import demonstrated_peaks
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.model_file import write_atomically
@@ -38,6 +48,10 @@ class RetrainResult:
     data: Optional[bytes] = None
 
 
+class RetrainCancelled(Exception):
+    """The fit was cancelled (the node is shutting down)."""
+
+
 def rejection_notes(rejected: Sequence[str], count: int) -> str:
     """Return '; rejected N: r1 | r2 ...' for an answer ('' if nothing was rejected)."""
     if not rejected:
@@ -57,16 +71,45 @@ class ModelTrainer:
         the temporary file and before it replaces ``model_path`` (lets a test kill the process
         mid-write); 0 in normal use.
     :param progress: called with progress messages of the fit.
+    :param max_error: the gate's largest velocity error of a valid fit.
+    :param max_ratio: how many times the current model's error a new fit may have (0: no
+        comparison); both attributes may be changed between retrains.
     """
 
     def __init__(self, buffer: DemonstrationBuffer, model_path: str = '',
-                 write_delay: float = 0.0, progress: Optional[Callable[[str], None]] = None):
+                 write_delay: float = 0.0, progress: Optional[Callable[[str], None]] = None,
+                 max_error: float = 0.75, max_ratio: float = 1.5):
         self.buffer = buffer
         self.model_path = model_path
         self.write_delay = float(write_delay)
+        self.max_error = float(max_error)
+        self.max_ratio = float(max_ratio)
         self.field: Optional[ContractingVectorField] = None   # the last good model
+        self.last_result: Optional[RetrainResult] = None
         self._progress = progress or (lambda message: None)
         self._busy = threading.Lock()
+        self._cancelled = threading.Event()
+
+    @property
+    def busy(self) -> bool:
+        """Whether a fit is running."""
+        return self._busy.locked()
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a running fit to end; return whether none runs."""
+        if not self._busy.acquire(timeout=timeout):
+            return False
+        self._busy.release()
+        return True
+
+    def cancel(self) -> None:
+        """Make a running fit (and any later one) stop at its next progress step."""
+        self._cancelled.set()
+
+    def _on_progress(self, message: str) -> None:
+        if self._cancelled.is_set():
+            raise RetrainCancelled('cancelled: the node is shutting down')
+        self._progress(message)
 
     def load_saved(self) -> Optional[bytes]:
         """
@@ -108,13 +151,17 @@ class ModelTrainer:
         if not self._busy.acquire(blocking=False):
             return RetrainResult(False, 'busy: a retrain is already running')
         try:
-            return self._retrain(settings)
+            result = self._retrain(settings)
+        except RetrainCancelled as error:
+            result = RetrainResult(False, f'{error}; previous model kept')
         except Exception as error:  # never let a fit take the caller down
-            return RetrainResult(False, one_line(
+            result = RetrainResult(False, one_line(
                 f'retrain failed unexpectedly: {type(error).__name__}: {error}; '
                 'previous model kept'))
         finally:
             self._busy.release()
+        self.last_result = result
+        return result
 
     def _retrain(self, settings: dict) -> RetrainResult:
         snapshot = self.buffer.snapshot()
@@ -125,12 +172,19 @@ class ModelTrainer:
         self._progress(f'fitting on {len(snapshot.demos)} demonstrations with {settings}')
         started = time.monotonic()
         try:
-            field = ContractingVectorField(progress=self._progress, **settings)
+            field = ContractingVectorField(progress=self._on_progress, **settings)
             field.fit(snapshot.demos)
         except (ValueError, SolverError) as error:
             return RetrainResult(False, one_line(f'fit failed: {error}; {kept}{notes}'))
+        field.progress = None   # the model outlives this retrain: no callback into it
         field.annotations['dims'] = list(self.buffer.dims)
         field.annotations['frame_id'] = snapshot.frame_id
+        field.annotations.update(demonstrated_peaks(snapshot.demos))
+        verdict = judge(field, self.field, snapshot.demos, self.max_error, self.max_ratio)
+        if not verdict.accepted:
+            return RetrainResult(False, one_line(
+                f'not published: {verdict.text}; {kept} (still published and saved); the '
+                f'refused fit: {field.summary()}{notes}'))
         data = field.to_bytes()
         saved = ''
         if self.model_path:
@@ -143,8 +197,8 @@ class ModelTrainer:
         self.field = field
         elapsed = time.monotonic() - started
         return RetrainResult(True, one_line(
-            f'{field.summary()}; fitted in {elapsed:.2f} s{saved}, published {len(data)} bytes '
-            f'on model{notes}'), data)
+            f'{field.summary()}; {verdict.text}; fitted in {elapsed:.2f} s{saved}, published '
+            f'{len(data)} bytes on model{notes}'), data)
 
     def _before_replace(self) -> None:
         if self.write_delay > 0.0:

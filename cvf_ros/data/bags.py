@@ -130,6 +130,35 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
     return demos, rejected
 
 
+def bag_frames(path, topic: str) -> List[str]:
+    """
+    Return the distinct ``header.frame_id`` values on ``topic`` of a bag, in order of appearance.
+
+    A model trained on the bag is in that frame (one value), so the caller can record it.
+
+    Raises
+    ------
+        BagError: the bag or the topic cannot be read.
+
+    """
+    path = Path(path)
+    frames: List[str] = []
+    try:
+        with Reader(path) as reader:
+            connections = [c for c in reader.connections if c.topic == topic]
+            if not connections:
+                raise BagError(f'topic {topic!r} is not in bag {path}')
+            for connection, _, raw in reader.messages(connections=connections):
+                frame = str(_TYPESTORE.deserialize_cdr(raw, connection.msgtype).header.frame_id)
+                if frame not in frames:
+                    frames.append(frame)
+    except BagError:
+        raise
+    except Exception as error:
+        raise BagError(f'cannot read bag {path}: {type(error).__name__}: {error}') from None
+    return frames
+
+
 def _poses_to_arrays(poses, axes: Tuple[int, ...]) -> Tuple[np.ndarray, np.ndarray]:
     """(P, len(axes)) positions and (P,) integer nanosecond stamps of PoseStamped messages."""
     points = np.array([[(p.pose.position.x, p.pose.position.y, p.pose.position.z)[a]
@@ -421,6 +450,17 @@ class DemonstrationStore:
         os.rename(tmp, self.directory / name)
         _fsync_directory(self.directory)
         return name
+
+    def remove(self, name: str) -> bool:
+        """Delete the stored demonstration ``name`` (as :meth:`add` returned); False if absent."""
+        bag = self.directory / name
+        if not name.startswith(self.PREFIX) or '/' in name or not bag.is_dir():
+            return False
+        hidden = self.directory / f'.deleting_{name}'
+        os.rename(bag, hidden)
+        _remove_tree(hidden)
+        _fsync_directory(self.directory)
+        return True
 
     def clear(self) -> int:
         """Delete every stored demonstration; return how many there were."""

@@ -31,6 +31,7 @@ Two things keep large programs small:
 """
 
 from dataclasses import dataclass, field, replace
+import signal
 import time
 from typing import Optional
 
@@ -377,6 +378,9 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
         y = np.concatenate([_sign_duals(problem, y_lmi)[:n_sign], y_lmi])
         s = np.concatenate([np.maximum(slack0, 0.0)[:n_sign], s_lmi])
         sol = solver.solve(warm_start=True, x=x, y=y, s=s)
+    if str(sol['info'].get('status', '')).lower().startswith('interrupted'):
+        # SCS's own SIGINT handler took a Ctrl-C meant for the process: hand it back.
+        signal.raise_signal(signal.SIGINT)
     x, y, s = (np.asarray(sol[k]) for k in ('x', 'y', 's'))
     slack = np.maximum(x[r:], 0.0) if not hard else np.zeros(m)
     q = x[:r] if M is None else M @ x[:r]

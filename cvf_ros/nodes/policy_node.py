@@ -16,10 +16,22 @@ reason logged, and the previous model keeps running.
 
 A model comes from ``model_path`` at start-up and on ``~/reload``, or as bytes on the
 transient-local ``model`` topic; each is built and checked completely, then swapped in with one
-reference assignment, so the timer never sees a half-built model. ``goal`` moves the attractor
-(it also applies to models received later). ``~/predicted_path`` shows the rollout of the closed
+reference assignment, so the timer never sees a half-built model. ``goal`` moves the attractor;
+on a model swap (topic or ``~/reload``) ``goal_on_new_model`` decides: ``keep`` (default) moves
+the new model to that goal too, ``reset`` drops it for the new model's own goal; either way the
+log says which goal is in use. ``~/predicted_path`` shows the rollout of the closed
 loop (its mode and clock stepped along) from the current pose, computed in a background thread
-at most 10 times a second so that it never delays the command timer.
+at most 10 times a second so that it never delays the command timer; the same thread publishes
+``~/markers`` (latched): the field around the robot and the goal, redrawn when the model or
+goal changed or the robot moved half a grid spacing.
+
+Frames (no tf2 here): poses and goals must be in ``frame_id``, or when it is empty in the frame
+the model was trained in; others are ignored, said once per frame and counted on
+``/diagnostics``. Limits: the speed limit is ``min(max_linear_speed, speed_margin x`` the
+model's demonstrated peak speed ``)``; at each model load the node warns when
+``max_linear_speed`` or ``max_linear_accel`` is below what the demonstrations needed.
+``start_enabled`` false starts with zero twists until ``~/enable``. ``/diagnostics`` reports
+the command rate, pose age, model, state and mode once a second.
 
 The logic of a tick, the closed loop and model admission are ``cvf_ros.control``; this node
 converts messages to numpy arrays for it and its results back to messages.
@@ -39,18 +51,26 @@ import threading
 import time
 
 from cvf_ros.control.admission import ModelSlot, summary
+from cvf_ros.control.field_view import field_grid, ViewChange
+from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.policy import Limits, PolicyController
+from cvf_ros.control.speed_limits import fit_limits
+from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.data.axes import dims_rejection
 from cvf_ros.nodes.conversions import (check_dims, pose_to_position, pose_to_vector,
                                        rollout_to_path, velocity_to_twist)
 from cvf_ros.nodes.params import declare_or_exit, Spec
+from cvf_ros.nodes.ros_views import (clear_markers, diagnostic_array, field_markers,
+                                     markers_qos)
 from cvf_ros.nodes.runtime import (event_executor_or_default, guarded, model_qos, pose_qos,
                                    run)
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 from rclpy.node import Node
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import SetBool, Trigger
+from visualization_msgs.msg import MarkerArray
 
 
 PARAMETERS = (
@@ -59,8 +79,11 @@ PARAMETERS = (
     Spec('rate_hz', 500.0, 'cmd_vel publishing rate, Hz.', positive=True, maximum=2000.0),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the pose the field lives on (names out of x, y, z); '
          'must match the model.', item_type=str, read_only=True, check=dims_rejection),
-    Spec('max_linear_speed', 0.25, 'Speed limit of cmd_vel, m/s (direction kept).',
+    Spec('max_linear_speed', 1.0, 'Cap on the speed of cmd_vel, m/s (direction kept); the limit '
+         'in use is min(this, speed_margin x the demonstrated peak speed of the model).',
          positive=True),
+    Spec('speed_margin', 1.25, "The speed limit in units of the model's demonstrated peak "
+         'speed (capped by max_linear_speed); 0 = max_linear_speed alone.', minimum=0.0),
     Spec('max_linear_accel', 1.0, 'Limit on the change of cmd_vel, m/s^2 (applied per tick).',
          positive=True),
     Spec('pose_timeout', 0.2, 'A pose older than this (s) is stale: cmd_vel ramps to zero.',
@@ -72,8 +95,14 @@ PARAMETERS = (
          'corrected field until the pose is in the certified region, then the learned field); '
          'false: the learned field only.', read_only=True),
     Spec('frame_id', '', 'Frame that pose and goal must be in, and that a model must have been '
-         'trained in if it names one; empty: accept any. Also the cmd_vel frame before a pose '
-         'arrived.', read_only=True),
+         'trained in if it names one; empty: the frame the model was trained in (any, for a '
+         'model that names none). Also the cmd_vel frame before a pose arrived.',
+         read_only=True),
+    Spec('start_enabled', True, 'Command from the start; false: zero twists until ~/enable '
+         'true.', read_only=True),
+    Spec('goal_on_new_model', 'keep', 'What a goal from the goal topic does on a model swap '
+         '(model topic or ~/reload): keep (the new model is moved to it) or reset (the new '
+         "model's own goal).", choices=('keep', 'reset')),
     Spec('thread_priority', 50, 'SCHED_FIFO priority of the cmd_vel thread (as the ros2_control '
          'controller_manager); 0: normal scheduling. Falls back to normal with a warning when '
          'the system does not allow it.', minimum=0, maximum=99, read_only=True),
@@ -113,11 +142,18 @@ class PolicyNode(Node):
         # (position (3,), frame_id, monotonic receipt time); replaced, never mutated.
         self._pose = None
         self._models = ModelSlot(self._dims, self.params['frame_id'],
-                                 self.params['global_convergence'])
+                                 self.params['global_convergence'],
+                                 keep_goal=self.params['goal_on_new_model'] == 'keep')
+        self._frames = FrameGate(self.params['frame_id'])
+        self._fitted = fit_limits(None, self.params['max_linear_speed'],
+                                  self.params['max_linear_accel'], self.params['speed_margin'])
         self._controller = PolicyController(
             self._models, self._make_limits(),
-            report=lambda message: self.get_logger().error(message, throttle_duration_sec=2.0))
+            report=lambda message: self.get_logger().error(message, throttle_duration_sec=2.0),
+            enabled=self.params['start_enabled'])
         self._warned = {}                    # kind of bad input -> when last warned
+        self._ticks, self._poses = RateMeter(), RateMeter()
+        self._view = ViewChange()
 
         # Reliable (what velocity controllers subscribe with) but deep: a reliable writer
         # blocks in publish while its history is full of unacknowledged samples, and a
@@ -131,10 +167,15 @@ class PolicyNode(Node):
         self.create_subscription(PoseStamped, 'goal', guarded(self._on_goal), 10)
         self.create_service(SetBool, '~/enable', guarded(self._on_enable))
         self.create_service(Trigger, '~/reload', guarded(self._on_reload))
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._markers_pub = self.create_publisher(MarkerArray, '~/markers', markers_qos())
+        self.create_timer(1.0, guarded(self._publish_diagnostics))
         self.params.on_change(self._on_parameters)
 
         if self.params['model_path']:
-            self._log_load(*self._models.load(self.params['model_path']), failure='warn')
+            previous = self._models.current
+            self._log_load(*self._models.load(self.params['model_path']), failure='warn',
+                           previous=previous)
 
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
         self._stop = threading.Event()
@@ -149,22 +190,37 @@ class PolicyNode(Node):
         self._predictor.start()
         limits, model = self._controller.limits, self._models.current
         self.get_logger().info(
-            f'commanding {self._dims} at {limits.rate_hz:g} Hz, '
+            ('commanding ' if self._controller.enabled else 'stopped (start_enabled false), ')
+            + f'{self._dims} at {limits.rate_hz:g} Hz, '
             f'max {limits.max_speed:g} m/s, {limits.max_accel:g} m/s^2; '
             + ('model ' + model.source if model else 'waiting for a model'))
 
     # -- settings ------------------------------------------------------------------------------
 
     def _make_limits(self) -> Limits:
-        p = self.params
-        return Limits(rate_hz=p['rate_hz'], max_speed=p['max_linear_speed'],
-                      max_accel=p['max_linear_accel'], pose_timeout=p['pose_timeout'],
+        p, fitted = self.params, self._fitted
+        return Limits(rate_hz=p['rate_hz'], max_speed=fitted.max_speed,
+                      max_accel=fitted.max_accel, pose_timeout=p['pose_timeout'],
                       goal_tolerance=p['goal_tolerance'])
+
+    def _fit_limits(self, warn: bool) -> None:
+        """Derive the limits from the parameters and the model in use; log them (warnings)."""
+        p, model = self.params, self._models.current
+        self._fitted = fit_limits(getattr(model.base, 'annotations', None) if model else None,
+                                  p['max_linear_speed'], p['max_linear_accel'],
+                                  p['speed_margin'])
+        # One reference: the command loop picks the new limits up on its next tick.
+        self._controller.limits = self._make_limits()
+        if warn:
+            self.get_logger().info(self._fitted.text)
+            for warning in self._fitted.warnings:
+                self.get_logger().warn(warning)
 
     def _on_parameters(self, names) -> None:
         old_rate = self._controller.limits.rate_hz
-        # One reference: the command loop picks the new limits up on its next tick.
-        self._controller.limits = self._make_limits()
+        self._models.keep_goal = self.params['goal_on_new_model'] == 'keep'
+        self._fit_limits(warn=bool({'max_linear_speed', 'max_linear_accel', 'speed_margin'}
+                                   & set(names)))
         if self._controller.limits.rate_hz != old_rate:
             self.get_logger().info(f'rate_hz is now {self._controller.limits.rate_hz:g}')
 
@@ -205,6 +261,11 @@ class PolicyNode(Node):
     def _tick(self) -> None:
         """Read the latest pose, let the controller command, publish: nothing else."""
         pose = self._pose
+        self._ticks.count += 1      # RateMeter.tick without the clock read: the hot path
+        if pose is not None:
+            expected = self._frames.expected(self._models.current)
+            if expected and pose[1] != expected:
+                pose = None     # received before a model of another frame came in
         if pose is None:
             command = self._controller.command(None, None, time.monotonic())
         else:
@@ -215,15 +276,26 @@ class PolicyNode(Node):
 
     # -- inputs --------------------------------------------------------------------------------
 
+    def _in_frame(self, what: str, frame: str) -> bool:
+        accepted, message = self._frames.check(what, frame, self._models.current)
+        if message is not None:
+            self.get_logger().warn(message)
+        return accepted
+
     def _on_pose(self, msg: PoseStamped) -> None:
         try:
-            position = pose_to_position(msg, self.params['frame_id'])
+            position = pose_to_position(msg)
         except ValueError as error:
             self._warn_throttled(f'ignoring pose: {error}')
             return
-        self._pose = (position, msg.header.frame_id, time.monotonic())
+        if not self._in_frame('pose', msg.header.frame_id):
+            return
+        now = time.monotonic()
+        self._poses.tick(now)
+        self._pose = (position, msg.header.frame_id, now)
 
     def _on_model(self, msg: UInt8MultiArray) -> None:
+        previous = self._models.current
         try:
             model = self._models.install_bytes(msg.data, f'from the model topic '
                                                f'({len(msg.data)} bytes)')
@@ -233,12 +305,30 @@ class PolicyNode(Node):
                                        else 'no model'))
             return
         self.get_logger().info(f'model {model.source} in use: {summary(model.base)}')
+        self._model_swapped(model, previous)
+
+    def _model_swapped(self, model, previous) -> None:
+        """Say which goal and frame a new model uses, and fit the limits to it."""
+        own = [round(float(v), 6) for v in model.base.goal_]
+        goal = [round(float(v), 6) for v in model.goal]
+        if own != goal:
+            self.get_logger().info(f'attractor kept at {goal} from the goal topic '
+                                   f"(goal_on_new_model: keep); the model's own goal is {own}")
+        elif previous is not None and not self._models.keep_goal:
+            self.get_logger().info(f"attractor at the new model's own goal {own} "
+                                   '(goal_on_new_model: reset)')
+        frame = self._frames.expected(model)
+        self.get_logger().info(f'poses and goals must be in frame {frame!r}' if frame else
+                               'the model names no frame: poses in any frame are used')
+        self._fit_limits(warn=True)
 
     def _on_goal(self, msg: PoseStamped) -> None:
         try:
-            goal = pose_to_vector(msg, self._dims, self.params['frame_id'])
+            goal = pose_to_vector(msg, self._dims)
         except ValueError as error:
             self._warn_throttled(f'ignoring goal: {error}')
+            return
+        if not self._in_frame('goal', msg.header.frame_id):
             return
         try:
             moved = self._models.move_goal(goal)
@@ -269,19 +359,21 @@ class PolicyNode(Node):
         return response
 
     def _on_reload(self, _request, response):
-        path = self.params['model_path']
+        path, previous = self.params['model_path'], self._models.current
         if not path:
             response.success, response.message = False, 'model_path is empty'
         else:
             response.success, response.message = self._models.load(path)
-        self._log_load(response.success, response.message)
+        self._log_load(response.success, response.message, previous=previous)
         return response
 
-    def _log_load(self, ok: bool, message: str, failure: str = 'error') -> None:
+    def _log_load(self, ok: bool, message: str, failure: str = 'error',
+                  previous=None) -> None:
         if ok:
             model = self._models.current
             self.get_logger().info(f'model {model.source} in use: {summary(model.base)}')
             self.get_logger().info(message)
+            self._model_swapped(model, previous)
         else:
             getattr(self.get_logger(), failure)(message)
 
@@ -289,17 +381,77 @@ class PolicyNode(Node):
 
     def _predict_loop(self) -> None:
         while not self._stop.is_set():
+            started = time.monotonic()
+            try:
+                self._publish_markers()
+            except Exception as error:  # a failed view only costs one view
+                self.get_logger().warn(f'field markers failed: {error}',
+                                       throttle_duration_sec=5.0)
             rate = self.params['prediction_rate_hz']
             if rate <= 0.0:
                 self._stop.wait(0.5)
                 continue
-            started = time.monotonic()
             try:
                 self._publish_prediction()
             except Exception as error:  # a failed rollout only costs one prediction
                 self.get_logger().warn(f'predicted path failed: {error}',
                                        throttle_duration_sec=5.0)
             self._stop.wait(max(1.0 / rate - (time.monotonic() - started), 0.0))
+
+    def _publish_markers(self) -> None:
+        """Publish the field around the robot on ~/markers when the view changed."""
+        pose, model = self._pose, self._models.current
+        if pose is None or model is None:
+            return
+        centre = pose[0][self._index]
+        if not self._view.due(model, centre):
+            return
+        points, velocities, spacing = field_grid(model.field, centre)
+        stamp = self.get_clock().now().to_msg()
+        self._markers_pub.publish(clear_markers(pose[1], stamp))
+        self._markers_pub.publish(field_markers(points, velocities, spacing, model.goal,
+                                                self._dims, pose[1], stamp, base=pose[0]))
+
+    # -- diagnostics ---------------------------------------------------------------------------
+
+    def _status(self) -> Status:
+        now = time.monotonic()
+        controller, model = self._controller, self._models.current
+        status = Status('cvf_policy: command loop')
+        rate = self._ticks.rate(now)
+        status.add('state', controller.state)
+        loop_state = model.loop.state if model is not None else None
+        status.add('mode', loop_state.mode.value if loop_state is not None else 'none')
+        status.add('enabled', controller.enabled)
+        status.add('cmd_vel rate', hertz(rate))
+        status.add('rate_hz', f'{controller.limits.rate_hz:g} Hz')
+        status.add('pose rate', hertz(self._poses.rate(now)))
+        pose = self._pose
+        age = now - pose[2] if pose is not None else float('inf')
+        status.add('pose age', seconds(age))
+        status.add('model', 'none' if model is None
+                   else f'{model.source}: {summary(model.base)}')
+        status.add('goal', 'none' if model is None else str(model.goal.tolist()))
+        expected = self._frames.expected(model)
+        status.add('frame', repr(expected) if expected else 'any')
+        status.add('limits', self._fitted.text)
+        refused = self._frames.summary()
+        status.add('refused frames', refused or 'none')
+        if model is None:
+            status.problem(WARN, 'no model')
+        elif controller.enabled and age > controller.limits.pose_timeout:
+            status.problem(WARN, f'no fresh pose (age {seconds(age)})')
+        if rate == rate and rate < 0.9 * controller.limits.rate_hz:
+            status.problem(WARN, f'cmd_vel at {rate:.4g} Hz of {controller.limits.rate_hz:g}')
+        if refused:
+            status.problem(WARN, f'refused: {refused}')
+        for warning in self._fitted.warnings:
+            status.problem(WARN, warning)
+        return status.finish(controller.state)
+
+    def _publish_diagnostics(self) -> None:
+        self._diagnostics_pub.publish(diagnostic_array(
+            [self._status()], self.get_clock().now().to_msg()))
 
     def _publish_prediction(self) -> None:
         pose, now = self._pose, time.monotonic()

@@ -20,21 +20,37 @@ model is written atomically to ``model_path`` and its bytes are published on ``m
 reason (the solver's status for a failed solve) and the previous model stays saved and
 published. A kill -9 at any moment leaves ``model_path`` as the old or the new file, never a
 part of one (temporary files of an interrupted write are removed at start-up).
+
+A recording is refused at ``~/start_recording`` when more than one node publishes ``pose``, and
+rejected at ``~/stop_recording`` (the reason in the answer) when a second publisher appeared
+while it ran or the stream has a gap, a burst, a jump or two interleaved streams
+(``cvf_ros.control.stream_checks``); the answer also counts the poses ignored and why.
+``~/list_demonstrations`` describes the demonstrations held; ``~/drop_last_demonstration`` and
+``~/drop_demonstration`` (the one named by the ``drop_name`` parameter: common_interfaces has no
+service type that takes a string and answers success and a message) forget one, in data_dir
+too. A new fit is published only through the gate (``gate_max_error``, ``gate_max_ratio``,
+``cvf_ros.control.gate``); a refused one leaves the previous model saved and published.
+``/diagnostics`` carries the node's state once a second, ``~/markers`` (latched) the
+demonstrations held, republished when they change.
 """
 
 import array
 import inspect
 import os
+import time
 
 from cvf_ros.blas_threads import limit_blas_threads
-from cvf_ros.control.demonstration_buffer import DemonstrationBuffer
+from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, one_line
+from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.axes import AXES, dims_rejection
 from cvf_ros.data.bags import DemonstrationStore
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import path_to_arrays, pose_to_position, stamp_to_seconds
 from cvf_ros.nodes.params import declare_or_exit, Spec
+from cvf_ros.nodes.ros_views import demonstration_markers, diagnostic_array, markers_qos
 from cvf_ros.nodes.runtime import guarded, lower_priority, model_qos, pose_qos, run
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -42,6 +58,7 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 KERNELS = ('auto', 'curl_free', 'gaussian_separable')
 AVERAGE_CHOICES = {'auto': 'auto', 'true': True, 'false': False}
@@ -56,6 +73,10 @@ _DEFAULTS = {name: p.default for name, p in
 WRITE_DELAY_ENV = 'CVF_TRAINER_TEST_WRITE_DELAY_S'
 
 POSE_QUEUE_DEPTH = 1000     # recorded poses queued while the node is busy
+DIAGNOSTICS_PERIOD_S = 1.0
+MARKER_CHECK_PERIOD_S = 0.5
+# A retrain's waiting for a running fit to end at shut-down, s (the process watchdog allows 5).
+CLOSE_WAIT_S = 4.0
 
 
 PARAMETERS = (
@@ -98,6 +119,14 @@ PARAMETERS = (
          '-1 = random.', minimum=-1),
     Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
          read_only=True),
+    Spec('gate_max_error', 0.75, 'A new fit is published only if its relative velocity error '
+         'on its demonstrations is at most this (0: perfect, 1: no better than standing '
+         'still).', positive=True),
+    Spec('gate_max_ratio', 1.5, 'and only if that error is at most this many times the current '
+         "model's on the same demonstrations (or within 0.05 of it); 0 = no comparison.",
+         minimum=0.0),
+    Spec('drop_name', '', 'Name (as ~/list_demonstrations shows it) of the demonstration '
+         '~/drop_demonstration forgets.'),
     Spec('niceness', 10, 'Added to the nice value of every trainer thread at start-up, so fits '
          'yield the CPU to a control loop on the same machine; 0 = unchanged.', minimum=0,
          maximum=19, read_only=True),
@@ -119,7 +148,11 @@ class TrainerNode(Node):
                                            info=log.info, warn=log.warn)
         delay = os.environ.get(WRITE_DELAY_ENV, '')
         self._trainer = ModelTrainer(self._buffer, self.params['model_path'],
-                                     write_delay=float(delay or 0.0), progress=log.info)
+                                     write_delay=float(delay or 0.0), progress=log.info,
+                                     max_error=self.params['gate_max_error'],
+                                     max_ratio=self.params['gate_max_ratio'])
+        self.params.on_change(self._on_parameters)
+        self._poses = RateMeter()
         if delay:
             log.warn(f'{WRITE_DELAY_ENV}={delay}: model writes are slowed (test)')
 
@@ -128,11 +161,19 @@ class TrainerNode(Node):
         # Best effort (matches any pose publisher) but a deep queue: a recording keeps every
         # pose through a stall of this niced process (with depth 5 a loaded test run kept 49 of
         # 54 poses sent at 20 Hz); 1000 is 1 s at 1 kHz.
-        self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
-                                 pose_qos(POSE_QUEUE_DEPTH))
+        self._pose_sub = self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
+                                                  pose_qos(POSE_QUEUE_DEPTH))
         self.create_service(Trigger, '~/start_recording', guarded(self._on_start_recording))
         self.create_service(Trigger, '~/stop_recording', guarded(self._on_stop_recording))
         self.create_service(Trigger, '~/clear_demonstrations', guarded(self._on_clear))
+        self.create_service(Trigger, '~/list_demonstrations', guarded(self._on_list))
+        self.create_service(Trigger, '~/drop_last_demonstration', guarded(self._on_drop_last))
+        self.create_service(Trigger, '~/drop_demonstration', guarded(self._on_drop_named))
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._markers_pub = self.create_publisher(MarkerArray, '~/markers', markers_qos())
+        self._markers_version = None
+        self.create_timer(DIAGNOSTICS_PERIOD_S, guarded(self._publish_diagnostics))
+        self.create_timer(MARKER_CHECK_PERIOD_S, guarded(self._publish_markers))
         # Reentrant, so a second call can be answered "busy" while the first one fits.
         self._retrain_group = ReentrantCallbackGroup()
         self.create_service(Trigger, '~/retrain', guarded(self._on_retrain),
@@ -190,12 +231,15 @@ class TrainerNode(Node):
         self._buffer.accept(positions, times, msg.header.frame_id, name)
 
     def _on_pose(self, msg: PoseStamped) -> None:
+        self._poses.tick(time.monotonic())
         recording = self._buffer.recording
         if recording is None:
             return
+        recording.note_publishers(self._pose_sub.get_publisher_count(), self._pose_publishers)
         try:
             position = pose_to_position(msg, self._buffer.recording_frame())
         except ValueError as error:
+            recording.ignore(error)
             self.get_logger().warn(f'recording: ignoring pose: {error}',
                                    throttle_duration_sec=2.0)
             return
@@ -206,13 +250,23 @@ class TrainerNode(Node):
         if problem is not None:
             self.get_logger().warn(f'recording: ignoring {problem}', throttle_duration_sec=2.0)
 
+    def _pose_publishers(self) -> list:
+        """Return the publishers on the pose topic, as 'namespace/node' names."""
+        infos = self.get_publishers_info_by_topic(self._pose_sub.topic_name)
+        return [f'{info.node_namespace.rstrip("/")}/{info.node_name}' for info in infos]
+
     def _on_start_recording(self, _request, response):
-        response.success, response.message = self._buffer.start_recording()
-        if response.success:
-            self.get_logger().info(response.message)
+        response.success, response.message = self._buffer.start_recording(
+            self._pose_sub.get_publisher_count(), self._pose_publishers)
+        (self.get_logger().info if response.success else self.get_logger().warn)(
+            response.message)
         return response
 
     def _on_stop_recording(self, _request, response):
+        recording = self._buffer.recording
+        if recording is not None:
+            recording.note_publishers(self._pose_sub.get_publisher_count(),
+                                      self._pose_publishers)
         response.success, response.message = self._buffer.stop_recording()
         return response
 
@@ -220,6 +274,86 @@ class TrainerNode(Node):
         response.success, response.message = self._buffer.clear()
         self.get_logger().info(response.message)
         return response
+
+    def _on_list(self, _request, response):
+        response.success, response.message = True, self._buffer.listing()
+        return response
+
+    def _on_drop_last(self, _request, response):
+        response.success, response.message = self._buffer.drop()
+        return response
+
+    def _on_drop_named(self, _request, response):
+        name = self.params['drop_name']
+        if not name:
+            response.success, response.message = False, (
+                'drop_name is empty: set it to a name from ~/list_demonstrations, or call '
+                '~/drop_last_demonstration')
+        else:
+            response.success, response.message = self._buffer.drop(name)
+        return response
+
+    def _on_parameters(self, names) -> None:
+        self._trainer.max_error = self.params['gate_max_error']
+        self._trainer.max_ratio = self.params['gate_max_ratio']
+
+    # -- diagnostics and markers ---------------------------------------------------------------
+
+    def _status(self) -> Status:
+        now = time.monotonic()
+        status = Status('cvf_trainer: demonstrations and training')
+        status.add('demonstrations held', len(self._buffer))
+        status.add('frame', repr(self._buffer.frame_id))
+        status.add('dims', ','.join(self._dims))
+        status.add('pose rate', hertz(self._poses.rate(now)))
+        status.add('pose age', seconds(self._poses.age(now)))
+        publishers = self._pose_sub.get_publisher_count()
+        status.add('pose publishers', publishers)
+        recording = self._buffer.recording
+        status.add('recording', 'no' if recording is None
+                   else f'yes, {len(recording.samples)} poses')
+        if recording is not None and max(publishers, recording.max_publishers) > 1:
+            status.problem(WARN, f'{max(publishers, recording.max_publishers)} publishers on '
+                           'pose while recording: the recording will be rejected')
+        field = self._trainer.field
+        status.add('model', 'none' if field is None else one_line(field.summary()))
+        result = self._trainer.last_result
+        if result is None:
+            status.add('last retrain', 'none yet')
+        else:
+            status.add('last retrain', ('succeeded: ' if result.success else 'failed: ')
+                       + result.message)
+            if not result.success:
+                status.problem(WARN, 'last retrain failed: ' + result.message[:200])
+        status.add('gate', f'max error {self._trainer.max_error:g}, max ratio '
+                   f'{self._trainer.max_ratio:g}')
+        if self._trainer.busy:
+            state = 'fitting'
+        elif recording is not None:
+            state = 'recording'
+        else:
+            state = f'holding {len(self._buffer)} demonstrations'
+        return status.finish(state)
+
+    def _publish_diagnostics(self) -> None:
+        self._diagnostics_pub.publish(diagnostic_array(
+            [self._status()], self.get_clock().now().to_msg()))
+
+    def _publish_markers(self) -> None:
+        version = self._buffer.version
+        if version == self._markers_version:
+            return
+        self._markers_version = version
+        held = self._buffer.held()
+        self._markers_pub.publish(demonstration_markers(
+            [h.positions_xyz for h in held], [h.demo.name for h in held],
+            self._buffer.frame_id, self.get_clock().now().to_msg()))
+
+    def close(self) -> None:
+        """Cancel a running fit and wait (bounded) for it to end, before the node goes away."""
+        self._trainer.cancel()
+        if not self._trainer.wait_idle(CLOSE_WAIT_S):
+            self.get_logger().warn(f'a fit still runs {CLOSE_WAIT_S:g} s after the stop request')
 
     # -- training ------------------------------------------------------------------------------
 

@@ -1,0 +1,98 @@
+"""
+Speed and acceleration limits that fit the demonstrated motion.
+
+A model carries the peak speed and acceleration of the demonstrations it was trained on
+(annotations ``peak_speed``, unit/s, and ``peak_accel``, unit/s^2, written by the trainer and
+``cvf train``). The policy then limits the speed to ``min(max_linear_speed, margin x peak
+speed)``: a model never drives faster than ``margin`` times what it was shown. The acceleration
+limit stays ``max_linear_accel`` (what the robot can do; a lower derived one would make the
+robot lag a field that starts moving at once). Either cap below what the demonstrations needed
+is reported with what it costs. A model without the annotations (trained before they existed)
+runs at the caps.
+"""
+
+from dataclasses import dataclass
+from typing import List, Mapping, Optional, Sequence
+
+import numpy as np
+
+
+def demonstrated_peaks(demos: Sequence) -> dict:
+    """
+    Return ``{'peak_speed': unit/s, 'peak_accel': unit/s^2}`` of validated demonstrations.
+
+    Velocities and accelerations are estimated by the same local quadratic fits over the real
+    timestamps that the learning uses, so one noisy sample does not make a peak.
+    """
+    from cvf_ros.learning.demonstrations import estimate_velocities
+    speed = accel = 0.0
+    for demo in demos:
+        velocity = np.asarray(demo.velocity_estimate(), dtype=float)
+        speed = max(speed, float(np.linalg.norm(velocity, axis=1).max()))
+        acceleration = estimate_velocities(velocity, np.asarray(demo.times, dtype=float))
+        accel = max(accel, float(np.linalg.norm(acceleration, axis=1).max()))
+    return {'peak_speed': speed, 'peak_accel': accel}
+
+
+@dataclass(frozen=True)
+class FittedLimits:
+    """
+    The limits in use for one model, and what to tell the user about them.
+
+    :param max_speed: speed limit, unit/s.
+    :param max_accel: acceleration limit, unit/s^2.
+    :param peak_speed: the demonstrations' peak speed (None: the model does not say).
+    :param peak_accel: their peak acceleration (None: the model does not say).
+    :param warnings: one line per cap below what the demonstrations needed.
+    :param text: one line describing the limits and where they come from.
+    """
+
+    max_speed: float
+    max_accel: float
+    peak_speed: Optional[float]
+    peak_accel: Optional[float]
+    warnings: List[str]
+    text: str
+
+
+def _peak(annotations: Mapping, key: str) -> Optional[float]:
+    try:
+        value = float(annotations.get(key))
+    except (TypeError, ValueError):
+        return None
+    return value if np.isfinite(value) and value > 0.0 else None
+
+
+def fit_limits(annotations: Optional[Mapping], speed_cap: float, accel_cap: float,
+               margin: float) -> FittedLimits:
+    """
+    Return the limits for a model with ``annotations`` under the caps (see module docstring).
+
+    :param speed_cap: ``max_linear_speed``, unit/s.
+    :param accel_cap: ``max_linear_accel``, unit/s^2.
+    :param margin: the factor over the demonstrated peak speed (``speed_margin``); 0 = the
+        cap.
+    """
+    annotations = annotations or {}
+    peak_speed, peak_accel = _peak(annotations, 'peak_speed'), _peak(annotations, 'peak_accel')
+    speed, accel, warnings, parts = float(speed_cap), float(accel_cap), [], []
+    for name, unit, cap, peak in (('max_linear_speed', 'm/s', speed_cap, peak_speed),
+                                  ('max_linear_accel', 'm/s^2', accel_cap, peak_accel)):
+        if peak is None:
+            parts.append(f'{cap:g} {unit} ({name}; the model gives no demonstrated peak)')
+            continue
+        limit = cap
+        if name == 'max_linear_speed' and margin > 0.0:
+            speed = limit = min(cap, margin * peak)
+        source = name if limit == cap else f'{margin:g} x the demonstrated {peak:.3g} {unit}'
+        parts.append(f'{limit:.3g} {unit} ({source})')
+        if cap < peak:
+            effect = (f'motions take about {peak / cap:.2g} times as long as demonstrated'
+                      if name == 'max_linear_speed' else
+                      'the robot lags the field where the demonstrations sped up or turned, '
+                      'and may leave their path')
+            warnings.append(f'{name} {cap:g} {unit} is below the {peak:.3g} {unit} the '
+                            f'demonstrations needed ({100 * cap / peak:.0f} % of it): {effect}; '
+                            f'raise it to at least {peak:.3g}')
+    return FittedLimits(speed, accel, peak_speed, peak_accel, warnings,
+                        'limits ' + ', '.join(parts))
