@@ -4,7 +4,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
 ::
 
     cvf train --lasa SHAPE [--demos 0,1,2,3] [--kernel curl_free|gaussian_separable] --out MODEL
-    cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] --out MODEL
+    cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] [--frame-id F] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
     cvf benchmark --pick-place [--shapes lift,swerve,pause] [--json OUT]
@@ -12,7 +12,13 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
 
-Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input.
+Progress goes to stderr, results to stdout. Exit status 0 on success, 2 on bad input, 130
+after Ctrl-C.
+
+A trained model carries its frame (``--frame-id``, or the bags' ``header.frame_id``), its dims
+and the demonstrations' peak speed and acceleration, which the policy node checks against its
+limits. ``--dims`` that leave out an axis along which the demonstrations move are refused
+(the motion would be dropped), as the trainer node refuses such demonstrations.
 """
 
 import argparse
@@ -63,26 +69,55 @@ def _load_demos(args) -> list:
             demos = [demos[i] for i in index]
         return demos
     if getattr(args, 'bag', None):
-        from cvf_ros.data.bags import read_bag_demonstrations
+        from cvf_ros.data.axes import AXES, check_dims
+        from cvf_ros.data.bags import off_axis_rejection, read_bag_demonstrations
+        from cvf_ros.learning.demonstrations import Demonstration
         if not args.topic:
             raise ValueError('--bag needs --topic')
+        dims = _csv(args.dims)
+        index = list(check_dims(dims))
         demos = []
         for bag in args.bag:
-            found, rejected = read_bag_demonstrations(bag, args.topic, dims=_csv(args.dims))
+            # All three axes, so motion along an axis left out of --dims is seen, not dropped.
+            found, rejected = read_bag_demonstrations(bag, args.topic, dims=AXES)
             for reason in rejected:
                 _say(f'[cvf] {bag}: rejected {reason}')
-            demos.extend(found)
+            for demo in found:
+                reason = off_axis_rejection(demo.positions, dims)
+                if reason is not None:
+                    raise ValueError(f'{bag}: {demo.name}: {reason}')
+                demos.append(Demonstration(demo.positions[:, index], demo.times,
+                                           name=demo.name))
         if not demos:
             raise ValueError(f'no usable demonstration on {args.topic} in {args.bag}')
         return demos
     raise ValueError('give --lasa SHAPE or --bag BAG --topic TOPIC')
 
 
+def _frame_of(args) -> str:
+    """Return the model's frame: --frame-id, checked against the bags' frames if any."""
+    frame = args.frame_id or ''
+    if not getattr(args, 'bag', None):
+        return frame
+    from cvf_ros.data.bags import bag_frames
+    frames = []
+    for bag in args.bag:
+        frames += [f for f in bag_frames(bag, args.topic) if f not in frames]
+    if len(frames) > 1:
+        raise ValueError(f'the demonstrations on {args.topic} are in {len(frames)} frames '
+                         f'{frames[:5]}: one model has one frame')
+    if frames and frame and frames[0] != frame:
+        raise ValueError(f'--frame-id {frame!r}, but the bags are in frame {frames[0]!r}')
+    return frame or (frames[0] if frames else '')
+
+
 def cmd_train(args) -> int:
+    from cvf_ros.control.speed_limits import demonstrated_peaks
     from cvf_ros.learning.field import ContractingVectorField, DEFAULT_TAU
 
     start = time.perf_counter()
     demos = _load_demos(args)
+    frame = _frame_of(args)
     _say(f'[cvf] {len(demos)} demonstrations, {sum(d.n_samples for d in demos)} samples, '
          f'{demos[0].n_dims}-D')
     field = ContractingVectorField(
@@ -92,8 +127,14 @@ def cmd_train(args) -> int:
         n_contraction_points=args.n_contraction_points, seed=args.seed, solver=args.solver,
         progress=lambda m: _say('[cvf] ' + m))
     field.fit(demos)
+    field.progress = None
     if getattr(args, 'bag', None):
         field.annotations['dims'] = _csv(args.dims)
+    field.annotations['frame_id'] = frame
+    field.annotations.update(demonstrated_peaks(demos))
+    if not frame:
+        _say('[cvf] the model names no frame (give --frame-id): a policy takes poses in any '
+             'frame with it')
     field.save(args.out)
     _say(f'[cvf] saved {args.out} in {time.perf_counter() - start:.2f} s')
     print(field.summary())
@@ -166,6 +207,8 @@ def cmd_plot(args) -> int:
     from cvf_ros.learning.field import ContractingVectorField
 
     field = ContractingVectorField.load(args.model)
+    if args.dims is None:
+        args.dims = ','.join(field.annotations.get('dims') or ['x', 'y', 'z'][:field.n_dims_])
     demos = _load_demos(args) if (args.lasa or args.bag) else []
     if not demos:
         raise ValueError('cvf plot needs the demonstrations: --lasa SHAPE or --bag BAG --topic T')
@@ -183,7 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument('--demos', help='LASA demonstrations to use, e.g. 0,1,2,3')
     train.add_argument('--bag', action='append', help='rosbag2 path (repeatable)')
     train.add_argument('--topic', help='bag topic: nav_msgs/Path or geometry_msgs/PoseStamped')
-    train.add_argument('--dims', default='x,y,z', help='position axes from the bag (x,y,z)')
+    train.add_argument('--dims', default='x,y,z', help='position axes from the bag (x,y,z); '
+                       'an axis the demonstrations move along cannot be left out')
+    train.add_argument('--frame-id', default='', help='frame of the demonstrations, saved in '
+                       "the model (default: the bags' header.frame_id)")
     train.add_argument('--out', required=True, help='model file to write')
     _add_settings(train)
     train.set_defaults(func=cmd_train)
@@ -212,13 +258,15 @@ def build_parser() -> argparse.ArgumentParser:
                             'inherits the one BLAS thread)')
     bench.set_defaults(func=cmd_benchmark)
 
-    plot = sub.add_parser('plot', help='PNG of a 2-D field with its demonstrations')
+    plot = sub.add_parser('plot', help='PNG of a field with its demonstrations (3-D fields: '
+                          'a 3-D view and the three plane projections)')
     plot.add_argument('model')
     plot.add_argument('--lasa')
     plot.add_argument('--demos')
     plot.add_argument('--bag', action='append')
     plot.add_argument('--topic')
-    plot.add_argument('--dims', default='x,y')
+    plot.add_argument('--dims', default=None,
+                      help="axes from the bag (default: the model's dims, else x,y)")
     plot.add_argument('--out', required=True)
     plot.set_defaults(func=cmd_plot)
     return parser
@@ -237,6 +285,9 @@ def main(argv=None) -> int:
     except RuntimeError as error:         # e.g. the solver failed
         _say(f'cvf: error: {error}')
         return 1
+    except KeyboardInterrupt:             # Ctrl-C: nothing was written, no traceback
+        _say('cvf: interrupted')
+        return 130
 
 
 if __name__ == '__main__':

@@ -1,5 +1,10 @@
 """
-Figures of a 2-D field: streamlines, demonstrations, grid rollouts, contraction and potential.
+Figures of a field: streamlines, demonstrations, grid rollouts, contraction and potential.
+
+A 3-D field (:func:`plot_field_3d`) is drawn as a 3-D view of the demonstrations and of
+rollouts from the corners and the middle of their bounding box, and as its three plane
+projections (x-y, x-z, y-z), each with the in-plane streamlines of the field on the plane
+through the goal.
 
 Panels (the paper's Figures 2-4): the field's streamlines with the demonstrations and rollouts
 from grid starts; contours of the largest eigenvalue of the symmetric Jacobian (negative =
@@ -42,8 +47,11 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
 
     from cvf_ros.evaluation.rollout import rollout
 
+    if field.n_dims_ == 3:
+        return plot_field_3d(field, demos, path, title=title, resolution=resolution // 2)
     if field.n_dims_ != 2:
-        raise ValueError(f'plotting needs a 2-D field, this one has {field.n_dims_} dimensions')
+        raise ValueError(f'plotting needs a 2-D or 3-D field, this one has {field.n_dims_} '
+                         'dimensions')
     points = np.vstack([d.positions for d in demos] + [field.goal_[None]])
     lo, hi = points.min(axis=0), points.max(axis=0)
     margin = 0.2 * (hi - lo)
@@ -125,3 +133,97 @@ def _draw_region(ax, field) -> None:
     patches = [Circle(c, r) for c, r in zip(centres, radii)]
     ax.add_collection(PatchCollection(patches, facecolor='tab:green', edgecolor='tab:green',
                                       alpha=0.5, linewidth=0.3))
+
+
+PLANES = ((0, 1), (0, 2), (1, 2))
+
+
+def plot_field_3d(field, demos, path: str, title: str = '', resolution: int = 30,
+                  axis_names=None) -> str:
+    """
+    Write a PNG of a 3-D ``field`` with ``demos``: a 3-D view and three projections.
+
+    Parameters
+    ----------
+    field
+        a fitted 3-D ContractingVectorField.
+    demos
+        list of Demonstration, positions (T, 3) in the field's units.
+    path
+        output PNG path; returned.
+    title
+        figure title.
+    resolution
+        grid points per axis of each plane's streamlines.
+    axis_names
+        names of the three axes (default: the model's dims, else x, y, z).
+
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from cvf_ros.evaluation.rollout import rollout
+
+    if field.n_dims_ != 3:
+        raise ValueError(f'plot_field_3d needs a 3-D field, this one has {field.n_dims_}')
+    names = list(axis_names or field.annotations.get('dims') or ['x', 'y', 'z'])
+    goal = np.asarray(field.goal_, dtype=float)
+    points = np.vstack([d.positions for d in demos] + [goal[None]])
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    margin = 0.2 * np.maximum(hi - lo, 1e-9)
+    lo, hi = lo - margin, hi + margin
+    duration = float(np.mean([d.duration for d in demos]))
+    corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=float)
+    inner_lo, inner_hi = points.min(axis=0), points.max(axis=0)
+    starts = np.vstack([inner_lo + corners * (inner_hi - inner_lo),
+                        0.5 * (inner_lo + inner_hi)])
+    radius = 1e-3 * float(np.linalg.norm(hi - lo))
+    rollouts = [rollout(field, start, 30 * duration, goal=goal, goal_radius=radius).positions
+                for start in starts]
+
+    fig = plt.figure(figsize=(22, 5.4))
+    ax = fig.add_subplot(1, 4, 1, projection='3d')
+    for i, d in enumerate(demos):
+        ax.plot(*d.positions.T, 'k-', lw=0.8, label='demonstrations' if i == 0 else None)
+    for k, r in enumerate(rollouts):
+        ax.plot(*r.T, '-', color='tab:green', lw=1.0,
+                label='rollouts from box corners' if k == 0 else None)
+    ax.scatter(*starts.T, color='tab:green', s=8)
+    ax.scatter(*goal, color='tab:red', marker='*', s=120, label='goal')
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_zlabel(names[2])
+    ax.set_title('3-D view')
+    ax.legend(loc='upper left', fontsize=7)
+
+    for panel, (i, j) in enumerate(PLANES, start=2):
+        ax = fig.add_subplot(1, 4, panel)
+        us = np.linspace(lo[i], hi[i], resolution)
+        vs = np.linspace(lo[j], hi[j], resolution)
+        U, V = np.meshgrid(us, vs)
+        states = np.tile(goal, (U.size, 1))
+        states[:, i], states[:, j] = U.ravel(), V.ravel()
+        F = field(states)
+        speed = np.linalg.norm(F, axis=1).reshape(U.shape)
+        ax.streamplot(us, vs, F[:, i].reshape(U.shape), F[:, j].reshape(U.shape), color=speed,
+                      cmap='Blues', density=1.0, linewidth=0.7, arrowsize=0.7)
+        for d in demos:
+            ax.plot(d.positions[:, i], d.positions[:, j], 'k.', ms=1.2)
+        for r in rollouts:
+            ax.plot(r[:, i], r[:, j], '-', color='tab:green', lw=1.0)
+        ax.plot(goal[i], goal[j], '*', color='tab:red', ms=12)
+        ax.set_xlim(lo[i], hi[i])
+        ax.set_ylim(lo[j], hi[j])
+        ax.set_aspect('equal')
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+        other = names[3 - i - j]
+        ax.set_title(f'{names[i]}-{names[j]}: field on {other} = {goal[3 - i - j]:.3g} '
+                     '(the goal), paths projected', fontsize=9)
+    if title:
+        fig.suptitle(textwrap.fill(title, 200), fontsize='medium')
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

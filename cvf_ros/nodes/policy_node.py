@@ -374,8 +374,10 @@ class PolicyNode(Node):
             self.get_logger().info(f'model {model.source} in use: {summary(model.base)}')
             self.get_logger().info(message)
             self._model_swapped(model, previous)
+        elif failure == 'warn':   # one call site per severity: rclpy refuses a change
+            self.get_logger().warn(message)
         else:
-            getattr(self.get_logger(), failure)(message)
+            self.get_logger().error(message)
 
     # -- predicted path (background thread) ----------------------------------------------------
 

@@ -258,8 +258,10 @@ class TrainerNode(Node):
     def _on_start_recording(self, _request, response):
         response.success, response.message = self._buffer.start_recording(
             self._pose_sub.get_publisher_count(), self._pose_publishers)
-        (self.get_logger().info if response.success else self.get_logger().warn)(
-            response.message)
+        if response.success:    # rclpy refuses two severities from one call site
+            self.get_logger().info(response.message)
+        else:
+            self.get_logger().warn(response.message)
         return response
 
     def _on_stop_recording(self, _request, response):

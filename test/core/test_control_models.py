@@ -182,7 +182,8 @@ def test_recording_keeps_increasing_stamps_and_ends_as_one_demonstration():
     assert recording.add(100.0, np.zeros(3), 'world') == 'a pose whose stamp does not increase'
     assert buffer.recording_frame() == 'world'
     ok, message = buffer.stop_recording()
-    assert ok and message == 'kept recording[0]: 10 poses over 0.9 s; 1 demonstrations held'
+    assert ok and message == ('kept recording[0]: 10 poses over 0.9 s; 1 demonstrations held; '
+                              'ignored 1 poses: 1 x a pose whose stamp does not increase')
     assert buffer.recording is None and buffer.frame_id == 'world'
 
 
