@@ -78,7 +78,7 @@ class ModelTrainer:
 
     def __init__(self, buffer: DemonstrationBuffer, model_path: str = '',
                  write_delay: float = 0.0, progress: Optional[Callable[[str], None]] = None,
-                 max_error: float = 0.75, max_ratio: float = 1.5):
+                 max_error: float = 0.95, max_ratio: float = 1.5):
         self.buffer = buffer
         self.model_path = model_path
         self.write_delay = float(write_delay)

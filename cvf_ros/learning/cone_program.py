@@ -379,8 +379,10 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
         s = np.concatenate([np.maximum(slack0, 0.0)[:n_sign], s_lmi])
         sol = solver.solve(warm_start=True, x=x, y=y, s=s)
     if str(sol['info'].get('status', '')).lower().startswith('interrupted'):
-        # SCS's own SIGINT handler took a Ctrl-C meant for the process: hand it back.
+        # SCS's own SIGINT handler took a Ctrl-C meant for the process: hand it back, and
+        # stop here rather than start the next solve.
         signal.raise_signal(signal.SIGINT)
+        raise SolverError('solver scs was interrupted (SIGINT)', 'interrupted')
     x, y, s = (np.asarray(sol[k]) for k in ('x', 'y', 's'))
     slack = np.maximum(x[r:], 0.0) if not hard else np.zeros(m)
     q = x[:r] if M is None else M @ x[:r]

@@ -119,7 +119,7 @@ PARAMETERS = (
          '-1 = random.', minimum=-1),
     Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
          read_only=True),
-    Spec('gate_max_error', 0.75, 'A new fit is published only if its relative velocity error '
+    Spec('gate_max_error', 0.95, 'A new fit is published only if its relative velocity error '
          'on its demonstrations is at most this (0: perfect, 1: no better than standing '
          'still).', positive=True),
     Spec('gate_max_ratio', 1.5, 'and only if that error is at most this many times the current '

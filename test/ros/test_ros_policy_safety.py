@@ -152,7 +152,7 @@ def test_bad_models_poses_and_goals_are_refused_with_their_reason(bed, fields):
     bed.wait_for_subscribers(goal_pub)
     bad_goals = [(pose_msg([math.nan, 0.0]), 'ignoring goal: pose has a non-finite position'),
                  (pose_msg([0.0, 0.0], frame='map'),
-                  "ignoring goal: pose is in frame 'map', expected 'world'"),
+                  "ignoring every goal in frame 'map': 'world' is the frame_id parameter"),
                  (pose_msg([0.0, 0.0], w=0.0), 'ignoring goal: pose has a zero-norm')]
     for msg, reason in bad_goals:
         bed.wait_for(lambda: goal_pub.publish(msg) or time.sleep(0.05) or reason
@@ -168,7 +168,7 @@ def test_bad_models_poses_and_goals_are_refused_with_their_reason(bed, fields):
                  (pose_msg([0.3, 0.3], w=math.nan), 'ignoring pose: pose has a non-finite '
                   'orientation'),
                  (pose_msg([0.3, 0.3], frame='map'),
-                  "ignoring pose: pose is in frame 'map', expected 'world'")]
+                  "ignoring every pose in frame 'map': 'world' is the frame_id parameter")]
     stopped = time.monotonic()
     flood = bed.node.create_timer(
         0.005, lambda: [pose_pub.publish(m) for m, _ in bad_poses])
