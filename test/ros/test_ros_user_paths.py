@@ -256,6 +256,9 @@ def test_sigint_during_a_fit_ends_the_trainer_cleanly(bed, tmp_path):
     assert elapsed < 10.0, f'the trainer took {elapsed:.1f} s to stop'
     assert 'never retrieved' not in log and 'Traceback' not in log, log[-3000:]
     assert 'shut-down did not finish' not in log
-    if future.done():
-        assert future.result().message.startswith('cancelled: the node is shutting down')
+    if future.done():     # answered before the node went: the fit ended, it did not finish
+        message = future.result().message
+        assert not future.result().success and (
+            message.startswith('cancelled: the node is shutting down')
+            or 'interrupted (SIGINT)' in message), message
     assert not os.path.exists(tmp_path / 'model.npz')
