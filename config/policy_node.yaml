@@ -10,10 +10,15 @@ cvf_policy:
     # Axes of the pose the field lives on, out of 'x', 'y', 'z' (quote them: plain YAML reads
     # y as a boolean). Must match the dims the model was trained on. Read-only.
     dims: ['x', 'y', 'z']
-    # Speed limit of cmd_vel, m/s (> 0); a faster field velocity is scaled down, keeping its
-    # direction.
-    max_linear_speed: 0.25
+    # Cap on the speed of cmd_vel, m/s (> 0); a faster field velocity is scaled down, keeping
+    # its direction. The limit in use is min(this, speed_margin x the model's demonstrated peak
+    # speed); at each model load the node warns if this is below that peak.
+    max_linear_speed: 1.0
+    # The speed limit in units of the model's demonstrated peak speed (>= 0), capped by
+    # max_linear_speed; 0.0 = max_linear_speed alone (also for models without a peak).
+    speed_margin: 1.25
     # Limit on the change of cmd_vel, m/s^2 (> 0), applied per tick (max_linear_accel / rate_hz).
+    # At each model load the node warns if it is below the demonstrations' peak acceleration.
     max_linear_accel: 1.0
     # A pose older than this is stale and cmd_vel ramps to zero, s (> 0).
     pose_timeout: 0.2
@@ -25,8 +30,15 @@ cvf_policy:
     # Read-only.
     global_convergence: true
     # Frame pose and goal must be in, and the frame a model must have been trained in (if it
-    # names one); '' = accept any. Also the cmd_vel frame before the first pose. Read-only.
+    # names one); '' = the frame the model was trained in (any frame for a model that names
+    # none). There is no tf2: poses must come in that frame. Also the cmd_vel frame before the
+    # first pose. Read-only.
     frame_id: ''
+    # true: command from the start; false: zero twists until ~/enable true. Read-only.
+    start_enabled: true
+    # What a goal received on the goal topic does on a model swap (model topic or ~/reload):
+    # 'keep' moves the new model to it, 'reset' drops it for the new model's own goal.
+    goal_on_new_model: 'keep'
     # SCHED_FIFO priority (1 to 99) of the cmd_vel thread, as ros2_control's controller_manager
     # does; 0 = normal scheduling. Without the right (CAP_SYS_NICE or an rtprio limit) the node
     # warns and runs with normal scheduling. Read-only.

@@ -53,6 +53,16 @@ cvf_trainer:
     seed: 0
     # Retrain once at start-up, after loading the bags. Read-only.
     train_on_start: false
+    # The model gate: a new fit is published (and saved) only if its relative velocity error
+    # on its demonstrations, sqrt(sum |f(x) - v|^2 / sum |v|^2) (0 = exact, 1 = no better than
+    # standing still), is at most this (> 0). Otherwise the previous model stays.
+    gate_max_error: 0.95
+    # ... and only if that error is at most this many times the current model's error on the
+    # same demonstrations (or within 0.05 of it); 0.0 = no comparison (>= 0).
+    gate_max_ratio: 1.5
+    # Name of the demonstration ~/drop_demonstration forgets, as ~/list_demonstrations shows
+    # it (or its bag's name in data_dir, demo_<k>).
+    drop_name: ''
     # Added to the nice value of every trainer thread at start-up (0-19), so fits yield the CPU
     # to a control loop on the same machine; 0 = unchanged. Read-only.
     niceness: 10

@@ -2,9 +2,11 @@
 A DDS fuzz storm: random and malformed poses, goals, paths and model blobs, from its own process.
 
 Run by test_ros_fuzz_storm.py as a separate process (so the test's cmd_vel reader is not slowed
-by it): ``python fuzz_storm.py SEED N_POSES N_GOALS N_PATHS N_MODELS MODEL_FILE``. It waits
-until the nodes have subscribed, publishes everything in bursts, and prints one JSON line with
-the counts sent.
+by it): ``python fuzz_storm.py SEED N_POSES N_GOALS N_PATHS N_MODELS N_CALLS MODEL_FILE``. It
+waits until the nodes have subscribed, publishes everything in bursts, interleaved with calls
+of the trainer's demonstration services (list, drop the last, drop by a random ``drop_name``)
+that it does not wait for, then collects their answers and prints one JSON line with the
+counts sent and answered.
 """
 
 import array
@@ -17,9 +19,12 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
 import rclpy
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
 from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from std_msgs.msg import UInt8MultiArray
+from std_srvs.srv import Trigger
 
 FRAMES = ['', 'world', 'world', 'map', 'wörld', 'a' * 1000, 'base link', '\t']
 SPECIAL = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1e300, -1e300, 5e-324, 1e15, 2.0 ** 31]
@@ -105,8 +110,8 @@ def wait_for_subscribers(publishers, deadline: float) -> None:
 
 
 def main(argv) -> int:
-    seed, n_poses, n_goals, n_paths, n_models = (int(v) for v in argv[1:6])
-    with open(argv[6], 'rb') as handle:
+    seed, n_poses, n_goals, n_paths, n_models, n_calls = (int(v) for v in argv[1:7])
+    with open(argv[7], 'rb') as handle:
         fuzzer = Fuzzer(seed, handle.read())
     rclpy.init()
     node = rclpy.create_node('cvf_fuzzer')
@@ -117,12 +122,22 @@ def main(argv) -> int:
     path_pub = node.create_publisher(Path, 'demonstrations', 100)
     model_pub = node.create_publisher(UInt8MultiArray, 'model', latched)
     # pose: the policy and the trainer; goal and model: the policy; demonstrations: the trainer.
+    clients = {name: node.create_client(Trigger, f'/cvf_trainer/{name}') for name in
+               ('list_demonstrations', 'drop_last_demonstration', 'drop_demonstration')}
+    set_parameters = node.create_client(SetParameters, '/cvf_trainer/set_parameters')
+    deadline = time.monotonic() + 30.0
     wait_for_subscribers([(pose_pub, 2), (goal_pub, 1), (path_pub, 1), (model_pub, 1)],
-                         time.monotonic() + 30.0)
+                         deadline)
+    while not all(c.service_is_ready() for c in [set_parameters, *clients.values()]):
+        if time.monotonic() > deadline:
+            raise SystemExit('the trainer services did not appear in time')
+        time.sleep(0.05)
     time.sleep(0.5)   # let the matched readers be matched both ways
-    plan = ['pose'] * n_poses + ['goal'] * n_goals + ['path'] * n_paths + ['model'] * n_models
+    plan = (['pose'] * n_poses + ['goal'] * n_goals + ['path'] * n_paths + ['model'] * n_models
+            + ['call'] * n_calls)
     order = fuzzer.rng.permutation(len(plan))
-    sent = {'pose': 0, 'goal': 0, 'path': 0, 'model': 0}
+    sent = {'pose': 0, 'goal': 0, 'path': 0, 'model': 0, 'call': 0}
+    futures = []
     started = time.monotonic()
     for k, index in enumerate(order):
         kind = plan[index]
@@ -132,6 +147,14 @@ def main(argv) -> int:
             goal_pub.publish(fuzzer.pose())
         elif kind == 'path':
             path_pub.publish(fuzzer.path())
+        elif kind == 'call':
+            name = str(fuzzer.rng.choice(list(clients)))
+            if name == 'drop_demonstration':
+                value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(
+                    fuzzer.rng.choice(FRAMES + ['demonstrations[3]', 'demo_000000'])))
+                futures.append(set_parameters.call_async(SetParameters.Request(
+                    parameters=[Parameter(name='drop_name', value=value)])))
+            futures.append(clients[name].call_async(Trigger.Request()))
         else:
             model_pub.publish(UInt8MultiArray(data=array.array('B', fuzzer.model_blob())))
         sent[kind] += 1
@@ -139,7 +162,13 @@ def main(argv) -> int:
             time.sleep(0.01)   # bursts: give the readers time, as a real flood would not
     elapsed = time.monotonic() - started
     time.sleep(1.0)   # reliable samples still in flight
-    sent.update(total=sum(sent.values()), seconds=round(elapsed, 2), seed=seed)
+    deadline = time.monotonic() + 60.0
+    while not all(f.done() for f in futures) and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    answers = [f.result() for f in futures if f.done()]
+    sent.update(total=sum(sent.values()), seconds=round(elapsed, 2), seed=seed,
+                requests=len(futures), answered=len(answers),
+                silent=sum(1 for a in answers if hasattr(a, 'message') and not a.message))
     print(json.dumps(sent), flush=True)
     node.destroy_node()
     rclpy.try_shutdown()

@@ -2,8 +2,9 @@
 A DDS fuzz storm against live nodes: >= 10,000 random and malformed messages, then a valid loop.
 
 The storm (fuzz_storm.py, its own process) sends poses, goals, paths and model blobs to a
-policy and a trainer (each its own process). Afterwards both are alive, every twist the policy
-published is finite and within the speed and acceleration limits, and a valid loop still works:
+policy and a trainer (each its own process), and calls the trainer's demonstration services
+(list, drop the last, drop by a random name) in between. Afterwards both are alive, every
+service call was answered, every twist the policy published is finite and within the speed and acceleration limits, and a valid loop still works:
 the trainer learns from good demonstrations, the policy takes the new model and drives a
 simulated end effector to the goal.
 """
@@ -24,7 +25,7 @@ from std_srvs.srv import Trigger
 
 pytestmark = pytest.mark.ros
 
-COUNTS = {'poses': 6000, 'goals': 1000, 'paths': 2000, 'models': 1000}
+COUNTS = {'poses': 6000, 'goals': 1000, 'paths': 2000, 'models': 1000, 'calls': 300}
 RATE, MAX_SPEED, MAX_ACCEL = 500.0, 0.05, 0.5
 QUICK = {'kernel': 'curl_free', 'n_features': 100, 'bandwidth': 0.5, 'regularization': 1e-3,
          'n_contraction_points': 100, 'seed': 0}
@@ -59,6 +60,9 @@ def test_nodes_survive_a_fuzz_storm_and_the_loop_still_works(bed, tmp_path):
     sent = json.loads(storm.output().strip().splitlines()[-1])
     print('storm:', sent)
     assert sent['total'] >= 10000 and sent['pose'] == COUNTS['poses']
+    # Every call of the demonstration services was answered, each with its reason.
+    assert sent['call'] == COUNTS['calls'] and sent['answered'] == sent['requests'], sent
+    assert sent['silent'] == 0, sent
     assert policy.alive() and trainer.alive()
 
     # Every twist published so far: finite, within the speed limit, and within one
