@@ -1,6 +1,8 @@
 """
-What a new user trips over, without DDS: recording checks, list/drop, the model gate, frames,
-speed limits fitted to the demonstrations, diagnostics values, and the CLI's train/plot paths.
+What a new user trips over, without DDS.
+
+Recording checks, list/drop, the model gate, frames, speed limits fitted to the
+demonstrations, diagnostics values, and the CLI's train and plot paths.
 """
 
 import math
@@ -10,7 +12,7 @@ from conftest import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.cli import main as cvf_main
 from cvf_ros.control.admission import ModelSlot
-from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, Recording
+from cvf_ros.control.demonstration_buffer import DemonstrationBuffer
 from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.gate import judge, velocity_error
@@ -29,7 +31,7 @@ QUICK = {'kernel': 'curl_free', 'bandwidth': 0.3, 'regularization': 1e-4, 'n_fea
 
 
 def xyz(demo):
-    """(T, 3) positions (z = 0) and times of a 2-D demonstration."""
+    """Return (T, 3) positions (z = 0) and times of a 2-D demonstration."""
     return np.column_stack([demo.positions, np.zeros(demo.n_samples)]), demo.times
 
 
@@ -92,7 +94,7 @@ def test_a_recording_with_two_publishers_or_a_fault_is_rejected_with_its_reason_
     for _ in range(5):
         buffer.recording.ignore("pose is in frame 'base_link', expected 'world'")
     ok, message = buffer.stop_recording()
-    assert not ok and message == ("recording[0] rejected: no valid pose arrived while recording;"
+    assert not ok and message == ('recording[0] rejected: no valid pose arrived while recording;'
                                   " ignored 5 poses: 5 x pose is in frame 'base_link', "
                                   "expected 'world'")
 

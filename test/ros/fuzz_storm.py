@@ -18,9 +18,9 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
+import rclpy
 from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from std_msgs.msg import UInt8MultiArray
@@ -29,6 +29,7 @@ from std_srvs.srv import Trigger
 FRAMES = ['', 'world', 'world', 'map', 'wörld', 'a' * 1000, 'base link', '\t']
 SPECIAL = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1e300, -1e300, 5e-324, 1e15, 2.0 ** 31]
 BURST = 200
+MAX_CALLS_IN_FLIGHT = 4
 
 
 class Fuzzer:
@@ -137,7 +138,22 @@ def main(argv) -> int:
             + ['call'] * n_calls)
     order = fuzzer.rng.permutation(len(plan))
     sent = {'pose': 0, 'goal': 0, 'path': 0, 'model': 0, 'call': 0}
-    futures = []
+    futures, deferred = [], []
+
+    def call(name: str, drop_name: str) -> None:
+        if name == 'drop_demonstration':
+            value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=drop_name)
+            futures.append(set_parameters.call_async(SetParameters.Request(
+                parameters=[Parameter(name='drop_name', value=value)])))
+        futures.append(clients[name].call_async(Trigger.Request()))
+
+    def issue_deferred() -> None:
+        # A service's request and response queues hold 10 (the ROS default): a client keeps
+        # fewer in flight, as one that waits for its answers does.
+        rclpy.spin_once(node, timeout_sec=0.0)
+        while deferred and sum(not f.done() for f in futures) < MAX_CALLS_IN_FLIGHT:
+            call(*deferred.pop(0))
+
     started = time.monotonic()
     for k, index in enumerate(order):
         kind = plan[index]
@@ -148,23 +164,21 @@ def main(argv) -> int:
         elif kind == 'path':
             path_pub.publish(fuzzer.path())
         elif kind == 'call':
-            name = str(fuzzer.rng.choice(list(clients)))
-            if name == 'drop_demonstration':
-                value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(
-                    fuzzer.rng.choice(FRAMES + ['demonstrations[3]', 'demo_000000'])))
-                futures.append(set_parameters.call_async(SetParameters.Request(
-                    parameters=[Parameter(name='drop_name', value=value)])))
-            futures.append(clients[name].call_async(Trigger.Request()))
+            deferred.append((str(fuzzer.rng.choice(list(clients))), str(
+                fuzzer.rng.choice(FRAMES + ['demonstrations[3]', 'demo_000000']))))
+            issue_deferred()
         else:
             model_pub.publish(UInt8MultiArray(data=array.array('B', fuzzer.model_blob())))
         sent[kind] += 1
         if k % BURST == BURST - 1:
             time.sleep(0.01)   # bursts: give the readers time, as a real flood would not
+            issue_deferred()
     elapsed = time.monotonic() - started
     time.sleep(1.0)   # reliable samples still in flight
-    deadline = time.monotonic() + 60.0
-    while not all(f.done() for f in futures) and time.monotonic() < deadline:
-        rclpy.spin_once(node, timeout_sec=0.1)
+    deadline = time.monotonic() + 120.0
+    while (deferred or not all(f.done() for f in futures)) and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        issue_deferred()
     answers = [f.result() for f in futures if f.done()]
     sent.update(total=sum(sent.values()), seconds=round(elapsed, 2), seed=seed,
                 requests=len(futures), answered=len(answers),

@@ -4,8 +4,8 @@ A DDS fuzz storm against live nodes: >= 10,000 random and malformed messages, th
 The storm (fuzz_storm.py, its own process) sends poses, goals, paths and model blobs to a
 policy and a trainer (each its own process), and calls the trainer's demonstration services
 (list, drop the last, drop by a random name) in between. Afterwards both are alive, every
-service call was answered, every twist the policy published is finite and within the speed and acceleration limits, and a valid loop still works:
-the trainer learns from good demonstrations, the policy takes the new model and drives a
+service call was answered, every twist the policy published is finite and within the speed
+and acceleration limits, and a valid loop still works: the trainer learns from good demonstrations, the policy takes the new model and drives a
 simulated end effector to the goal.
 """
 
