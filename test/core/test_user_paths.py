@@ -36,7 +36,7 @@ def xyz(demo):
 
 
 def stream(n=60, period=0.05):
-    """A smooth recorded motion: (T,) stamps s and (T, 3) positions m."""
+    """Return a smooth recorded motion: (T,) stamps s and (T, 3) positions m."""
     t = 100.0 + period * np.arange(n)
     s = 0.5 - 0.5 * np.cos(np.pi * (t - t[0]) / (t[-1] - t[0]))
     return t, np.column_stack([0.3 * (1 - s), 0.1 * np.sin(np.pi * s), np.zeros(n)])

@@ -5,8 +5,8 @@ The storm (fuzz_storm.py, its own process) sends poses, goals, paths and model b
 policy and a trainer (each its own process), and calls the trainer's demonstration services
 (list, drop the last, drop by a random name) in between. Afterwards both are alive, every
 service call was answered, every twist the policy published is finite and within the speed
-and acceleration limits, and a valid loop still works: the trainer learns from good demonstrations, the policy takes the new model and drives a
-simulated end effector to the goal.
+and acceleration limits, and a valid loop still works: the trainer learns from good
+demonstrations, the policy takes the new model and drives a simulated end effector to the goal.
 """
 
 import json
