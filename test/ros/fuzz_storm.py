@@ -2,9 +2,11 @@
 A DDS fuzz storm: random and malformed poses, goals, paths and model blobs, from its own process.
 
 Run by test_ros_fuzz_storm.py as a separate process (so the test's cmd_vel reader is not slowed
-by it): ``python fuzz_storm.py SEED N_POSES N_GOALS N_PATHS N_MODELS MODEL_FILE [OLD_MODEL_FILE
-STRANGER_KEY OVERSIZE_BYTES]``. It waits until the nodes have subscribed, publishes everything
-in bursts, and prints one JSON line with the counts sent.
+by it): ``python fuzz_storm.py SEED N_POSES N_GOALS N_PATHS N_MODELS N_CALLS MODEL_FILE
+[OLD_MODEL_FILE STRANGER_KEY OVERSIZE_BYTES]``. It waits until the nodes have subscribed,
+publishes everything in bursts, interleaved with calls of the trainer's demonstration services
+(list, drop the last, drop by a random ``drop_name``) that it does not wait for, then collects
+their answers and prints one JSON line with the counts sent and answered.
 
 With the last three arguments, half the model messages are forgeries of a signed MODEL_FILE:
 valid model files without a signature, signed with STRANGER_KEY, with a member changed after
@@ -23,14 +25,18 @@ from cvf_ros.learning.signing import ModelKey, sign_model
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
 import rclpy
 from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from std_msgs.msg import UInt8MultiArray
+from std_srvs.srv import Trigger
 
 FRAMES = ['', 'world', 'world', 'map', 'wörld', 'a' * 1000, 'base link', '\t']
 SPECIAL = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1e300, -1e300, 5e-324, 1e15, 2.0 ** 31]
 BURST = 200
+MAX_CALLS_IN_FLIGHT = 4
 
 
 class Fuzzer:
@@ -146,13 +152,13 @@ def wait_for_subscribers(publishers, deadline: float) -> None:
 
 
 def main(argv) -> int:
-    seed, n_poses, n_goals, n_paths, n_models = (int(v) for v in argv[1:6])
-    with open(argv[6], 'rb') as handle:
+    seed, n_poses, n_goals, n_paths, n_models, n_calls = (int(v) for v in argv[1:7])
+    with open(argv[7], 'rb') as handle:
         model = handle.read()
-    if len(argv) > 7:
-        with open(argv[7], 'rb') as handle:
+    if len(argv) > 8:
+        with open(argv[8], 'rb') as handle:
             old_model = handle.read()
-        fuzzer = Fuzzer(seed, model, old_model, ModelKey(argv[8]), int(argv[9]))
+        fuzzer = Fuzzer(seed, model, old_model, ModelKey(argv[9]), int(argv[10]))
     else:
         fuzzer = Fuzzer(seed, model)
     rclpy.init()
@@ -164,12 +170,37 @@ def main(argv) -> int:
     path_pub = node.create_publisher(Path, 'demonstrations', 100)
     model_pub = node.create_publisher(UInt8MultiArray, 'model', latched)
     # pose: the policy and the trainer; goal and model: the policy; demonstrations: the trainer.
+    clients = {name: node.create_client(Trigger, f'/cvf_trainer/{name}') for name in
+               ('list_demonstrations', 'drop_last_demonstration', 'drop_demonstration')}
+    set_parameters = node.create_client(SetParameters, '/cvf_trainer/set_parameters')
+    deadline = time.monotonic() + 30.0
     wait_for_subscribers([(pose_pub, 2), (goal_pub, 1), (path_pub, 1), (model_pub, 1)],
-                         time.monotonic() + 30.0)
+                         deadline)
+    while not all(c.service_is_ready() for c in [set_parameters, *clients.values()]):
+        if time.monotonic() > deadline:
+            raise SystemExit('the trainer services did not appear in time')
+        time.sleep(0.05)
     time.sleep(0.5)   # let the matched readers be matched both ways
-    plan = ['pose'] * n_poses + ['goal'] * n_goals + ['path'] * n_paths + ['model'] * n_models
+    plan = (['pose'] * n_poses + ['goal'] * n_goals + ['path'] * n_paths + ['model'] * n_models
+            + ['call'] * n_calls)
     order = fuzzer.rng.permutation(len(plan))
-    sent = {'pose': 0, 'goal': 0, 'path': 0, 'model': 0}
+    sent = {'pose': 0, 'goal': 0, 'path': 0, 'model': 0, 'call': 0}
+    futures, deferred = [], []
+
+    def call(name: str, drop_name: str) -> None:
+        if name == 'drop_demonstration':
+            value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=drop_name)
+            futures.append(set_parameters.call_async(SetParameters.Request(
+                parameters=[Parameter(name='drop_name', value=value)])))
+        futures.append(clients[name].call_async(Trigger.Request()))
+
+    def issue_deferred() -> None:
+        # A service's request and response queues hold 10 (the ROS default): a client keeps
+        # fewer in flight, as one that waits for its answers does.
+        rclpy.spin_once(node, timeout_sec=0.0)
+        while deferred and sum(not f.done() for f in futures) < MAX_CALLS_IN_FLIGHT:
+            call(*deferred.pop(0))
+
     started = time.monotonic()
     for k, index in enumerate(order):
         kind = plan[index]
@@ -179,14 +210,26 @@ def main(argv) -> int:
             goal_pub.publish(fuzzer.pose())
         elif kind == 'path':
             path_pub.publish(fuzzer.path())
+        elif kind == 'call':
+            deferred.append((str(fuzzer.rng.choice(list(clients))), str(
+                fuzzer.rng.choice(FRAMES + ['demonstrations[3]', 'demo_000000']))))
+            issue_deferred()
         else:
             model_pub.publish(UInt8MultiArray(data=array.array('B', fuzzer.model_blob())))
         sent[kind] += 1
         if k % BURST == BURST - 1:
             time.sleep(0.01)   # bursts: give the readers time, as a real flood would not
+            issue_deferred()
     elapsed = time.monotonic() - started
     time.sleep(1.0)   # reliable samples still in flight
+    deadline = time.monotonic() + 120.0
+    while (deferred or not all(f.done() for f in futures)) and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        issue_deferred()
+    answers = [f.result() for f in futures if f.done()]
     sent.update(total=sum(sent.values()), seconds=round(elapsed, 2), seed=seed,
+                requests=len(futures), answered=len(answers),
+                silent=sum(1 for a in answers if hasattr(a, 'message') and not a.message),
                 forged=fuzzer.forged)
     print(json.dumps(sent), flush=True)
     node.destroy_node()
