@@ -28,6 +28,11 @@ import pytest
 
 QUICK = {'kernel': 'curl_free', 'bandwidth': 0.3, 'regularization': 1e-4, 'n_features': 60,
          'n_contraction_points': 60}
+# The gate scores velocities. With the speed learned apart, the good fit of these curved
+# demonstrations has velocity error 0.34 and the 10 times too wide kernel 0.68 (twice it);
+# speed_profile 'auto' keeps the variant whose rollouts follow closer, which for the good fit is
+# the one fitted to the demonstrated timing (0.55), so the two would be only 1.2 times apart.
+GATE = dict(QUICK, speed_profile=True)
 
 
 def xyz(demo):
@@ -141,15 +146,15 @@ def test_demonstrations_are_listed_with_source_and_spread_and_dropped_by_name_or
 
 def test_the_gate_refuses_a_fit_much_worse_than_the_current_model_and_keeps_it(tmp_path):
     demos = curved_demos()
-    good = ContractingVectorField(**QUICK).fit(demos)
+    good = ContractingVectorField(**GATE).fit(demos)
     assert velocity_error(good, demos) < 0.5
     # A field that points the wrong way: invalid on its own.
-    backwards = ContractingVectorField(**QUICK).fit(
+    backwards = ContractingVectorField(**GATE).fit(
         [Demonstration(d.positions[::-1], d.times) for d in demos])
     verdict = judge(backwards, None, demos, max_error=0.75, max_ratio=1.5)
     assert not verdict.accepted and 'above gate_max_error 0.75' in verdict.text
     # A fit with a 10 times too wide kernel: valid alone, but much worse than the current one.
-    coarse = ContractingVectorField(**dict(QUICK, bandwidth=3.0)).fit(demos)
+    coarse = ContractingVectorField(**dict(GATE, bandwidth=3.0)).fit(demos)
     alone = judge(coarse, None, demos, max_error=0.75, max_ratio=1.5)
     assert alone.accepted and alone.text.endswith('(no current model)')
     verdict = judge(coarse, good, demos, max_error=0.75, max_ratio=1.5)
@@ -164,14 +169,14 @@ def test_the_gate_refuses_a_fit_much_worse_than_the_current_model_and_keeps_it(t
     for k, demo in enumerate(demos):
         buffer.accept(*xyz(demo), 'world', f'demo[{k}]')
     trainer = ModelTrainer(buffer, str(path))
-    first = trainer.retrain(QUICK)
+    first = trainer.retrain(GATE)
     assert first.success and 'gate: passed, velocity error' in first.message
     saved = path.read_bytes()
-    answer = trainer.retrain(dict(QUICK, bandwidth=3.0))
+    answer = trainer.retrain(dict(GATE, bandwidth=3.0))
     assert not answer.success and answer.data is None
     assert answer.message.startswith('not published: gate: refused, velocity error ')
     assert 'the current model' in answer.message and 'previous model kept' in answer.message
-    assert path.read_bytes() == saved and trainer.field.bandwidth_ == QUICK['bandwidth']
+    assert path.read_bytes() == saved and trainer.field.bandwidth_ == GATE['bandwidth']
     # The model carries what the policy needs: frame, dims, demonstrated peaks.
     model = ContractingVectorField.load(str(path))
     peaks = demonstrated_peaks(buffer.snapshot().demos)
