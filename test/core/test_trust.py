@@ -10,8 +10,8 @@ from cvf_ros.control.admission import ModelSlot, UntrustedModel
 from cvf_ros.control.demonstration_buffer import DemonstrationBuffer
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.learning import model_file
-from cvf_ros.learning.signing import (KeyFileError, ModelCounter, ModelKey, sign_model,
-                                      SignatureError, verify_model)
+from cvf_ros.learning.signing import (counter_path, KeyFileError, ModelCounter, ModelKey,
+                                      sign_model, SignatureError, verify_model)
 import numpy as np
 import pytest
 
@@ -170,13 +170,19 @@ def test_reload_checks_the_signature_and_old_files_load_without_a_key(tmp_path, 
     assert ok and 'is the one in use' in message
 
 
-def test_retrain_signs_with_a_growing_counter_that_survives_a_restart(tmp_path, keys):
-    key = ModelKey(keys[0])
-    path = str(tmp_path / 'trained.npz')
+def curved_buffer() -> DemonstrationBuffer:
+    """Return a buffer holding curved_demos() in frame 'world', on dims x, y."""
     buffer = DemonstrationBuffer(['x', 'y'])
     for k, demo in enumerate(curved_demos()):
         positions = np.column_stack([demo.positions, np.zeros(len(demo.times))])   # (T, 3)
         buffer.accept(positions, demo.times, 'world', f'demo[{k}]')
+    return buffer
+
+
+def test_retrain_signs_with_a_growing_counter_that_survives_a_restart(tmp_path, keys):
+    key = ModelKey(keys[0])
+    path = str(tmp_path / 'trained.npz')
+    buffer = curved_buffer()
     trainer = ModelTrainer(buffer, path, key=key)
     first = trainer.retrain(QUICK)
     assert first.success and 'signed (model counter' in first.message, first.message
@@ -195,6 +201,30 @@ def test_retrain_signs_with_a_growing_counter_that_survives_a_restart(tmp_path, 
     # A saved file that is not signed by the key is not re-published.
     with pytest.raises(SignatureError):
         ModelTrainer(buffer, str(tmp_path / 'plain.npz'), key=key).load_saved()
+
+
+def test_a_fit_the_gate_refuses_is_neither_signed_nor_published_and_takes_no_counter(
+        tmp_path, keys):
+    key = ModelKey(keys[0])
+    path = str(tmp_path / 'trained.npz')
+    buffer = curved_buffer()
+    gated = dict(QUICK, speed_profile=True)    # as in test_user_paths: the gate can tell them
+    trainer = ModelTrainer(buffer, path, key=key)
+    first = trainer.retrain(gated)
+    assert first.success and 'gate: passed' in first.message, first.message
+    with open(counter_path(path)) as handle:
+        counter = handle.read()
+    refused = trainer.retrain(dict(gated, bandwidth=3.0))    # a 10 times too wide kernel
+    assert not refused.success and refused.data is None, refused.message
+    assert refused.message.startswith('not published: gate: refused')
+    assert 'model counter' not in refused.message
+    with open(counter_path(path)) as handle:
+        assert handle.read() == counter                      # not advanced
+    with open(path, 'rb') as handle:
+        assert handle.read() == first.data
+    assert trainer.counter.last == verify_model(first.data, key).counter
+    after = trainer.retrain(gated)
+    assert verify_model(after.data, key).counter > verify_model(first.data, key).counter
 
 
 def test_cvf_train_signs_and_cvf_plot_checks_with_key(tmp_path, keys, capsys):
