@@ -153,14 +153,17 @@ class ModelSlot:
     :param frame_id: required frame ('' accepts any).
     :param closed_loop: build the globally convergent loop for each model.
     :param key: model bytes must be signed with this key (None: no signature is checked).
+    :param keep_goal: a goal override applies to models swapped in later too (else a swap
+        drops it and the new model brings its own goal).
     """
 
     def __init__(self, dims: Sequence[str], frame_id: str = '', closed_loop: bool = True,
-                 key: Optional[ModelKey] = None):
+                 key: Optional[ModelKey] = None, keep_goal: bool = True):
         self.dims = list(dims)
         self.frame_id = frame_id
         self.closed_loop = closed_loop
         self.key = key
+        self.keep_goal = keep_goal
         self.current: Optional[AdmittedModel] = None
         self.signed: Optional[SignedModel] = None   # the signature of ``current``, with a key
         self.goal_override: Optional[np.ndarray] = None
@@ -179,8 +182,11 @@ class ModelSlot:
         with self._lock:
             if signed is not None:
                 self._check_newer(signed)
-            model = admit(field, self.dims, self.frame_id, self.goal_override,
-                          self.closed_loop, source)
+            # Without keep_goal a swap drops the override; a goal sent before the first model
+            # still applies to it.
+            goal = self.goal_override if self.keep_goal or self.current is None else None
+            model = admit(field, self.dims, self.frame_id, goal, self.closed_loop, source)
+            self.goal_override = goal
             self.current = model   # the one assignment a reader can observe
             self.signed = signed
         return model
