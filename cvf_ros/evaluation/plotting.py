@@ -60,7 +60,8 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     X, Y = np.meshgrid(xs, ys)
     states = np.column_stack([X.ravel(), Y.ravel()])
     V = field(states)
-    J = field.jacobian(states)
+    # The contracting part is the path field g (f = s g; the speed ratio s may accelerate it).
+    J = field.path_jacobian(states)
     max_eig = np.linalg.eigvalsh(0.5 * (J + J.transpose(0, 2, 1)))[:, -1].reshape(X.shape)
     curl_free = getattr(field, 'kernel_', '') == 'curl_free'
     n_panels = 3 if curl_free else 2
