@@ -116,7 +116,7 @@ def constrained_fit(demos, solver='scs', eps=1e-4, max_iters=20000, seed=0, aver
 
 
 def training_speed(progress=print, repeat=3) -> dict:
-    """Training figures of issue 6 (seconds, iterations, ratio to naive cvxpy)."""
+    """Return the training figures (seconds, iterations, ratio to naive cvxpy)."""
     demos = load_lasa('Angle')[:4]
     out = {}
     # The default protocol (the average, contraction tube), then all samples (average=False).
