@@ -73,6 +73,9 @@ def publishers_of(node, topic: str) -> str:
         return 'an unknown publisher'
     if not names:
         return 'a publisher that has left'
+    # Until a participant's discovery info arrives, rmw reports its node as unknown.
+    names = ['(a node whose name DDS has not announced yet)' if '_NODE_NAME_UNKNOWN_' in name
+             else name for name in names]
     if len(names) == 1:
         return f'publisher {names[0]}'
     return 'one of the publishers ' + ', '.join(names) + ' (DDS does not say which)'

@@ -94,6 +94,13 @@ def test_policy_with_a_key_refuses_forged_replayed_and_oversize_models(bed, tmp_
     bed.wait_for_subscribers(model_pub)
     bed.wait_for(lambda: 'model from ' + model_path + ' in use' in policy.output(), 20.0,
                  'the signed model from model_path')
+    # Node names travel apart from the topic match: until the policy has the driver's, its
+    # warnings could only say the publisher is not announced yet. Seeing the policy's name
+    # here means the discovery exchange between the two has happened.
+    bed.wait_for(lambda: any(i.node_name == 'cvf_policy' for i in
+                             bed.node.get_subscriptions_info_by_topic(model_pub.topic_name)),
+                 20.0, 'the policy node named in the graph')
+    time.sleep(0.5)
     assert follows(command_at(bed, commands, pose_pub, POSE, time.monotonic()), field_b, POSE)
 
     tampered = dict(model_file.read_members(current))
