@@ -7,8 +7,9 @@ with its demonstrated velocity ``v_i`` (estimated from positions and stamps): 0 
 demonstrated velocities exactly, 1 is no better than standing still. A new fit is
 
 - **invalid** when its error is not finite or above ``max_error`` (the trainer's default 0.95:
-  a fit of two interleaved pose streams scored 0.99, good fits lower (how low depends on the
-  data and on whether the speed is learned apart), and demonstrations of one path at very different speeds about 0.9, since no field matches both speeds);
+  a fit of two interleaved pose streams scored 0.99, good fits lower (how low depends on the data
+  and on whether the speed is learned apart), and demonstrations of one path at very different
+  speeds about 0.9, since no field matches both speeds);
 - **much worse** when its error exceeds both ``max_ratio`` times the current model's and the
   current model's plus ``MIN_DIFFERENCE`` (so 0.02 against 0.01 is not "much worse").
 
