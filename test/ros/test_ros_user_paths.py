@@ -190,11 +190,15 @@ def test_policy_start_enabled_frame_refusal_fitted_limit_diagnostics_and_markers
     bed.wait_for_subscribers(pose_pub)
 
     # Poses in another frame: ignored, said once, counted on /diagnostics.
+    def refused_after_another_pose():
+        # Sensor-data QoS is best effort: keep sending until one is taken, however loaded.
+        pose_pub.publish(pose_msg(start, frame='base_link'))
+        return "ignoring every pose in frame 'base_link'" in policy.output()
+
     for _ in range(30):
         pose_pub.publish(pose_msg(start, frame='base_link'))
         time.sleep(0.01)
-    bed.wait_for(lambda: "ignoring every pose in frame 'base_link'" in policy.output(), 20.0,
-                 'the frame refusal')
+    bed.wait_for(refused_after_another_pose, 20.0, 'the frame refusal', poll=0.05)
     name = 'cvf_policy: command loop'
     bed.wait_for(lambda: status_of(diagnostics, name) and 'base_link' in status_of(
         diagnostics, name)[1]['refused frames'], 20.0, 'the refusals on /diagnostics')
