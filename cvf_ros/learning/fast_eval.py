@@ -112,6 +112,10 @@ class FieldEvaluator:
             self._speed = (np.ascontiguousarray((profile.centres * field.length_scale_
                                                  + field.goal_) / width),
                            1.0 / width, profile.ratios.copy(), profile.prior_weight)
+            # One state's buffers: the control loop's tick allocates nothing for s(x).
+            self._speed_state = np.empty(self.n_dims)
+            self._speed_diff = np.empty_like(self._speed[0])
+            self._speed_weights = np.empty(len(profile.ratios))
 
     def one(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
         """
@@ -131,8 +135,20 @@ class FieldEvaluator:
         if self._pull:
             out -= self._pull * (x - self._goal)
         if self._speed is not None:
-            out *= self._speed_ratio(x[None, :])[0]
+            out *= self._speed_ratio_one(x)
         return out
+
+    def _speed_ratio_one(self, x: np.ndarray) -> float:
+        """s(x) for one user-unit state (n,), into the preallocated buffers."""
+        centres, inverse_width, ratios, prior = self._speed
+        state, diff, w = self._speed_state, self._speed_diff, self._speed_weights
+        np.multiply(x, inverse_width, out=state)
+        np.subtract(centres, state, out=diff)
+        np.square(diff, out=diff)
+        np.sum(diff, axis=1, out=w)
+        np.negative(w, out=w)
+        np.exp(w, out=w)
+        return float((w @ ratios + prior) / (w.sum() + prior))
 
     def _speed_ratio(self, x: np.ndarray) -> np.ndarray:
         """s(x) (N,) for user-unit states (N, n), as ``SpeedProfile.__call__``."""
