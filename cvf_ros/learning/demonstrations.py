@@ -30,6 +30,8 @@ class Demonstration:
         velocities: optional (T, n) measured velocities, length unit per second; estimated
             from positions and times when None.
         name: a label used in error messages and summaries.
+        orientations: optional (T, 4) unit quaternions ``[x, y, z, w]`` of the poses, for a
+            field that commands orientation too (``cvf_ros.learning.pose_space``).
 
     """
 
@@ -37,6 +39,7 @@ class Demonstration:
     times: np.ndarray
     velocities: Optional[np.ndarray] = None
     name: str = ''
+    orientations: Optional[np.ndarray] = None
 
     @property
     def n_samples(self) -> int:
@@ -70,10 +73,11 @@ def validate_demonstration(demo, index: int = 0) -> Demonstration:
     """
     if isinstance(demo, Demonstration):
         positions, times, velocities, name = demo.positions, demo.times, demo.velocities, demo.name
+        orientations = demo.orientations
     elif isinstance(demo, (tuple, list)) and len(demo) in (2, 3):
         positions, times = demo[0], demo[1]
         velocities = demo[2] if len(demo) == 3 else None
-        name = ''
+        name, orientations = '', None
     else:
         raise ValueError(f'{_label(index, "")}: expected a Demonstration or a (positions, times) '
                          f'pair, got {type(demo).__name__}')
@@ -121,7 +125,14 @@ def validate_demonstration(demo, index: int = 0) -> Demonstration:
             raise ValueError(f'{label}: velocities have shape {velocities.shape}, positions '
                              f'{positions.shape}')
         _check_finite(velocities, label, 'velocity')
-    return Demonstration(positions, times, velocities, name)
+    if orientations is not None:
+        from cvf_ros.learning.rotations import check_quaternions
+        orientations = np.array(orientations, dtype=float)
+        if orientations.shape != (n_samples, 4):
+            raise ValueError(f'{label}: orientations have shape {orientations.shape}, expected '
+                             f'({n_samples}, 4)')
+        orientations = check_quaternions(orientations, f'{label}, orientation of sample')
+    return Demonstration(positions, times, velocities, name, orientations)
 
 
 def _check_finite(values: np.ndarray, label: str, what: str) -> None:
