@@ -1,4 +1,9 @@
-"""Names of the position axes a field is learned on, shared by the bag reader and the nodes."""
+"""
+Names of the axes a field is learned on, shared by the bag reader and the nodes.
+
+:func:`check_dims` is for code that handles positions only; ``dims`` with the orientation axes
+``rx, ry, rz`` (:mod:`cvf_ros.learning.pose_space`) pass :func:`dims_rejection`.
+"""
 
 from typing import Sequence, Tuple
 
@@ -28,8 +33,9 @@ def check_dims(dims) -> Tuple[int, ...]:
 
 def dims_rejection(value: Sequence[str], _pending=None):
     """Return why ``value`` is not a valid ``dims`` parameter, or None (a parameter check)."""
+    from cvf_ros.learning.pose_space import split_dims
     try:
-        check_dims(value)
+        split_dims(value)
     except ValueError as error:
         return str(error)
     return None
