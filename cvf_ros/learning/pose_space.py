@@ -7,8 +7,8 @@ rotation vector of the pose's orientation relative to the goal orientation, in t
 
     r = log(q * q_goal^-1)   (rad, angle in [0, pi], hemisphere w >= 0, so q and -q agree)
 
-times a fixed ``orientation_scale`` (length unit per rad), so that a fraction of the motion in
-orientation weighs like the same fraction of the motion in position when the field is fitted.
+times a fixed ``orientation_scale`` (length unit per rad), so that the motion in orientation
+weighs in the fit like a fixed fraction (:data:`ORIENTATION_WEIGHT`) of the motion in position.
 The goal orientation is the mean of the demonstrations' final orientations, so ``r = 0`` is the
 goal and the field's equilibrium is exactly there; a field contracting in these coordinates is
 contracting in ``(p, r)`` with the constant metric ``diag(1, scale^2)``.
@@ -33,8 +33,11 @@ import numpy as np
 
 POSITION_AXES = ('x', 'y', 'z')
 ORIENTATION_AXES = ('rx', 'ry', 'rz')
-# The orientation scale is the RMS distance to the goal over the RMS angle to it, with the angle
-# floored here (rad): demonstrations that hardly turn must not have their sensor noise blown up.
+# The orientation scale is ORIENTATION_WEIGHT x the RMS distance to the goal over the RMS angle
+# to it, with the angle floored at ANGLE_FLOOR (rad): demonstrations that hardly turn must not
+# have their sensor noise blown up. Half weight for orientation gave the lower position and
+# orientation deviations on the 6-D pick-to-place variants (docs/orientation.md).
+ORIENTATION_WEIGHT = 0.5
 ANGLE_FLOOR = 0.1
 # The rotation vector jumps at pi from the goal; demonstrations stay clear of that.
 MAX_DEMONSTRATED_ANGLE = 0.9 * math.pi
@@ -155,7 +158,8 @@ class PoseSpace:
             distances.append(np.linalg.norm(demo.positions - goal_p, axis=1))
         rms_distance = float(np.sqrt(np.mean(np.concatenate(distances) ** 2)))
         rms_angle = float(np.sqrt(np.mean(np.concatenate(angles) ** 2)))
-        scale = rms_distance / max(rms_angle, ANGLE_FLOOR) if rms_distance > 0 else 1.0
+        scale = (ORIENTATION_WEIGHT * rms_distance / max(rms_angle, ANGLE_FLOOR)
+                 if rms_distance > 0 else 1.0)
         return cls(dims, goal_q, scale)
 
     def with_goal_orientation(self, q) -> 'PoseSpace':

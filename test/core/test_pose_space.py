@@ -4,7 +4,7 @@ import math
 
 from cvf_ros.learning import rotations
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
-from cvf_ros.learning.pose_space import PoseSpace, split_dims
+from cvf_ros.learning.pose_space import ORIENTATION_WEIGHT, PoseSpace, split_dims
 import numpy as np
 import pytest
 
@@ -131,10 +131,11 @@ def test_space_fits_goal_and_scale_and_round_trips_poses():
     states = space.encode(demos)
     assert all(s.n_dims == 6 for s in states)
     assert np.allclose(np.mean([s.positions[-1, 3:] for s in states], axis=0), 0.0, atol=1e-9)
-    # The scale makes the orientation part as large as the position part (RMS).
+    # The scale makes the orientation part ORIENTATION_WEIGHT times the position part (RMS).
     pos = np.concatenate([s.positions[:, :3] - s.positions[-1, :3] for s in states])
     rot = np.concatenate([s.positions[:, 3:] for s in states])
-    assert 0.8 < np.sqrt(np.mean(np.sum(rot ** 2, 1)) / np.mean(np.sum(pos ** 2, 1))) < 1.25
+    ratio = np.sqrt(np.mean(np.sum(rot ** 2, 1)) / np.mean(np.sum(pos ** 2, 1)))
+    assert 0.8 * ORIENTATION_WEIGHT < ratio < 1.25 * ORIENTATION_WEIGHT
     back = space.orientations(states[0].positions)
     assert np.allclose(np.abs(np.sum(back * demos[0].orientations, axis=1)), 1.0)
     again = PoseSpace.from_annotations(space.annotations(), 6)
