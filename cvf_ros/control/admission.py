@@ -23,6 +23,7 @@ from cvf_ros.learning import model_file
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.model_file import ModelFileError
+from cvf_ros.learning.pose_space import PoseSpace
 from cvf_ros.learning.signing import ModelKey, SignatureError, SignedModel, verify_model
 import numpy as np
 
@@ -50,11 +51,14 @@ class AdmittedModel:
 
     :param base: the field as loaded (its own attractor).
     :param field: the field in use (``base`` moved to the goal override, if any).
-    :param goal: (n,) attractor of ``field``, in the pose's unit.
+    :param goal: (n,) attractor of ``field``, a field state (position in the pose's unit; with
+        orientation, zeros on the orientation axes).
     :param frame_id: the frame the model was trained in ('' if unknown).
     :param source: where it came from, for logs.
     :param loop: the closed loop around ``field`` (its own clock and mode: a new model or
         goal is a new start).
+    :param space: the map between poses and ``field``'s states (with orientation: at the goal
+        orientation in use; default the identity).
     """
 
     base: object
@@ -63,6 +67,7 @@ class AdmittedModel:
     frame_id: str
     source: str
     loop: HybridLoop
+    space: PoseSpace = PoseSpace(())
 
 
 def summary(field) -> str:
@@ -96,17 +101,38 @@ def _check_near_goal(velocity, goal: np.ndarray, what: str) -> None:
         raise AdmissionError(f'{what} gives {velocity.tolist()} near its goal')
 
 
+def model_space(field, dims: Sequence[str]) -> PoseSpace:
+    """
+    Return the pose space of ``field`` commanded on ``dims``; raise AdmissionError if none fits.
+
+    A model that names no dims (fitted through the Python API) is taken to be on ``dims``,
+    which then must not name orientation: its orientation goal would be unknown.
+    """
+    annotations = getattr(field, 'annotations', None) or {}
+    n_dims = int(getattr(field, 'n_dims_', len(dims)))
+    try:
+        if annotations.get('dims') is None:
+            return PoseSpace.from_annotations({'dims': list(dims)}, n_dims)
+        return PoseSpace.from_annotations(annotations, n_dims)
+    except ValueError as error:
+        raise AdmissionError(str(error)) from None
+
+
 def admit(field, dims: Sequence[str], frame_id: str = '', goal: Optional[np.ndarray] = None,
-          closed_loop: bool = True, source: str = '') -> AdmittedModel:
+          closed_loop: bool = True, source: str = '',
+          goal_orientation: Optional[np.ndarray] = None) -> AdmittedModel:
     """
     Check ``field`` against the axes and frame it must command, and build everything it needs.
 
     :param field: a fitted ContractingVectorField (or an object with its interface).
     :param dims: the axis names the caller commands, e.g. ``['x', 'y']``.
     :param frame_id: the frame the caller commands in; '' accepts any.
-    :param goal: (n,) attractor to move the field to, or None for its own.
+    :param goal: (k,) position to move the attractor to (the position axes of ``dims``), or
+        None for the model's own.
     :param closed_loop: build the globally convergent loop (else the learned field alone).
     :param source: where the model came from, for logs.
+    :param goal_orientation: (4,) unit quaternion to turn the goal to (a model with
+        orientation; ignored without), or None for the model's own.
     :raises AdmissionError: the reason the model may not command.
     """
     dims = list(dims)
@@ -122,7 +148,10 @@ def admit(field, dims: Sequence[str], frame_id: str = '', goal: Optional[np.ndar
     if frame_id and model_frame and model_frame != frame_id:
         raise AdmissionError(f'the model was trained in frame {model_frame!r}, this node '
                              f'commands in frame {frame_id!r}')
-    active = field if goal is None else field.with_goal(goal)
+    space = model_space(field, dims)
+    if goal_orientation is not None:
+        space = space.with_goal_orientation(goal_orientation)
+    active = field if goal is None else field.with_goal(space.goal_state(goal))
     goal = np.asarray(active.goal_, dtype=float).reshape(-1)
     try:
         fast = FieldEvaluator(active, threads=1).one
@@ -138,7 +167,7 @@ def admit(field, dims: Sequence[str], frame_id: str = '', goal: Optional[np.ndar
     if closed_loop:
         global_field = active.global_field()
         _check_near_goal(global_field.corrected(goal + 1e-3), goal, 'the corrected field')
-    return AdmittedModel(base=field, field=active, goal=goal, frame_id=model_frame,
+    return AdmittedModel(base=field, field=active, goal=goal, space=space, frame_id=model_frame,
                          source=source, loop=HybridLoop(active, global_field, fast=fast))
 
 
@@ -167,6 +196,7 @@ class ModelSlot:
         self.current: Optional[AdmittedModel] = None
         self.signed: Optional[SignedModel] = None   # the signature of ``current``, with a key
         self.goal_override: Optional[np.ndarray] = None
+        self.goal_orientation: Optional[np.ndarray] = None   # (4,) override, with orientation
         self._lock = threading.Lock()
 
     def _keeping(self) -> str:
@@ -184,9 +214,11 @@ class ModelSlot:
                 self._check_newer(signed)
             # Without keep_goal a swap drops the override; a goal sent before the first model
             # still applies to it.
-            goal = self.goal_override if self.keep_goal or self.current is None else None
-            model = admit(field, self.dims, self.frame_id, goal, self.closed_loop, source)
-            self.goal_override = goal
+            keep = self.keep_goal or self.current is None
+            goal = self.goal_override if keep else None
+            turn = self.goal_orientation if keep else None
+            model = admit(field, self.dims, self.frame_id, goal, self.closed_loop, source, turn)
+            self.goal_override, self.goal_orientation = goal, turn
             self.current = model   # the one assignment a reader can observe
             self.signed = signed
         return model
@@ -232,18 +264,25 @@ class ModelSlot:
             return True, f'model {path} is the one in use'
         return True, f'model loaded from {path}: {summary(model.base)}'
 
-    def move_goal(self, goal: np.ndarray) -> Optional[AdmittedModel]:
+    def move_goal(self, goal: np.ndarray,
+                  orientation: Optional[np.ndarray] = None) -> Optional[AdmittedModel]:
         """
-        Move the attractor to ``goal`` (n,), now and for models installed later.
+        Move the attractor to ``goal`` (k,), now and for models installed later.
+
+        :param goal: the goal position on the position axes of the dims.
+        :param orientation: (4,) unit quaternion of the goal, for models with orientation (None:
+            keep the orientation goal in use).
 
         :returns: the model now in use at the new goal, or None when there is no model yet.
         :raises ValueError: the current model cannot be moved there (it stays in use).
         """
         with self._lock:
             self.goal_override = np.asarray(goal, dtype=float).reshape(-1)
+            if orientation is not None:
+                self.goal_orientation = np.asarray(orientation, dtype=float).reshape(4)
             model = self.current
             if model is None:
                 return None
             self.current = admit(model.base, self.dims, self.frame_id, self.goal_override,
-                                 self.closed_loop, model.source)
+                                 self.closed_loop, model.source, self.goal_orientation)
             return self.current

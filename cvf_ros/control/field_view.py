@@ -15,9 +15,13 @@ VIEW_HALF_WIDTH = 0.25      # length scales of the model
 VIEW_POINTS = 5             # per axis
 
 
-def field_grid(field, centre: np.ndarray) -> Tuple[np.ndarray, np.ndarray, float]:
+def field_grid(field, centre: np.ndarray,
+               axes: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, float]:
     """
     Sample ``field`` on the grid around ``centre`` (n,).
+
+    :param axes: grid over the first ``axes`` components only (the others stay at
+        ``centre``'s: e.g. the position part of a pose field); None: all of them.
 
     :returns: ``(points (K, n), velocities (K, n) unit/s, spacing)``, the spacing in the
         position unit; non-finite velocities are returned as zeros.
@@ -25,8 +29,10 @@ def field_grid(field, centre: np.ndarray) -> Tuple[np.ndarray, np.ndarray, float
     centre = np.asarray(centre, dtype=float).reshape(-1)
     half = VIEW_HALF_WIDTH * float(getattr(field, 'length_scale_', 1.0))
     axis = np.linspace(-half, half, VIEW_POINTS)
-    offsets = np.stack(np.meshgrid(*[axis] * centre.shape[0], indexing='ij'), axis=-1)
-    points = centre + offsets.reshape(-1, centre.shape[0])
+    k = centre.shape[0] if axes is None else int(axes)
+    offsets = np.stack(np.meshgrid(*[axis] * k, indexing='ij'), axis=-1).reshape(-1, k)
+    points = np.tile(centre, (offsets.shape[0], 1))
+    points[:, :k] += offsets
     velocities = np.asarray(field(points), dtype=float).reshape(points.shape)
     velocities[~np.isfinite(velocities).all(axis=1)] = 0.0
     return points, velocities, 2.0 * half / (VIEW_POINTS - 1)

@@ -4,9 +4,12 @@ One tick of the velocity policy: from the latest pose to the limited velocity co
 :class:`PolicyController` is everything the policy node's command thread computes, with no
 ROS: whether to command at all (a model, enabled, a fresh pose, not yet at the goal), the
 closed loop's velocity (:mod:`~cvf_ros.control.closed_loop`), and the limiter
-(:mod:`~cvf_ros.control.limiter`). Whatever happens (a model swap, a goal change, stopping, a
-stale pose, a field that fails) the command goes through the same ramp, to zero when there is
-nothing to command.
+(:mod:`~cvf_ros.control.limiter`). With orientation axes in the dims the pose's quaternion is
+turned into the field's state (:mod:`~cvf_ros.learning.pose_space`), the command's orientation
+part is the world-frame angular velocity (rad/s), and the linear and angular parts are limited
+each by their own speed and acceleration limits. Whatever happens (a model swap, a goal
+change, stopping, a stale pose, a field that fails) the command goes through the same ramp, to
+zero when there is nothing to command.
 """
 
 from dataclasses import dataclass
@@ -15,6 +18,8 @@ from typing import Callable, Optional
 
 from cvf_ros.control.admission import ModelSlot
 from cvf_ros.control.limiter import VelocityLimiter
+from cvf_ros.learning import rotations
+from cvf_ros.learning.pose_space import split_dims
 import numpy as np
 
 
@@ -27,7 +32,11 @@ class Limits:
     :param max_speed: speed limit of the command, unit per s (direction kept).
     :param max_accel: limit on the change of the command, unit per s^2 (applied per tick).
     :param pose_timeout: a pose older than this (s) is stale: the command ramps to zero.
-    :param goal_tolerance: within this distance of the attractor the command ramps to zero.
+    :param goal_tolerance: within this distance of the attractor (and, with orientation,
+        within ``goal_angle_tolerance`` of its orientation) the command ramps to zero.
+    :param max_angular_speed: limit on the angular velocity's norm, rad/s (axis kept).
+    :param max_angular_accel: limit on its change, rad/s^2 (applied per tick).
+    :param goal_angle_tolerance: rad, see ``goal_tolerance``.
     """
 
     rate_hz: float
@@ -35,11 +44,19 @@ class Limits:
     max_accel: float
     pose_timeout: float = math.inf
     goal_tolerance: float = 0.0
+    max_angular_speed: float = math.inf
+    max_angular_accel: float = math.inf
+    goal_angle_tolerance: float = 0.0
 
     @property
     def max_change(self) -> float:
         """Return the largest change of the command in one tick, unit per s."""
         return self.max_accel / self.rate_hz
+
+    @property
+    def max_angular_change(self) -> float:
+        """Return the largest change of the angular command in one tick, rad/s."""
+        return self.max_angular_accel / self.rate_hz
 
 
 class PolicyController:
@@ -64,12 +81,22 @@ class PolicyController:
         self.enabled = bool(enabled)
         self.state = 'starting'    # what the last tick did, for diagnostics
         self._report = report or (lambda message: None)
-        self._limiter = VelocityLimiter(len(models.dims))
+        index, orientation = split_dims(models.dims)
+        self._k = len(index)
+        self._limiter = VelocityLimiter(self._k)
+        self._turn = VelocityLimiter(3) if orientation else None
+
+    @property
+    def orientation(self) -> bool:
+        """Return True when the dims name orientation: a command's last 3 are then rad/s."""
+        return self._turn is not None
 
     @property
     def last_command(self) -> np.ndarray:
         """Return the command of the last tick, (n,)."""
-        return self._limiter.command
+        if self._turn is None:
+            return self._limiter.command
+        return np.concatenate([self._limiter.command, self._turn.command])
 
     def set_enabled(self, enabled: bool) -> None:
         """Start or stop commanding; either way the closed loop starts anew."""
@@ -87,19 +114,26 @@ class PolicyController:
         return received is not None and now - received <= self.limits.pose_timeout
 
     def command(self, x: Optional[np.ndarray], received: Optional[float],
-                now: float) -> np.ndarray:
+                now: float, orientation: Optional[np.ndarray] = None) -> np.ndarray:
         """
-        Return the velocity to command this tick, (n,) unit per s.
+        Return the velocity to command this tick, (n,).
 
-        :param x: (n,) the latest position on the commanded axes, or None (no pose yet).
+        The position part is in unit per s; with orientation the last three are the
+        world-frame angular velocity, rad/s.
+
+        :param x: (k,) the latest position on the commanded position axes, or None (no pose).
         :param received: when that pose was received, s on the clock of ``now``.
         :param now: the time of this tick, s (a monotonic clock).
+        :param orientation: (4,) unit quaternion of that pose (needed with orientation).
         """
         limits, model = self.limits, self.models.current
         target = None
         if self.enabled and model is not None and x is not None and self.is_fresh(received, now):
-            if math.dist(x, model.goal) > limits.goal_tolerance:
-                target = self._velocity(model.loop, x, now)
+            state = x if self._turn is None else self._state(model, x, orientation)
+            if state is None:
+                self.state = 'no orientation'
+            elif not self._at_goal(x, state, model, limits):
+                target = self._velocity(model, state, now)
                 self.state = 'commanding' if target is not None else 'field failed'
             else:
                 self.state = 'at the goal'
@@ -109,11 +143,36 @@ class PolicyController:
                           'no pose yet' if x is None else 'pose stale')
         else:
             self.state = 'no model'
-        return self._limiter.step(target, limits.max_speed, limits.max_change)
+        return self._limit(target, limits)
 
-    def _velocity(self, loop, x: np.ndarray, now: float) -> Optional[np.ndarray]:
+    def _state(self, model, x: np.ndarray, orientation) -> Optional[np.ndarray]:
+        if orientation is None:
+            return None
+        return model.space.states(x, orientation)
+
+    def _at_goal(self, x: np.ndarray, state: np.ndarray, model, limits: Limits) -> bool:
+        if self._turn is None:
+            return math.dist(x, model.goal) <= limits.goal_tolerance
+        k = self._k
+        angle = math.hypot(*state[k:]) / model.space.orientation_scale
+        return (math.dist(x, model.goal[:k]) <= limits.goal_tolerance
+                and angle <= limits.goal_angle_tolerance)
+
+    def _limit(self, target: Optional[np.ndarray], limits: Limits) -> np.ndarray:
+        if self._turn is None:
+            return self._limiter.step(target, limits.max_speed, limits.max_change)
+        k = self._k
+        linear = self._limiter.step(None if target is None else target[:k], limits.max_speed,
+                                    limits.max_change)
+        angular = self._turn.step(None if target is None else target[k:],
+                                  limits.max_angular_speed, limits.max_angular_change)
+        return np.concatenate([linear, angular])
+
+    def _velocity(self, model, x: np.ndarray, now: float) -> Optional[np.ndarray]:
         try:
-            velocity = np.asarray(loop.velocity(x, now), dtype=float).reshape(-1)
+            velocity = np.asarray(model.loop.velocity(x, now), dtype=float).reshape(-1)
+            if self._turn is not None and velocity.shape == x.shape:
+                velocity = model.space.command(x, velocity)
         except Exception as error:  # a broken model must not stop the command loop
             self._report(f'field evaluation failed: {error}')
             return None
@@ -122,43 +181,64 @@ class PolicyController:
             return None
         return velocity
 
-    def predict(self, x: np.ndarray, now: float, horizon: float, steps: int) -> Optional[
-            np.ndarray]:
+    def predict(self, x: np.ndarray, now: float, horizon: float, steps: int,
+                orientation: Optional[np.ndarray] = None) -> Optional[tuple]:
         """
-        Roll the current model's closed loop out from ``x`` (n,) (any thread).
+        Roll the current model's closed loop out from a pose (any thread).
 
-        :returns: (K, n) points from ``x``, or None when there is no model.
+        :param x: (k,) position on the commanded position axes.
+        :param orientation: (4,) its unit quaternion (needed with orientation).
+        :returns: ``(positions (K, k), orientations (K, 4) or None)`` from the pose, or None
+            when there is no model.
         """
         model = self.models.current
         if model is None:
             return None
-        return model.loop.rollout(x, now, horizon, steps, model.goal,
-                                  self.limits.goal_tolerance)
+        space = model.space
+        start = x if self._turn is None else space.states(x, orientation)
+        points = model.loop.rollout(start, now, horizon, steps, model.goal,
+                                    self.limits.goal_tolerance)
+        if self._turn is None:
+            return points, None
+        return points[:, :self._k], space.orientations(points)
 
 
 def simulate(controller: PolicyController, x0: np.ndarray, duration: float,
-             stop_within: Optional[float] = None) -> np.ndarray:
+             stop_within: Optional[float] = None, orientation0: Optional[np.ndarray] = None):
     """
-    Drive a kinematic point (``dx/dt = command``) with ``controller`` at its rate, no ROS.
+    Drive a kinematic end effector with ``controller`` at its rate, no ROS.
 
-    Each tick sees the exact position (a fresh pose) and its command is held for one period,
-    as a velocity-controlled robot does.
+    The position follows ``dx/dt = command`` and, with orientation, the orientation turns at
+    the commanded world-frame angular velocity (integrated on the unit quaternion, as the sim
+    node does). Each tick sees the exact pose (a fresh pose) and its command is held for one
+    period, as a velocity-controlled robot does.
 
     :param controller: the controller to run (its state advances).
-    :param x0: (n,) start.
+    :param x0: (k,) start position on the commanded position axes.
     :param duration: seconds to run.
-    :param stop_within: stop once this close to the goal (None: run the whole duration).
-    :returns: (K, n) positions, one per tick, starting with ``x0``.
+    :param stop_within: stop once this close to the goal position (None: run the whole
+        duration).
+    :param orientation0: (4,) start orientation (needed with orientation).
+    :returns: (K, k) positions, one per tick, starting with ``x0``; with orientation
+        ``(positions, orientations (K, 4))``.
     """
     x = np.asarray(x0, dtype=float).copy()
-    points = [x]
+    q = None if orientation0 is None else np.asarray(orientation0, dtype=float)
+    points, turns = [x], [q]
     period = 1.0 / controller.limits.rate_hz
-    for k in range(int(math.ceil(duration / period))):
-        now = k * period
-        x = x + period * controller.command(x, now, now)
+    k = x.shape[0]
+    for tick in range(int(math.ceil(duration / period))):
+        now = tick * period
+        command = controller.command(x, now, now, q)
+        x = x + period * command[:k]
+        if controller.orientation:
+            q = rotations.integrate(q, command[k:], period)
         points.append(x)
+        turns.append(q)
         model = controller.models.current
         if stop_within is not None and model is not None and (
-                math.dist(x, model.goal) <= stop_within):
+                math.dist(x, model.goal[:k]) <= stop_within):
             break
+    if controller.orientation:
+        return np.array(points), np.array(turns)
     return np.array(points)

@@ -63,36 +63,47 @@ def _peak(annotations: Mapping, key: str) -> Optional[float]:
     return value if np.isfinite(value) and value > 0.0 else None
 
 
+# The annotations, parameter names and units of each part of a command.
+_PARTS = {'linear': (('peak_speed', 'max_linear_speed', 'm/s'),
+                     ('peak_accel', 'max_linear_accel', 'm/s^2')),
+          'angular': (('peak_angular_speed', 'max_angular_speed', 'rad/s'),
+                      ('peak_angular_accel', 'max_angular_accel', 'rad/s^2'))}
+
+
 def fit_limits(annotations: Optional[Mapping], speed_cap: float, accel_cap: float,
-               margin: float) -> FittedLimits:
+               margin: float, part: str = 'linear') -> FittedLimits:
     """
     Return the limits for a model with ``annotations`` under the caps (see module docstring).
 
-    :param speed_cap: ``max_linear_speed``, unit/s.
-    :param accel_cap: ``max_linear_accel``, unit/s^2.
+    :param speed_cap: ``max_linear_speed``, unit/s (``max_angular_speed``, rad/s).
+    :param accel_cap: ``max_linear_accel``, unit/s^2 (``max_angular_accel``, rad/s^2).
     :param margin: the factor over the demonstrated peak speed (``speed_margin``); 0 = the
         cap.
+    :param part: ``'linear'``, or ``'angular'`` for the orientation part of a command (the
+        annotations ``peak_angular_speed``, rad/s, and ``peak_angular_accel``, rad/s^2).
     """
     annotations = annotations or {}
-    peak_speed, peak_accel = _peak(annotations, 'peak_speed'), _peak(annotations, 'peak_accel')
+    (speed_key, speed_name, speed_unit), (accel_key, accel_name, accel_unit) = _PARTS[part]
+    peak_speed, peak_accel = _peak(annotations, speed_key), _peak(annotations, accel_key)
     speed, accel, warnings, parts = float(speed_cap), float(accel_cap), [], []
-    for name, unit, cap, peak in (('max_linear_speed', 'm/s', speed_cap, peak_speed),
-                                  ('max_linear_accel', 'm/s^2', accel_cap, peak_accel)):
+    for name, unit, cap, peak in ((speed_name, speed_unit, speed_cap, peak_speed),
+                                  (accel_name, accel_unit, accel_cap, peak_accel)):
         if peak is None:
             parts.append(f'{cap:g} {unit} ({name}; the model gives no demonstrated peak)')
             continue
         limit = cap
-        if name == 'max_linear_speed' and margin > 0.0:
+        if name == speed_name and margin > 0.0:
             speed = limit = min(cap, margin * peak)
         source = name if limit == cap else f'{margin:g} x the demonstrated {peak:.3g} {unit}'
         parts.append(f'{limit:.3g} {unit} ({source})')
         if cap < peak:
             effect = (f'motions take about {peak / cap:.2g} times as long as demonstrated'
-                      if name == 'max_linear_speed' else
+                      if name == speed_name else
                       'the robot lags the field where the demonstrations sped up or turned, '
                       'and may leave their path')
             warnings.append(f'{name} {cap:g} {unit} is below the {peak:.3g} {unit} the '
                             f'demonstrations needed ({100 * cap / peak:.0f} % of it): {effect}; '
                             f'raise it to at least {peak:.3g}')
     return FittedLimits(speed, accel, peak_speed, peak_accel, warnings,
-                        'limits ' + ', '.join(parts))
+                        ('limits ' if part == 'linear' else 'angular limits ')
+                        + ', '.join(parts))

@@ -18,6 +18,8 @@ from cvf_ros.control.admission import field_from_bytes
 from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.pose_space import split_dims
+from cvf_ros.learning.rotations import check_quaternions
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -82,6 +84,19 @@ def pose_to_position(msg: PoseStamped, expected_frame: str = '') -> np.ndarray:
     return _check_pose(msg.pose, 'pose')
 
 
+def pose_to_position_and_orientation(msg: PoseStamped,
+                                     expected_frame: str = '') -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Convert a PoseStamped to its (3,) position and (4,) unit quaternion ``[x, y, z, w]``.
+
+    Validated like pose_to_position, and the quaternion must be unit within
+    ``rotations.UNIT_TOLERANCE`` (it is renormalised).
+    """
+    position = pose_to_position(msg, expected_frame)
+    q = msg.pose.orientation
+    return position, check_quaternions((q.x, q.y, q.z, q.w), 'pose orientation')
+
+
 def pose_to_vector(msg: PoseStamped, dims: Sequence[str], expected_frame: str = '') -> np.ndarray:
     """Convert a PoseStamped to its (n,) position on ``dims``, validated like pose_to_position."""
     index = check_dims(dims)
@@ -135,10 +150,16 @@ def message_to_field(msg: UInt8MultiArray) -> ContractingVectorField:
 
 def velocity_to_twist(velocity: np.ndarray, dims: Sequence[str], stamp: Time,
                       frame_id: str) -> TwistStamped:
-    """Convert an (n,) velocity on ``dims`` to a TwistStamped (other axes, angular: zero)."""
-    index = check_dims(dims)
+    """
+    Convert an (n,) command on ``dims`` to a TwistStamped.
+
+    The position axes' components go to ``twist.linear`` (other axes zero); with the
+    orientation axes ``rx, ry, rz`` the last three are the angular velocity (rad/s) and go to
+    ``twist.angular`` (else it is zero).
+    """
+    index, orientation = split_dims(dims)
     velocity = np.asarray(velocity, dtype=float).reshape(-1)
-    if velocity.shape[0] != len(index):
+    if velocity.shape[0] != len(index) + 3 * orientation:
         raise ValueError(f'velocity has {velocity.shape[0]} components, dims {list(dims)}')
     if not np.isfinite(velocity).all():
         raise ValueError(f'velocity {velocity.tolist()} is not finite')
@@ -149,15 +170,19 @@ def velocity_to_twist(velocity: np.ndarray, dims: Sequence[str], stamp: Time,
     for i, value in zip(index, velocity):
         full[i] = float(value)
     msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z = full
+    if orientation:
+        msg.twist.angular.x, msg.twist.angular.y, msg.twist.angular.z = (
+            float(v) for v in velocity[-3:])
     return msg
 
 
-def twist_to_velocity(msg: TwistStamped, expected_frame: str = '') -> np.ndarray:
+def twist_to_velocities(msg: TwistStamped,
+                        expected_frame: str = '') -> Tuple[np.ndarray, np.ndarray]:
     """
-    Convert a TwistStamped to its (3,) linear velocity, validated (finite, frame).
+    Convert a TwistStamped to its (3,) linear and (3,) angular velocity, validated.
 
-    The angular part is ignored (the simulated end effector only translates) but still has to
-    be finite, since a NaN anywhere means the sender is broken.
+    Both must be finite (a NaN anywhere means the sender is broken) and the frame, when the
+    message names one, ``expected_frame`` (if given).
     """
     if msg.header.frame_id:
         _check_frame(msg.header.frame_id, expected_frame, 'twist')
@@ -166,22 +191,29 @@ def twist_to_velocity(msg: TwistStamped, expected_frame: str = '') -> np.ndarray
     if not (np.isfinite(linear).all() and np.isfinite(angular).all()):
         raise ValueError(f'twist is not finite (linear {linear.tolist()}, '
                          f'angular {angular.tolist()})')
-    return linear
+    return linear, angular
+
+
+def twist_to_velocity(msg: TwistStamped, expected_frame: str = '') -> np.ndarray:
+    """Convert a TwistStamped to its (3,) linear velocity, validated as twist_to_velocities."""
+    return twist_to_velocities(msg, expected_frame)[0]
 
 
 def rollout_to_path(points: np.ndarray, dims: Sequence[str], stamp: Time, frame_id: str,
-                    base: Optional[np.ndarray] = None, dt: float = 0.0) -> Path:
+                    base: Optional[np.ndarray] = None, dt: float = 0.0,
+                    orientations: Optional[np.ndarray] = None) -> Path:
     """
-    Convert an (N, n) rollout on ``dims`` to a nav_msgs/Path.
+    Convert an (N, k) rollout on the position axes of ``dims`` to a nav_msgs/Path.
 
-    :param points: (N, n) positions along the rollout.
-    :param dims: the axes of ``points``.
+    :param points: (N, k) positions along the rollout.
+    :param dims: the axes of the rollout (its orientation axes, if any, are ``orientations``).
     :param stamp: header stamp of the path and of pose 0.
     :param frame_id: frame of the path.
     :param base: (3,) position giving the axes not in ``dims`` (default zeros).
     :param dt: seconds between consecutive points; pose i is stamped ``stamp + i dt``.
+    :param orientations: (N, 4) unit quaternions of the poses (default identity).
     """
-    index = list(check_dims(dims))
+    index = list(split_dims(dims)[0])
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != len(index):
         raise ValueError(f'rollout has shape {points.shape}, expected (N, {len(index)})')
@@ -191,16 +223,20 @@ def rollout_to_path(points: np.ndarray, dims: Sequence[str], stamp: Time, frame_
     if base is not None:
         full[:] = np.asarray(base, dtype=float).reshape(3)
     full[:, index] = points
+    turns = np.tile([0.0, 0.0, 0.0, 1.0], (points.shape[0], 1))
+    if orientations is not None:
+        turns = np.asarray(orientations, dtype=float).reshape(points.shape[0], 4)
     start = stamp_to_seconds(stamp)
     msg = Path()
     msg.header.stamp = stamp
     msg.header.frame_id = frame_id
-    for i, (x, y, z) in enumerate(full):
+    for i, ((x, y, z), q) in enumerate(zip(full, turns)):
         pose = PoseStamped()
         pose.header.stamp = seconds_to_stamp(start + i * dt) if dt > 0.0 else stamp
         pose.header.frame_id = frame_id
         pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = x, y, z
-        pose.pose.orientation.w = 1.0
+        o = pose.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in q)
         msg.poses.append(pose)
     return msg
 

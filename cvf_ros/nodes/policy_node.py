@@ -4,13 +4,18 @@ cvf_policy: serves a learned contracting vector field as a velocity controller.
 Every ``1 / rate_hz`` seconds (a fixed-rate loop in its own thread) it reads the latest
 ``pose``, evaluates the field there and publishes the velocity as ``cmd_vel``
 (geometry_msgs/TwistStamped, in the frame of the pose, metres per second on the axes ``dims``,
-zero elsewhere). The command is clamped to
+zero elsewhere). With the orientation axes ``rx, ry, rz`` in ``dims`` the field also turns the
+end effector: ``twist.angular`` is the world-frame angular velocity (rad/s) towards the goal
+orientation, limited by ``max_angular_speed`` and ``max_angular_accel`` as the linear part is
+by its own limits. The command is clamped to
 ``max_linear_speed`` (direction kept) and changes by at most ``max_linear_accel / rate_hz`` per
 tick, whatever happens: a model swap, a goal change, enable/disable and stale poses all go
 through the same ramp. It ramps to zero, within the same limit, when there is no model, the
-pose is older than ``pose_timeout``, the pose is within ``goal_tolerance`` of the attractor, or
-``~/enable`` was called with false. Poses and goals with non-finite values, a zero-norm
-quaternion or (with ``frame_id`` set) another frame are ignored with a throttled warning; a
+pose is older than ``pose_timeout``, the pose is within ``goal_tolerance`` of the attractor
+(and, with orientation, within ``goal_angle_tolerance`` of its orientation), or ``~/enable``
+was called with false. Poses and goals with non-finite values, a zero-norm
+quaternion (with orientation: any quaternion that is not unit) or (with ``frame_id`` set)
+another frame are ignored with a throttled warning; a
 model that is corrupt, truncated, of another format version, dims or frame is refused with the
 reason logged, and the previous model keeps running. With ``model_key_file`` set, a model is
 also refused, with one warning naming its publisher, unless it is signed with that key and its
@@ -19,7 +24,8 @@ messages larger than ``max_model_bytes`` are refused before they are deserialize
 
 A model comes from ``model_path`` at start-up and on ``~/reload``, or as bytes on the
 transient-local ``model`` topic; each is built and checked completely, then swapped in with one
-reference assignment, so the timer never sees a half-built model. ``goal`` moves the attractor;
+reference assignment, so the timer never sees a half-built model. ``goal`` moves the attractor
+(and, with orientation, turns the goal orientation to the goal pose's);
 on a model swap (topic or ``~/reload``) ``goal_on_new_model`` decides: ``keep`` (default) moves
 the new model to that goal too, ``reset`` drops it for the new model's own goal; either way the
 log says which goal is in use. ``~/predicted_path`` shows the rollout of the closed
@@ -60,7 +66,8 @@ from cvf_ros.control.policy import Limits, PolicyController
 from cvf_ros.control.speed_limits import fit_limits
 from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.data.axes import dims_rejection
-from cvf_ros.nodes.conversions import (check_dims, pose_to_position, pose_to_vector,
+from cvf_ros.learning.pose_space import split_dims
+from cvf_ros.nodes.conversions import (pose_to_position, pose_to_position_and_orientation,
                                        rollout_to_path, velocity_to_twist)
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.ros_views import (clear_markers, diagnostic_array, field_markers,
@@ -83,8 +90,10 @@ PARAMETERS = (
     Spec('model_path', '', 'Model file loaded at start-up and by ~/reload; empty: wait for a '
          'model on the model topic.'),
     Spec('rate_hz', 500.0, 'cmd_vel publishing rate, Hz.', positive=True, maximum=2000.0),
-    Spec('dims', ['x', 'y', 'z'], 'Axes of the pose the field lives on (names out of x, y, z); '
-         'must match the model.', item_type=str, read_only=True, check=dims_rejection),
+    Spec('dims', ['x', 'y', 'z'], 'Axes of the pose the field lives on: names out of x, y, z, '
+         'then optionally rx, ry, rz (the orientation, as the rotation vector from the goal '
+         'orientation); must match the model.', item_type=str, read_only=True,
+         check=dims_rejection),
     Spec('max_linear_speed', 1.0, 'Cap on the speed of cmd_vel, m/s (direction kept); the limit '
          'in use is min(this, speed_margin x the demonstrated peak speed of the model).',
          positive=True),
@@ -92,10 +101,17 @@ PARAMETERS = (
          'speed (capped by max_linear_speed); 0 = max_linear_speed alone.', minimum=0.0),
     Spec('max_linear_accel', 1.0, 'Limit on the change of cmd_vel, m/s^2 (applied per tick).',
          positive=True),
+    Spec('max_angular_speed', 2.0, 'Cap on the angular speed of cmd_vel, rad/s (axis kept), '
+         'with orientation in dims; the limit in use is min(this, speed_margin x the '
+         "model's demonstrated peak angular speed).", positive=True),
+    Spec('max_angular_accel', 4.0, 'Limit on the change of the angular command, rad/s^2 '
+         '(applied per tick).', positive=True),
     Spec('pose_timeout', 0.2, 'A pose older than this (s) is stale: cmd_vel ramps to zero.',
          positive=True),
     Spec('goal_tolerance', 0.001, 'Within this distance (m) of the attractor cmd_vel ramps to '
          'zero.', minimum=0.0),
+    Spec('goal_angle_tolerance', 0.005, 'With orientation in dims: cmd_vel ramps to zero only '
+         'once also within this angle (rad) of the goal orientation.', minimum=0.0),
     Spec('global_convergence', True, 'Command the closed loop that reaches the goal from any '
          'pose (the learned field for the trust time after each start, then the Lyapunov-'
          'corrected field until the pose is in the certified region, then the learned field); '
@@ -152,8 +168,10 @@ class PolicyNode(Node):
         super().__init__('cvf_policy')
         self.params = declare_or_exit(self, PARAMETERS)
         self._dims = list(self.params['dims'])
-        self._index = list(check_dims(self._dims))
-        # (position (3,), frame_id, monotonic receipt time); replaced, never mutated.
+        index, self._orientation = split_dims(self._dims)
+        self._index = list(index)
+        # (position (3,), frame_id, monotonic receipt time, quaternion (4,) or None); replaced,
+        # never mutated.
         self._pose = None
         self._models = ModelSlot(self._dims, self.params['frame_id'],
                                  self.params['global_convergence'],
@@ -163,6 +181,7 @@ class PolicyNode(Node):
         self._frames = FrameGate(self.params['frame_id'])
         self._fitted = fit_limits(None, self.params['max_linear_speed'],
                                   self.params['max_linear_accel'], self.params['speed_margin'])
+        self._turning = self._fit_angular(None)
         self._controller = PolicyController(
             self._models, self._make_limits(),
             report=lambda message: self.get_logger().error(message, throttle_duration_sec=2.0),
@@ -218,29 +237,39 @@ class PolicyNode(Node):
     # -- settings ------------------------------------------------------------------------------
 
     def _make_limits(self) -> Limits:
-        p, fitted = self.params, self._fitted
+        p, fitted, turning = self.params, self._fitted, self._turning
         return Limits(rate_hz=p['rate_hz'], max_speed=fitted.max_speed,
                       max_accel=fitted.max_accel, pose_timeout=p['pose_timeout'],
-                      goal_tolerance=p['goal_tolerance'])
+                      goal_tolerance=p['goal_tolerance'],
+                      max_angular_speed=turning.max_speed, max_angular_accel=turning.max_accel,
+                      goal_angle_tolerance=p['goal_angle_tolerance'])
+
+    def _fit_angular(self, annotations):
+        p = self.params
+        return fit_limits(annotations, p['max_angular_speed'], p['max_angular_accel'],
+                          p['speed_margin'], part='angular')
 
     def _fit_limits(self, warn: bool) -> None:
         """Derive the limits from the parameters and the model in use; log them (warnings)."""
         p, model = self.params, self._models.current
-        self._fitted = fit_limits(getattr(model.base, 'annotations', None) if model else None,
-                                  p['max_linear_speed'], p['max_linear_accel'],
+        annotations = getattr(model.base, 'annotations', None) if model else None
+        self._fitted = fit_limits(annotations, p['max_linear_speed'], p['max_linear_accel'],
                                   p['speed_margin'])
+        self._turning = self._fit_angular(annotations)
         # One reference: the command loop picks the new limits up on its next tick.
         self._controller.limits = self._make_limits()
         if warn:
-            self.get_logger().info(self._fitted.text)
-            for warning in self._fitted.warnings:
-                self.get_logger().warn(warning)
+            for fitted in (self._fitted, self._turning) if self._orientation else (
+                    self._fitted,):
+                self.get_logger().info(fitted.text)
+                for warning in fitted.warnings:
+                    self.get_logger().warn(warning)
 
     def _on_parameters(self, names) -> None:
         old_rate = self._controller.limits.rate_hz
         self._models.keep_goal = self.params['goal_on_new_model'] == 'keep'
-        self._fit_limits(warn=bool({'max_linear_speed', 'max_linear_accel', 'speed_margin'}
-                                   & set(names)))
+        self._fit_limits(warn=bool({'max_linear_speed', 'max_linear_accel', 'speed_margin',
+                                    'max_angular_speed', 'max_angular_accel'} & set(names)))
         if self._controller.limits.rate_hz != old_rate:
             self.get_logger().info(f'rate_hz is now {self._controller.limits.rate_hz:g}')
 
@@ -289,7 +318,8 @@ class PolicyNode(Node):
         if pose is None:
             command = self._controller.command(None, None, time.monotonic())
         else:
-            command = self._controller.command(pose[0][self._index], pose[2], time.monotonic())
+            command = self._controller.command(pose[0][self._index], pose[2], time.monotonic(),
+                                               pose[3])
         frame = pose[1] if pose is not None else self.params['frame_id']
         self._cmd_pub.publish(velocity_to_twist(
             command, self._dims, self.get_clock().now().to_msg(), frame))
@@ -302,9 +332,15 @@ class PolicyNode(Node):
             self.get_logger().warn(message)
         return accepted
 
+    def _read_pose(self, msg: PoseStamped):
+        """Return (position (3,), quaternion (4,) or None without orientation); ValueError."""
+        if self._orientation:
+            return pose_to_position_and_orientation(msg)
+        return pose_to_position(msg), None
+
     def _on_pose(self, msg: PoseStamped) -> None:
         try:
-            position = pose_to_position(msg)
+            position, orientation = self._read_pose(msg)
         except ValueError as error:
             self._warn_throttled(f'ignoring pose: {error}')
             return
@@ -312,7 +348,7 @@ class PolicyNode(Node):
             return
         now = time.monotonic()
         self._poses.tick(now)
-        self._pose = (position, msg.header.frame_id, now)
+        self._pose = (position, msg.header.frame_id, now, orientation)
 
     def _on_model(self, raw: bytes) -> None:
         previous = self._models.current
@@ -362,21 +398,24 @@ class PolicyNode(Node):
 
     def _on_goal(self, msg: PoseStamped) -> None:
         try:
-            goal = pose_to_vector(msg, self._dims)
+            position, orientation = self._read_pose(msg)
         except ValueError as error:
             self._warn_throttled(f'ignoring goal: {error}')
             return
         if not self._in_frame('goal', msg.header.frame_id):
             return
+        goal = position[self._index]
+        named = goal.tolist() + ([] if orientation is None else
+                                 [f'orientation {[round(float(v), 6) for v in orientation]}'])
         try:
-            moved = self._models.move_goal(goal)
+            moved = self._models.move_goal(goal, orientation)
         except Exception as error:
-            self.get_logger().error(f'cannot move the attractor to {goal.tolist()}: {error}')
+            self.get_logger().error(f'cannot move the attractor to {named}: {error}')
             return
         if moved is None:
-            self.get_logger().info(f'goal {goal.tolist()} stored until a model arrives')
+            self.get_logger().info(f'goal {named} stored until a model arrives')
         else:
-            self.get_logger().info(f'attractor moved to {goal.tolist()}')
+            self.get_logger().info(f'attractor moved to {named}')
 
     def _warn_throttled(self, message: str) -> None:
         """Warn at most every WARN_PERIOD_S per kind of problem (the message without values)."""
@@ -445,13 +484,17 @@ class PolicyNode(Node):
         if pose is None or model is None:
             return
         centre = pose[0][self._index]
+        if self._orientation:   # the position part of the field, at the current orientation
+            centre = model.space.states(centre, pose[3])
         if not self._view.due(model, centre):
             return
-        points, velocities, spacing = field_grid(model.field, centre)
+        k = len(self._index)
+        points, velocities, spacing = field_grid(model.field, centre, axes=k)
         stamp = self.get_clock().now().to_msg()
         self._markers_pub.publish(clear_markers(pose[1], stamp))
-        self._markers_pub.publish(field_markers(points, velocities, spacing, model.goal,
-                                                self._dims, pose[1], stamp, base=pose[0]))
+        self._markers_pub.publish(field_markers(
+            points[:, :k], velocities[:, :k], spacing, model.goal[:k],
+            [self._dims[i] for i in range(k)], pose[1], stamp, base=pose[0]))
 
     # -- diagnostics ---------------------------------------------------------------------------
 
@@ -473,6 +516,9 @@ class PolicyNode(Node):
         status.add('model', 'none' if model is None
                    else f'{model.source}: {summary(model.base)}')
         status.add('goal', 'none' if model is None else str(model.goal.tolist()))
+        if self._orientation and model is not None:
+            status.add('goal orientation', str(model.space.goal_orientation.tolist()))
+            status.add('angular limits', self._turning.text)
         expected = self._frames.expected(model)
         status.add('frame', repr(expected) if expected else 'any')
         status.add('limits', self._fitted.text)
@@ -500,11 +546,13 @@ class PolicyNode(Node):
             return
         # The closed loop's own state machine stepped along: what the robot will do from here.
         horizon, steps = self.params['prediction_horizon'], self.params['prediction_steps']
-        points = self._controller.predict(pose[0][self._index], now, horizon, steps)
-        if points is None:
+        predicted = self._controller.predict(pose[0][self._index], now, horizon, steps,
+                                             pose[3])
+        if predicted is None:
             return
+        points, orientations = predicted
         msg = rollout_to_path(points, self._dims, self.get_clock().now().to_msg(), pose[1],
-                              base=pose[0], dt=horizon / steps)
+                              base=pose[0], dt=horizon / steps, orientations=orientations)
         self._path_pub.publish(msg)
 
     def close(self) -> None:

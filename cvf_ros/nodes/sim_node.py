@@ -1,17 +1,20 @@
 """
 cvf_sim: a kinematic end effector, to try the control loop without a robot.
 
-It integrates the linear part of ``cmd_vel`` (geometry_msgs/TwistStamped, metres per second in
-``frame_id``) into a position and publishes it as ``pose`` (geometry_msgs/PoseStamped, identity
-orientation) at ``rate_hz``. A command older than ``cmd_timeout`` counts as zero, like the
-watchdog of a real velocity controller.
+It integrates ``cmd_vel`` (geometry_msgs/TwistStamped in ``frame_id``: linear m/s, angular
+rad/s about the frame's axes) into a position and an orientation, and publishes them as ``pose``
+(geometry_msgs/PoseStamped) at ``rate_hz``. The orientation turns on the unit quaternion
+(``q <- exp(omega dt) q``, renormalised each step, so it never drifts off norm 1). A command
+older than ``cmd_timeout`` counts as zero, like the watchdog of a real velocity controller.
 
-Services: ``~/reset`` (std_srvs/Trigger) puts the end effector back at ``initial_position``.
+Services: ``~/reset`` (std_srvs/Trigger) puts the end effector back at ``initial_position`` and
+``initial_orientation``.
 """
 
 import time
 
-from cvf_ros.nodes.conversions import twist_to_velocity
+from cvf_ros.learning import rotations
+from cvf_ros.nodes.conversions import twist_to_velocities
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import guarded, run
 from geometry_msgs.msg import PoseStamped, TwistStamped
@@ -26,10 +29,18 @@ def _check_position(value, _pending):
     return None
 
 
+def _check_orientation(value, _pending):
+    reason = rotations.quaternion_rejection(value)
+    return None if reason is None else f'initial_orientation [x, y, z, w]: {reason}'
+
+
 PARAMETERS = (
     Spec('initial_position', [0.0, 0.0, 0.0],
          'Start position [x, y, z] in metres, in frame_id; a shorter list leaves the other axes '
          'at 0. Used at start-up and by ~/reset.', item_type=float, check=_check_position),
+    Spec('initial_orientation', [0.0, 0.0, 0.0, 1.0],
+         'Start orientation, unit quaternion [x, y, z, w] in frame_id. Used at start-up and by '
+         '~/reset.', item_type=float, check=_check_orientation),
     Spec('rate_hz', 100.0, 'Integration and pose publishing rate, Hz.', positive=True,
          maximum=2000.0),
     Spec('frame_id', 'world', 'Frame of the published pose; commands in another (non-empty) '
@@ -50,7 +61,9 @@ class SimNode(Node):
         super().__init__('cvf_sim')
         self.params = declare_or_exit(self, PARAMETERS)
         self._position = self._initial_position()
+        self._orientation = self._initial_orientation()
         self._velocity = np.zeros(3)
+        self._angular = np.zeros(3)
         self._command_time = None    # monotonic seconds of the last accepted command
         self._last_step = time.monotonic()
         self._pose_pub = self.create_publisher(PoseStamped, 'pose', 10)
@@ -67,6 +80,9 @@ class SimNode(Node):
         position[:len(values)] = values
         return position
 
+    def _initial_orientation(self) -> np.ndarray:
+        return rotations.check_quaternions(self.params['initial_orientation'])
+
     def _on_parameters(self, names) -> None:
         if 'rate_hz' in names:
             self._timer.cancel()
@@ -75,16 +91,18 @@ class SimNode(Node):
 
     def _on_command(self, msg: TwistStamped) -> None:
         try:
-            velocity = twist_to_velocity(msg, self.params['frame_id'])
+            velocity, angular = twist_to_velocities(msg, self.params['frame_id'])
         except ValueError as error:
             self.get_logger().warn(f'ignoring cmd_vel: {error}', throttle_duration_sec=2.0)
             return
-        self._velocity = velocity
+        self._velocity, self._angular = velocity, angular
         self._command_time = time.monotonic()
 
     def _on_reset(self, _request, response):
         self._position = self._initial_position()
+        self._orientation = self._initial_orientation()
         self._velocity = np.zeros(3)
+        self._angular = np.zeros(3)
         self._command_time = None
         response.success = True
         response.message = f'end effector reset to {self._position.tolist()} m'
@@ -99,12 +117,15 @@ class SimNode(Node):
         if self._command_time is not None and (
                 timeout <= 0.0 or now - self._command_time <= timeout):
             self._position = self._position + self._velocity * dt
+            if self._angular.any():
+                self._orientation = rotations.integrate(self._orientation, self._angular, dt)
         msg = PoseStamped()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.header.frame_id = self.params['frame_id']
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (
             float(v) for v in self._position)
-        msg.pose.orientation.w = 1.0
+        o = msg.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in self._orientation)
         self._pose_pub.publish(msg)
 
 
