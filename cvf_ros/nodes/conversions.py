@@ -242,13 +242,17 @@ def rollout_to_path(points: np.ndarray, dims: Sequence[str], stamp: Time, frame_
 
 
 def demonstration_to_path(positions: np.ndarray, times: np.ndarray, dims: Sequence[str],
-                          frame_id: str, base: Optional[np.ndarray] = None) -> Path:
+                          frame_id: str, base: Optional[np.ndarray] = None,
+                          orientations: Optional[np.ndarray] = None) -> Path:
     """
-    Convert (T, n) positions at (T,) times (seconds) to a nav_msgs/Path, one stamp per pose.
+    Convert (T, k) positions at (T,) times (seconds) to a nav_msgs/Path, one stamp per pose.
 
     The inverse of :func:`path_to_arrays`; used to send demonstrations to the trainer.
+
+    :param dims: the axes; ``positions`` are on its position axes.
+    :param orientations: (T, 4) unit quaternions of the poses (default identity).
     """
-    index = list(check_dims(dims))
+    index = list(split_dims(dims)[0])
     positions = np.asarray(positions, dtype=float)
     times = np.asarray(times, dtype=float).reshape(-1)
     if positions.ndim != 2 or positions.shape[1] != len(index):
@@ -261,14 +265,18 @@ def demonstration_to_path(positions: np.ndarray, times: np.ndarray, dims: Sequen
     if base is not None:
         full[:] = np.asarray(base, dtype=float).reshape(3)
     full[:, index] = positions
+    turns = np.tile([0.0, 0.0, 0.0, 1.0], (positions.shape[0], 1))
+    if orientations is not None:
+        turns = np.asarray(orientations, dtype=float).reshape(positions.shape[0], 4)
     msg = Path()
     msg.header.frame_id = frame_id
-    for (x, y, z), t in zip(full, times):
+    for (x, y, z), t, q in zip(full, times, turns):
         pose = PoseStamped()
         pose.header.stamp = seconds_to_stamp(float(t))
         pose.header.frame_id = frame_id
         pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = x, y, z
-        pose.pose.orientation.w = 1.0
+        o = pose.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in q)
         msg.poses.append(pose)
     if msg.poses:
         msg.header.stamp = msg.poses[0].header.stamp
