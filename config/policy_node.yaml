@@ -8,7 +8,9 @@ cvf_policy:
     # cmd_vel publishing rate, Hz (> 0, <= 2000).
     rate_hz: 500.0
     # Axes of the pose the field lives on, out of 'x', 'y', 'z' (quote them: plain YAML reads
-    # y as a boolean). Must match the dims the model was trained on. Read-only.
+    # y as a boolean), then optionally 'rx', 'ry', 'rz' (the orientation, as the rotation
+    # vector from the goal orientation). Must match the dims the model was trained on.
+    # Read-only.
     dims: ['x', 'y', 'z']
     # Cap on the speed of cmd_vel, m/s (> 0); a faster field velocity is scaled down, keeping
     # its direction. The limit in use is min(this, speed_margin x the model's demonstrated peak
@@ -20,10 +22,18 @@ cvf_policy:
     # Limit on the change of cmd_vel, m/s^2 (> 0), applied per tick (max_linear_accel / rate_hz).
     # At each model load the node warns if it is below the demonstrations' peak acceleration.
     max_linear_accel: 1.0
+    # With orientation in dims: cap on the angular speed of cmd_vel, rad/s (axis kept); the
+    # limit in use is min(this, speed_margin x the model's demonstrated peak angular speed).
+    max_angular_speed: 2.0
+    # Limit on the change of the angular command, rad/s^2 (applied per tick).
+    max_angular_accel: 4.0
     # A pose older than this is stale and cmd_vel ramps to zero, s (> 0).
     pose_timeout: 0.2
     # Within this distance of the attractor cmd_vel ramps to zero, m (>= 0).
     goal_tolerance: 0.001
+    # With orientation in dims: cmd_vel ramps to zero only once also within this angle of the
+    # goal orientation, rad (>= 0).
+    goal_angle_tolerance: 0.005
     # true: command the closed loop that reaches the goal from any pose (the learned field for
     # the model's trust time from each start, then the Lyapunov-corrected field until the pose
     # is in the certified region, then the learned field); false: the learned field only.
