@@ -63,3 +63,40 @@ def test_sim_integrates_commands_and_resets(bed):
     assert answer.success, answer.message
     time.sleep(0.2)
     assert position(poses[-1][1]) == pytest.approx((0.1, 0.2, 0.0))
+
+
+def test_sim_turns_on_the_unit_quaternion(bed):
+    from cvf_ros.learning import rotations
+    import numpy as np
+
+    start_q = rotations.exp([0.0, math.pi / 2, 0.0])
+    poses = bed.collect(PoseStamped, 'pose')
+    bed.start('sim_node', initial_orientation=[float(v) for v in start_q], rate_hz=200.0,
+              frame_id='world', cmd_timeout=0.3)
+    bed.wait_for(lambda: len(poses) > 5, 30.0, 'poses from cvf_sim')
+
+    def orientation():
+        o = poses[-1][1].pose.orientation
+        return np.array([o.x, o.y, o.z, o.w])
+
+    assert rotations.angle_between(orientation(), start_q) < 1e-9
+    cmd = bed.publisher(TwistStamped, 'cmd_vel')
+    bed.wait_for_subscribers(cmd)
+    msg = twist()
+    msg.twist.angular.z = 0.5
+    start = time.monotonic()
+    while time.monotonic() - start < 2.0:
+        cmd.publish(msg)
+        time.sleep(0.02)
+    time.sleep(0.5)   # past cmd_timeout: it has stopped turning
+    q = orientation()
+    assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+    # A world-frame turn about z after the initial turn about y: q = exp(angle z) * q0.
+    turned = rotations.log(rotations.multiply(q, rotations.conjugate(start_q)))
+    assert abs(turned[0]) < 1e-9 and abs(turned[1]) < 1e-9
+    assert 0.5 * 2.0 * 0.95 < turned[2] < 0.5 * (2.0 + 0.3) * 1.05, f'turned {turned}'
+
+    answer = bed.call(Trigger, '/cvf_sim/reset')
+    assert answer.success, answer.message
+    time.sleep(0.2)
+    assert rotations.angle_between(orientation(), start_q) < 1e-9
