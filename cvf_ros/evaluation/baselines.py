@@ -213,3 +213,115 @@ def evaluate_dmp(train_demos, test_demos, goal, goal_radius: float = 1.0, grid_s
                              grid_size, progress)
     result['TrainingTime'] = fit.training_time
     return result
+
+
+def _wxyz(q: np.ndarray) -> np.ndarray:
+    """ROS ``[x, y, z, w]`` quaternions (..., 4) in pytransform3d's ``[w, x, y, z]``."""
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+def _xyzw(q: np.ndarray) -> np.ndarray:
+    """pytransform3d's ``[w, x, y, z]`` quaternions (..., 4) in ROS ``[x, y, z, w]``."""
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+@dataclass(frozen=True)
+class CartesianDMPFit:
+    """
+    A Cartesian DMP (position and quaternion) trained on an average pose demonstration.
+
+    Attributes
+    ----------
+        dmp: the trained ``movement_primitives.dmp.CartesianDMP``.
+        times: (S,) s, the average's time base.
+        average: (S, 6) the averaged training pose states (``space``'s).
+        training_time: wall-clock s for encoding, averaging and imitation.
+
+    """
+
+    dmp: object
+    times: np.ndarray
+    average: np.ndarray
+    training_time: float
+
+
+def fit_cartesian_dmp(train_demos, space, goal=None,
+                      n_weights_per_dim: int = DEFAULT_N_WEIGHTS) -> CartesianDMPFit:
+    """
+    Train one ``CartesianDMP`` on the average of pose demonstrations, as :func:`fit_dmp`.
+
+    The demonstrations are averaged in ``space``'s pose states (position and scaled rotation
+    vector from the goal orientation: an average of rotations that stays a rotation, with no
+    hemisphere flips), then decoded to quaternions for the DMP's quaternion system.
+
+    Parameters
+    ----------
+    train_demos
+        validated Demonstrations with orientations (T, 4).
+    space
+        a ``PoseSpace`` with orientation axes and three position axes.
+    goal
+        (3,) goal position; default the average's last one. The goal orientation is the
+        space's.
+    n_weights_per_dim
+        radial basis functions per dimension of each forcing term, as :func:`fit_dmp`.
+
+    """
+    from movement_primitives.dmp import CartesianDMP
+
+    demos = validate_demonstrations(train_demos)
+    tic = time.perf_counter()
+    times, average = average_demonstration(space.encode(demos))
+    poses = np.hstack([average[:, :3], _wxyz(space.orientations(average))])
+    dmp = CartesianDMP(execution_time=float(times[-1]), dt=float(times[1] - times[0]),
+                       n_weights_per_dim=int(n_weights_per_dim))
+    dmp.imitate(times, poses)
+    goal_position = average[-1, :3] if goal is None else np.asarray(goal, dtype=float)
+    dmp.configure(goal_y=np.concatenate([goal_position, _wxyz(space.goal_orientation)]))
+    return CartesianDMPFit(dmp, times, average, time.perf_counter() - tic)
+
+
+class CartesianDMPSystem:
+    """
+    A trained ``CartesianDMP`` as a system on a ``PoseSpace``'s states, run open loop.
+
+    Parameters
+    ----------
+    dmp
+        a trained ``CartesianDMP``; its goal is the attractor.
+    space
+        the ``PoseSpace`` whose states the system takes and returns.
+
+    """
+
+    def __init__(self, dmp, space):
+        self.dmp, self.space = dmp, space
+
+    def simulate(self, start, duration, t_eval=None) -> Rollout:
+        """
+        Run the DMP from the pose state ``start`` (6,) for ``duration`` s, at rest there.
+
+        Returns a Rollout of pose states (linear interpolation between executor steps at
+        ``t_eval``, default every step) and their rates.
+        """
+        start = np.asarray(start, dtype=float).reshape(-1)
+        duration, t_eval = check_horizon(duration, t_eval)
+        dmp = self.dmp
+        y = np.concatenate([start[:3], _wxyz(self.space.orientations(start))])
+        yd = np.zeros(6)
+        dmp.configure(start_y=y.copy(), start_yd=yd.copy(), start_ydd=np.zeros(6))
+        dmp.reset()
+        n_steps = int(np.ceil(duration / dmp.dt_ - 1e-9))
+        times, poses = [0.0], [y.copy()]
+        for k in range(1, n_steps + 1):
+            y, yd = dmp.step(y, yd)
+            times.append(min(k * dmp.dt_, duration))
+            poses.append(y.copy())
+        times, poses = np.array(times), np.array(poses)
+        states = self.space.states(poses[:, :3], _xyzw(poses[:, 3:]))
+        if t_eval is not None:
+            states = _interp(t_eval, times, states)
+            times = t_eval
+        rates = np.gradient(states, times, axis=0)
+        return Rollout(times, states, False, float('nan'), bool(np.all(np.isfinite(states))),
+                       'horizon reached', rates)

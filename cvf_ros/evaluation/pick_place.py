@@ -67,6 +67,11 @@ def _path(variant: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
 def make_demonstration(variant: str, start: np.ndarray, duration: float, rng,
                        name: str = '') -> Demonstration:
     """One recorded demonstration: stamps with jitter, positions with noise."""
+    return _record(variant, start, duration, rng, name)[0]
+
+
+def _record(variant: str, start: np.ndarray, duration: float, rng, name: str = '') -> tuple:
+    """Return ``(demonstration, tau (T,))``: its time phase, 0 at rest at the start, 1 at rest."""
     if variant not in VARIANTS:
         raise ValueError(f'variant must be one of {VARIANTS}, got {variant!r}')
     pause = rng.uniform(0.5, 1.0) if variant == 'pause' else 0.0
@@ -77,22 +82,35 @@ def make_demonstration(variant: str, start: np.ndarray, duration: float, rng,
     tau = np.clip((times - pause) / duration, 0.0, 1.0)
     positions = _path(variant, start, PLACE, minimum_jerk(tau), rng.uniform(-0.05, 0.05))
     positions = positions + rng.normal(0.0, NOISE, positions.shape)
-    return Demonstration(positions, times, name=name)
+    return Demonstration(positions, times, name=name), tau
 
 
 def make_variant(variant: str, seed: int = 0) -> tuple:
     """Return ``(train (4 Demonstrations), held_out Demonstration)`` of one variant."""
+    train, held_out, _ = make_variant_phases(variant, seed)
+    return train, held_out
+
+
+def make_variant_phases(variant: str, seed: int = 0) -> tuple:
+    """
+    Return :func:`make_variant`'s demonstrations with their time phases.
+
+    :returns: ``(train, held_out, phases)``; ``phases`` is a list of five (T,) arrays in [0, 1]
+        (the four training demonstrations', then the held-out one's): the minimum-jerk timing's
+        tau at each sample, for motions that keep time with the position (e.g. a wrist turn).
+    """
     rng = np.random.default_rng([seed, VARIANTS.index(variant)])
-    train = []
+    train, phases = [], []
     for k in range(4):
         start = PICK + rng.uniform(-START_SPREAD, START_SPREAD, 3)
-        train.append(make_demonstration(variant, start, rng.uniform(*DURATIONS), rng,
-                                        name=f'{variant}[{k}]'))
+        demo, tau = _record(variant, start, rng.uniform(*DURATIONS), rng, name=f'{variant}[{k}]')
+        train.append(demo)
+        phases.append(tau)
     direction = np.array([1.0, 1.0, 0.3])
     start = PICK + HELD_OUT_OFFSET * direction / np.linalg.norm(direction)
-    held_out = make_demonstration(variant, start, float(np.mean(DURATIONS)), rng,
-                                  name=f'{variant}[held out]')
-    return train, held_out
+    held_out, tau = _record(variant, start, float(np.mean(DURATIONS)), rng,
+                            name=f'{variant}[held out]')
+    return train, held_out, phases + [tau]
 
 
 def _arrival(positions: np.ndarray, times: np.ndarray, goal: np.ndarray) -> float:
