@@ -7,7 +7,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] [--frame-id F] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
-    cvf benchmark --pick-place [--shapes lift,swerve,pause] [--json OUT]
+    cvf benchmark --pick-place [--orientation] [--shapes lift,swerve,pause] [--json OUT]
     cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
@@ -168,6 +168,8 @@ def cmd_benchmark(args) -> int:
     surveyed = None if args.shapes in ('all', None) else _csv(args.shapes)
     if not args.protocols and (args.set != 'defaults' or args.jobs != 1):
         raise ValueError('--set and --jobs apply to --protocols only')
+    if args.orientation and not args.pick_place:
+        raise ValueError('--orientation applies to --pick-place only')
     if args.pick_place:
         from cvf_ros.evaluation import pick_place
         variants = _csv(args.shapes) if args.shapes else list(pick_place.VARIANTS)
@@ -175,6 +177,13 @@ def cmd_benchmark(args) -> int:
         if unknown:
             raise ValueError(f'--shapes for --pick-place are variants out of '
                              f'{", ".join(pick_place.VARIANTS)}, got {", ".join(unknown)}')
+        if args.orientation:
+            from cvf_ros.evaluation import pick_place_pose
+            results = pick_place_pose.run_benchmark(variants,
+                                                    progress=lambda m: _say('[cvf] ' + m))
+            table = (pick_place_pose.format_table(results) + '\n\nOrientation weight (CVF '
+                     '6-D):\n\n' + pick_place_pose.format_weights(results))
+            return _print_and_save(table, results, args.json)
         results = pick_place.run_benchmark(variants, progress=lambda m: _say('[cvf] ' + m))
         return _print_and_save(pick_place.format_table(results), results, args.json)
     if args.convergence:
@@ -253,6 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
     bench.add_argument('--pick-place', action='store_true',
                        help='the generated 3-D pick-to-place benchmark (--shapes: its variants)')
+    bench.add_argument('--orientation', action='store_true',
+                       help='with --pick-place: the 6-D pick-to-place (position and the '
+                            "wrist's orientation) and the orientation weight ablation")
     bench.add_argument('--convergence', action='store_true',
                        help='count the starts that reach the goal on every LASA shape')
     bench.add_argument('--protocols', action='store_true',

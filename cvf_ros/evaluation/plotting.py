@@ -1,7 +1,9 @@
 """
 Figures of a field: streamlines, demonstrations, grid rollouts, contraction and potential.
 
-A 3-D field (:func:`plot_field_3d`) is drawn as a 3-D view of the demonstrations and of
+A field with orientation axes (:func:`plot_pose_field`) is drawn as its rollouts in 3-D with
+the tool's frame along them, and the angle to the goal orientation over time. A 3-D field
+(:func:`plot_field_3d`) is drawn as a 3-D view of the demonstrations and of
 rollouts from the corners and the middle of their bounding box, and as its three plane
 projections (x-y, x-z, y-z), each with the in-plane streamlines of the field on the plane
 through the goal.
@@ -47,6 +49,10 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
 
     from cvf_ros.evaluation.rollout import rollout
 
+    from cvf_ros.learning.pose_space import PoseSpace
+
+    if PoseSpace.from_annotations(field.annotations, field.n_dims_).has_orientation:
+        return plot_pose_field(field, demos, path, title=title)
     if field.n_dims_ == 3:
         return plot_field_3d(field, demos, path, title=title, resolution=resolution // 2)
     if field.n_dims_ != 2:
@@ -224,6 +230,108 @@ def plot_field_3d(field, demos, path: str, title: str = '', resolution: int = 30
                      '(the goal), paths projected', fontsize=9)
     if title:
         fig.suptitle(textwrap.fill(title, 200), fontsize='medium')
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _frames(q: np.ndarray) -> np.ndarray:
+    """Return the rotation matrices (..., 3, 3) of ``[x, y, z, w]`` unit quaternions (..., 4)."""
+    x, y, z, w = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8) -> str:
+    """
+    Write a PNG of a pose ``field`` (position and orientation axes) with ``demos``.
+
+    Left: the demonstrations and the field's rollout from each demonstration's start pose in
+    3-D, with the tool's frame (x red, y green, z blue) at ``n_frames`` points along each
+    rollout and at the goal. Right: the angle (deg) to the goal orientation over time, of the
+    rollouts and of the demonstrations.
+
+    Parameters
+    ----------
+    field
+        a fitted ContractingVectorField whose annotations name orientation dims.
+    demos
+        list of Demonstration with positions (T, k) on the model's position axes and
+        orientations (T, 4); without orientations the rollouts start at the goal orientation.
+    path
+        output PNG path; returned.
+    title
+        figure title.
+    n_frames
+        frames drawn along each rollout, evenly spaced in time.
+
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from cvf_ros.evaluation.rollout import rollout
+    from cvf_ros.learning import rotations
+    from cvf_ros.learning.pose_space import PoseSpace
+
+    space = PoseSpace.from_annotations(field.annotations, field.n_dims_)
+    if not space.has_orientation or space.n_position != 3:
+        raise ValueError('plot_pose_field needs a field on x, y, z and orientation, this one '
+                         f'has dims {list(space.dims)}')
+    goal = np.asarray(field.goal_, dtype=float)
+    duration = float(np.mean([d.duration for d in demos]))
+    points = np.vstack([d.positions for d in demos] + [goal[None, :3]])
+    size = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    starts = [space.states(d.positions[0], space.goal_orientation if d.orientations is None
+                           else d.orientations[0]) for d in demos]
+    rollouts = [rollout(field, start, 10 * duration, t_eval=np.linspace(0, 10 * duration, 500))
+                for start in starts]
+
+    fig = plt.figure(figsize=(14, 6))
+    ax = fig.add_subplot(1, 2, 1, projection='3d')
+    for i, d in enumerate(demos):
+        ax.plot(*d.positions.T, 'k-', lw=0.8, label='demonstrations' if i == 0 else None)
+    length = 0.06 * size
+    for k, r in enumerate(rollouts):
+        ax.plot(*r.positions[:, :3].T, '-', color='tab:orange', lw=1.0,
+                label='rollouts from their starts' if k == 0 else None)
+        # The motion is early in the horizon: frames over the first 1.5 demonstrated durations.
+        when = np.linspace(0.0, 1.5 * duration, n_frames)
+        index = np.searchsorted(r.times, when).clip(0, len(r.times) - 1)
+        for state in r.positions[index]:
+            frame = _frames(space.orientations(state))
+            for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
+                ax.quiver(*state[:3], *(length * frame[:, axis]), color=colour, lw=1.0)
+    goal_frame = _frames(space.goal_orientation)
+    for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
+        ax.quiver(*goal[:3], *(1.5 * length * goal_frame[:, axis]), color=colour, lw=2.0)
+    ax.scatter(*goal[:3], color='tab:red', marker='*', s=120, label='goal')
+    names = list(space.dims)
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_zlabel(names[2])
+    ax.set_title('rollouts with the tool frame (x red, y green, z blue)')
+    ax.legend(loc='upper left', fontsize=7)
+
+    ax = fig.add_subplot(1, 2, 2)
+    for i, d in enumerate(demos):
+        if d.orientations is not None:
+            angle = rotations.angle_between(d.orientations, space.goal_orientation)
+            ax.plot(d.times - d.times[0], np.degrees(angle), 'k-', lw=0.8,
+                    label='demonstrations' if i == 0 else None)
+    for k, r in enumerate(rollouts):
+        angle = np.linalg.norm(space.rotation_vectors(r.positions), axis=1)
+        ax.plot(r.times, np.degrees(angle), '-', color='tab:orange', lw=1.0,
+                label='rollouts' if k == 0 else None)
+    ax.set_xlim(0.0, 3.0 * duration)
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel('angle to the goal orientation (deg)')
+    ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(textwrap.fill(title, 160), fontsize='medium')
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -1,0 +1,96 @@
+"""The generated 6-D pick-to-place: the coupled pose field from a held-out start."""
+
+import math
+import time
+
+from cvf_ros import ContractingVectorField
+from cvf_ros.evaluation import pick_place, pick_place_pose
+from cvf_ros.evaluation.baselines import CartesianDMPSystem, fit_cartesian_dmp
+from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
+from cvf_ros.learning import rotations
+from cvf_ros.learning.pose_space import fit_pose_field
+import numpy as np
+import pytest
+
+
+def test_generated_poses_keep_the_3d_positions_and_turn_a_quarter():
+    train, held_out = pick_place_pose.make_pose_variant('pause', seed=0)
+    flat_train, flat_held_out = pick_place.make_variant('pause', seed=0)
+    for demo, flat in zip(train + [held_out], flat_train + [flat_held_out]):
+        assert np.array_equal(demo.positions, flat.positions)
+        assert np.array_equal(demo.times, flat.times)
+        # Ends at the tool pointing down, within the noise; starts about a quarter turn away.
+        assert math.degrees(rotations.angle_between(demo.orientations[-1],
+                                                    pick_place_pose.DOWN)) < 1.0
+        turned = math.degrees(rotations.angle_between(demo.orientations[0],
+                                                      pick_place_pose.DOWN))
+        assert 80.0 < turned < 100.0
+        # At rest with the position during the pause: no turn beyond the noise.
+        moving = np.linalg.norm(demo.positions - demo.positions[0], axis=1) > 0.003
+        still = demo.orientations[:max(int(np.argmax(moving)) - 20, 1)]
+        assert math.degrees(rotations.angle_between(still, still[0]).max()) < 1.5
+    # The held-out start is further out than the training starts, from their mean.
+    mean_start = rotations.mean_orientation(np.array([d.orientations[0] for d in train]))
+    spread = [rotations.angle_between(d.orientations[0], mean_start) for d in train]
+    assert rotations.angle_between(held_out.orientations[0], mean_start) > max(spread)
+
+
+def test_the_held_out_demonstration_scores_itself_perfectly():
+    train, held_out = pick_place_pose.make_pose_variant('lift', seed=0)
+    task = pick_place_pose.make_task(train)
+    states = task.space.states(held_out.positions, held_out.orientations)
+    result = pick_place_pose.score_pose(states, held_out.times - held_out.times[0],
+                                        task.space, train, held_out)
+    assert result['mean_deviation'] == 0.0 and result['max_angle_deviation'] < 1e-6
+    assert math.degrees(result['final_angle']) < 1.0
+
+
+def test_cartesian_dmp_runs_from_the_held_out_start_to_the_goal_pose():
+    train, held_out = pick_place_pose.make_pose_variant('lift', seed=0)
+    task = pick_place_pose.make_task(train)
+    fit = fit_cartesian_dmp(train, task.space, task.goal[:3])
+    start = task.space.states(held_out.positions[0], held_out.orientations[0])
+    rollout = CartesianDMPSystem(fit.dmp, task.space).simulate(start, 8.0,
+                                                               t_eval=np.arange(0, 8.0, 0.01))
+    assert np.allclose(rollout.positions[0], start)
+    result = pick_place_pose.score_pose(rollout.positions, rollout.times, task.space, train,
+                                        held_out)
+    assert result['reached'] and math.degrees(result['final_angle']) < 1.0
+
+
+@pytest.mark.slow
+def test_coupled_pose_field_keeps_the_orientation_on_the_held_out_lift():
+    train, held_out = pick_place_pose.make_pose_variant('lift', seed=0)
+    tic = time.perf_counter()
+    field, space, _ = fit_pose_field(ContractingVectorField(), train, pick_place_pose.DIMS)
+    print(f'6-D fit {time.perf_counter() - tic:.1f} s: {field.summary()}')   # not asserted
+    start = space.states(held_out.positions[0], held_out.orientations[0])
+    t_eval = np.arange(0.0, pick_place_pose.HORIZON, 1.0 / pick_place.RATE_HZ)
+    for system in (FieldSystem(field), GlobalFieldSystem(field.global_field())):
+        rollout = system.simulate(start, pick_place_pose.HORIZON, t_eval=t_eval)
+        result = pick_place_pose.score_pose(rollout.positions, rollout.times, space, train,
+                                            held_out)
+        print(type(system).__name__, {k: round(v, 4) if isinstance(v, float) else v
+                                      for k, v in result.items()})
+        # At the goal orientation within 1 deg, within 5 deg of the held-out orientation at
+        # the nearest point of its path all along; and the position targets as in 3-D.
+        assert pick_place_pose.passes_pose(result) == {
+            'deviation': True, 'table': True, 'reached': True, 'duration': True,
+            'final_angle': True, 'orientation': True}
+
+
+def test_plot_of_a_pose_model_draws_frames(tmp_path):
+    from cvf_ros.evaluation.plotting import _frames, plot_field
+
+    q = rotations.exp(np.array([[0.3, -0.2, 1.1], [0.0, 0.0, 0.0]]))
+    for v in np.eye(3):
+        turned = rotations.multiply(rotations.multiply(q, np.append(v, 0.0)),
+                                    rotations.conjugate(q))[..., :3]
+        assert np.allclose(_frames(q) @ v, turned)
+    train, _ = pick_place_pose.make_pose_variant('lift', seed=0)
+    # Fixed settings, few features: a quick fit; the figure is what is tested.
+    field, _, _ = fit_pose_field(ContractingVectorField(
+        kernel='gaussian_separable', n_features=40, bandwidth=0.3, regularization=1e-4,
+        n_contraction_points=20), train[:2], pick_place_pose.DIMS)
+    out = plot_field(field, train[:2], str(tmp_path / 'pose.png'), title='pose')
+    assert (tmp_path / 'pose.png').stat().st_size > 10000 and out.endswith('pose.png')
