@@ -35,8 +35,8 @@ POSITION_AXES = ('x', 'y', 'z')
 ORIENTATION_AXES = ('rx', 'ry', 'rz')
 # The orientation scale is ORIENTATION_WEIGHT x the RMS distance to the goal over the RMS angle
 # to it, with the angle floored at ANGLE_FLOOR (rad): demonstrations that hardly turn must not
-# have their sensor noise blown up. Half weight for orientation gave the lower position and
-# orientation deviations on the 6-D pick-to-place variants (docs/orientation.md).
+# have their sensor noise blown up. The weight trades position accuracy against orientation
+# accuracy; the ablation that chose it is in docs/orientation.md.
 ORIENTATION_WEIGHT = 0.5
 ANGLE_FLOOR = 0.1
 # The rotation vector jumps at pi from the goal; demonstrations stay clear of that.
