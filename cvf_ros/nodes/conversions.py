@@ -7,7 +7,12 @@ throttled warning, so one bad message never stops a node.
 
 ``dims`` is a sequence of axis names out of ``('x', 'y', 'z')``, e.g. ``('x', 'y')``: it says
 which Cartesian axes of a pose the learned field lives on. Positions are in metres (or whatever
-length unit the publisher uses), times in seconds, velocities in that unit per second.
+length unit the publisher uses), times in seconds, velocities in that unit per second. Where
+``dims`` may also name the orientation axes ``rx, ry, rz`` (:mod:`cvf_ros.learning.pose_space`),
+orientations are ``[x, y, z, w]`` unit quaternions, and one that is not finite, has zero norm or
+is not unit within :data:`~cvf_ros.learning.rotations.UNIT_TOLERANCE` is refused with the
+reason. Without orientation axes only non-finite and zero-norm quaternions are refused: a
+position-only consumer never reads the rest.
 """
 
 import math
@@ -18,6 +23,8 @@ from cvf_ros.control.admission import field_from_bytes
 from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.pose_space import split_dims
+from cvf_ros.learning.rotations import quaternion_rejection
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -71,6 +78,32 @@ def _check_pose(pose, what: str) -> np.ndarray:
     return np.array(position)
 
 
+def _check_orientation(pose, what: str) -> np.ndarray:
+    """Return the (4,) unit quaternion [x, y, z, w] of a geometry_msgs/Pose, renormalised."""
+    q = pose.orientation
+    quaternion = (q.x, q.y, q.z, q.w)
+    problem = quaternion_rejection(quaternion)
+    if problem is not None:
+        raise ValueError(f'{what}: {problem}')
+    return np.array(quaternion) / math.sqrt(sum(v * v for v in quaternion))
+
+
+def pose_to_position_and_orientation(msg: PoseStamped, expected_frame: str = ''
+                                     ) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Convert a PoseStamped to its (3,) position [x, y, z] and (4,) quaternion [x, y, z, w].
+
+    The quaternion is validated (finite, not zero, unit within the tolerance) and
+    renormalised; its sign is kept (``q`` and ``-q`` are the same rotation).
+
+    :param msg: the pose.
+    :param expected_frame: required ``header.frame_id``; '' accepts any frame.
+    :raises ValueError: the reason the pose or its frame is refused.
+    """
+    _check_frame(msg.header.frame_id, expected_frame, 'pose')
+    return _check_pose(msg.pose, 'pose'), _check_orientation(msg.pose, 'pose')
+
+
 def pose_to_position(msg: PoseStamped, expected_frame: str = '') -> np.ndarray:
     """
     Convert a PoseStamped to its full (3,) position [x, y, z], validated.
@@ -88,39 +121,56 @@ def pose_to_vector(msg: PoseStamped, dims: Sequence[str], expected_frame: str = 
     return pose_to_position(msg, expected_frame)[list(index)]
 
 
-def path_to_arrays(msg: Path, dims: Sequence[str],
-                   expected_frame: str = '') -> Tuple[np.ndarray, np.ndarray]:
+def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
+                   orientations: Optional[bool] = None) -> tuple:
     """
-    Convert a nav_msgs/Path to (positions (T, n), times (T,) seconds).
+    Convert a nav_msgs/Path to (positions (T, k), times (T,) s[, orientations (T, 4)]).
 
     Times come from ``poses[i].header.stamp``. A pose with an empty frame inherits the path's
     frame; any other frame must equal it (and ``expected_frame`` if given). Time ordering and
     sample counts are checked later by ``validate_demonstration``.
+
+    :param dims: the axes; positions are on its position axes (k of them).
+    :param orientations: also return each pose's unit quaternion ``[x, y, z, w]``
+        (renormalised), refusing a pose whose quaternion is not unit; None: when ``dims``
+        name the orientation axes.
     """
-    index = list(check_dims(dims))
+    index, has_orientation = split_dims(dims)
+    index = list(index)
+    if orientations is None:
+        orientations = has_orientation
     frame = msg.header.frame_id
     _check_frame(frame, expected_frame, 'path')
     if not msg.poses:
         raise ValueError('path has no poses')
     positions = np.empty((len(msg.poses), len(index)))
+    quaternions = np.empty((len(msg.poses), 4)) if orientations else None
     times = np.empty(len(msg.poses))
     for i, pose in enumerate(msg.poses):
         pose_frame = pose.header.frame_id
         if pose_frame and pose_frame != frame:
             raise ValueError(f'pose {i} is in frame {pose_frame!r}, the path in {frame!r}')
         positions[i] = _check_pose(pose.pose, f'pose {i}')[index]
+        if orientations:
+            quaternions[i] = _check_orientation(pose.pose, f'pose {i}')
         times[i] = stamp_to_seconds(pose.header.stamp)
     if not np.any(times != times[0]):
         raise ValueError('path poses all carry the same timestamp: poses[i].header.stamp must '
                          'give the timing of the demonstration')
-    return positions, times
+    return (positions, times, quaternions) if orientations else (positions, times)
 
 
 def path_to_demonstration(msg: Path, dims: Sequence[str], expected_frame: str = '',
                           name: str = ''):
-    """Convert a nav_msgs/Path to a validated Demonstration (positions on ``dims``, times s)."""
-    positions, times = path_to_arrays(msg, dims, expected_frame)
-    return validate_demonstration(Demonstration(positions, times, name=name))
+    """
+    Convert a nav_msgs/Path to a validated Demonstration (positions on ``dims``, times s).
+
+    With orientation axes in ``dims`` it carries the poses' orientations (T, 4) too.
+    """
+    arrays = path_to_arrays(msg, dims, expected_frame)
+    orientations = arrays[2] if len(arrays) > 2 else None
+    return validate_demonstration(Demonstration(arrays[0], arrays[1], name=name,
+                                                orientations=orientations))
 
 
 def message_to_field(msg: UInt8MultiArray) -> ContractingVectorField:
