@@ -5,7 +5,11 @@ A demonstration arrives as (T, 3) positions on x, y, z and (T,) times in seconds
 a message or a recording. It is rejected, with the reason, for non-finite values, fewer than 3
 samples, times that do not strictly increase, zero duration, another frame, or motion along an
 axis outside ``dims`` (a demonstration of another dimension); otherwise its projection on
-``dims`` is kept. With a :class:`~cvf_ros.data.bags.DemonstrationStore` every new one is
+``dims`` is kept. When ``dims`` name the orientation axes ``rx, ry, rz`` every demonstration
+must also carry its poses' orientations, (T, 4) unit quaternions ``[x, y, z, w]``, and one
+without them or with a quaternion that is not a rotation (not finite, zero, not unit) is
+rejected with the reason; position-only dims ignore orientations, as before they existed.
+With a :class:`~cvf_ros.data.bags.DemonstrationStore` every new one is
 written to disk (synced) before it counts as kept, and :meth:`DemonstrationBuffer.load_store`
 brings them back after a restart. Safe to use from several threads.
 
@@ -28,6 +32,7 @@ from cvf_ros.data.axes import AXES
 from cvf_ros.data.bags import bag_frames, BagError, off_axis_rejection, read_bag_demonstrations
 from cvf_ros.learning.averaging import phase_aligned
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
 import numpy as np
 
 # Reasons held between two snapshots (a flood of bad paths must not grow memory without bound).
@@ -68,25 +73,35 @@ class Recording:
     """
     Poses collected between a start and a stop: (t s, (3,) position), times increasing.
 
+    ``orientations`` holds each pose's (4,) quaternion when they were given (all or none).
+
     Also what the recording must answer for: the poses ignored (by kind of problem) and the
     most publishers seen on the pose topic while it ran.
     """
 
     def __init__(self):
         self.samples: List[Tuple[float, np.ndarray]] = []
+        self.orientations: List[np.ndarray] = []
         self.frame_id = ''
         self.ignored: Dict[str, List] = {}     # kind -> [count, first message]
         self.max_publishers = 0
         self.publisher_names: List[str] = []
 
-    def add(self, stamp: float, position: np.ndarray, frame_id: str) -> Optional[str]:
-        """Append a pose at ``stamp`` s; return why it was ignored, or None."""
+    def add(self, stamp: float, position: np.ndarray, frame_id: str,
+            orientation: Optional[np.ndarray] = None) -> Optional[str]:
+        """
+        Append a pose at ``stamp`` s; return why it was ignored, or None.
+
+        :param orientation: its (4,) unit quaternion, for a recording with orientations.
+        """
         samples = self.samples
         if samples and stamp <= samples[-1][0]:
             return self.ignore('a pose whose stamp does not increase')
         if not samples:
             self.frame_id = frame_id
         samples.append((stamp, position))
+        if orientation is not None:
+            self.orientations.append(orientation)
         return None
 
     def ignore(self, reason) -> str:
@@ -132,7 +147,8 @@ class Held:
     """
     One demonstration held.
 
-    :param demo: its projection on ``dims`` (positions (T, n), times (T,) s), named.
+    :param demo: its projection on ``dims`` (positions (T, n) on the position axes, times
+        (T,) s, orientations (T, 4) with orientation axes), named.
     :param positions_xyz: (T, 3) its positions on x, y, z (for display).
     :param source: where it came from: ``topic``, ``recording``, ``bag <path>`` or
         ``data_dir``.
@@ -163,7 +179,9 @@ class DemonstrationBuffer:
     def __init__(self, dims: Sequence[str], frame_id: str = '', store=None,
                  info: Optional[Log] = None, warn: Optional[Log] = None):
         self.dims = list(dims)
-        self._index = [AXES.index(d) for d in self.dims]
+        index, self.has_orientation = split_dims(self.dims)
+        self._index = list(index)
+        self._position_dims = [AXES[i] for i in index]
         self._required_frame = frame_id
         self.store = store
         self._info = info or (lambda message: None)
@@ -203,12 +221,14 @@ class DemonstrationBuffer:
         return message
 
     def accept(self, positions_xyz, times, frame_id: str, name: str, persist: bool = True,
-               source: str = 'topic'):
+               source: str = 'topic', orientations=None):
         """
         Validate a (T, 3) demonstration at (T,) times s and keep its projection on dims.
 
         :param source: where it comes from, for :meth:`listing`; ``data_dir`` means ``name``
             is its bag in the store.
+        :param orientations: (T, 4) unit quaternions ``[x, y, z, w]`` of its poses; needed
+            when dims name orientation, ignored otherwise.
         :returns: ``(count held, None)``, or ``(None, reason)`` when it is rejected (the
             reason is also noted for the next snapshot). With ``persist`` and a store it is
             written there before it counts as kept.
@@ -216,18 +236,26 @@ class DemonstrationBuffer:
         try:
             if frame_id and self._frame and frame_id != self._frame:
                 raise ValueError(f'it is in frame {frame_id!r}, expected {self._frame!r}')
-            full = validate_demonstration(Demonstration(positions_xyz, times, name=name))
-            reason = off_axis_rejection(full.positions, self.dims)
+            if not self.has_orientation:
+                orientations = None
+            elif orientations is None:
+                raise ValueError(f'it carries no orientations, and dims {self.dims} name '
+                                 'orientation')
+            full = validate_demonstration(Demonstration(positions_xyz, times, name=name,
+                                                        orientations=orientations))
+            reason = off_axis_rejection(full.positions, self._position_dims)
             if reason is not None:
                 raise ValueError(reason)
             demo = validate_demonstration(
-                Demonstration(full.positions[:, self._index], full.times, name=name))
+                Demonstration(full.positions[:, self._index], full.times, name=name,
+                              orientations=full.orientations))
         except ValueError as error:
             return None, self.reject(name, error)
         stored = name if source == 'data_dir' else ''
         if persist and self.store is not None:
             try:
-                stored = self.store.add(full.positions, full.times - full.times[0], frame_id)
+                stored = self.store.add(full.positions, full.times - full.times[0], frame_id,
+                                        full.orientations)
             except (OSError, ValueError) as error:
                 return None, self.reject(name, f'cannot be saved in data_dir: {error}')
             name = f'{name} (saved as {stored})'
@@ -250,7 +278,8 @@ class DemonstrationBuffer:
         """
         try:
             # All three axes, so a motion outside dims can be told apart from one in them.
-            demos, rejected = read_bag_demonstrations(path, topic, dims=AXES)
+            axes = AXES + ORIENTATION_AXES if self.has_orientation else AXES
+            demos, rejected = read_bag_demonstrations(path, topic, dims=axes)
             frames = bag_frames(path, topic)
         except ValueError as error:   # BagError, bad dims
             self.reject(f'bag {path}', error)
@@ -263,7 +292,8 @@ class DemonstrationBuffer:
         for reason in rejected:
             self.reject(f'bag {path}', reason)
         kept = sum(self.accept(demo.positions, demo.times, frame, f'bag {path}: {demo.name}',
-                               persist=False, source=f'bag {path}')[0] is not None
+                               persist=False, source=f'bag {path}',
+                               orientations=demo.orientations)[0] is not None
                    for demo in demos)
         return (f'loaded {kept} demonstrations from {path} in frame {frame!r} '
                 f'({len(demos) - kept + len(rejected)} rejected)')
@@ -274,11 +304,12 @@ class DemonstrationBuffer:
 
         :raises OSError: the store's directory cannot be read.
         """
-        stored, rejected = self.store.load()
+        stored, rejected = self.store.load(orientation=self.has_orientation)
         for reason in rejected:
             self.reject(f'data_dir {self.store.directory}', reason)
         kept = sum(self.accept(demo.positions, demo.times, frame, demo.name,
-                               persist=False, source='data_dir')[0] is not None
+                               persist=False, source='data_dir',
+                               orientations=demo.orientations)[0] is not None
                    for demo, frame in stored)
         return f'reloaded {kept} demonstrations from {self.store.directory}'
 
@@ -422,8 +453,9 @@ class DemonstrationBuffer:
             return False, one_line(f'{name} rejected: {reason}{ignored}')
         times = np.array([t for t, _ in samples])
         positions = np.array([p for _, p in samples])
+        orientations = np.array(recording.orientations) if recording.orientations else None
         count, reason = self.accept(positions, times - times[0], recording.frame_id, name,
-                                    source='recording')
+                                    source='recording', orientations=orientations)
         if count is None:
             return False, one_line(f'rejected {reason}{ignored}')
         self._recorded += 1

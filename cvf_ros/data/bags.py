@@ -10,6 +10,11 @@ Two topic types carry demonstrations:
 
 Positions keep the bag's unit (metres for ROS data); times are seconds relative to the first pose
 of each demonstration, computed from integer nanoseconds so that epoch stamps lose no precision.
+Demonstrations carry the poses' orientations (unit quaternions ``[x, y, z, w]``): with the
+orientation axes ``rx, ry, rz`` in ``dims`` a demonstration with a pose whose quaternion is not a
+rotation is rejected with the reason; without them such a demonstration is kept, with no
+orientations (a position-only reader never needed them, and zero quaternions are common in
+planners' paths).
 Both storage formats of rosbag2 are read and written: ``mcap`` and ``sqlite3``. A bag is a
 directory with ``metadata.yaml``; a bare ``.mcap`` or ``.db3`` file can be read too.
 """
@@ -21,6 +26,8 @@ from typing import List, Optional, Sequence, Tuple
 
 from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.learning.pose_space import split_dims
+from cvf_ros.learning.rotations import check_quaternions
 import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
@@ -44,15 +51,23 @@ def _stamp_ns(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def _to_demo(points: np.ndarray, stamps_ns: np.ndarray, name: str,
-             rejected: List[str], demos: List[Demonstration]) -> None:
+def _to_demo(points: np.ndarray, stamps_ns: np.ndarray, quaternions: np.ndarray, name: str,
+             strict: bool, rejected: List[str], demos: List[Demonstration]) -> None:
     """Validate one candidate demonstration; keep it or record why it was skipped."""
     if len(stamps_ns):
         times = (stamps_ns - stamps_ns[0]).astype(float) * 1e-9
     else:
         times = np.zeros(0)
     try:
-        demos.append(validate_demonstration(Demonstration(points, times, None, name)))
+        orientations = check_quaternions(quaternions, f'{name}, pose')
+    except ValueError as error:
+        if strict:
+            rejected.append(str(error))
+            return
+        orientations = None
+    try:
+        demos.append(validate_demonstration(Demonstration(points, times, None, name,
+                                                          orientations)))
     except ValueError as error:
         rejected.append(str(error))
 
@@ -71,7 +86,8 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         a ``nav_msgs/msg/Path`` or ``geometry_msgs/msg/PoseStamped`` topic in the bag.
     dims
         the position axes to keep, by name, from ``'x'``, ``'y'``, ``'z'`` (a list, or a
-        comma-separated string such as ``'x,y'``).
+        comma-separated string such as ``'x,y'``), optionally followed by ``'rx'``, ``'ry'``,
+        ``'rz'``: then every pose's quaternion must be a rotation.
     gap
         PoseStamped streams only: a jump between consecutive header stamps larger than
         this many seconds starts a new demonstration. Default: the larger of 0.5 s and 20
@@ -81,8 +97,10 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
     -------
         ``(demos, rejected)``: the valid demonstrations in bag order, each with positions
         ``(T, len(dims))`` in the bag's unit and times ``(T,)`` in seconds from its first pose,
-        named ``f'{topic}[{k}]'``; and one message per skipped demonstration explaining why
-        (non-finite values, fewer than 3 poses, stamps that do not strictly increase).
+        named ``f'{topic}[{k}]'``, with orientations ``(T, 4)`` (None when, without orientation
+        axes, a quaternion is not a rotation); and one message per skipped demonstration
+        explaining why (non-finite values, fewer than 3 poses, stamps that do not strictly
+        increase, with orientation axes a quaternion that is not finite, zero or not unit).
 
     Raises
     ------
@@ -91,7 +109,7 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         ValueError: ``dims`` or ``gap`` is invalid.
 
     """
-    axes = check_dims(dims)
+    axes, strict = split_dims(dims)
     if gap is not None:
         gap = float(gap)
         if not np.isfinite(gap) or gap <= 0:
@@ -121,12 +139,13 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
     rejected: List[str] = []
     if msgtype == PATH_TYPE:
         for k, message in enumerate(messages):
-            points, stamps = _poses_to_arrays(list(message.poses), axes)
-            _to_demo(points, stamps, f'{topic}[{k}]', rejected, demos)
+            points, stamps, quaternions = _poses_to_arrays(list(message.poses), axes)
+            _to_demo(points, stamps, quaternions, f'{topic}[{k}]', strict, rejected, demos)
         return demos, rejected
-    points, stamps = _poses_to_arrays(messages, axes)
+    points, stamps, quaternions = _poses_to_arrays(messages, axes)
     for k, (start, stop) in enumerate(_split_at_gaps(stamps, gap)):
-        _to_demo(points[start:stop], stamps[start:stop], f'{topic}[{k}]', rejected, demos)
+        _to_demo(points[start:stop], stamps[start:stop], quaternions[start:stop],
+                 f'{topic}[{k}]', strict, rejected, demos)
     return demos, rejected
 
 
@@ -159,12 +178,15 @@ def bag_frames(path, topic: str) -> List[str]:
     return frames
 
 
-def _poses_to_arrays(poses, axes: Tuple[int, ...]) -> Tuple[np.ndarray, np.ndarray]:
-    """(P, len(axes)) positions and (P,) integer nanosecond stamps of PoseStamped messages."""
+def _poses_to_arrays(poses, axes: Tuple[int, ...]
+                     ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P, len(axes)) positions, (P,) ns stamps, (P, 4) quaternions of PoseStamped messages."""
     points = np.array([[(p.pose.position.x, p.pose.position.y, p.pose.position.z)[a]
                         for a in axes] for p in poses], dtype=float).reshape(-1, len(axes))
     stamps = np.array([_stamp_ns(p.header.stamp) for p in poses], dtype=np.int64)
-    return points, stamps
+    quaternions = np.array([(p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z,
+                             p.pose.orientation.w) for p in poses], dtype=float).reshape(-1, 4)
+    return points, stamps, quaternions
 
 
 def _split_at_gaps(stamps_ns: np.ndarray, gap: Optional[float]) -> List[Tuple[int, int]]:
@@ -184,7 +206,8 @@ def _split_at_gaps(stamps_ns: np.ndarray, gap: Optional[float]) -> List[Tuple[in
 # --- writing -----------------------------------------------------------------------------------
 
 
-def _make_pose(point: np.ndarray, axes: Tuple[int, ...], stamp_ns: int, frame_id: str):
+def _make_pose(point: np.ndarray, axes: Tuple[int, ...], stamp_ns: int, frame_id: str,
+               quaternion=(0.0, 0.0, 0.0, 1.0)):
     types = _TYPESTORE.types
     xyz = [0.0, 0.0, 0.0]
     for value, axis in zip(point, axes):
@@ -195,12 +218,14 @@ def _make_pose(point: np.ndarray, axes: Tuple[int, ...], stamp_ns: int, frame_id
         frame_id=frame_id)
     pose = types['geometry_msgs/msg/Pose'](
         position=types['geometry_msgs/msg/Point'](x=xyz[0], y=xyz[1], z=xyz[2]),
-        orientation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0))
+        orientation=types['geometry_msgs/msg/Quaternion'](
+            x=float(quaternion[0]), y=float(quaternion[1]), z=float(quaternion[2]),
+            w=float(quaternion[3])))
     return types[POSE_TYPE](header=header, pose=pose)
 
 
 def _prepare(path, demos, dims, storage: str):
-    axes = check_dims(dims)
+    axes, orientation = split_dims(dims)
     if storage not in STORAGES:
         raise ValueError(f'unknown storage {storage!r}: choose from {sorted(STORAGES)}')
     if isinstance(demos, Demonstration):
@@ -211,7 +236,10 @@ def _prepare(path, demos, dims, storage: str):
     for i, demo in enumerate(demos):
         if demo.n_dims != len(axes):
             raise ValueError(f'demonstration {i} has {demo.n_dims} dimensions but dims '
-                             f'{list(dims)} names {len(axes)}')
+                             f'{list(dims)} names {len(axes)} position axes')
+        if orientation and demo.orientations is None:
+            raise ValueError(f'demonstration {i} carries no orientations but dims {list(dims)} '
+                             'name orientation')
     path = Path(path)
     if path.exists():
         raise BagError(f'{path} exists already; rosbag2 bags are written to a new directory')
@@ -220,6 +248,13 @@ def _prepare(path, demos, dims, storage: str):
 
 def _relative_ns(demo: Demonstration) -> np.ndarray:
     return np.round((demo.times - demo.times[0]) * 1e9).astype(np.int64)
+
+
+def _quaternions(demo: Demonstration):
+    """Return each pose's quaternion: the demonstration's, else the identity."""
+    if demo.orientations is not None:
+        return demo.orientations
+    return np.tile([0.0, 0.0, 0.0, 1.0], (demo.n_samples, 1))
 
 
 def _write(path: Path, topic: str, msgtype: str, storage: str, stamped_messages) -> None:
@@ -247,9 +282,12 @@ def write_path_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
         the topic name, e.g. ``'/demonstrations'``.
     demos
         Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
-        ``n == len(dims)``, times ``(T,)`` in s.
+        ``n`` the number of position axes in ``dims``, times ``(T,)`` in s; a
+        demonstration's orientations ``(T, 4)`` are written with its poses (identity
+        without them).
     dims
-        the axis each position column is written to; the other axes are 0.
+        the axis each position column is written to; the other axes are 0. With ``rx, ry,
+        rz`` every demonstration must carry orientations.
     frame_id
         the header frame of the path and of every pose.
     storage
@@ -276,7 +314,8 @@ def write_path_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
         offset = int(round(start_time * 1e9))
         for demo in demos:
             stamps = offset + _relative_ns(demo)
-            poses = [_make_pose(p, axes, s, frame_id) for p, s in zip(demo.positions, stamps)]
+            poses = [_make_pose(p, axes, s, frame_id, q)
+                     for p, s, q in zip(demo.positions, stamps, _quaternions(demo))]
             header = types['std_msgs/msg/Header'](stamp=poses[-1].header.stamp,
                                                   frame_id=frame_id)
             yield stamps[-1], types[PATH_TYPE](header=header, poses=poses)
@@ -300,9 +339,12 @@ def write_pose_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
         the topic name, e.g. ``'/pose'``.
     demos
         Demonstration objects or ``(positions, times)`` pairs, positions ``(T, n)`` with
-        ``n == len(dims)``, times ``(T,)`` in s.
+        ``n`` the number of position axes in ``dims``, times ``(T,)`` in s; a
+        demonstration's orientations ``(T, 4)`` are written with its poses (identity
+        without them).
     dims
-        the axis each position column is written to; the other axes are 0.
+        the axis each position column is written to; the other axes are 0. With ``rx, ry,
+        rz`` every demonstration must carry orientations.
     frame_id
         the header frame of every pose.
     storage
@@ -330,8 +372,8 @@ def write_pose_bag(path, topic: str, demos, dims: Sequence[str] = ('x', 'y'),
         offset = int(round(start_time * 1e9))
         for demo in demos:
             stamps = offset + _relative_ns(demo)
-            for point, stamp in zip(demo.positions, stamps):
-                yield stamp, _make_pose(point, axes, stamp, frame_id)
+            for point, stamp, q in zip(demo.positions, stamps, _quaternions(demo)):
+                yield stamp, _make_pose(point, axes, stamp, frame_id, q)
             offset = int(stamps[-1]) + int(round(gap_s * 1e9))
 
     _write(path, topic, POSE_TYPE, storage, messages())
@@ -384,7 +426,8 @@ class DemonstrationStore:
     Each demonstration is written as ``<directory>/demo_<k>/``: first to a hidden temporary
     directory, then renamed, so a process killed while writing leaves either the whole bag or
     a hidden leftover that the next :meth:`load` deletes. Positions are stored on all three
-    axes, so a restart with other ``dims`` still reads the right values.
+    axes, so a restart with other ``dims`` still reads the right values, and each pose's
+    orientation with them (identity for a demonstration given without orientations).
     """
 
     TOPIC = '/demonstrations'
@@ -400,14 +443,22 @@ class DemonstrationStore:
         return sorted(p for p in self.directory.iterdir()
                       if p.is_dir() and p.name.startswith(self.PREFIX))
 
-    def load(self) -> Tuple[List[Tuple[Demonstration, str]], List[str]]:
+    def load(self, orientation: bool = False
+             ) -> Tuple[List[Tuple[Demonstration, str]], List[str]]:
         """
         Read every stored demonstration (x, y, z) and delete leftovers of interrupted writes.
 
+        Parameters
+        ----------
+        orientation
+            the orientations are needed: a bag with a quaternion that is not a rotation is
+            rejected (with the reason) instead of read without orientations.
+
         Returns
         -------
-            ``([(demo, frame_id)], rejected)``: demonstrations named after their bag, and one
-            reason per bag that could not be used (it stays on disk for inspection).
+            ``([(demo, frame_id)], rejected)``: demonstrations named after their bag, with
+            their orientations, and one reason per bag that could not be used (it stays on
+            disk for inspection).
 
         """
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -421,26 +472,33 @@ class DemonstrationStore:
             except ValueError:
                 pass
             try:
-                demos, reasons = read_bag_demonstrations(bag, self.TOPIC, dims=('x', 'y', 'z'))
+                dims = ('x', 'y', 'z', 'rx', 'ry', 'rz') if orientation else ('x', 'y', 'z')
+                demos, reasons = read_bag_demonstrations(bag, self.TOPIC, dims=dims)
                 frame = _first_frame(bag)
             except ValueError as error:
                 rejected.append(f'{bag.name}: {error}')
                 continue
             rejected.extend(f'{bag.name}: {reason}' for reason in reasons)
             for demo in demos:
-                loaded.append((Demonstration(demo.positions, demo.times, None, bag.name),
-                               frame))
+                loaded.append((Demonstration(demo.positions, demo.times, None, bag.name,
+                                             demo.orientations), frame))
         return loaded, rejected
 
-    def add(self, positions_xyz: np.ndarray, times: np.ndarray, frame_id: str) -> str:
-        """Write one (T, 3) demonstration at (T,) times s; return its bag's name."""
+    def add(self, positions_xyz: np.ndarray, times: np.ndarray, frame_id: str,
+            orientations: Optional[np.ndarray] = None) -> str:
+        """
+        Write one (T, 3) demonstration at (T,) times s; return its bag's name.
+
+        :param orientations: (T, 4) unit quaternions ``[x, y, z, w]`` of its poses, or None
+            (identity is written).
+        """
         self.directory.mkdir(parents=True, exist_ok=True)
         name = f'{self.PREFIX}{self._next:06d}'
         self._next += 1
         tmp = self.directory / f'.writing_{name}'
         _remove_tree(tmp)
-        write_path_bag(tmp, self.TOPIC, [(positions_xyz, times)], dims=('x', 'y', 'z'),
-                       frame_id=frame_id)
+        demo = Demonstration(positions_xyz, times, orientations=orientations)
+        write_path_bag(tmp, self.TOPIC, [demo], dims=('x', 'y', 'z'), frame_id=frame_id)
         for written in tmp.iterdir():   # on disk before the rename makes the bag visible
             fd = os.open(written, os.O_RDONLY)
             try:
