@@ -21,7 +21,11 @@ after Ctrl-C.
 A trained model carries its frame (``--frame-id``, or the bags' ``header.frame_id``), its dims
 and the demonstrations' peak speed and acceleration, which the policy node checks against its
 limits. ``--dims`` that leave out an axis along which the demonstrations move are refused
-(the motion would be dropped), as the trainer node refuses such demonstrations.
+(the motion would be dropped), as the trainer node refuses such demonstrations. ``--dims
+x,y,z,rx,ry,rz`` (orientation axes last) learns the pose: position and orientation
+(:mod:`cvf_ros.learning.pose_space`), the model's annotations giving the goal orientation and
+scale that rebuild its state space, and the peak angular speed and acceleration; a
+demonstration with a quaternion that is not a rotation is then rejected with the reason.
 """
 
 import argparse
@@ -72,25 +76,29 @@ def _load_demos(args) -> list:
             demos = [demos[i] for i in index]
         return demos
     if getattr(args, 'bag', None):
-        from cvf_ros.data.axes import AXES, check_dims
+        from cvf_ros.data.axes import AXES
         from cvf_ros.data.bags import off_axis_rejection, read_bag_demonstrations
         from cvf_ros.learning.demonstrations import Demonstration
+        from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
         if not args.topic:
             raise ValueError('--bag needs --topic')
         dims = _csv(args.dims)
-        index = list(check_dims(dims))
+        index, orientation = split_dims(dims)
+        index = list(index)
         demos = []
         for bag in args.bag:
             # All three axes, so motion along an axis left out of --dims is seen, not dropped.
-            found, rejected = read_bag_demonstrations(bag, args.topic, dims=AXES)
+            axes = AXES + ORIENTATION_AXES if orientation else AXES
+            found, rejected = read_bag_demonstrations(bag, args.topic, dims=axes)
             for reason in rejected:
                 _say(f'[cvf] {bag}: rejected {reason}')
             for demo in found:
-                reason = off_axis_rejection(demo.positions, dims)
+                reason = off_axis_rejection(demo.positions, [AXES[i] for i in index])
                 if reason is not None:
                     raise ValueError(f'{bag}: {demo.name}: {reason}')
-                demos.append(Demonstration(demo.positions[:, index], demo.times,
-                                           name=demo.name))
+                demos.append(Demonstration(
+                    demo.positions[:, index], demo.times, name=demo.name,
+                    orientations=demo.orientations if orientation else None))
         if not demos:
             raise ValueError(f'no usable demonstration on {args.topic} in {args.bag}')
         return demos
@@ -117,24 +125,29 @@ def _frame_of(args) -> str:
 def cmd_train(args) -> int:
     from cvf_ros.control.speed_limits import demonstrated_peaks
     from cvf_ros.learning.field import ContractingVectorField, DEFAULT_TAU
+    from cvf_ros.learning.pose_space import fit_pose_field, PoseSpace
 
     start = time.perf_counter()
     demos = _load_demos(args)
     frame = _frame_of(args)
+    dims = _csv(args.dims) if getattr(args, 'bag', None) else None
+    n_dims = demos[0].n_dims + (3 if demos[0].orientations is not None else 0)
     _say(f'[cvf] {len(demos)} demonstrations, {sum(d.n_samples for d in demos)} samples, '
-         f'{demos[0].n_dims}-D')
+         f'{n_dims}-D')
     field = ContractingVectorField(
         kernel=args.kernel, n_features=args.n_features, bandwidth=args.bandwidth,
         regularization=args.regularization,
         tau=DEFAULT_TAU if args.tau is None else args.tau,
         n_contraction_points=args.n_contraction_points, seed=args.seed, solver=args.solver,
         progress=lambda m: _say('[cvf] ' + m))
-    field.fit(demos)
+    if dims is None:
+        field.fit(demos)
+        space, states = PoseSpace(()), demos
+    else:
+        field, space, states = fit_pose_field(field, demos, dims)
     field.progress = None
-    if getattr(args, 'bag', None):
-        field.annotations['dims'] = _csv(args.dims)
     field.annotations['frame_id'] = frame
-    field.annotations.update(demonstrated_peaks(demos))
+    field.annotations.update(demonstrated_peaks(states, space))
     if not frame:
         _say('[cvf] the model names no frame (give --frame-id): a policy takes poses in any '
              'frame with it')

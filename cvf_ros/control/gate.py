@@ -14,7 +14,9 @@ demonstrated velocities exactly, 1 is no better than standing still. A new fit i
   current model's plus ``MIN_DIFFERENCE`` (so 0.02 against 0.01 is not "much worse").
 
 The current model is scored only where it can be (same dimension and dims); otherwise the new
-fit is judged on its own, and the answer says so.
+fit is judged on its own, and the answer says so. The demonstrations are the states the fit was
+trained on; a model that commands orientation has its own goal orientation and scale, so the
+current one is scored on the same poses encoded in its own state space (``current_demos``).
 """
 
 from dataclasses import dataclass
@@ -71,20 +73,24 @@ def _comparable(current, new) -> bool:
     return dims is None or list(dims) == list(new.annotations.get('dims', dims))
 
 
-def judge(new, current, demos: Sequence, max_error: float, max_ratio: float) -> Verdict:
+def judge(new, current, demos: Sequence, max_error: float, max_ratio: float,
+          current_demos: Optional[Sequence] = None) -> Verdict:
     """
     Decide whether ``new`` replaces ``current`` (None: there is none), both scored on ``demos``.
 
+    :param demos: the demonstrations (states) ``new`` was fitted on.
     :param max_error: the largest velocity error of a valid fit.
     :param max_ratio: how many times the current model's error the new one may have; 0
         turns the comparison off.
+    :param current_demos: the same demonstrations as states of ``current`` (None: ``demos``).
     """
     n_demos = f'{len(demos)} demonstrations'
     new_error = velocity_error(new, demos)
     current_error = None
     if _comparable(current, new):
         try:
-            current_error = velocity_error(current, demos)
+            current_error = velocity_error(
+                current, demos if current_demos is None else current_demos)
         except Exception:   # a model the new data cannot be fed to: judged on its own
             current_error = None
     versus = ('' if current_error is None else

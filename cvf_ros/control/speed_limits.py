@@ -8,7 +8,10 @@ speed)``: a model never drives faster than ``margin`` times what it was shown. T
 limit stays ``max_linear_accel`` (what the robot can do; a lower derived one would make the
 robot lag a field that starts moving at once). Either cap below what the demonstrations needed
 is reported with what it costs. A model without the annotations (trained before they existed)
-runs at the caps.
+runs at the caps. A model that commands orientation also carries the peak angular speed and
+acceleration of its demonstrations (``peak_angular_speed``, rad/s, and ``peak_angular_accel``,
+rad/s^2, world frame); its ``peak_speed`` and ``peak_accel`` are then those of the position
+part alone.
 """
 
 from dataclasses import dataclass
@@ -17,21 +20,44 @@ from typing import List, Mapping, Optional, Sequence
 import numpy as np
 
 
-def demonstrated_peaks(demos: Sequence) -> dict:
+def _peak_norms(values: np.ndarray, times: np.ndarray) -> tuple:
+    """Return the peak norms of (T, m) rates and of their time derivative."""
+    from cvf_ros.learning.demonstrations import estimate_velocities
+    derivative = estimate_velocities(values, times)
+    return (float(np.linalg.norm(values, axis=1).max()),
+            float(np.linalg.norm(derivative, axis=1).max()))
+
+
+def demonstrated_peaks(demos: Sequence, space=None) -> dict:
     """
     Return ``{'peak_speed': unit/s, 'peak_accel': unit/s^2}`` of validated demonstrations.
 
     Velocities and accelerations are estimated by the same local quadratic fits over the real
     timestamps that the learning uses, so one noisy sample does not make a peak.
+
+    :param demos: the demonstrations the field is fitted on (states (T, n)).
+    :param space: their :class:`~cvf_ros.learning.pose_space.PoseSpace`; with orientation
+        axes the speed and acceleration are those of the position part, and
+        ``peak_angular_speed`` (rad/s) and ``peak_angular_accel`` (rad/s^2) of the world-frame
+        angular velocity are added.
     """
-    from cvf_ros.learning.demonstrations import estimate_velocities
-    speed = accel = 0.0
+    orientation = space is not None and space.has_orientation
+    speed = accel = angular_speed = angular_accel = 0.0
     for demo in demos:
+        times = np.asarray(demo.times, dtype=float)
         velocity = np.asarray(demo.velocity_estimate(), dtype=float)
-        speed = max(speed, float(np.linalg.norm(velocity, axis=1).max()))
-        acceleration = estimate_velocities(velocity, np.asarray(demo.times, dtype=float))
-        accel = max(accel, float(np.linalg.norm(acceleration, axis=1).max()))
-    return {'peak_speed': speed, 'peak_accel': accel}
+        linear = velocity[:, :space.n_position] if orientation else velocity
+        peaks = _peak_norms(linear, times)
+        speed, accel = max(speed, peaks[0]), max(accel, peaks[1])
+        if orientation:
+            omega = space.angular_velocities(np.asarray(demo.positions, dtype=float), velocity)
+            peaks = _peak_norms(omega, times)
+            angular_speed = max(angular_speed, peaks[0])
+            angular_accel = max(angular_accel, peaks[1])
+    peaks = {'peak_speed': speed, 'peak_accel': accel}
+    if orientation:
+        peaks.update(peak_angular_speed=angular_speed, peak_angular_accel=angular_accel)
+    return peaks
 
 
 @dataclass(frozen=True)

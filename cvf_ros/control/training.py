@@ -12,6 +12,10 @@ A new fit goes through the gate of :mod:`~cvf_ros.control.gate` before it is sav
 saved nor published and the answer gives both scores. Each model carries its frame, dims and
 the demonstrations' peak speed and acceleration in its annotations
 (:func:`~cvf_ros.control.speed_limits.demonstrated_peaks`), so a policy can check its limits.
+With the orientation axes ``rx, ry, rz`` in the buffer's dims the field is fitted on the pose
+states of :mod:`~cvf_ros.learning.pose_space` (:func:`~cvf_ros.learning.pose_space.
+fit_pose_field`), and its annotations also rebuild that space (goal orientation, scale) and
+give the peak angular speed and acceleration.
 :meth:`ModelTrainer.cancel` ends a running fit at its next progress step (a node shutting
 down does not wait for a long fit).
 
@@ -34,6 +38,7 @@ from cvf_ros.learning import model_file
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.model_file import write_atomically
+from cvf_ros.learning.pose_space import fit_pose_field, PoseSpace
 from cvf_ros.learning.signing import (counter_path, ModelCounter, ModelKey, sign_model,
                                       verify_model)
 
@@ -58,6 +63,17 @@ class RetrainResult:
 
 class RetrainCancelled(Exception):
     """The fit was cancelled (the node is shutting down)."""
+
+
+def _states_of(model, demos) -> Optional[list]:
+    """Return pose demonstrations as states of ``model``'s space (None: not an orientation one)."""
+    if model is None:
+        return None
+    try:
+        space = PoseSpace.from_annotations(model.annotations, int(model.n_dims_))
+        return space.encode(demos) if space.has_orientation else None
+    except (ValueError, TypeError):   # another kind of model: the gate judges on its own
+        return None
 
 
 def rejection_notes(rejected: Sequence[str], count: int) -> str:
@@ -192,14 +208,14 @@ class ModelTrainer:
         started = time.monotonic()
         try:
             field = ContractingVectorField(progress=self._on_progress, **settings)
-            field.fit(snapshot.demos)
+            field, space, states = fit_pose_field(field, snapshot.demos, self.buffer.dims)
         except (ValueError, SolverError) as error:
             return RetrainResult(False, one_line(f'fit failed: {error}; {kept}{notes}'))
         field.progress = None   # the model outlives this retrain: no callback into it
-        field.annotations['dims'] = list(self.buffer.dims)
         field.annotations['frame_id'] = snapshot.frame_id
-        field.annotations.update(demonstrated_peaks(snapshot.demos))
-        verdict = judge(field, self.field, snapshot.demos, self.max_error, self.max_ratio)
+        field.annotations.update(demonstrated_peaks(states, space))
+        verdict = judge(field, self.field, states, self.max_error, self.max_ratio,
+                        _states_of(self.field, snapshot.demos))
         if not verdict.accepted:
             return RetrainResult(False, one_line(
                 f'not published: {verdict.text}; {kept} (still published and saved); the '

@@ -8,7 +8,11 @@ Demonstrations come from the bags in ``bag_paths`` (read at start-up), from ``de
 (logged, and listed in the next ``~/retrain`` answer) and the good ones are kept: non-finite
 values, fewer than 3 poses, stamps that do not strictly increase, zero duration, another frame,
 motion along an axis that is not in ``dims`` (a demonstration of another dimension), and bags
-that are missing, unreadable or whose ``bag_topic`` has another type. With ``data_dir`` set,
+that are missing, unreadable or whose ``bag_topic`` has another type. With the orientation axes
+in ``dims`` (``['x', 'y', 'z', 'rx', 'ry', 'rz']``) the field learns the pose, and every pose's
+quaternion is recorded too: a demonstration with one that is not a rotation (not finite, zero
+norm, not unit) is rejected with the reason; a recorded pose with one is ignored and counted.
+With ``data_dir`` set,
 every demonstration received or recorded is written there as a rosbag2 before it counts as kept,
 and reloaded at start-up, so a crash or restart loses nothing taught.
 
@@ -51,7 +55,8 @@ from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.axes import AXES, dims_rejection
 from cvf_ros.data.bags import DemonstrationStore
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.nodes.conversions import path_to_arrays, pose_to_position, stamp_to_seconds
+from cvf_ros.nodes.conversions import (path_to_arrays, pose_to_position,
+                                       pose_to_position_and_orientation, stamp_to_seconds)
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.ros_views import demonstration_markers, diagnostic_array, markers_qos
 from cvf_ros.nodes.runtime import guarded, lower_priority, model_qos, pose_qos, run
@@ -93,7 +98,8 @@ PARAMETERS = (
          'demonstration per message) or geometry_msgs/msg/PoseStamped (split at time gaps).',
          read_only=True),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the poses the field is learned on (names out of x, '
-         'y, z); saved in the model so the policy can check it.', item_type=str,
+         'y, z, and optionally rx, ry, rz last: the orientation); saved in the model so the '
+         'policy can check it.', item_type=str,
          read_only=True, check=dims_rejection),
     Spec('frame_id', '', 'Frame demonstrations must be in; empty: the first demonstration '
          'received sets it. Saved in the model.', read_only=True),
@@ -258,12 +264,18 @@ class TrainerNode(Node):
     def _on_path(self, msg: Path) -> None:
         name = f'demonstrations[{self._received}]'
         self._received += 1
+        orientations = None
         try:
-            positions, times = path_to_arrays(msg, AXES, self._buffer.frame_id)
+            if self._buffer.has_orientation:
+                positions, times, orientations = path_to_arrays(
+                    msg, AXES, self._buffer.frame_id, orientations=True)
+            else:
+                positions, times = path_to_arrays(msg, AXES, self._buffer.frame_id)
         except ValueError as error:
             self._buffer.reject(name, error)
             return
-        self._buffer.accept(positions, times, msg.header.frame_id, name)
+        self._buffer.accept(positions, times, msg.header.frame_id, name,
+                            orientations=orientations)
 
     def _on_pose(self, msg: PoseStamped) -> None:
         self._poses.tick(time.monotonic())
@@ -271,8 +283,13 @@ class TrainerNode(Node):
         if recording is None:
             return
         recording.note_publishers(self._pose_sub.get_publisher_count(), self._pose_publishers)
+        orientation = None
         try:
-            position = pose_to_position(msg, self._buffer.recording_frame())
+            if self._buffer.has_orientation:
+                position, orientation = pose_to_position_and_orientation(
+                    msg, self._buffer.recording_frame())
+            else:
+                position = pose_to_position(msg, self._buffer.recording_frame())
         except ValueError as error:
             recording.ignore(error)
             self.get_logger().warn(f'recording: ignoring pose: {error}',
@@ -281,7 +298,7 @@ class TrainerNode(Node):
         stamp = stamp_to_seconds(msg.header.stamp)
         if stamp == 0.0:   # an unstamped pose: its arrival time is the best timing there is
             stamp = self.get_clock().now().nanoseconds * 1e-9
-        problem = recording.add(stamp, position, msg.header.frame_id)
+        problem = recording.add(stamp, position, msg.header.frame_id, orientation)
         if problem is not None:
             self.get_logger().warn(f'recording: ignoring {problem}', throttle_duration_sec=2.0)
 
