@@ -75,10 +75,10 @@ def test_a_six_dimensional_trainer_learns_the_pose_from_paths_and_a_recording(be
         msg = PoseStamped()
         msg.header.stamp = bed.node.get_clock().now().to_msg()
         msg.header.frame_id = 'world'
-        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v)
-                                                                        for v in point)
-        o = msg.pose.orientation
-        o.x, o.y, o.z, o.w = (0.0, 0.0, 0.0, 0.0) if k % 10 == 5 else (float(v) for v in quaternion)
+        p, o = msg.pose.position, msg.pose.orientation
+        p.x, p.y, p.z = (float(v) for v in point)
+        unset = k % 10 == 5
+        o.x, o.y, o.z, o.w = (0.0, 0.0, 0.0, 0.0) if unset else (float(v) for v in quaternion)
         pose_pub.publish(msg)
     time.sleep(0.2)
     answer = bed.call(Trigger, '/cvf_trainer/stop_recording')
@@ -88,7 +88,8 @@ def test_a_six_dimensional_trainer_learns_the_pose_from_paths_and_a_recording(be
     answer = bed.call(Trigger, '/cvf_trainer/retrain', client=retrain)
     assert answer.success, answer.message
     assert answer.message.startswith('3 demos'), answer.message
-    assert 'rejected 1' in answer.message and 'pose 5: the orientation quaternion' in answer.message
+    assert 'rejected 1' in answer.message
+    assert 'pose 5: the orientation quaternion' in answer.message
     assert 'not a rotation' in answer.message
     assert bed.processes[0].alive()
 
