@@ -11,7 +11,8 @@ cvf_trainer:
     # poses[i].header.stamp) or geometry_msgs/msg/PoseStamped (a stream split into
     # demonstrations at time gaps). Read-only.
     bag_topic: '/demonstrations'
-    # Axes of the poses the field is learned on, out of 'x', 'y', 'z'. Quote them: plain YAML
+    # Axes of the poses the field is learned on, out of 'x', 'y', 'z', optionally followed by
+    # 'rx', 'ry', 'rz' (all three: the orientation is learned too). Quote them: plain YAML
     # reads y as a boolean. Saved in the model; the policy's dims must match. Read-only.
     dims: ['x', 'y', 'z']
     # Frame the demonstrations must be in; '' = the first demonstration received sets it.
