@@ -241,15 +241,9 @@ def cmd_plot(args) -> int:
     field = ContractingVectorField.from_bytes(read_verified(args.model, load_key(args.key)))
     if args.dims is None:
         args.dims = ','.join(field.annotations.get('dims') or ['x', 'y', 'z'][:field.n_dims_])
-    pose_dims = _csv(args.dims)
-    if pose_dims[-3:] == ['rx', 'ry', 'rz']:
-        args.dims = ','.join(pose_dims[:-3])     # the demonstrations' positions are loaded
     demos = _load_demos(args) if (args.lasa or args.bag) else []
     if not demos:
         raise ValueError('cvf plot needs the demonstrations: --lasa SHAPE or --bag BAG --topic T')
-    if args.dims != ','.join(pose_dims) and all(d.orientations is None for d in demos):
-        _say('[cvf] the demonstrations were loaded without orientations: the rollouts start '
-             'at the goal orientation')
     plot_field(field, demos, args.out, title=f'{os.path.basename(args.model)}: {field.summary()}')
     _say(f'[cvf] wrote {args.out}')
     return 0
