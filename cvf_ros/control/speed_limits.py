@@ -20,10 +20,18 @@ from typing import List, Mapping, Optional, Sequence
 import numpy as np
 
 
+# Accelerations are estimated over this much time (s): the second derivative of recorded poses
+# is mostly sensor noise over the few samples that suit velocities, and a hand-guided or
+# planned motion changes its acceleration over tenths of a second, not faster.
+ACCEL_WINDOW_S = 0.25
+
+
 def _peak_norms(values: np.ndarray, times: np.ndarray) -> tuple:
     """Return the peak norms of (T, m) rates and of their time derivative."""
     from cvf_ros.learning.demonstrations import estimate_velocities
-    derivative = estimate_velocities(values, times)
+    rate = (len(times) - 1) / max(float(times[-1] - times[0]), 1e-12)   # samples per s
+    half_window = max(2, int(round(0.5 * ACCEL_WINDOW_S * rate)))
+    derivative = estimate_velocities(values, times, half_window)
     return (float(np.linalg.norm(values, axis=1).max()),
             float(np.linalg.norm(derivative, axis=1).max()))
 
@@ -32,8 +40,9 @@ def demonstrated_peaks(demos: Sequence, space=None) -> dict:
     """
     Return ``{'peak_speed': unit/s, 'peak_accel': unit/s^2}`` of validated demonstrations.
 
-    Velocities and accelerations are estimated by the same local quadratic fits over the real
-    timestamps that the learning uses, so one noisy sample does not make a peak.
+    Velocities are estimated by the same local quadratic fits over the real timestamps that
+    the learning uses, accelerations by such fits to them over ``ACCEL_WINDOW_S``, so sensor
+    noise does not make a peak.
 
     :param demos: the demonstrations the field is fitted on (states (T, n)).
     :param space: their :class:`~cvf_ros.learning.pose_space.PoseSpace`; with orientation

@@ -40,7 +40,8 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     resolution
         grid points per axis for streamlines and contours.
     extra_path
-        optional (K, 2) path to draw on top (e.g. the end effector's).
+        optional (K, 2) path to draw on top (e.g. the end effector's); for a pose field
+        ``(positions (K, 3), orientations (K, 4))``.
 
     """
     import matplotlib
@@ -52,7 +53,7 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     from cvf_ros.learning.pose_space import PoseSpace
 
     if PoseSpace.from_annotations(field.annotations, field.n_dims_).has_orientation:
-        return plot_pose_field(field, demos, path, title=title)
+        return plot_pose_field(field, demos, path, title=title, extra_path=extra_path)
     if field.n_dims_ == 3:
         return plot_field_3d(field, demos, path, title=title, resolution=resolution // 2)
     if field.n_dims_ != 2:
@@ -245,7 +246,8 @@ def _frames(q: np.ndarray) -> np.ndarray:
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
-def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8) -> str:
+def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8,
+                    extra_path=None) -> str:
     """
     Write a PNG of a pose ``field`` (position and orientation axes) with ``demos``.
 
@@ -267,6 +269,9 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8)
         figure title.
     n_frames
         frames drawn along each rollout, evenly spaced in time.
+    extra_path
+        optional ``(positions (K, 3), orientations (K, 4))`` drawn on top with its frames
+        (e.g. the end effector's, sampled at a fixed rate).
 
     """
     import matplotlib
@@ -305,6 +310,13 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8)
             frame = _frames(space.orientations(state))
             for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
                 ax.quiver(*state[:3], *(length * frame[:, axis]), color=colour, lw=1.0)
+    if extra_path is not None:
+        positions, orientations = (np.asarray(a, dtype=float) for a in extra_path)
+        ax.plot(*positions.T, '-', color='tab:purple', lw=2.0, label='end effector')
+        for i in np.linspace(0, len(positions) - 1, n_frames).astype(int):
+            frame = _frames(orientations[i])
+            for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
+                ax.quiver(*positions[i], *(length * frame[:, axis]), color=colour, lw=2.0)
     goal_frame = _frames(space.goal_orientation)
     for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
         ax.quiver(*goal[:3], *(1.5 * length * goal_frame[:, axis]), color=colour, lw=2.0)
