@@ -118,3 +118,14 @@ def test_policy_turns_the_sim_to_the_goal_orientation_from_a_model_file(bed, tmp
     distance, angle = wait_for_pose(bed, poses, field.goal_[:3], space.goal_orientation,
                                     'the goal pose')
     print(f'goal pose from the model file: {distance * 1e3:.2f} mm, {angle:.3f} deg')
+
+
+def test_pose_demo_reaches_the_goal_pose_and_draws_it(tmp_path):
+    import subprocess
+    out = tmp_path / 'out'
+    run = subprocess.run([sys.executable, '-m', 'cvf_ros.demo.closed_loop', '--pose', '--out',
+                          str(out)], capture_output=True, text=True, timeout=300)
+    print(run.stdout[-3000:], run.stderr[-3000:])
+    assert run.returncode == 0
+    assert 'reached the goal' in run.stdout and ' deg after ' in run.stdout
+    assert (out / 'closed_loop.png').stat().st_size > 10000
