@@ -69,7 +69,7 @@ class Scenario:
 
 
 def lasa_scenario(start_demo: int) -> Scenario:
-    """LASA Angle in metres: demonstrations 0-3, held-out ``start_demo``."""
+    """Return LASA Angle in metres: demonstrations 0-3, held-out ``start_demo``."""
     from cvf_ros.data.lasa import load_lasa
     from cvf_ros.learning.demonstrations import Demonstration
     demos = [Demonstration(d.positions * MM, d.times, d.velocities * MM, d.name)
@@ -79,7 +79,7 @@ def lasa_scenario(start_demo: int) -> Scenario:
 
 def pose_scenario() -> Scenario:
     """
-    The 6-D pick-to-place (lift, seed 0): four demonstrations and the held-out one.
+    Return the 6-D pick-to-place (lift, seed 0): four demonstrations and the held-out one.
 
     Its motion accelerates at about 1.5 m/s^2, more than the policy's default limit: the
     policy runs with 2 m/s^2 so that it follows the motion instead of lagging it.
