@@ -123,6 +123,13 @@ class ConvergenceRegion:
         best = int(np.argmax(relative))
         return int(near[best]), float(relative[best])
 
+    def distance(self, x: np.ndarray) -> float:
+        """Return a lower bound on the distance from x (n,) to the region (0 inside; inf empty)."""
+        if self._tree is None:
+            return np.inf
+        nearest, _ = self._tree.query(x)
+        return max(float(nearest) - self._max_radius, 0.0)
+
     def contains(self, x: np.ndarray, grow: float = 0.0) -> bool:
         """Whether the normalised state x (n,) is inside the (grown) region."""
         return self.depth(x, grow) > 0.0
@@ -169,20 +176,38 @@ def region_starts(positions: np.ndarray, demo_starts: np.ndarray, rng,
     return np.vstack([demo_starts, near])
 
 
-def _sample_rollout(velocity, start, stop, horizon, spacing):
-    """Roll out and return states (K, n) spaced by <= ``spacing``, up to the ``stop`` event."""
+def _sample_rollout(velocity, start, stop, horizon, spacing, stalled=None):
+    """
+    Roll out and return ``(states (K, n) spaced by <= spacing, whether stop ended it)``.
+
+    ``stop(x)`` and ``stalled(x, v)`` (optional, ``v`` the velocity at x) are terminal events
+    that fall through zero: the first ends the rollout as arrived, the second as not.
+    """
+    last = [None, None]    # the last state and its velocity: RK45 ends a step with them
+
     def rhs(_t, x):
-        return velocity(x[None, :])[0]
+        last[0], last[1] = x.copy(), velocity(x[None, :])[0]
+        return last[1]
 
     def event(_t, x):
         return stop(x)
     event.terminal = True
     event.direction = -1
+    events = [event]
+    if stalled is not None:
+        def stall(_t, x):
+            known = last[0] is not None and np.array_equal(last[0], x)
+            return stalled(x, last[1] if known else velocity(x[None, :])[0])
+        stall.terminal = True
+        stall.direction = -1
+        events.append(stall)
     sol = solve_ivp(rhs, (0.0, horizon), start, method='RK45', rtol=1e-7, atol=1e-9,
-                    events=[event], dense_output=True)
+                    events=events, dense_output=True)
     times = sol.t
-    if sol.status == 1 and len(sol.t_events[0]):
-        times = np.append(times[times < sol.t_events[0][0]], sol.t_events[0][0])
+    arrived = sol.status == 1 and len(sol.t_events[0]) > 0
+    ended = [t[0] for t in sol.t_events if len(t)] if sol.status == 1 else []
+    if ended:
+        times = np.append(times[times < min(ended)], min(ended))
     states = sol.sol(times).T if sol.sol is not None else sol.y.T
     # Subdivide each step so consecutive samples are at most ``spacing`` apart.
     chords = np.linalg.norm(np.diff(states, axis=0), axis=1)
@@ -191,7 +216,21 @@ def _sample_rollout(velocity, start, stop, horizon, spacing):
                           zip(times[:-1], times[1:], pieces)]
     fine_t = np.concatenate(fine)
     samples = sol.sol(fine_t).T if sol.sol is not None else states
-    return samples, sol.status == 1
+    return samples, arrived
+
+
+def _reach_margin(x: np.ndarray, velocity: np.ndarray, horizon: float,
+                  region: ConvergenceRegion, balls: np.ndarray) -> float:
+    """
+    Return > 0 while x (n,) could reach ``region`` within ``horizon`` at its present speed.
+
+    The sign is that of ``horizon |v| - distance(x, region)``; the distance to an equilibrium's
+    ball centre (``balls``, (k, n), an upper bound on the distance to the region) settles most
+    calls without a search of the region.
+    """
+    travel = horizon * float(np.linalg.norm(velocity))
+    cheap = travel - float(np.min(np.linalg.norm(balls - x, axis=1)))
+    return cheap if cheap > 0.0 else travel - region.distance(x)
 
 
 def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
@@ -223,6 +262,7 @@ def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
         return ConvergenceRegion.empty(field.n_dims_), stats
     region = ConvergenceRegion(np.vstack(centres), np.concatenate(radii), spacing,
                                np.concatenate(owners), margin)
+    balls = region.centres.copy()     # the equilibria's balls: always part of the region
     for start in np.asarray(starts, dtype=float):
         stats['rollouts'] += 1
         if region.contains(start):
@@ -230,9 +270,12 @@ def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
             continue
         # Roll out until the state is deep in a ball of the region (half its radius in), so
         # that every state within the final tube radius of it is inside that ball too.
-        samples, stopped = _sample_rollout(derivatives.velocity, start,
-                                           lambda x: DEEP - max(region.deepest(x)[1], -1.0),
-                                           horizon, spacing)
+        # A rollout that could not reach the region within the horizon even at its present
+        # speed has stalled (at a spurious equilibrium, typically): it is given up there rather
+        # than integrated to the horizon, where stiff steps near that equilibrium cost the most.
+        samples, stopped = _sample_rollout(
+            derivatives.velocity, start, lambda x: DEEP - max(region.deepest(x)[1], -1.0),
+            horizon, spacing, stalled=lambda x, v: _reach_margin(x, v, horizon, region, balls))
         if not stopped:
             continue
         stats['converged'] += 1
