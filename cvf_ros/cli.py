@@ -314,6 +314,11 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     limit_blas_threads()
+    if args.func is cmd_train and args.bag and len(_csv(args.dims)) >= 3:
+        # Fits from n = 3 on use worker processes: they start while this one imports and
+        # reads the bags.
+        from cvf_ros.learning.workers import start_workers
+        start_workers()
     try:
         return args.func(args)
     except ValueError as error:           # bad input: one clear line, no traceback

@@ -33,19 +33,13 @@ demonstration out of stage 2 costs four times the fits and chose no better on LA
 outside the benchmark (README).
 """
 
-import atexit
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-import contextlib
-import multiprocessing
-import os
 import pickle
-import sys
 import time
-import types
 
 from cvf_ros.learning.cone_program import is_solved
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
+from cvf_ros.learning.workers import shutdown_workers, usable_cpus, worker_pool
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -313,93 +307,6 @@ def _fit_and_score(fit_fn, candidate: dict, scored, speed=None) -> tuple:
     return fit, rollout_errors(fit, candidate['kernel'], scored, speed)
 
 
-def usable_cpus() -> int:
-    """
-    Return how many CPUs this process may run on (affinity mask) that others leave idle.
-
-    The 1-minute load average counts this process too: on a machine already running as many
-    processes as it has CPUs, more workers only share the same CPUs (slower than one after
-    the other, with the pickling on top).
-    """
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    try:
-        busy = max(0, int(round(os.getloadavg()[0])) - 1)
-    except (AttributeError, OSError):
-        busy = 0
-    return max(1, cpus - busy)
-
-
-_POOL = {'executor': None, 'workers': 0}
-
-
-def _limit_worker_blas() -> None:
-    """Worker initialiser: one BLAS thread, the workers themselves are the parallelism."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return
-    threadpool_limits(limits=1, user_api='blas')
-
-
-def _worker_pool(workers: int) -> ProcessPoolExecutor:
-    """
-    Return the process-wide pool of ``workers`` processes, started on first use and kept.
-
-    Its processes come from a fork server (``multiprocessing``'s 'forkserver'), which imports
-    the fitting modules once: forked from a process with no other threads, unlike forking
-    this one (a ROS node's executor threads, BLAS and solver thread pools), and without each
-    worker importing numpy, scipy and the solvers again as 'spawn' would.
-    """
-    if _POOL['executor'] is None or _POOL['workers'] < workers:
-        if _POOL['executor'] is not None:
-            _POOL['executor'].shutdown(wait=False)
-        methods = multiprocessing.get_all_start_methods()
-        context = multiprocessing.get_context('forkserver' if 'forkserver' in methods
-                                              else 'spawn')
-        if 'forkserver' in methods:
-            context.set_forkserver_preload(['cvf_ros.learning.fitting',
-                                            'cvf_ros.learning.selection', 'clarabel', 'scs'])
-        executor = ProcessPoolExecutor(max_workers=workers, mp_context=context,
-                                       initializer=_limit_worker_blas)
-        with _main_module_hidden():     # processes start on the first submissions
-            for ready in [executor.submit(int) for _ in range(workers)]:
-                ready.result()
-        _POOL['executor'], _POOL['workers'] = executor, workers
-    return _POOL['executor']
-
-
-@contextlib.contextmanager
-def _main_module_hidden():
-    """
-    Start processes without them importing this program's ``__main__`` module.
-
-    'forkserver' and 'spawn' children import the parent's main script first (to unpickle
-    objects defined there), which runs a script's unguarded top-level code again, a fit
-    included. The workers only run this package's functions, so they are started with a
-    main module that has no file.
-    """
-    main = sys.modules.get('__main__')
-    sys.modules['__main__'] = types.ModuleType('__main__')
-    try:
-        yield
-    finally:
-        if main is not None:
-            sys.modules['__main__'] = main
-
-
-def shutdown_workers() -> None:
-    """Stop the worker processes (they are started again when needed)."""
-    if _POOL['executor'] is not None:
-        _POOL['executor'].shutdown(wait=True, cancel_futures=True)
-    _POOL['executor'], _POOL['workers'] = None, 0
-
-
-atexit.register(shutdown_workers)
-
-
 def _picklable(value) -> bool:
     try:
         pickle.dumps(value)
@@ -430,7 +337,7 @@ def fit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
         if say is not None:
             say(f'fitting {len(candidates)} candidates on {workers} worker processes')
         try:
-            pool = _worker_pool(workers)
+            pool = worker_pool(workers)
             futures = [pool.submit(_fit_and_score, fit_fn, c, scored, speed)
                        for c in candidates]
             results = []

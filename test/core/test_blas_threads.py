@@ -9,6 +9,7 @@ import pytest
 PROBE = ('from cvf_ros.blas_threads import limit_blas_threads; '
          'from threadpoolctl import threadpool_info; '
          'applied = limit_blas_threads(); '
+         'import numpy, scipy.linalg; '
          "print(applied, sorted({i['num_threads'] for i in threadpool_info() "
          "if i['user_api'] == 'blas' and 'scs' not in i['filepath']}))")
 
