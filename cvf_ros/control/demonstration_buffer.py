@@ -80,6 +80,7 @@ class Recording:
     """
 
     def __init__(self):
+        self._lock = threading.Lock()    # poses come in on another thread than the stop
         self.samples: List[Tuple[float, np.ndarray]] = []
         self.orientations: List[np.ndarray] = []
         self.frame_id = ''
@@ -94,15 +95,21 @@ class Recording:
 
         :param orientation: its (4,) unit quaternion, for a recording with orientations.
         """
-        samples = self.samples
-        if samples and stamp <= samples[-1][0]:
-            return self.ignore('a pose whose stamp does not increase')
-        if not samples:
-            self.frame_id = frame_id
-        samples.append((stamp, position))
-        if orientation is not None:
-            self.orientations.append(orientation)
+        with self._lock:
+            samples = self.samples
+            if samples and stamp <= samples[-1][0]:
+                return self.ignore('a pose whose stamp does not increase')
+            if not samples:
+                self.frame_id = frame_id
+            samples.append((stamp, position))
+            if orientation is not None:
+                self.orientations.append(orientation)
         return None
+
+    def contents(self) -> Tuple[list, list]:
+        """Return copies of (samples, orientations), taken together."""
+        with self._lock:
+            return list(self.samples), list(self.orientations)
 
     def ignore(self, reason) -> str:
         """Count a pose ignored for ``reason``; return the reason as one line."""
@@ -441,7 +448,7 @@ class DemonstrationBuffer:
         if recording is None:
             return False, 'not recording'
         name = f'recording[{self._recorded}]'
-        samples = recording.samples
+        samples, turns = recording.contents()
         ignored = recording.ignored_summary()
         if not samples:
             reason = f'no valid pose arrived while recording{ignored}'
@@ -453,7 +460,7 @@ class DemonstrationBuffer:
             return False, one_line(f'{name} rejected: {reason}{ignored}')
         times = np.array([t for t, _ in samples])
         positions = np.array([p for _, p in samples])
-        orientations = np.array(recording.orientations) if recording.orientations else None
+        orientations = np.array(turns) if turns else None
         count, reason = self.accept(positions, times - times[0], recording.frame_id, name,
                                     source='recording', orientations=orientations)
         if count is None:

@@ -99,12 +99,14 @@ class ModelTrainer:
     :param max_error: the gate's largest velocity error of a valid fit.
     :param max_ratio: how many times the current model's error a new fit may have (0: no
         comparison); both attributes may be changed between retrains.
+    :param fit_server: a :class:`~cvf_ros.control.fit_process.FitServer` to fit in (a node's
+        trainer: the fit then has its own process); None: fits run in the calling thread.
     """
 
     def __init__(self, buffer: DemonstrationBuffer, model_path: str = '',
                  write_delay: float = 0.0, progress: Optional[Callable[[str], None]] = None,
                  key: Optional[ModelKey] = None, max_error: float = 0.95,
-                 max_ratio: float = 1.5):
+                 max_ratio: float = 1.5, fit_server=None):
         self.buffer = buffer
         self.model_path = model_path
         self.write_delay = float(write_delay)
@@ -117,6 +119,7 @@ class ModelTrainer:
         self.key = key
         self.counter = ModelCounter(counter_path(model_path)) if key is not None else None
         self._cancelled = threading.Event()
+        self.fit_server = fit_server
 
     @property
     def busy(self) -> bool:
@@ -134,9 +137,12 @@ class ModelTrainer:
         """Make a running fit (and any later one) stop at its next progress step."""
         self._cancelled.set()
 
-    def _on_progress(self, message: str) -> None:
+    def _check_cancelled(self) -> None:
         if self._cancelled.is_set():
             raise RetrainCancelled('cancelled: the node is shutting down')
+
+    def _on_progress(self, message: str) -> None:
+        self._check_cancelled()
         self._progress(message)
 
     def load_saved(self) -> Optional[bytes]:
@@ -207,8 +213,13 @@ class ModelTrainer:
         self._progress(f'fitting on {len(snapshot.demos)} demonstrations with {settings}')
         started = time.monotonic()
         try:
-            field = ContractingVectorField(progress=self._on_progress, **settings)
-            field, space, states = fit_pose_field(field, snapshot.demos, self.buffer.dims)
+            if self.fit_server is not None:
+                field, space, states = self.fit_server.fit(settings, snapshot.demos,
+                                                           self.buffer.dims, self._on_progress,
+                                                           self._check_cancelled)
+            else:
+                field = ContractingVectorField(progress=self._on_progress, **settings)
+                field, space, states = fit_pose_field(field, snapshot.demos, self.buffer.dims)
         except (ValueError, SolverError) as error:
             return RetrainResult(False, one_line(f'fit failed: {error}; {kept}{notes}'))
         field.progress = None   # the model outlives this retrain: no callback into it

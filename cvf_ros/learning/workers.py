@@ -35,6 +35,9 @@ def usable_cpus() -> int:
     return max(1, cpus - busy)
 
 
+# What the fork server imports once for every process it forks.
+PRELOAD = ['cvf_ros.learning.fitting', 'cvf_ros.learning.selection', 'clarabel', 'scs']
+
 _POOL = {'executor': None, 'workers': 0}
 _POOL_LOCK = threading.Lock()     # one thread at a time starts or replaces the pool
 
@@ -69,11 +72,10 @@ def _started_pool(workers: int) -> ProcessPoolExecutor:
         context = multiprocessing.get_context('forkserver' if 'forkserver' in methods
                                               else 'spawn')
         if 'forkserver' in methods:
-            context.set_forkserver_preload(['cvf_ros.learning.fitting',
-                                            'cvf_ros.learning.selection', 'clarabel', 'scs'])
+            context.set_forkserver_preload(PRELOAD)
         executor = ProcessPoolExecutor(max_workers=workers, mp_context=context,
                                        initializer=_limit_worker_blas)
-        with _main_module_hidden():     # processes start on the first submissions
+        with main_module_hidden():     # processes start on the first submissions
             for ready in [executor.submit(int) for _ in range(workers)]:
                 ready.result()
         _POOL['executor'], _POOL['workers'] = executor, workers
@@ -102,7 +104,7 @@ def start_workers(workers=None) -> None:
 
 
 @contextlib.contextmanager
-def _main_module_hidden():
+def main_module_hidden():
     """
     Start processes without them importing this program's ``__main__`` module.
 

@@ -122,7 +122,7 @@ def lower_priority(niceness: int) -> int:
     return len(done)
 
 
-def event_executor_or_default():
+def event_executor_or_default(context=None):
     """
     Return rclpy's EventsExecutor where this rclpy has it, else a SingleThreadedExecutor.
 
@@ -134,8 +134,8 @@ def event_executor_or_default():
     try:
         from rclpy.experimental import EventsExecutor
     except ImportError:
-        return SingleThreadedExecutor()
-    return EventsExecutor()
+        return SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)
 
 
 def pose_qos(depth: int) -> QoSProfile:

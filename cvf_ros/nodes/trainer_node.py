@@ -46,10 +46,12 @@ with a model counter that only grows (``cvf_ros.learning.signing``). A Path with
 import array
 import inspect
 import os
+import threading
 import time
 
 from cvf_ros.blas_threads import limit_blas_threads
 from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, one_line
+from cvf_ros.control.fit_process import FitServer
 from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.axes import AXES, dims_rejection
@@ -59,11 +61,13 @@ from cvf_ros.nodes.conversions import (path_to_arrays, pose_to_position,
                                        pose_to_position_and_orientation, stamp_to_seconds)
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.ros_views import demonstration_markers, diagnostic_array, markers_qos
-from cvf_ros.nodes.runtime import guarded, lower_priority, model_qos, pose_qos, run
+from cvf_ros.nodes.runtime import (event_executor_or_default, guarded, lower_priority,
+                                   model_qos, pose_qos, run)
 from cvf_ros.nodes.trust import DEFAULT_MAX_DEMONSTRATION_POSES, key_or_exit, path_pose_count
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
+import rclpy
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -171,10 +175,15 @@ class TrainerNode(Node):
             log.fatal(f'invalid model_key_file: {key.path} is a public key; the trainer needs '
                       'the private key to sign models')
             raise SystemExit(2)
+        # Fits run in a process of their own: in this one they would share the interpreter
+        # lock with the executor's threads (cvf_ros.control.fit_process).
+        self._fit_server = FitServer()
+        self._fit_server.start_soon(self._dims)
         self._trainer = ModelTrainer(self._buffer, self.params['model_path'],
                                      write_delay=float(delay or 0.0), progress=log.info,
                                      key=key, max_error=self.params['gate_max_error'],
-                                     max_ratio=self.params['gate_max_ratio'])
+                                     max_ratio=self.params['gate_max_ratio'],
+                                     fit_server=self._fit_server)
         self.params.on_change(self._on_parameters)
         self._poses = RateMeter()
         if delay:
@@ -187,8 +196,7 @@ class TrainerNode(Node):
         # Best effort (matches any pose publisher) but a deep queue: a recording keeps every
         # pose through a stall of this niced process (with depth 5 a loaded test run kept 49 of
         # 54 poses sent at 20 Hz); 1000 is 1 s at 1 kHz.
-        self._pose_sub = self.create_subscription(PoseStamped, 'pose', guarded(self._on_pose),
-                                                  pose_qos(POSE_QUEUE_DEPTH))
+        self._listen_to_poses()
         self.create_service(Trigger, '~/start_recording', guarded(self._on_start_recording))
         self.create_service(Trigger, '~/stop_recording', guarded(self._on_stop_recording))
         self.create_service(Trigger, '~/clear_demonstrations', guarded(self._on_clear))
@@ -276,6 +284,44 @@ class TrainerNode(Node):
             return
         self._buffer.accept(positions, times, msg.header.frame_id, name,
                             orientations=orientations)
+
+    def _listen_to_poses(self) -> None:
+        """
+        Subscribe to ``pose`` on a node and an events executor of their own, in a thread.
+
+        The services need a MultiThreadedExecutor (a retrain blocks its callback), and
+        rclpy's spends a whole core on a pose stream of a few hundred Hz; poses arrive
+        whether a recording runs or not. The helper node subscribes to the name ``pose``
+        resolves to on this node, so this node's remappings apply.
+        """
+        self._pose_node = rclpy.create_node(f'{self.get_name()}_pose',
+                                            namespace=self.get_namespace(),
+                                            context=self.context,
+                                            start_parameter_services=False)
+        self._pose_sub = self._pose_node.create_subscription(
+            PoseStamped, self.resolve_topic_name('pose'), guarded(self._on_pose),
+            pose_qos(POSE_QUEUE_DEPTH))
+        self._pose_executor = event_executor_or_default(self.context)
+        self._pose_executor.add_node(self._pose_node)
+        self._poses_stop = threading.Event()
+        self._pose_thread = threading.Thread(target=self._spin_poses, daemon=True,
+                                             name='pose')
+        self._pose_thread.start()
+
+    def _spin_poses(self) -> None:
+        while not self._poses_stop.is_set() and self.context.ok():
+            try:
+                self._pose_executor.spin_once(timeout_sec=0.1)
+            except Exception as error:   # the context went down under it: stop listening
+                if self._poses_stop.is_set() or not self.context.ok():
+                    return
+                self.get_logger().error(f'pose listener: {error}', throttle_duration_sec=2.0)
+
+    def _stop_listening(self) -> None:
+        self._poses_stop.set()
+        self._pose_thread.join(timeout=2.0)
+        self._pose_executor.shutdown(timeout_sec=1.0)
+        self._pose_node.destroy_node()
 
     def _on_pose(self, msg: PoseStamped) -> None:
         self._poses.tick(time.monotonic())
@@ -408,6 +454,8 @@ class TrainerNode(Node):
         self._trainer.cancel()
         if not self._trainer.wait_idle(CLOSE_WAIT_S):
             self.get_logger().warn(f'a fit still runs {CLOSE_WAIT_S:g} s after the stop request')
+        self._fit_server.close()
+        self._stop_listening()
 
     # -- training ------------------------------------------------------------------------------
 
