@@ -314,9 +314,9 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     limit_blas_threads()
-    if args.func is cmd_train and args.bag and len(_csv(args.dims)) >= 3:
-        # Fits from n = 3 on use worker processes: they start while this one imports and
-        # reads the bags.
+    if args.func is cmd_train:
+        # The selection's candidates are fitted on worker processes: they start while this
+        # one imports and reads the demonstrations.
         from cvf_ros.learning.workers import start_workers
         start_workers()
     try:

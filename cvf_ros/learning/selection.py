@@ -46,9 +46,10 @@ from scipy.integrate import solve_ivp
 BANDWIDTHS = (0.1, 0.15, 0.2, 0.3)
 REGULARIZATIONS = (1e-6, 1e-5, 1e-4, 1e-3)
 STAGE1_STRIDE = 2          # every second sample: the folds' ranking, not their fit, matters
-# Stage 2's candidates run on worker processes from this dimension on (n = 2 fits take ~0.1 s,
-# less than handing a candidate to a worker and back costs the first time; docs/speed.md).
-PARALLEL_MIN_DIMS = 3
+# Stage 2's candidates run on worker processes from this dimension on. A first use starts the
+# pool (tenths of a second, longer than a 2-D candidate's fit), which ``cvf train`` hides by
+# starting it before its own imports (``workers.start_workers``).
+PARALLEL_MIN_DIMS = 2
 MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
 
 
