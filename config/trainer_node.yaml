@@ -50,8 +50,12 @@ cvf_trainer:
     # Weight of the slack of the contraction constraints; <= 0.0 makes them hard, and the solve
     # can then be infeasible (~/retrain answers with the solver's status, the model stays).
     slack_penalty: 10.0
-    # Seed of the random features and of the contraction points; -1 = a new random seed.
+    # Seed of the random features and of the contraction points; -1 = a new random seed for
+    # each fit (kept in the model).
     seed: 0
+    # Cone program solver: 'auto' (by the problem's size), 'scs', 'ipm' (the interior-point
+    # method written for the program), 'clarabel' or 'cvxpy-scs'.
+    solver: 'auto'
     # Retrain once at start-up, after loading the bags. Read-only.
     train_on_start: false
     # The model gate: a new fit is published (and saved) only if its relative velocity error

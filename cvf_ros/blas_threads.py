@@ -1,6 +1,7 @@
 """One BLAS thread for our own processes unless the user asked for more."""
 
 import os
+import sys
 
 # The matrices are small (D = 200 features): on a shared 2-core machine OpenBLAS's second
 # thread spins against the other processes. `cvf train --lasa Angle` took 2.9-3.2 s as a whole
@@ -14,15 +15,20 @@ def limit_blas_threads() -> bool:
     Limit numpy's and scipy's BLAS to one thread, unless a *_NUM_THREADS variable is set.
 
     For executables (``cvf``, ``trainer_node``), not for library imports: the limit is process
-    wide. Returns whether it was applied (threadpoolctl missing: not applied).
+    wide. The variables are set to 1 in this process's environment, so that the processes it
+    starts (the fit's workers) start with one thread too, and numpy, if imported later, reads
+    them; a BLAS already loaded is limited through threadpoolctl. Returns whether the limit
+    was applied.
     """
     if any(name in os.environ for name in THREAD_VARIABLES):
         return False
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return False
-    import numpy  # noqa: F401  (load both BLAS libraries first: the limit applies to loaded ones)
-    import scipy.linalg  # noqa: F401
-    threadpool_limits(limits=1, user_api='blas')
+    for name in THREAD_VARIABLES:
+        os.environ[name] = '1'
+    if 'numpy' in sys.modules:
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:
+            return True
+        import scipy.linalg  # noqa: F401  (loaded too: the limit applies to loaded libraries)
+        threadpool_limits(limits=1, user_api='blas')
     return True

@@ -43,22 +43,16 @@ def _csv(text: str) -> list:
 
 
 def _add_settings(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('--kernel', default='auto',
-                        choices=['auto', 'curl_free', 'gaussian_separable'],
-                        help='field family (default: chosen by validation)')
-    parser.add_argument('--n-features', type=int, default=200, help='parameters D (200)')
-    parser.add_argument('--bandwidth', type=float, default=None,
-                        help='bandwidth, in units of the RMS distance to the goal '
-                             '(default: chosen by validation)')
-    parser.add_argument('--regularization', type=float, default=None,
-                        help='lambda, relative to the mean squared velocity (default: chosen)')
-    parser.add_argument('--tau', type=float, default=None,
-                        help='contraction rate, in 1 / mean demonstration duration')
-    parser.add_argument('--n-contraction-points', type=int, default=250,
-                        help='points where the contraction LMI is imposed (250)')
-    parser.add_argument('--seed', type=int, default=0, help='random feature seed (0)')
-    parser.add_argument('--solver', default='auto',
-                        choices=['auto', 'scs', 'clarabel', 'cvxpy-scs'])
+    """Add a flag for each estimator setting (cvf_ros.learning.settings), its default kept."""
+    from cvf_ros.learning.settings import SETTINGS
+    for setting in SETTINGS:
+        default = setting.default
+        shown = ('chosen from the data' if default is None and setting.unset_below == 0.0
+                 else setting.parameter_default)
+        options = {'choices': setting.choices} if setting.choices else {'type': setting.kind}
+        parser.add_argument('--' + setting.name.replace('_', '-'),
+                            default=setting.parameter_default if setting.choices else default,
+                            help=f'{setting.text} (default: {shown})', **options)
 
 
 def _load_demos(args) -> list:
@@ -124,7 +118,8 @@ def _frame_of(args) -> str:
 
 def cmd_train(args) -> int:
     from cvf_ros.control.speed_limits import demonstrated_peaks
-    from cvf_ros.learning.field import ContractingVectorField, DEFAULT_TAU
+    from cvf_ros.learning.field import ContractingVectorField
+    from cvf_ros.learning.settings import estimator_settings
     from cvf_ros.learning.pose_space import fit_pose_field, PoseSpace
 
     start = time.perf_counter()
@@ -134,12 +129,8 @@ def cmd_train(args) -> int:
     n_dims = demos[0].n_dims + (3 if demos[0].orientations is not None else 0)
     _say(f'[cvf] {len(demos)} demonstrations, {sum(d.n_samples for d in demos)} samples, '
          f'{n_dims}-D')
-    field = ContractingVectorField(
-        kernel=args.kernel, n_features=args.n_features, bandwidth=args.bandwidth,
-        regularization=args.regularization,
-        tau=DEFAULT_TAU if args.tau is None else args.tau,
-        n_contraction_points=args.n_contraction_points, seed=args.seed, solver=args.solver,
-        progress=lambda m: _say('[cvf] ' + m))
+    field = ContractingVectorField(**estimator_settings(vars(args), source='flag'),
+                                   progress=lambda m: _say('[cvf] ' + m))
     if dims is None:
         field.fit(demos)
         space, states = PoseSpace(()), demos
@@ -314,11 +305,20 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     limit_blas_threads()
+    starting = None
     if args.func is cmd_train:
         # The selection's candidates are fitted on worker processes: they start while this
         # one imports and reads the demonstrations.
         from cvf_ros.learning.workers import start_workers
-        start_workers()
+        starting = start_workers()
+    try:
+        return _run(args)
+    finally:
+        if starting is not None:
+            starting.join(timeout=30.0)
+
+
+def _run(args) -> int:
     try:
         return args.func(args)
     except ValueError as error:           # bad input: one clear line, no traceback

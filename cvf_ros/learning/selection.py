@@ -34,6 +34,7 @@ outside the benchmark (README).
 """
 
 from concurrent.futures.process import BrokenProcessPool
+import contextlib
 import pickle
 import time
 
@@ -352,4 +353,18 @@ def fit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
             if say is not None:
                 say(f'worker processes unavailable ({type(error).__name__}: {error}): '
                     'fitting here')
-    return [_fit_and_score(fit_fn, c, scored, speed) for c in candidates]
+    # One BLAS thread, as on the workers: a sum's order, and so the last bits, must not depend
+    # on where a candidate ran.
+    with _one_blas_thread():
+        return [_fit_and_score(fit_fn, c, scored, speed) for c in candidates]
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        yield
+        return
+    with threadpool_limits(limits=1, user_api='blas'):
+        yield

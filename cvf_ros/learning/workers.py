@@ -14,6 +14,7 @@ import os
 import sys
 import threading
 import types
+from typing import Optional
 
 
 def usable_cpus() -> int:
@@ -82,25 +83,30 @@ def _started_pool(workers: int) -> ProcessPoolExecutor:
     return _POOL['executor']
 
 
-def start_workers(workers=None) -> None:
+def start_workers(workers=None) -> Optional[threading.Thread]:
     """
-    Start the stage-2 worker processes in the background, for a fit of n >= 3 soon after.
+    Start the stage-2 worker processes in the background, for a fit soon after.
 
     Their fork server imports the fitting modules (tenths of a second) while this process
     goes on (e.g. reads the demonstrations); a fit then finds them running. Nothing starts
     when fewer than two workers would be used.
+
+    :returns: the thread starting them (None: nothing starts). Join it before the process
+        exits: workers still starting when it does fail on its semaphores, which are gone.
     """
     if workers is None:
         workers = usable_cpus()
     if int(workers) < 2:
-        return
+        return None
 
     def start():
         try:
             worker_pool(int(workers))
         except Exception:   # a fit that needs the pool tries again and says why
             pass
-    threading.Thread(target=start, name='cvf-workers', daemon=True).start()
+    thread = threading.Thread(target=start, name='cvf-workers', daemon=True)
+    thread.start()
+    return thread
 
 
 @contextlib.contextmanager
@@ -124,9 +130,23 @@ def main_module_hidden():
 
 def shutdown_workers() -> None:
     """Stop the worker processes (they are started again when needed)."""
-    if _POOL['executor'] is not None:
-        _POOL['executor'].shutdown(wait=True, cancel_futures=True)
-    _POOL['executor'], _POOL['workers'] = None, 0
+    # After a start in the background has finished: a process exiting while its workers are
+    # still being started leaves them to fail on semaphores that are gone.
+    with _POOL_LOCK:
+        if _POOL['executor'] is not None:
+            _POOL['executor'].shutdown(wait=True, cancel_futures=True)
+        _POOL['executor'], _POOL['workers'] = None, 0
 
 
 atexit.register(shutdown_workers)
+
+
+def _forget_pool_in_child() -> None:
+    # A forked child inherits the pool's objects but not its threads or processes: submitting
+    # to it would wait forever. The child starts a pool of its own when it needs one.
+    global _POOL_LOCK
+    _POOL['executor'], _POOL['workers'] = None, 0
+    _POOL_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pool_in_child)

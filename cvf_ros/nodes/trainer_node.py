@@ -44,7 +44,6 @@ with a model counter that only grows (``cvf_ros.learning.signing``). A Path with
 """
 
 import array
-import inspect
 import os
 import threading
 import time
@@ -56,7 +55,7 @@ from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.axes import AXES, dims_rejection
 from cvf_ros.data.bags import DemonstrationStore
-from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.settings import estimator_settings, SETTINGS
 from cvf_ros.nodes.conversions import (path_to_arrays, pose_to_position,
                                        pose_to_position_and_orientation, stamp_to_seconds)
 from cvf_ros.nodes.params import declare_or_exit, Spec
@@ -76,13 +75,6 @@ from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-KERNELS = ('auto', 'curl_free', 'gaussian_separable')
-AVERAGE_CHOICES = {'auto': 'auto', 'true': True, 'false': False}
-
-# The estimator's own defaults, so the node's defaults follow it (config/trainer_node.yaml is
-# checked against these by a test).
-_DEFAULTS = {name: p.default for name, p in
-             inspect.signature(ContractingVectorField.__init__).parameters.items()}
 
 # Test hook: seconds to sleep inside the model write, after the new bytes are in the temporary
 # file and before it replaces model_path, so a test can kill -9 the trainer mid-write.
@@ -93,6 +85,14 @@ DIAGNOSTICS_PERIOD_S = 1.0
 MARKER_CHECK_PERIOD_S = 0.5
 # A retrain's waiting for a running fit to end at shut-down, s (the process watchdog allows 5).
 CLOSE_WAIT_S = 4.0
+
+
+def estimator_spec(setting) -> Spec:
+    """Return the parameter of an estimator setting (``cvf_ros.learning.settings``)."""
+    bounds = {key: setting.kind(value) for key, value in
+              (('minimum', setting.minimum), ('maximum', setting.maximum)) if value is not None}
+    return Spec(setting.name, setting.parameter_default, setting.description,
+                choices=setting.choices, **bounds)
 
 
 PARAMETERS = (
@@ -112,28 +112,7 @@ PARAMETERS = (
     Spec('data_dir', '', 'Directory where every demonstration received or recorded is kept as '
          'a rosbag2 (one per demonstration), reloaded at start-up; empty: not persisted.',
          read_only=True),
-    Spec('kernel', 'auto', 'Matrix-valued kernel: curl_free (a gradient field), '
-         'gaussian_separable, or auto (chosen by held-out validation).', choices=KERNELS),
-    Spec('n_features', int(_DEFAULTS['n_features']), 'Number of random Fourier features.',
-         minimum=1, maximum=100000),
-    Spec('bandwidth', 0.0, 'Kernel bandwidth in units of the RMS distance of the demonstrations '
-         'to the goal; 0 = chosen from the data.', minimum=0.0),
-    Spec('regularization', -1.0, 'Ridge weight relative to the mean squared demonstrated '
-         'velocity; negative = chosen from the data (0 is no regularisation).'),
-    Spec('average', str(_DEFAULTS['average']), "Fit the demonstrations' phase-aligned average: "
-         'auto (when they repeat one motion), true, or false (all their samples).',
-         choices=tuple(AVERAGE_CHOICES)),
-    Spec('tube_radius', float(_DEFAULTS['tube_radius']), 'Contraction points moved up to this '
-         'far from the fitted samples, in units of the RMS distance to the goal; 0 = at the '
-         'samples.', minimum=0.0),
-    Spec('tau', float(_DEFAULTS['tau']), 'Contraction rate in units of 1 / (mean '
-         'demonstration duration).', minimum=0.0),
-    Spec('n_contraction_points', int(_DEFAULTS['n_contraction_points']), 'Points where the '
-         'contraction constraint is imposed; 0 = plain regression.', minimum=0, maximum=100000),
-    Spec('slack_penalty', float(_DEFAULTS['slack_penalty']), 'Weight of the constraint slack; '
-         '<= 0 makes the contraction constraints hard (the solve can then be infeasible).'),
-    Spec('seed', int(_DEFAULTS['seed']), 'Seed of the random features and contraction points; '
-         '-1 = random.', minimum=-1),
+    *(estimator_spec(setting) for setting in SETTINGS),
     Spec('train_on_start', False, 'Retrain once at start-up (after loading the bags).',
          read_only=True),
     Spec('gate_max_error', 0.95, 'A new fit is published only if its relative velocity error '
@@ -464,16 +443,8 @@ class TrainerNode(Node):
         return response
 
     def _settings(self) -> dict:
-        p = self.params
-        return {
-            'kernel': p['kernel'], 'n_features': p['n_features'],
-            'bandwidth': p['bandwidth'] if p['bandwidth'] > 0.0 else None,
-            'regularization': p['regularization'] if p['regularization'] >= 0.0 else None,
-            'tau': p['tau'], 'n_contraction_points': p['n_contraction_points'],
-            'seed': p['seed'] if p['seed'] >= 0 else None,
-            'slack_penalty': p['slack_penalty'],
-            'average': AVERAGE_CHOICES[p['average']], 'tube_radius': p['tube_radius'],
-        }
+        return estimator_settings({setting.name: self.params[setting.name]
+                                   for setting in SETTINGS})
 
     def _retrain(self):
         """Fit on a snapshot of the demonstrations, publish on success; (success, message)."""
