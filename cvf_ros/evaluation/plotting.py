@@ -120,12 +120,7 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect('equal')
-    if title:       # a field's summary is one long line: wrapped so it fits the figure
-        fig.suptitle(textwrap.fill(title, 160), fontsize='medium')
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title, width=160, dpi=110)
 
 
 def _draw_region(ax, field) -> None:
@@ -229,12 +224,7 @@ def plot_field_3d(field, demos, path: str, title: str = '', resolution: int = 30
         other = names[3 - i - j]
         ax.set_title(f'{names[i]}-{names[j]}: field on {other} = {goal[3 - i - j]:.3g} '
                      '(the goal), paths projected', fontsize=9)
-    if title:
-        fig.suptitle(textwrap.fill(title, 200), fontsize='medium')
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title, width=200)
 
 
 def _frames(q: np.ndarray) -> np.ndarray:
@@ -342,9 +332,15 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8,
     ax.set_xlabel('time (s)')
     ax.set_ylabel('angle to the goal orientation (deg)')
     ax.legend(fontsize=7)
+    return _save(fig, path, title, width=160)
+
+
+def _save(fig, path: str, title: str, width: int, dpi: int = 100) -> str:
+    """Title (a field's summary is one long line: wrapped to ``width``), write, close."""
+    import matplotlib.pyplot as plt
     if title:
-        fig.suptitle(textwrap.fill(title, 160), fontsize='medium')
+        fig.suptitle(textwrap.fill(title, width), fontsize='medium')
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path

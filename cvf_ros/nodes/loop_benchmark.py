@@ -144,6 +144,33 @@ def _stop(process) -> None:
             process.wait()
 
 
+def client_node(name: str) -> tuple:
+    """Return ``(context, node, executor)``: a node of its own context, for a benchmark."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    return context, node, executor
+
+
+def tear_down(processes: dict, order, client: tuple, logs: dict) -> None:
+    """Stop the node processes (in ``order``), the client node of :func:`client_node`, logs."""
+    import rclpy
+    for name in order:
+        if name in processes:
+            _stop(processes[name])
+    context, node, executor = client
+    executor.shutdown(timeout_sec=1.0)
+    node.destroy_node()
+    rclpy.try_shutdown(context=context)
+    for log in logs.values():
+        log.close()
+
+
 def machine_stalls(seconds: float) -> dict:
     """
     Gaps > 1 ms between consecutive clock readings of a busy loop, over ``seconds``.
@@ -179,12 +206,9 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
         probe: float = 5.0, model_flood_hz: float = 0.0, model_flood_bytes: int = 0,
         max_model_bytes: int = 0) -> dict:
     """Run the benchmark; return the figures (see the module docstring)."""
-    import rclpy
     from cvf_ros.data.bags import write_path_bag
     from cvf_ros.learning.field import ContractingVectorField
     from geometry_msgs.msg import TwistStamped
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile
     from scipy.spatial import cKDTree
     from std_srvs.srv import Trigger
@@ -227,11 +251,7 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
             + (['-p', f'niceness:={int(trainer_niceness)}'] if trainer_niceness >= 0 else []),
             env, logs['trainer'])
 
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('cvf_loop_benchmark', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    context, node, executor = client_node('cvf_loop_benchmark')
     received = []
 
     def on_command(msg):
@@ -290,14 +310,8 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
             with open(model_flood_out) as handle:
                 model_flood_figures = json.load(handle)
     finally:
-        for name in ('model_flood', 'flood', 'trainer', 'policy'):
-            if name in processes:
-                _stop(processes[name])
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        for log in logs.values():
-            log.close()
+        tear_down(processes, ('model_flood', 'flood', 'trainer', 'policy'),
+                  (context, node, executor), logs)
 
     data = np.array(received, dtype=float).reshape(-1, 4)
     data = data[np.argsort(data[:, 1], kind='stable')]

@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 
-from cvf_ros.nodes.loop_benchmark import _emit, _start, _stop, percentiles
+from cvf_ros.nodes.loop_benchmark import _emit, _start, client_node, percentiles, tear_down
 import numpy as np
 
 TOPIC = '/ee_pose'
@@ -55,10 +55,7 @@ def cvf_train_seconds(bag: str, topic: str, dims: str, out: str, repeats: int) -
 def run(bag: str = '', topic: str = TOPIC, dims: str = 'x,y,z', repeats: int = 3,
         rate_hz: float = 500.0, work_dir: str = '') -> dict:
     """Run the benchmark; return the figures (see the module docstring)."""
-    import rclpy
     from geometry_msgs.msg import TwistStamped
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile
     from std_srvs.srv import Trigger
 
@@ -83,11 +80,7 @@ def run(bag: str = '', topic: str = TOPIC, dims: str = 'x,y,z', repeats: int = 3
                            '-p', f'dims:={axes}', '-r', 'model:=benchmark_trained_model'],
                           env, logs['trainer']),
     }
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('cvf_retrain_benchmark', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    context, node, executor = client_node('cvf_retrain_benchmark')
     stamps = []
     node.create_subscription(
         TwistStamped, 'cmd_vel', lambda msg: stamps.append(
@@ -118,13 +111,7 @@ def run(bag: str = '', topic: str = TOPIC, dims: str = 'x,y,z', repeats: int = 3
                 raise RuntimeError(f'~/retrain failed: {result.message}')
             windows.append((first, len(stamps)))
     finally:
-        for name in ('trainer', 'policy', 'sim'):
-            _stop(processes[name])
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        for log in logs.values():
-            log.close()
+        tear_down(processes, ('trainer', 'policy', 'sim'), (context, node, executor), logs)
     return _figures(baseline, answers, windows, np.array(stamps, dtype=float), rate_hz, work)
 
 
