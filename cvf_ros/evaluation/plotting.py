@@ -48,8 +48,6 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
-    from cvf_ros.evaluation.rollout import rollout
-
     from cvf_ros.learning.pose_space import PoseSpace
 
     if PoseSpace.from_annotations(field.annotations, field.n_dims_).has_orientation:
@@ -73,30 +71,9 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     curl_free = getattr(field, 'kernel_', '') == 'curl_free'
     n_panels = 3 if curl_free else 2
     fig, axes = plt.subplots(1, n_panels, figsize=(6 * n_panels, 5.2))
-    duration = float(np.mean([d.duration for d in demos]))
 
-    ax = axes[0]
-    speed = np.linalg.norm(V, axis=1).reshape(X.shape)
-    ax.streamplot(xs, ys, V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape), color=speed,
-                  cmap='Blues', density=1.3, linewidth=0.8, arrowsize=0.8)
-    for i, d in enumerate(demos):
-        ax.plot(d.positions[:, 0], d.positions[:, 1], 'k.', ms=1.5,
-                label='demonstrations' if i == 0 else None)
-    g0 = np.linspace(points.min(axis=0)[0], points.max(axis=0)[0], grid_size)
-    g1 = np.linspace(points.min(axis=0)[1], points.max(axis=0)[1], grid_size)
-    for k, start in enumerate(np.array(np.meshgrid(g0, g1)).reshape(2, -1).T):
-        r = rollout(field, start, 30 * duration, goal=field.goal_,
-                    goal_radius=1e-3 * float(np.linalg.norm(hi - lo)))
-        ax.plot(r.positions[:, 0], r.positions[:, 1], '-', color='tab:green', lw=1.2,
-                label='rollouts from grid starts' if k == 0 else None)
-        ax.plot(*start, 's', color='tab:green', ms=4)
-    if extra_path is not None:
-        extra_path = np.asarray(extra_path)
-        ax.plot(extra_path[:, 0], extra_path[:, 1], '-', color='tab:orange', lw=2.5,
-                label='end effector')
-    ax.plot(*field.goal_, '*', color='tab:red', ms=14, label='goal')
-    ax.set_title('field, demonstrations and rollouts')
-    ax.legend(loc='best', fontsize=8)
+    _draw_rollouts(axes[0], field, demos, (xs, ys, X, V), points, (lo, hi), grid_size,
+                   extra_path)
 
     ax = axes[1]
     bound = max(abs(max_eig.min()), abs(max_eig.max()))
@@ -121,6 +98,35 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect('equal')
     return _save(fig, path, title, width=160, dpi=110)
+
+
+def _draw_rollouts(ax, field, demos, grid, points, box, grid_size, extra_path) -> None:
+    """Streamlines of ``field``, the demonstrations, rollouts from a grid, the extra path."""
+    from cvf_ros.evaluation.rollout import rollout
+    xs, ys, X, V = grid
+    lo, hi = box
+    duration = float(np.mean([d.duration for d in demos]))
+    speed = np.linalg.norm(V, axis=1).reshape(X.shape)
+    ax.streamplot(xs, ys, V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape), color=speed,
+                  cmap='Blues', density=1.3, linewidth=0.8, arrowsize=0.8)
+    for i, d in enumerate(demos):
+        ax.plot(d.positions[:, 0], d.positions[:, 1], 'k.', ms=1.5,
+                label='demonstrations' if i == 0 else None)
+    g0 = np.linspace(points.min(axis=0)[0], points.max(axis=0)[0], grid_size)
+    g1 = np.linspace(points.min(axis=0)[1], points.max(axis=0)[1], grid_size)
+    for k, start in enumerate(np.array(np.meshgrid(g0, g1)).reshape(2, -1).T):
+        r = rollout(field, start, 30 * duration, goal=field.goal_,
+                    goal_radius=1e-3 * float(np.linalg.norm(hi - lo)))
+        ax.plot(r.positions[:, 0], r.positions[:, 1], '-', color='tab:green', lw=1.2,
+                label='rollouts from grid starts' if k == 0 else None)
+        ax.plot(*start, 's', color='tab:green', ms=4)
+    if extra_path is not None:
+        extra_path = np.asarray(extra_path)
+        ax.plot(extra_path[:, 0], extra_path[:, 1], '-', color='tab:orange', lw=2.5,
+                label='end effector')
+    ax.plot(*field.goal_, '*', color='tab:red', ms=14, label='goal')
+    ax.set_title('field, demonstrations and rollouts')
+    ax.legend(loc='best', fontsize=8)
 
 
 def _draw_region(ax, field) -> None:
