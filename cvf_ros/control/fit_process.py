@@ -3,9 +3,10 @@ Fits in a process of their own, for a node that must keep answering while one ru
 
 A fit is mostly Python between numpy calls; in a node's process it shares the interpreter lock
 with the executor's threads. Niced (as the trainer is, so that a control loop on the same
-machine keeps its rate), every hand-over of the lock to a callback of a 200 Hz pose stream waits
-for that thread to be scheduled: a 3-D retrain that takes 3 s alone took 7-33 s. In its own
-process the fit has the lock to itself, and the node's threads only forward messages.
+machine keeps its rate), every hand-over of the lock to a callback of a pose stream waits
+for that thread to be scheduled, and the fit takes several times as long as alone
+(docs/speed.md). In its own process the fit has the lock to itself, and the node's threads
+only forward messages.
 
 :class:`FitServer` keeps one such process (started on first use, from a fork server, so that it
 has no thread of the node) and sends it one fit at a time over a pipe: the estimator's settings,

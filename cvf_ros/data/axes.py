@@ -12,23 +12,19 @@ AXES = ('x', 'y', 'z')
 
 def check_dims(dims) -> Tuple[int, ...]:
     """
-    Validate axis names and return their indices into ``(x, y, z)``.
+    Validate position-only axis names and return their indices into ``(x, y, z)``.
 
     :param dims: non-empty sequence of distinct names from ``('x', 'y', 'z')``, or a
         comma-separated string such as ``'x,y'``.
     :returns: tuple of ints, e.g. ``('x', 'z') -> (0, 2)``.
+    :raises ValueError: invalid names (as ``pose_space.split_dims``) or orientation axes,
+        which code handling positions only cannot take.
     """
-    if isinstance(dims, str):
-        dims = [d.strip() for d in dims.split(',') if d.strip()]
-    dims = [str(d) for d in dims]
-    if not dims:
-        raise ValueError('dims is empty: name at least one axis out of x, y, z')
-    bad = [d for d in dims if d not in AXES]
-    if bad:
-        raise ValueError(f'dims {dims}: unknown axis {bad[0]!r}, expected names out of x, y, z')
-    if len(set(dims)) != len(dims):
-        raise ValueError(f'dims {dims}: an axis is named twice')
-    return tuple(AXES.index(d) for d in dims)
+    from cvf_ros.learning.pose_space import split_dims
+    index, orientation = split_dims(dims)
+    if orientation:
+        raise ValueError(f'dims {dims}: only position axes (x, y, z) are taken here')
+    return index
 
 
 def dims_rejection(value: Sequence[str], _pending=None):

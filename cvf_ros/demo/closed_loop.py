@@ -81,8 +81,8 @@ def pose_scenario() -> Scenario:
     """
     Return the 6-D pick-to-place (lift, seed 0): four demonstrations and the held-out one.
 
-    Its motion accelerates at about 1.5 m/s^2, more than the policy's default limit: the
-    policy runs with 2 m/s^2 so that it follows the motion instead of lagging it.
+    Its motion accelerates faster than the policy's default limit allows (docs/orientation.md):
+    the policy runs with 2 m/s^2 so that it follows the motion instead of lagging it.
     """
     from cvf_ros.evaluation.pick_place_pose import make_pose_variant
     train, held_out = make_pose_variant('lift', 0)

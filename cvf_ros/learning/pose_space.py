@@ -43,6 +43,13 @@ ANGLE_FLOOR = 0.1
 MAX_DEMONSTRATED_ANGLE = 0.9 * math.pi
 
 
+def dim_names(dims) -> tuple:
+    """Return ``dims`` (a sequence, or a comma-separated string) as a tuple of names."""
+    if isinstance(dims, str):
+        dims = [d.strip() for d in dims.split(',') if d.strip()]
+    return tuple(str(d) for d in dims)
+
+
 def split_dims(dims) -> Tuple[Tuple[int, ...], bool]:
     """
     Validate axis names; return the position axes' indices into (x, y, z) and the orientation.
@@ -53,9 +60,7 @@ def split_dims(dims) -> Tuple[Tuple[int, ...], bool]:
         ((0, 1, 2), True)``.
     :raises ValueError: the reason the names are not valid.
     """
-    if isinstance(dims, str):
-        dims = [d.strip() for d in dims.split(',') if d.strip()]
-    dims = [str(d) for d in dims]
+    dims = list(dim_names(dims))
     if not dims:
         raise ValueError('dims is empty: name at least one axis out of x, y, z')
     bad = [d for d in dims if d not in POSITION_AXES + ORIENTATION_AXES]
@@ -131,9 +136,7 @@ class PoseSpace:
         :raises ValueError: a demonstration without orientations, or one that turns more than
             :data:`MAX_DEMONSTRATED_ANGLE` from the goal orientation.
         """
-        if isinstance(dims, str):
-            dims = [d.strip() for d in dims.split(',') if d.strip()]
-        dims = tuple(dims)
+        dims = dim_names(dims)
         if not split_dims(dims)[1]:
             return cls(dims)
         missing = [d.name or str(i) for i, d in enumerate(demos) if d.orientations is None]

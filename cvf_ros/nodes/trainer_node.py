@@ -269,9 +269,9 @@ class TrainerNode(Node):
         Subscribe to ``pose`` on a node and an events executor of their own, in a thread.
 
         The services need a MultiThreadedExecutor (a retrain blocks its callback), and
-        rclpy's spends a whole core on a pose stream of a few hundred Hz; poses arrive
-        whether a recording runs or not. The helper node subscribes to the name ``pose``
-        resolves to on this node, so this node's remappings apply.
+        rclpy's spends much of a CPU on a pose stream of a few hundred Hz (docs/speed.md);
+        poses arrive whether a recording runs or not. The helper node subscribes to the name
+        ``pose`` resolves to on this node, so this node's remappings apply.
         """
         self._pose_node = rclpy.create_node(f'{self.get_name()}_pose',
                                             namespace=self.get_namespace(),
