@@ -148,7 +148,7 @@ class PolicyController:
     def _state(self, model, x: np.ndarray, orientation) -> Optional[np.ndarray]:
         if orientation is None:
             return None
-        return model.space.states(x, orientation)
+        return model.space.state(x, orientation)
 
     def _at_goal(self, x: np.ndarray, state: np.ndarray, model, limits: Limits) -> bool:
         if self._turn is None:

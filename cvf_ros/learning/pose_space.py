@@ -186,6 +186,30 @@ class PoseSpace:
         r = rotations.log(rotations.multiply(orientations, self._goal_inverse))
         return np.concatenate([positions, self.orientation_scale * r], axis=-1)
 
+    def state(self, position: np.ndarray, q) -> np.ndarray:
+        """
+        Return :meth:`states` of one pose, (k,) position and (4,) quaternion, as (n,).
+
+        Plain floats and ``math`` for the control loop's tick: numpy's per-call overhead on
+        4-vectors is most of the cost otherwise.
+        """
+        gx, gy, gz, gw = self._goal_inverse
+        x, y, z, w = (float(v) for v in q)
+        rx = w * gx + x * gw + y * gz - z * gy      # q * q_goal^-1, as rotations.multiply
+        ry = w * gy - x * gz + y * gw + z * gx
+        rz = w * gz + x * gy - y * gx + z * gw
+        rw = w * gw - x * gx - y * gy - z * gz
+        if rw < 0.0:
+            rx, ry, rz, rw = -rx, -ry, -rz, -rw
+        norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+        factor = (2.0 * math.atan2(norm, rw) / norm if norm > rotations.SMALL_ANGLE
+                  else 2.0 / rw)
+        factor *= self.orientation_scale
+        out = np.empty(self.n_dims)
+        out[:self.n_position] = position
+        out[self.n_position:] = (rx * factor, ry * factor, rz * factor)
+        return out
+
     def rotation_vectors(self, states) -> np.ndarray:
         """Return the rotation vectors (..., 3), rad, of states (..., n) from the goal."""
         return np.asarray(states, dtype=float)[..., self.n_position:] / self.orientation_scale
@@ -205,10 +229,22 @@ class PoseSpace:
         velocity = np.asarray(velocity, dtype=float)
         if not self.has_orientation:
             return velocity
-        k = self.n_position
-        r = self.rotation_vectors(state)
-        omega = rotations.left_jacobian(r) @ (velocity[k:] / self.orientation_scale)
-        return np.concatenate([velocity[:k], omega])
+        # Plain floats for the tick, as rotations.left_jacobian(r) @ dr/dt.
+        k, scale = self.n_position, self.orientation_scale
+        x, y, z = (float(v) / scale for v in state[k:])
+        u, v, w = (float(c) / scale for c in velocity[k:])
+        angle = math.sqrt(x * x + y * y + z * z)
+        if angle < 1e-4:
+            a, b = 0.5 - angle * angle / 24.0, 1.0 / 6.0 - angle * angle / 120.0
+        else:
+            a = (1.0 - math.cos(angle)) / angle ** 2
+            b = (angle - math.sin(angle)) / angle ** 3
+        cx, cy, cz = y * w - z * v, z * u - x * w, x * v - y * u     # r x rate
+        dx, dy, dz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx  # r x (r x rate)
+        out = np.empty(velocity.shape[0])
+        out[:k] = velocity[:k]
+        out[k:] = (u + a * cx + b * dx, v + a * cy + b * dy, w + a * cz + b * dz)
+        return out
 
     def angular_velocities(self, states, velocities) -> np.ndarray:
         """Return world-frame angular velocities (T, 3), rad/s, of state velocities (T, n)."""

@@ -174,3 +174,17 @@ def test_models_without_orientation_keep_their_meaning():
     assert np.array_equal(identity.command(x, x), x)
     with pytest.raises(ValueError, match='orientation goal'):
         PoseSpace.from_annotations({'dims': ['x', 'rx', 'ry', 'rz']}, 4)
+
+
+def test_the_ticks_scalar_forms_equal_the_vectorised_ones():
+    demos, _ = turning_demos(np.random.default_rng(6))
+    space = PoseSpace.from_demonstrations('x,y,z,rx,ry,rz', demos)
+    rng = np.random.default_rng(7)
+    for q in list(random_quaternions(rng, 200)) + [space.goal_orientation,
+                                                   -space.goal_orientation]:
+        p = rng.standard_normal(3)
+        np.testing.assert_allclose(space.state(p, q), space.states(p, q), atol=1e-12)
+        state, velocity = space.states(p, q), rng.standard_normal(6)
+        expected = np.concatenate([velocity[:3], rotations.left_jacobian(
+            space.rotation_vectors(state)) @ (velocity[3:] / space.orientation_scale)])
+        np.testing.assert_allclose(space.command(state, velocity), expected, atol=1e-12)
