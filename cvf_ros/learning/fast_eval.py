@@ -111,7 +111,8 @@ class FieldEvaluator:
             width = np.sqrt(2.0) * profile.bandwidth * field.length_scale_
             self._speed = (np.ascontiguousarray((profile.centres * field.length_scale_
                                                  + field.goal_) / width),
-                           1.0 / width, profile.ratios.copy(), profile.prior_weight)
+                           1.0 / width, profile.values.copy(), profile.prior_weight)
+            self._slowness = profile.slowness
             # One state's buffers: the control loop's tick allocates nothing for s(x).
             self._speed_state = np.empty(self.n_dims)
             self._speed_diff = np.empty_like(self._speed[0])
@@ -140,7 +141,7 @@ class FieldEvaluator:
 
     def _speed_ratio_one(self, x: np.ndarray) -> float:
         """s(x) for one user-unit state (n,), into the preallocated buffers."""
-        centres, inverse_width, ratios, prior = self._speed
+        centres, inverse_width, values, prior = self._speed
         state, diff, w = self._speed_state, self._speed_diff, self._speed_weights
         np.multiply(x, inverse_width, out=state)
         np.subtract(centres, state, out=diff)
@@ -148,14 +149,16 @@ class FieldEvaluator:
         np.sum(diff, axis=1, out=w)
         np.negative(w, out=w)
         np.exp(w, out=w)
-        return float((w @ ratios + prior) / (w.sum() + prior))
+        mean = float((w @ values + prior) / (w.sum() + prior))
+        return 1.0 / mean if self._slowness else mean
 
     def _speed_ratio(self, x: np.ndarray) -> np.ndarray:
         """s(x) (N,) for user-unit states (N, n), as ``SpeedProfile.__call__``."""
-        centres, inverse_width, ratios, prior = self._speed
+        centres, inverse_width, values, prior = self._speed
         diff = (x * inverse_width)[:, None, :] - centres[None, :, :]
         w = np.exp(-np.einsum('nmk,nmk->nm', diff, diff))
-        return (w @ ratios + prior) / (w.sum(axis=1) + prior)
+        mean = (w @ values + prior) / (w.sum(axis=1) + prior)
+        return 1.0 / mean if self._slowness else mean
 
     def batch(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
         """Return f(x) for states x (N, n) float64, C-contiguous, unchecked; out (N, n)."""

@@ -51,6 +51,7 @@ OPTIONAL_ARRAYS = {
     'speed_centres': 2,        # (M, n) speed profile samples, relative to the goal, normalised
     'speed_ratios': 1,         # (M,) demonstrated / path-field speed there (without: s = 1)
     'speed_bandwidth': 1,      # (1,) the profile's kernel width, normalised
+    'speed_slowness': 1,       # (1,) int: 1 = s averages slowness (1 / ratio); without: ratios
 }
 
 

@@ -13,6 +13,10 @@ grids are the same for every shape and unit:
    (every contraction point, the estimator's solver and tolerance) and integrated from every
    demonstration's start; per kernel, the bandwidth whose rollouts stay closest to the
    demonstrations (the paper's TrajectoryError, normalised units) is that kernel's candidate.
+   Each demonstration's score adds the rollouts from starts displaced across its initial
+   direction (``perturbed_errors``: distance to its path, and to the goal at the end): the
+   demonstrated starts alone say nothing of how the field behaves off the demonstrations,
+   and a robot seldom starts exactly where it was shown.
    A cheaper screen (100 points, tolerance 1e-3) was used before: its ranking differed from the
    full fits' (LASA GShape, seed 4: best screen, 12.9 mm full training error, 11.2 mm test).
 3. Kernel: the candidate with the lower rollout error, unless the two differ by no more than
@@ -52,6 +56,11 @@ STAGE1_STRIDE = 2          # every second sample: the folds' ranking, not their 
 # starting it before its own imports (``workers.start_workers``).
 PARALLEL_MIN_DIMS = 2
 MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
+# Stage 2 also rolls out from starts displaced across each demonstration's initial direction
+# by these distances (normalised length), scored by their distance to the demonstrated path.
+PERTURBATIONS = (0.15,)
+PERTURBED_HORIZON = 2.0    # the displaced rollouts run for this many demonstration durations
+PERTURBED_STEPS = 200      # fixed RK4 steps over that horizon, all displaced starts at once
 
 
 def normalised_field(fit: dict, kernel: str, speed=None):
@@ -150,7 +159,9 @@ def rollout_errors(fit: dict, kernel: str, scored, speed=None) -> np.ndarray:
     """
     Stage 2's scores of one fit: (n_demos,) rollout errors on ``scored``; inf if failed.
 
-    ``speed``: the SpeedProfile the field will be served with (``normalised_field``).
+    Per demonstration, the mean distance of the rollout from its start to it at equal times
+    (``rollout_error``), plus ``perturbed_errors`` from the displaced starts. ``speed``: the
+    SpeedProfile the field will be served with (``normalised_field``).
     """
     if not is_solved(fit['result'].status):
         return np.full(scored.n_demos, np.inf)
@@ -158,7 +169,86 @@ def rollout_errors(fit: dict, kernel: str, scored, speed=None) -> np.ndarray:
     errors = np.array([rollout_error(field, scored.positions[piece.start],
                                      scored.positions[piece], times)
                        for piece, times in zip(scored.demo_slices, scored.times)])
+    errors = errors + perturbed_errors(fit, kernel, scored)
     return np.where(np.isfinite(errors), errors, np.inf)
+
+
+def perturbed_starts(scored, distances=PERTURBATIONS) -> tuple:
+    """
+    Return starts displaced across each demonstration's first direction: (K, n), (K,) owner.
+
+    Per demonstration and distance, both ways along each of up to two directions normal to the
+    heading from its start to its first sample 2% of its extent away (one direction in 2-D):
+    deterministic, no random draw.
+    """
+    starts, owner = [], []
+    n = scored.positions.shape[1]
+    for k, piece in enumerate(scored.demo_slices):
+        positions = scored.positions[piece]
+        steps = np.linalg.norm(positions - positions[0], axis=1)
+        moved = np.flatnonzero(steps > 0.02 * max(float(steps.max()), 1e-300))
+        if len(moved) == 0 or n < 2:
+            continue
+        heading = (positions[moved[0]] - positions[0]) / steps[moved[0]]
+        basis = np.linalg.qr(np.column_stack([heading, np.eye(n)]))[0][:, 1:min(n, 3)]
+        for distance in distances:
+            for normal in basis.T:
+                for sign in (1.0, -1.0):
+                    starts.append(positions[0] + sign * distance * normal)
+                    owner.append(k)
+    return np.array(starts).reshape(-1, n), np.array(owner, dtype=int)
+
+
+def perturbed_errors(fit: dict, kernel: str, scored) -> np.ndarray:
+    """
+    (n_demos,) mean over each demonstration's displaced starts of the rollout's distance to it.
+
+    A rollout of the path field ``g`` (the served field has the same orbits) from each start of
+    ``perturbed_starts`` for ``PERTURBED_HORIZON`` durations, by fixed-step RK4 on all starts
+    at once; its score is the mean distance of its states to the nearest demonstrated sample
+    plus its final distance to the goal (a rollout that stalls on the path still loses). A
+    field that generalises badly off the demonstrations loses here even when the rollouts from
+    the demonstrated starts follow them. Zero where a demonstration has no displaced start.
+    """
+    starts, owner = perturbed_starts(scored)
+    scores = np.zeros(scored.n_demos)
+    if len(starts) == 0:
+        return scores
+    fmap = RandomFeatureMap(kernel, fit['omega'], fit['phase'])
+    out, omega, phase = fmap.output_weights(fit['theta']), fit['omega'], fit['phase']
+    pull = fit.get('pull', 0.0)
+    act = np.sin if kernel == 'curl_free' else np.cos
+
+    def g(x):
+        return act(x @ omega.T + phase) @ out - pull * x
+
+    horizon = PERTURBED_HORIZON * max(float(times[-1]) for times in scored.times)
+    h = horizon / PERTURBED_STEPS
+    x = starts.copy()
+    path = [x]
+    with np.errstate(over='ignore', invalid='ignore'):
+        for _ in range(PERTURBED_STEPS):
+            k1 = g(x)
+            k2 = g(x + 0.5 * h * k1)
+            k3 = g(x + 0.5 * h * k2)
+            k4 = g(x + h * k3)
+            x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            path.append(x)
+    path = np.stack(path, axis=1)                                        # (K, S + 1, n)
+    for k, piece in enumerate(scored.demo_slices):
+        mine = owner == k
+        if not np.any(mine):
+            continue
+        demo = scored.positions[piece]
+        states = path[mine].reshape(-1, path.shape[2])
+        if not np.all(np.isfinite(states)):
+            scores[k] = np.inf
+            continue
+        nearest = np.sqrt(np.min(np.sum((states[:, None, :] - demo[None, ::2, :]) ** 2,
+                                        axis=2), axis=1))
+        final = np.linalg.norm(path[mine, -1], axis=1)
+        scores[k] = float(np.mean(nearest) + np.mean(final))
+    return scores
 
 
 def choose_kernel(best: dict) -> tuple:

@@ -12,7 +12,11 @@ constraint. Instead:
    can follow them without violating its contraction constraints.
 2. ``SpeedProfile`` is the ratio of demonstrated to retimed speed, ``s(x)`` in
    ``[MIN_RATIO, 1]``, a kernel-weighted average of the ratios at the demonstration samples
-   that falls back to 1 (the path field's own speed) away from them.
+   that falls back to 1 (the path field's own speed) away from them. It averages slowness
+   (``1 / s``, time per length), not speed: the time to cross a stretch of path is the integral
+   of the slowness along it, so smoothing slowness keeps the demonstrated duration, where
+   smoothing speed lets the slow start and the slow corners of a motion be crossed too fast
+   (a field that leaves its start early is ahead of the demonstration for the whole motion).
 
 Multiplying a field by a positive scalar function keeps its orbits: ``f`` and ``g`` have the same
 paths, equilibria, basins and certified region (a state moves along the same curve, at another
@@ -30,7 +34,7 @@ from cvf_ros.learning.demonstrations import Demonstration
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-MIN_RATIO = 0.2        # s(x) >= this: the robot leaves its start at a fifth of the path speed
+MIN_RATIO = 0.1        # s(x) >= this: the robot leaves its start at a tenth of the path speed
 THINNING = 0.005       # kept samples are this fraction of the path length apart (noise, pauses)
 BANDWIDTH = 0.08       # s(x)'s kernel width, normalised length
 PRIOR_DISTANCE = 3.0   # kernel widths from every sample beyond which s falls back to 1
@@ -121,20 +125,25 @@ class SpeedProfile:
     """
     ``s(x)``: a kernel-weighted average of speed ratios, 1 far from every sample.
 
-    ``s(x) = (sum_i w_i(x) r_i + w_0) / (sum_i w_i(x) + w_0)``, ``w_i = exp(-|x - c_i|^2 / 2h^2)``,
-    ``w_0 = exp(-PRIOR_DISTANCE^2 / 2)``: smooth, and within ``[min r_i, 1]`` everywhere.
+    With ``w_i = exp(-|x - c_i|^2 / 2h^2)`` and ``w_0 = exp(-PRIOR_DISTANCE^2 / 2)``, the
+    weighted mean of the values ``u_i`` is ``a(x) = (sum_i w_i(x) u_i + w_0) / (sum_i w_i(x) +
+    w_0)``; ``s = 1 / a`` with ``u_i = 1 / r_i`` (``slowness``, the default: the harmonic mean of
+    the ratios) or ``s = a`` with ``u_i = r_i`` (the arithmetic mean, of model files written
+    before the slowness was averaged). Either is smooth and within ``[min r_i, 1]`` everywhere.
 
     Attributes
     ----------
         centres: (M, n) sample positions, normalised.
         ratios: (M,) demonstrated / path-field speed there, in [MIN_RATIO, 1].
         bandwidth: h, normalised length.
+        slowness: True to average ``1 / r_i`` (see above).
 
     """
 
     centres: np.ndarray
     ratios: np.ndarray
     bandwidth: float
+    slowness: bool = True
 
     @classmethod
     def identity(cls, n: int) -> 'SpeedProfile':
@@ -160,6 +169,11 @@ class SpeedProfile:
                    float(bandwidth))
 
     @property
+    def values(self) -> np.ndarray:
+        """Return the averaged values u_i: (M,), 1 / ratios (slowness) or the ratios."""
+        return 1.0 / self.ratios if self.slowness else self.ratios
+
+    @property
     def is_identity(self) -> bool:
         return len(self.ratios) == 0
 
@@ -180,7 +194,8 @@ class SpeedProfile:
             return np.ones(len(x))
         _, w = self._weights(x)
         prior = self.prior_weight
-        return (w @ self.ratios + prior) / (w.sum(axis=1) + prior)
+        mean = (w @ self.values + prior) / (w.sum(axis=1) + prior)
+        return 1.0 / mean if self.slowness else mean
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
         """Return ds/dx at normalised states (N, n): (N, n), per normalised length."""
@@ -189,29 +204,40 @@ class SpeedProfile:
             return np.zeros_like(x)
         diff, w = self._weights(x)
         prior = self.prior_weight
-        num = w @ self.ratios + prior
+        values = self.values
+        num = w @ values + prior
         den = w.sum(axis=1) + prior
         dw = -w[:, :, None] * diff / self.bandwidth ** 2                # (N, M, n)
-        dnum = np.einsum('nmk,m->nk', dw, self.ratios)
+        dnum = np.einsum('nmk,m->nk', dw, values)
         dden = dw.sum(axis=1)
-        return (dnum * den[:, None] - num[:, None] * dden) / den[:, None] ** 2
+        dmean = (dnum * den[:, None] - num[:, None] * dden) / den[:, None] ** 2
+        # d(1/a) = -da / a^2, and 1 / a^2 = (den / num)^2.
+        return -dmean * (den / num)[:, None] ** 2 if self.slowness else dmean
 
     def to_arrays(self) -> dict:
         """Return the arrays for the model file."""
         return {'speed_centres': self.centres, 'speed_ratios': self.ratios,
-                'speed_bandwidth': np.array([self.bandwidth])}
+                'speed_bandwidth': np.array([self.bandwidth]),
+                'speed_slowness': np.array([1 if self.slowness else 0], dtype=np.int64)}
 
     @classmethod
     def from_arrays(cls, arrays: dict, n: int) -> 'SpeedProfile':
-        """Rebuild from ``to_arrays``; a model file without them has s = 1. ValueError if bad."""
+        """
+        Rebuild from ``to_arrays``. ValueError if inconsistent.
+
+        A model file without the arrays has s = 1; one without ``speed_slowness`` (written
+        before the slowness was averaged) keeps the arithmetic mean it was fitted with.
+        """
         if 'speed_ratios' not in arrays:
             return cls.identity(n)
         centres = np.asarray(arrays['speed_centres'], dtype=float)
         ratios = np.asarray(arrays['speed_ratios'], dtype=float)
         bandwidth = np.asarray(arrays['speed_bandwidth'], dtype=float).reshape(-1)
+        slowness = np.asarray(arrays.get('speed_slowness', [0])).reshape(-1)
         if (centres.ndim != 2 or centres.shape[1] != n or ratios.shape != (len(centres),)
                 or bandwidth.shape != (1,) or not np.all(np.isfinite(centres))
                 or not np.all((ratios > 0) & (ratios <= 1.0))
-                or not (np.isfinite(bandwidth[0]) and bandwidth[0] > 0)):
+                or not (np.isfinite(bandwidth[0]) and bandwidth[0] > 0)
+                or slowness.shape != (1,) or slowness[0] not in (0, 1)):
             raise ValueError('speed profile arrays are inconsistent')
-        return cls(centres, ratios, float(bandwidth[0]))
+        return cls(centres, ratios, float(bandwidth[0]), bool(slowness[0]))

@@ -12,11 +12,10 @@ import pytest
 
 # The target: test trajectory error (demos 4-6) within 10% of the paper's better CVF.
 PAPER_BETTER_CVF_MM = {'Angle': 3.19, 'CShape': 8.13, 'GShape': 5.82, 'JShape_2': 4.89}
-# Missed since the speed along the path is learned (docs/learning.md): the field follows the
-# training demonstrations' timing, and on these two shapes the test demonstrations are 16%
-# and 15% slower (mean duration 4.20 s against 3.61, 6.37 against 5.56), which the
+# Missed (docs/learning.md): the field follows the training demonstrations' timing, and on
+# GShape the test demonstrations are 15% slower (mean duration 6.37 s against 5.56), which the
 # time-aligned error counts; the paths themselves are within 1.5 mm.
-TIMING_MISSES = {'CShape', 'GShape'}
+TIMING_MISSES = {'GShape'}
 
 
 def mean_test_error(field, demos):

@@ -73,6 +73,51 @@ def test_profile_is_bounded_smooth_and_one_far_away():
     np.testing.assert_allclose(profile.gradient(x), numeric, atol=1e-6)
 
 
+def crossing_time(profile: SpeedProfile, path: np.ndarray) -> float:
+    """Time to run along ``path`` (K, n) at speed s(x) times a unit path speed."""
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    middle = 0.5 * (path[1:] + path[:-1])
+    return float(np.sum(steps / profile(middle)))
+
+
+def test_averaging_slowness_keeps_the_demonstrated_crossing_time():
+    # A straight path at unit path-field speed whose demonstration crawls (ratio 0.1) over a
+    # stretch as short as the kernel is wide: the time it took is the integral of 1 / r.
+    line = np.linspace(0.0, 2.0, 201)
+    centres = np.stack([line, np.zeros_like(line)], axis=1)
+    ratios = np.where(np.abs(line - 1.0) < 0.04, 0.1, 1.0)
+    demonstrated = float(np.sum(np.diff(line) / (0.5 * (ratios[1:] + ratios[:-1]))))
+    path = np.stack([np.linspace(0.0, 2.0, 4001), np.zeros(4001)], axis=1)
+    slowness = crossing_time(SpeedProfile(centres, ratios, 0.08), path)
+    speed = crossing_time(SpeedProfile(centres, ratios, 0.08, slowness=False), path)
+    # Averaging the ratios spreads the crawl into its fast neighbours and crosses it in a
+    # fraction of the time; averaging slowness conserves it to the kernel's edge effects.
+    assert abs(slowness - demonstrated) < 0.05 * demonstrated
+    assert speed < demonstrated - 0.4
+
+
+def test_profile_files_keep_the_mean_they_were_fitted_with():
+    rng = np.random.default_rng(2)
+    centres = rng.normal(size=(30, 2))
+    ratios = rng.uniform(MIN_RATIO, 1.0, 30)
+    x = rng.normal(size=(40, 2))
+    for slowness in (True, False):
+        profile = SpeedProfile(centres, ratios, 0.3, slowness=slowness)
+        again = SpeedProfile.from_arrays(profile.to_arrays(), 2)
+        np.testing.assert_array_equal(again(x), profile(x))
+        eps = 1e-6
+        numeric = np.stack([(profile(x + eps * e) - profile(x - eps * e)) / (2 * eps)
+                            for e in np.eye(2)], axis=1)
+        np.testing.assert_allclose(profile.gradient(x), numeric, atol=1e-6)
+    # A file from before the slowness was averaged has no 'speed_slowness': the ratios' mean.
+    old = {k: v for k, v in SpeedProfile(centres, ratios, 0.3).to_arrays().items()
+           if k != 'speed_slowness'}
+    legacy = SpeedProfile.from_arrays(old, 2)
+    assert not legacy.slowness
+    np.testing.assert_array_equal(legacy(x), SpeedProfile(centres, ratios, 0.3, False)(x))
+    assert not np.allclose(legacy(x), SpeedProfile(centres, ratios, 0.3)(x))
+
+
 @pytest.mark.parametrize('arrays', [
     {'speed_centres': np.zeros((2, 3)), 'speed_ratios': np.ones(2),
      'speed_bandwidth': np.ones(1)},                       # wrong dimension
@@ -80,6 +125,8 @@ def test_profile_is_bounded_smooth_and_one_far_away():
      'speed_bandwidth': np.ones(1)},                       # ratio above 1
     {'speed_centres': np.zeros((2, 2)), 'speed_ratios': np.array([0.5, 0.5]),
      'speed_bandwidth': np.array([0.0])},                  # no width
+    {'speed_centres': np.zeros((2, 2)), 'speed_ratios': np.array([0.5, 0.5]),
+     'speed_bandwidth': np.ones(1), 'speed_slowness': np.array([2])},   # unknown mean
 ])
 def test_bad_profile_arrays_are_refused(arrays):
     with pytest.raises(ValueError, match='speed profile'):
