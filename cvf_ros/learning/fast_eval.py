@@ -104,19 +104,29 @@ class FieldEvaluator:
             self._batch_weights = self._weights.astype(self._dtype)
             self._batch_bias = self._bias.astype(self._dtype)
         self._batch_out = self._out.astype(self._dtype)
-        # The speed profile s(x) (f = s g), folded into user units: exp(-|x W_s - c_s|^2).
+        # The speed profile s(x) (f = s g), folded into user units: with z = x / width,
+        # w_i = exp(-|z - c_i|^2 - k ((z - c_i) . t_i)^2), k = (across / along)^2 - 1 (0 without
+        # tangents), as SpeedProfile's kernel.
         profile = getattr(field, 'speed_profile_', None)
         self._speed = None
         if profile is not None and not profile.is_identity:
-            width = np.sqrt(2.0) * profile.bandwidth * field.length_scale_
+            wide = profile.bandwidth if profile.tangents is None else profile.across
+            width = np.sqrt(2.0) * wide * field.length_scale_
+            tangents = (None if profile.tangents is None
+                        else np.ascontiguousarray(profile.tangents))
+            stretch = (0.0 if tangents is None
+                       else (profile.across / profile.bandwidth) ** 2 - 1.0)
             self._speed = (np.ascontiguousarray((profile.centres * field.length_scale_
                                                  + field.goal_) / width),
-                           1.0 / width, profile.values.copy(), profile.prior_weight)
+                           1.0 / width, profile.values.copy(), profile.prior_weight,
+                           tangents, stretch)
             self._slowness = profile.slowness
             # One state's buffers: the control loop's tick allocates nothing for s(x).
             self._speed_state = np.empty(self.n_dims)
             self._speed_diff = np.empty_like(self._speed[0])
+            self._speed_product = np.empty_like(self._speed[0])
             self._speed_weights = np.empty(len(profile.ratios))
+            self._speed_along = np.empty(len(profile.ratios))
 
     def one(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
         """
@@ -141,12 +151,20 @@ class FieldEvaluator:
 
     def _speed_ratio_one(self, x: np.ndarray) -> float:
         """s(x) for one user-unit state (n,), into the preallocated buffers."""
-        centres, inverse_width, values, prior = self._speed
+        centres, inverse_width, values, prior, tangents, stretch = self._speed
         state, diff, w = self._speed_state, self._speed_diff, self._speed_weights
         np.multiply(x, inverse_width, out=state)
         np.subtract(centres, state, out=diff)
+        if tangents is not None:
+            along = self._speed_along
+            np.multiply(diff, tangents, out=self._speed_product)
+            np.sum(self._speed_product, axis=1, out=along)
+            np.square(along, out=along)
+            along *= stretch
         np.square(diff, out=diff)
         np.sum(diff, axis=1, out=w)
+        if tangents is not None:
+            w += along
         np.negative(w, out=w)
         np.exp(w, out=w)
         mean = float((w @ values + prior) / (w.sum() + prior))
@@ -154,9 +172,12 @@ class FieldEvaluator:
 
     def _speed_ratio(self, x: np.ndarray) -> np.ndarray:
         """s(x) (N,) for user-unit states (N, n), as ``SpeedProfile.__call__``."""
-        centres, inverse_width, values, prior = self._speed
+        centres, inverse_width, values, prior, tangents, stretch = self._speed
         diff = (x * inverse_width)[:, None, :] - centres[None, :, :]
-        w = np.exp(-np.einsum('nmk,nmk->nm', diff, diff))
+        exponent = np.einsum('nmk,nmk->nm', diff, diff)
+        if tangents is not None:
+            exponent += stretch * np.einsum('nmk,mk->nm', diff, tangents) ** 2
+        w = np.exp(-exponent)
         mean = (w @ values + prior) / (w.sum(axis=1) + prior)
         return 1.0 / mean if self._slowness else mean
 

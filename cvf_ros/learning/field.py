@@ -27,7 +27,8 @@ from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, NormalisedData
 from cvf_ros.learning.selection import CandidateFit
-from cvf_ros.learning.speed_profile import retime, SpeedProfile, without_rest
+from cvf_ros.learning.speed_profile import (path_tangents, retime, SpeedProfile,
+                                            without_rest)
 import numpy as np
 
 SOLVERS = SOLVER_NAMES
@@ -346,13 +347,15 @@ class ContractingVectorField:
 
     def _retimed(self, demos, goal, length_scale: float, time_scale: float) -> tuple:
         """Return the demonstrations retimed (speed never increasing) and the profile s."""
-        retimed, centres, ratios = [], [], []
+        retimed, centres, ratios, tangents = [], [], [], []
         for demo in demos:
             new, points, ratio = retime(demo, float(self.tau) / time_scale)
             retimed.append(new)
             centres.append((points - goal) / length_scale)
             ratios.append(ratio)
-        profile = SpeedProfile.from_samples(np.vstack(centres), np.concatenate(ratios))
+            tangents.append(path_tangents(points))
+        profile = SpeedProfile.from_samples(np.vstack(centres), np.concatenate(ratios),
+                                            np.vstack(tangents))
         self._say(f'speed along the path learned apart: {len(profile.ratios)} samples kept, '
                   f'slowest ratio {np.min(np.concatenate(ratios)):.2f}')
         return retimed, profile

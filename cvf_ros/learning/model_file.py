@@ -52,6 +52,8 @@ OPTIONAL_ARRAYS = {
     'speed_ratios': 1,         # (M,) demonstrated / path-field speed there (without: s = 1)
     'speed_bandwidth': 1,      # (1,) the profile's kernel width, normalised
     'speed_slowness': 1,       # (1,) int: 1 = s averages slowness (1 / ratio); without: ratios
+    'speed_tangents': 2,       # (M, n) unit path tangents at the centres (without: isotropic)
+    'speed_across': 1,         # (1,) the kernel's width across the path, normalised
 }
 
 

@@ -29,6 +29,7 @@ Lengths here are normalised (``field.py``): ``(x - goal) / length_scale``.
 """
 
 from dataclasses import dataclass
+from typing import Optional
 
 from cvf_ros.learning.demonstrations import Demonstration
 import numpy as np
@@ -36,7 +37,8 @@ from scipy.interpolate import PchipInterpolator
 
 MIN_RATIO = 0.1        # s(x) >= this: the robot leaves its start at a tenth of the path speed
 THINNING = 0.005       # kept samples are this fraction of the path length apart (noise, pauses)
-BANDWIDTH = 0.08       # s(x)'s kernel width, normalised length
+BANDWIDTH = 0.08       # s(x)'s kernel width along the path, normalised length
+ACROSS = 0.2           # and across it: the speed varies with progress, hardly across the path
 PRIOR_DISTANCE = 3.0   # kernel widths from every sample beyond which s falls back to 1
 MAX_CENTRES = 600      # samples s(x) keeps (a stride over all of them)
 
@@ -120,23 +122,39 @@ def retime(demo: Demonstration, decay_rate: float) -> tuple:
     return Demonstration(retimed, even + demo.times[0], name=demo.name), points, ratios
 
 
+def path_tangents(points: np.ndarray) -> np.ndarray:
+    """Return unit tangents (K, n) of a sampled path (K, n), K >= 2 (central differences)."""
+    tangent = np.gradient(points, axis=0)
+    norm = np.linalg.norm(tangent, axis=1, keepdims=True)
+    # A repeated sample (zero difference) takes its neighbour's direction.
+    fallback = np.zeros_like(tangent)
+    fallback[:, 0] = 1.0
+    return np.where(norm > 1e-12, tangent / np.maximum(norm, 1e-300), fallback)
+
+
 @dataclass(frozen=True)
 class SpeedProfile:
     """
     ``s(x)``: a kernel-weighted average of speed ratios, 1 far from every sample.
 
-    With ``w_i = exp(-|x - c_i|^2 / 2h^2)`` and ``w_0 = exp(-PRIOR_DISTANCE^2 / 2)``, the
-    weighted mean of the values ``u_i`` is ``a(x) = (sum_i w_i(x) u_i + w_0) / (sum_i w_i(x) +
+    With ``w_i = exp(-a_i^2 / 2h^2 - (|d_i|^2 - a_i^2) / 2H^2)``, ``d_i = x - c_i``,
+    ``a_i = t_i . d_i`` its part along the path's unit tangent ``t_i`` at ``c_i`` (``H = h``:
+    ``w_i = exp(-|d_i|^2 / 2h^2)`` when there are no tangents, in older model files), and
+    ``w_0 = exp(-PRIOR_DISTANCE^2 / 2)``, the weighted mean of the values ``u_i`` is ``a(x) = (sum_i w_i(x) u_i + w_0) / (sum_i w_i(x) +
     w_0)``; ``s = 1 / a`` with ``u_i = 1 / r_i`` (``slowness``, the default: the harmonic mean of
     the ratios) or ``s = a`` with ``u_i = r_i`` (the arithmetic mean, of model files written
     before the slowness was averaged). Either is smooth and within ``[min r_i, 1]`` everywhere.
+    The kernel is wider across the path than along it, so a start beside the demonstrated ones
+    also leaves slowly, while the speed still changes with progress along the path.
 
     Attributes
     ----------
         centres: (M, n) sample positions, normalised.
         ratios: (M,) demonstrated / path-field speed there, in [MIN_RATIO, 1].
-        bandwidth: h, normalised length.
+        bandwidth: h, along the path, normalised length.
         slowness: True to average ``1 / r_i`` (see above).
+        tangents: (M, n) unit tangents of the path at the centres, or None (isotropic).
+        across: H, across the path, normalised length (used with ``tangents``).
 
     """
 
@@ -144,6 +162,8 @@ class SpeedProfile:
     ratios: np.ndarray
     bandwidth: float
     slowness: bool = True
+    tangents: Optional[np.ndarray] = None
+    across: float = ACROSS
 
     @classmethod
     def identity(cls, n: int) -> 'SpeedProfile':
@@ -152,7 +172,8 @@ class SpeedProfile:
 
     @classmethod
     def from_samples(cls, centres: np.ndarray, ratios: np.ndarray,
-                     bandwidth: float = BANDWIDTH) -> 'SpeedProfile':
+                     tangents: Optional[np.ndarray] = None, bandwidth: float = BANDWIDTH,
+                     across: float = ACROSS) -> 'SpeedProfile':
         """Keep at most MAX_CENTRES samples (an even stride), dropping those at ratio 1."""
         slow = ratios < 1.0 - 1e-9
         # A ratio-1 sample and the prior agree; keeping a ring of them around the slow ones
@@ -161,12 +182,15 @@ class SpeedProfile:
         if np.any(slow):
             distance = np.min(np.linalg.norm(centres[:, None] - centres[None, slow], axis=2),
                               axis=1) if slow.sum() * len(ratios) < 4e6 else np.zeros(len(ratios))
-            near = distance < PRIOR_DISTANCE * bandwidth
+            near = distance < PRIOR_DISTANCE * (bandwidth if tangents is None
+                                                else max(bandwidth, across))
         keep = np.flatnonzero(slow | near)
         stride = max(1, int(np.ceil(len(keep) / MAX_CENTRES)))
         keep = keep[::stride]
         return cls(np.asarray(centres[keep], dtype=float), np.asarray(ratios[keep], dtype=float),
-                   float(bandwidth))
+                   float(bandwidth), True,
+                   None if tangents is None else np.asarray(tangents[keep], dtype=float),
+                   float(across))
 
     @property
     def values(self) -> np.ndarray:
@@ -183,16 +207,24 @@ class SpeedProfile:
         return float(np.exp(-0.5 * PRIOR_DISTANCE ** 2))
 
     def _weights(self, x: np.ndarray) -> tuple:
+        """Return ``(d (N, M, n), w (N, M), dw/dx (N, M, n))``."""
         diff = x[:, None, :] - self.centres[None, :, :]                 # (N, M, n)
-        w = np.exp(-0.5 * np.sum(diff * diff, axis=2) / self.bandwidth ** 2)
-        return diff, w
+        if self.tangents is None:
+            w = np.exp(-0.5 * np.sum(diff * diff, axis=2) / self.bandwidth ** 2)
+            return diff, w, -w[:, :, None] * diff / self.bandwidth ** 2
+        along = np.einsum('nmk,mk->nm', diff, self.tangents)             # (N, M)
+        excess = 1.0 / self.bandwidth ** 2 - 1.0 / self.across ** 2
+        w = np.exp(-0.5 * (np.sum(diff * diff, axis=2) / self.across ** 2 + excess * along ** 2))
+        dw = -w[:, :, None] * (diff / self.across ** 2
+                               + excess * along[:, :, None] * self.tangents[None, :, :])
+        return diff, w, dw
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Return s at normalised states (N, n): (N,)."""
         x = np.atleast_2d(x)
         if self.is_identity:
             return np.ones(len(x))
-        _, w = self._weights(x)
+        _, w, _ = self._weights(x)
         prior = self.prior_weight
         mean = (w @ self.values + prior) / (w.sum(axis=1) + prior)
         return 1.0 / mean if self.slowness else mean
@@ -202,12 +234,11 @@ class SpeedProfile:
         x = np.atleast_2d(x)
         if self.is_identity:
             return np.zeros_like(x)
-        diff, w = self._weights(x)
+        _, w, dw = self._weights(x)
         prior = self.prior_weight
         values = self.values
         num = w @ values + prior
         den = w.sum(axis=1) + prior
-        dw = -w[:, :, None] * diff / self.bandwidth ** 2                # (N, M, n)
         dnum = np.einsum('nmk,m->nk', dw, values)
         dden = dw.sum(axis=1)
         dmean = (dnum * den[:, None] - num[:, None] * dden) / den[:, None] ** 2
@@ -218,7 +249,9 @@ class SpeedProfile:
         """Return the arrays for the model file."""
         return {'speed_centres': self.centres, 'speed_ratios': self.ratios,
                 'speed_bandwidth': np.array([self.bandwidth]),
-                'speed_slowness': np.array([1 if self.slowness else 0], dtype=np.int64)}
+                'speed_slowness': np.array([1 if self.slowness else 0], dtype=np.int64),
+                **({} if self.tangents is None else {
+                    'speed_tangents': self.tangents, 'speed_across': np.array([self.across])})}
 
     @classmethod
     def from_arrays(cls, arrays: dict, n: int) -> 'SpeedProfile':
@@ -226,7 +259,8 @@ class SpeedProfile:
         Rebuild from ``to_arrays``. ValueError if inconsistent.
 
         A model file without the arrays has s = 1; one without ``speed_slowness`` (written
-        before the slowness was averaged) keeps the arithmetic mean it was fitted with.
+        before the slowness was averaged) keeps the arithmetic mean it was fitted with, one
+        without ``speed_tangents`` the isotropic kernel.
         """
         if 'speed_ratios' not in arrays:
             return cls.identity(n)
@@ -240,4 +274,13 @@ class SpeedProfile:
                 or not (np.isfinite(bandwidth[0]) and bandwidth[0] > 0)
                 or slowness.shape != (1,) or slowness[0] not in (0, 1)):
             raise ValueError('speed profile arrays are inconsistent')
-        return cls(centres, ratios, float(bandwidth[0]), bool(slowness[0]))
+        if 'speed_tangents' not in arrays:
+            return cls(centres, ratios, float(bandwidth[0]), bool(slowness[0]))
+        tangents = np.asarray(arrays['speed_tangents'], dtype=float)
+        across = np.asarray(arrays.get('speed_across', [np.nan]), dtype=float).reshape(-1)
+        if (tangents.shape != centres.shape or not np.all(np.isfinite(tangents))
+                or not np.allclose(np.linalg.norm(tangents, axis=1), 1.0, atol=1e-6)
+                or across.shape != (1,) or not (np.isfinite(across[0]) and across[0] > 0)):
+            raise ValueError('speed profile tangent arrays are inconsistent')
+        return cls(centres, ratios, float(bandwidth[0]), bool(slowness[0]), tangents,
+                   float(across[0]))

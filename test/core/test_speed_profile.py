@@ -3,9 +3,10 @@
 from conftest import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.evaluation.pick_place import make_variant, minimum_jerk
+from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.model_file import decode, encode
-from cvf_ros.learning.speed_profile import (MIN_RATIO, retime, SpeedProfile, thin,
-                                            without_rest)
+from cvf_ros.learning.speed_profile import (MIN_RATIO, path_tangents, retime, SpeedProfile,
+                                            thin, without_rest)
 import numpy as np
 import pytest
 
@@ -101,8 +102,10 @@ def test_profile_files_keep_the_mean_they_were_fitted_with():
     centres = rng.normal(size=(30, 2))
     ratios = rng.uniform(MIN_RATIO, 1.0, 30)
     x = rng.normal(size=(40, 2))
-    for slowness in (True, False):
-        profile = SpeedProfile(centres, ratios, 0.3, slowness=slowness)
+    tangents = path_tangents(centres)
+    for slowness, tangent in ((True, None), (False, None), (True, tangents)):
+        profile = SpeedProfile(centres, ratios, 0.3, slowness=slowness, tangents=tangent,
+                               across=0.7)
         again = SpeedProfile.from_arrays(profile.to_arrays(), 2)
         np.testing.assert_array_equal(again(x), profile(x))
         eps = 1e-6
@@ -118,6 +121,31 @@ def test_profile_files_keep_the_mean_they_were_fitted_with():
     assert not np.allclose(legacy(x), SpeedProfile(centres, ratios, 0.3)(x))
 
 
+def test_the_profile_varies_along_the_path_and_hardly_across_it():
+    # A slow start (ratio 0.1) on a straight path, then the path speed.
+    line = np.linspace(0.0, 1.0, 101)
+    centres = np.stack([line, np.zeros_like(line)], axis=1)
+    ratios = np.where(line < 0.1, 0.1, 1.0)
+    profile = SpeedProfile.from_samples(centres, ratios, path_tangents(centres))
+    start, beside, ahead = np.array([[0.0, 0.0], [0.0, 0.3], [0.3, 0.0]])
+    s = profile(np.array([start, beside, ahead]))
+    # A start 0.3 beside the demonstrated one leaves nearly as slowly; 0.3 along the path is past
+    # the slow part (the isotropic kernel, as wide as along the path, leaves it faster).
+    assert s[1] < 2.0 * s[0] and s[0] < 0.2
+    assert s[2] > 0.9
+    isotropic = SpeedProfile.from_samples(centres, ratios)
+    assert isotropic(beside[None])[0] > 1.5 * s[1]
+    # The fast evaluator's kernel is the same.
+    field = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-4, n_features=80,
+                                   n_contraction_points=60).fit(curved_demos())
+    assert field.speed_profile_.tangents is not None
+    x = np.random.default_rng(3).normal(scale=0.5, size=(25, 2))
+    fast = FieldEvaluator(field, threads=1)
+    np.testing.assert_allclose(fast(x), field(x), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast(x[0]), field(x[0]), rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize('arrays', [
     {'speed_centres': np.zeros((2, 3)), 'speed_ratios': np.ones(2),
      'speed_bandwidth': np.ones(1)},                       # wrong dimension
@@ -127,6 +155,12 @@ def test_profile_files_keep_the_mean_they_were_fitted_with():
      'speed_bandwidth': np.array([0.0])},                  # no width
     {'speed_centres': np.zeros((2, 2)), 'speed_ratios': np.array([0.5, 0.5]),
      'speed_bandwidth': np.ones(1), 'speed_slowness': np.array([2])},   # unknown mean
+    {'speed_centres': np.zeros((2, 2)), 'speed_ratios': np.array([0.5, 0.5]),
+     'speed_bandwidth': np.ones(1), 'speed_tangents': np.ones((2, 2)),
+     'speed_across': np.ones(1)},                          # tangents not unit
+    {'speed_centres': np.zeros((2, 2)), 'speed_ratios': np.array([0.5, 0.5]),
+     'speed_bandwidth': np.ones(1), 'speed_tangents': np.eye(2),
+     'speed_across': np.array([-1.0])},                    # no width across
 ])
 def test_bad_profile_arrays_are_refused(arrays):
     with pytest.raises(ValueError, match='speed profile'):
