@@ -142,8 +142,9 @@ class SpeedProfile:
     ``w_i = exp(-|d_i|^2 / 2h^2)`` when there are no tangents, in older model files), and
     ``w_0 = exp(-PRIOR_DISTANCE^2 / 2)``, the weighted mean of the values ``u_i`` is
     ``a(x) = (sum_i w_i(x) u_i + w_0) / (sum_i w_i(x) + w_0)``; ``s = 1 / a`` with
-    ``u_i = 1 / r_i`` (``slowness``, the default: the harmonic mean of the ratios) or ``s = a`` with ``u_i = r_i`` (the arithmetic mean, of model files written
-    before the slowness was averaged). Either is smooth and within ``[min r_i, 1]`` everywhere.
+    ``u_i = 1 / r_i`` (``slowness``, the default: the harmonic mean of the ratios) or
+    ``s = a`` with ``u_i = r_i`` (the arithmetic mean, of model files written before the
+    slowness was averaged). Either is smooth and within ``[min r_i, 1]`` everywhere.
     The kernel is wider across the path than along it, so a start beside the demonstrated ones
     also leaves slowly, while the speed still changes with progress along the path.
 
