@@ -47,6 +47,7 @@ from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequenc
 from cvf_ros.learning.workers import shutdown_workers, usable_cpus, worker_pool
 import numpy as np
 from scipy.integrate import solve_ivp
+from scipy.spatial import cKDTree
 
 BANDWIDTHS = (0.1, 0.15, 0.2, 0.3)
 REGULARIZATIONS = (1e-6, 1e-5, 1e-4, 1e-3)
@@ -60,7 +61,7 @@ MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
 # by these distances (normalised length), scored by their distance to the demonstrated path.
 PERTURBATIONS = (0.15,)
 PERTURBED_HORIZON = 2.0    # the displaced rollouts run for this many demonstration durations
-PERTURBED_STEPS = 200      # fixed RK4 steps over that horizon, all displaced starts at once
+PERTURBED_STEPS = 100      # fixed RK4 steps over that horizon, all displaced starts at once
 
 
 def normalised_field(fit: dict, kernel: str, speed=None):
@@ -76,7 +77,7 @@ def normalised_field(fit: dict, kernel: str, speed=None):
     act = np.sin if kernel == 'curl_free' else np.cos
     if speed is None or speed.is_identity:
         return lambda x: act(omega @ x + phase) @ out - pull * x
-    return lambda x: (act(omega @ x + phase) @ out - pull * x) * speed(x[None, :])[0]
+    return lambda x: (act(omega @ x + phase) @ out - pull * x) * speed.one(x)
 
 
 def rollout_error(field, start, positions, times) -> float:
@@ -239,13 +240,11 @@ def perturbed_errors(fit: dict, kernel: str, scored) -> np.ndarray:
         mine = owner == k
         if not np.any(mine):
             continue
-        demo = scored.positions[piece]
         states = path[mine].reshape(-1, path.shape[2])
         if not np.all(np.isfinite(states)):
             scores[k] = np.inf
             continue
-        nearest = np.sqrt(np.min(np.sum((states[:, None, :] - demo[None, ::2, :]) ** 2,
-                                        axis=2), axis=1))
+        nearest = cKDTree(scored.positions[piece]).query(states)[0]
         final = np.linalg.norm(path[mine, -1], axis=1)
         scores[k] = float(np.mean(nearest) + np.mean(final))
     return scores

@@ -29,6 +29,7 @@ Lengths here are normalised (``field.py``): ``(x - goal) / length_scale``.
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Optional
 
 from cvf_ros.learning.demonstrations import Demonstration
@@ -193,7 +194,7 @@ class SpeedProfile:
                    None if tangents is None else np.asarray(tangents[keep], dtype=float),
                    float(across))
 
-    @property
+    @cached_property
     def values(self) -> np.ndarray:
         """Return the averaged values u_i: (M,), 1 / ratios (slowness) or the ratios."""
         return 1.0 / self.ratios if self.slowness else self.ratios
@@ -207,27 +208,45 @@ class SpeedProfile:
         """Return w_0, the weight of s = 1 in the average."""
         return float(np.exp(-0.5 * PRIOR_DISTANCE ** 2))
 
-    def _weights(self, x: np.ndarray) -> tuple:
-        """Return ``(d (N, M, n), w (N, M), dw/dx (N, M, n))``."""
+    def _weights(self, x: np.ndarray, gradient: bool = False) -> tuple:
+        """Return ``(w (N, M), dw/dx (N, M, n) or None)``."""
         diff = x[:, None, :] - self.centres[None, :, :]                 # (N, M, n)
         if self.tangents is None:
-            w = np.exp(-0.5 * np.sum(diff * diff, axis=2) / self.bandwidth ** 2)
-            return diff, w, -w[:, :, None] * diff / self.bandwidth ** 2
+            w = np.exp(-0.5 * np.einsum('nmk,nmk->nm', diff, diff) / self.bandwidth ** 2)
+            return w, (-w[:, :, None] * diff / self.bandwidth ** 2) if gradient else None
         along = np.einsum('nmk,mk->nm', diff, self.tangents)             # (N, M)
         excess = 1.0 / self.bandwidth ** 2 - 1.0 / self.across ** 2
-        w = np.exp(-0.5 * (np.sum(diff * diff, axis=2) / self.across ** 2 + excess * along ** 2))
-        dw = -w[:, :, None] * (diff / self.across ** 2
-                               + excess * along[:, :, None] * self.tangents[None, :, :])
-        return diff, w, dw
+        w = np.exp(-0.5 * (np.einsum('nmk,nmk->nm', diff, diff) / self.across ** 2
+                           + excess * along ** 2))
+        if not gradient:
+            return w, None
+        return w, -w[:, :, None] * (diff / self.across ** 2
+                                    + excess * along[:, :, None] * self.tangents[None, :, :])
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Return s at normalised states (N, n): (N,)."""
         x = np.atleast_2d(x)
         if self.is_identity:
             return np.ones(len(x))
-        _, w, _ = self._weights(x)
+        w, _ = self._weights(x)
         prior = self.prior_weight
         mean = (w @ self.values + prior) / (w.sum(axis=1) + prior)
+        return 1.0 / mean if self.slowness else mean
+
+    def one(self, x: np.ndarray) -> float:
+        """Return s at one normalised state (n,), as ``__call__`` (a rollout's hot path)."""
+        if self.is_identity:
+            return 1.0
+        diff = self.centres - x                                          # (M, n)
+        if self.tangents is None:
+            w = np.exp((-0.5 / self.bandwidth ** 2) * np.einsum('mk,mk->m', diff, diff))
+        else:
+            along = np.einsum('mk,mk->m', diff, self.tangents)
+            excess = 1.0 / self.bandwidth ** 2 - 1.0 / self.across ** 2
+            w = np.exp((-0.5 / self.across ** 2) * np.einsum('mk,mk->m', diff, diff)
+                       - (0.5 * excess) * along * along)
+        prior = self.prior_weight
+        mean = float((w @ self.values + prior) / (w.sum() + prior))
         return 1.0 / mean if self.slowness else mean
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
@@ -235,7 +254,7 @@ class SpeedProfile:
         x = np.atleast_2d(x)
         if self.is_identity:
             return np.zeros_like(x)
-        _, w, dw = self._weights(x)
+        w, dw = self._weights(x, gradient=True)
         prior = self.prior_weight
         values = self.values
         num = w @ values + prior
