@@ -24,7 +24,7 @@ machines are noisy:
   in this process), the region's share of the fit, and the selection's time against its
   number of candidates; ``cvf train`` as a whole process on a bag of the 3-D motion and on
   LASA Angle, against ``--solver scs``;
-- the control loop: ``python -m cvf_ros.nodes.loop_benchmark`` in a subprocess (policy_node at
+- the control loop: ``python -m cvf_ros.evaluation.loop_benchmark`` in a subprocess (policy_node at
   1 kHz across processes over DDS, a retrain running, with its same-run busy-loop baseline of
   the machine's stalls); skipped with a message where rclpy is not installed. This module does
   not import rclpy.
@@ -625,7 +625,7 @@ def control_loop(progress=print, timeout: float = 300.0):
         env = dict(os.environ)
         env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         try:
-            done = subprocess.run([sys.executable, '-m', 'cvf_ros.nodes.loop_benchmark',
+            done = subprocess.run([sys.executable, '-m', 'cvf_ros.evaluation.loop_benchmark',
                                    '--json', out], capture_output=True, text=True,
                                   timeout=timeout, env=env)
         except subprocess.TimeoutExpired:

@@ -127,9 +127,8 @@ def event_executor_or_default(context=None):
     Return rclpy's EventsExecutor where this rclpy has it, else a SingleThreadedExecutor.
 
     The EventsExecutor waits and dispatches in C++, so a pose reaches its callback without a
-    pass of rclpy's Python wait-set loop holding the GIL the command thread needs. At 1 kHz
-    over DDS with a retrain in another process, pose-to-command p99 was 2.1-2.8 ms with it and
-    4.5-6.3 ms with the SingleThreadedExecutor (``loop_benchmark``, three 10 s runs each).
+    pass of rclpy's Python wait-set loop holding the GIL the command thread needs (measured by
+    ``cvf_ros.evaluation.loop_benchmark``, docs/speed.md).
     """
     try:
         from rclpy.experimental import EventsExecutor

@@ -1,7 +1,7 @@
 """
 Load test: policy_node at 1 kHz with a 10 kHz pose flood and retrains in another process.
 
-Runs the control-loop benchmark (``python -m cvf_ros.nodes.loop_benchmark --flood-hz 10000``,
+Runs the control-loop benchmark (``python -m cvf_ros.evaluation.loop_benchmark --flood-hz 10000``,
 ten times a 1 kHz robot's pose rate) for a few seconds and prints its figures. This machine has
 2 shared cores, so the asserts are only a generous floor (the figures themselves are the
 benchmark's output, not a timed assert).
@@ -20,7 +20,7 @@ DURATION_S = 6.0
 def test_policy_at_1_khz_under_pose_flood_and_retrain(bed, tmp_path):
     out = tmp_path / 'figures.json'
     bench = bed.start('loop_benchmark', argv=[
-        sys.executable, '-m', 'cvf_ros.nodes.loop_benchmark', '--duration', str(DURATION_S),
+        sys.executable, '-m', 'cvf_ros.evaluation.loop_benchmark', '--duration', str(DURATION_S),
         '--flood-hz', '10000', '--probe', '0', '--json', str(out)])
     bed.wait_for(lambda: bench.proc.poll() is not None, 180.0, 'the benchmark to finish')
     print(bench.output())

@@ -1,7 +1,7 @@
 """
 Retrain benchmark: ``~/retrain`` on a 3-D bag while policy_node commands sim_node at 500 Hz.
 
-``python -m cvf_ros.nodes.retrain_benchmark [--bag BAG --topic T --dims x,y,z] [--repeats 3]
+``python -m cvf_ros.evaluation.retrain_benchmark [--bag BAG --topic T --dims x,y,z] [--repeats 3]
 [--rate-hz 500] [--json OUT]`` first times ``cvf train`` on the bag as a whole process with
 nothing else running (the baseline, ``--repeats`` times), then starts, each as its own process
 over DDS (localhost), a ``sim_node``, a ``policy_node`` at ``rate_hz`` driving it with the model
@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 
-from cvf_ros.nodes.loop_benchmark import _emit, _start, client_node, percentiles, tear_down
+from cvf_ros.evaluation.loop_benchmark import _emit, _start, client_node, percentiles, tear_down
 import numpy as np
 
 TOPIC = '/ee_pose'

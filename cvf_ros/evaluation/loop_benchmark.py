@@ -1,7 +1,7 @@
 """
 Control-loop benchmark: policy_node at 1 kHz fed 1 kHz poses while another process retrains.
 
-``python -m cvf_ros.nodes.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 1000]
+``python -m cvf_ros.evaluation.loop_benchmark [--duration 10] [--rate-hz 1000] [--flood-hz 1000]
 [--no-retrain] [--trainer-niceness N] [--oversize] [--json OUT]`` starts, each as its own
 process over DDS
 (localhost): a ``policy_node`` at ``rate_hz`` serving a small 2-D field, a ``trainer_node``
@@ -276,13 +276,13 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
         if retrain and not spin_until(retrains['client'].service_is_ready, 30.0):
             raise RuntimeError('the trainer did not come up')
         flood_out = os.path.join(work, 'flood_sent.npy')
-        processes['flood'] = _start([python, '-m', 'cvf_ros.nodes.loop_benchmark', '--flood',
+        processes['flood'] = _start([python, '-m', 'cvf_ros.evaluation.loop_benchmark', '--flood',
                                      '--flood-hz', str(flood_hz), '--duration', str(duration),
                                      '--out', flood_out], env, logs['flood'])
         model_flood_out = os.path.join(work, 'model_flood.json')
         if model_flood_hz > 0:
             processes['model_flood'] = _start(
-                [python, '-m', 'cvf_ros.nodes.loop_benchmark', '--model-flood',
+                [python, '-m', 'cvf_ros.evaluation.loop_benchmark', '--model-flood',
                  '--model-flood-hz', str(model_flood_hz), '--model-flood-bytes',
                  str(model_flood_bytes), '--duration', str(duration), '--out',
                  model_flood_out], env, logs['model_flood'])
