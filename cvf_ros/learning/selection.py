@@ -66,18 +66,23 @@ PERTURBED_STEPS = 100      # fixed RK4 steps over that horizon, all displaced st
 
 def normalised_field(fit: dict, kernel: str, speed=None):
     """
-    Return the fitted field of ``fit_normalised`` as a callable on normalised states (n,).
+    Return the fitted field of ``fit_normalised`` as a callable on normalised states.
 
-    ``speed`` (a SpeedProfile) multiplies it: the field ``f = s g`` the user gets.
+    The path field ``g`` takes (n,) or (K, n) states; ``speed`` (a SpeedProfile) multiplies
+    it, for one state (n,): the field ``f = s g`` the user gets.
     """
     fmap = RandomFeatureMap(kernel, fit['omega'], fit['phase'])
     out = fmap.output_weights(fit['theta'])
     omega, phase = fit['omega'], fit['phase']
     pull = fit.get('pull', 0.0)
     act = np.sin if kernel == 'curl_free' else np.cos
+
+    def g(x):
+        return act((omega @ x if x.ndim == 1 else x @ omega.T) + phase) @ out - pull * x
+
     if speed is None or speed.is_identity:
-        return lambda x: act(omega @ x + phase) @ out - pull * x
-    return lambda x: (act(omega @ x + phase) @ out - pull * x) * speed.one(x)
+        return g
+    return lambda x: g(x) * speed.one(x)
 
 
 def rollout_error(field, start, positions, times) -> float:
@@ -215,14 +220,7 @@ def perturbed_errors(fit: dict, kernel: str, scored) -> np.ndarray:
     scores = np.zeros(scored.n_demos)
     if len(starts) == 0:
         return scores
-    fmap = RandomFeatureMap(kernel, fit['omega'], fit['phase'])
-    out, omega, phase = fmap.output_weights(fit['theta']), fit['omega'], fit['phase']
-    pull = fit.get('pull', 0.0)
-    act = np.sin if kernel == 'curl_free' else np.cos
-
-    def g(x):
-        return act(x @ omega.T + phase) @ out - pull * x
-
+    g = normalised_field(fit, kernel)
     horizon = PERTURBED_HORIZON * max(float(times[-1]) for times in scored.times)
     h = horizon / PERTURBED_STEPS
     x = starts.copy()
