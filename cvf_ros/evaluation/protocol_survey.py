@@ -94,6 +94,18 @@ def _survey_row(task) -> dict:
     return row
 
 
+def _fit_candidates_here() -> None:
+    """
+    Make a survey process fit its stage-2 candidates itself (the same fits and scores).
+
+    The survey's processes already share the CPUs; a worker pool of each one's own would
+    oversubscribe them, and a pool inside a pool process has been seen to keep that process
+    from exiting at the end of the survey.
+    """
+    from cvf_ros.learning import selection
+    selection.MAX_WORKERS = 1
+
+
 def run_protocol_survey(shapes=None, seeds=(0, 1), protocols=None, progress=None,
                         jobs: int = 1) -> list:
     """
@@ -107,7 +119,7 @@ def run_protocol_survey(shapes=None, seeds=(0, 1), protocols=None, progress=None
              for seed in seeds]
     if int(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor
-        pool = ProcessPoolExecutor(max_workers=int(jobs))
+        pool = ProcessPoolExecutor(max_workers=int(jobs), initializer=_fit_candidates_here)
         results = pool.map(_survey_row, tasks)
     else:
         pool, results = None, map(_survey_row, tasks)
