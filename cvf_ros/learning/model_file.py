@@ -152,7 +152,7 @@ def largest_model_bytes(n_dims: int, n_features: int, region_balls: int = 20000,
     n, D = int(n_dims), int(n_features)
     floats = (D * n + D + D * n + n + equilibria * n              # omega, phase, theta, goal, eq.
               + region_balls * (n + 2) + 2                        # region
-              + speed_centres * (n + 1) + 1)                      # speed profile
+              + speed_centres * (2 * n + 1) + 3)                  # speed profile
     members = len(ARRAYS) + len(OPTIONAL_ARRAYS) + 4
     per_member = 128 + 2 * (46 + 32)     # .npy header, zip local and central entries
     signature = 1024

@@ -6,8 +6,9 @@ import io
 from conftest import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.learning.cone_program import SolverError
-from cvf_ros.learning.model_file import MAX_EXPANDED_BYTES, ModelFileError
+from cvf_ros.learning.model_file import largest_model_bytes, MAX_EXPANDED_BYTES, ModelFileError
 from cvf_ros.learning.selection import choose_kernel
+from cvf_ros.learning.speed_profile import MAX_CENTRES
 import numpy as np
 import pytest
 
@@ -155,6 +156,24 @@ def test_a_model_blob_that_would_expand_beyond_the_cap_is_refused(fitted):
     np.savez_compressed(buffer, **arrays)
     again = ContractingVectorField.from_bytes(buffer.getvalue())
     assert np.array_equal(again(field.goal_ + 0.1), field(field.goal_ + 0.1))
+
+
+def test_the_size_bound_holds_for_a_model_with_a_full_speed_profile(fitted):
+    # largest_model_bytes sizes the policy's max_model_bytes: a model with the most speed
+    # profile samples (centres, tangents) and its certified region must fit under it.
+    field, _ = fitted
+    rng = np.random.default_rng(4)
+    centres = rng.normal(size=(MAX_CENTRES, 2))
+    tangents = centres / np.linalg.norm(centres, axis=1, keepdims=True)
+    full = dataclasses.replace(field.speed_profile_, centres=centres, tangents=tangents,
+                               ratios=rng.uniform(0.1, 1.0, MAX_CENTRES))
+    big = ContractingVectorField.from_bytes(field.to_bytes())
+    big.speed_profile_ = full
+    size = len(big.to_bytes())
+    bound = largest_model_bytes(2, field.omega_.shape[0], len(field.region_.radii))
+    assert size <= bound
+    again = ContractingVectorField.from_bytes(big.to_bytes())
+    assert np.array_equal(again.speed_profile_.tangents, tangents)
 
 
 def test_plain_regression_has_no_constraints():
