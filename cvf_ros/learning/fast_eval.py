@@ -121,10 +121,14 @@ class FieldEvaluator:
                            1.0 / width, profile.values.copy(), profile.prior_weight,
                            tangents, stretch)
             self._slowness = profile.slowness
+            # One state, expanded so that it takes two matrix-vector products on (M, n):
+            # |z - c_i|^2 = |c_i|^2 - 2 c_i . z + |z|^2 and (z - c_i) . t_i = t_i . z - c_i . t_i.
+            centres = self._speed[0]
+            self._speed_norms = np.einsum('mk,mk->m', centres, centres)
+            self._speed_offsets = (None if tangents is None
+                                   else np.einsum('mk,mk->m', centres, tangents))
             # One state's buffers: the control loop's tick allocates nothing for s(x).
             self._speed_state = np.empty(self.n_dims)
-            self._speed_diff = np.empty_like(self._speed[0])
-            self._speed_product = np.empty_like(self._speed[0])
             self._speed_weights = np.empty(len(profile.ratios))
             self._speed_along = np.empty(len(profile.ratios))
 
@@ -152,18 +156,18 @@ class FieldEvaluator:
     def _speed_ratio_one(self, x: np.ndarray) -> float:
         """s(x) for one user-unit state (n,), into the preallocated buffers."""
         centres, inverse_width, values, prior, tangents, stretch = self._speed
-        state, diff, w = self._speed_state, self._speed_diff, self._speed_weights
+        state, w = self._speed_state, self._speed_weights
         np.multiply(x, inverse_width, out=state)
-        np.subtract(centres, state, out=diff)
+        np.dot(centres, state, out=w)
+        w *= -2.0
+        w += self._speed_norms
+        w += float(state @ state)
         if tangents is not None:
             along = self._speed_along
-            np.multiply(diff, tangents, out=self._speed_product)
-            np.sum(self._speed_product, axis=1, out=along)
+            np.dot(tangents, state, out=along)
+            np.subtract(along, self._speed_offsets, out=along)
             np.square(along, out=along)
             along *= stretch
-        np.square(diff, out=diff)
-        np.sum(diff, axis=1, out=w)
-        if tangents is not None:
             w += along
         np.negative(w, out=w)
         np.exp(w, out=w)
