@@ -118,9 +118,9 @@ class FieldEvaluator:
                        else (profile.across / profile.bandwidth) ** 2 - 1.0)
             self._speed = (np.ascontiguousarray((profile.centres * field.length_scale_
                                                  + field.goal_) / width),
-                           1.0 / width, profile.values.copy(), profile.prior_weight,
-                           tangents, stretch)
-            self._slowness = profile.slowness
+                           1.0 / width, tangents, stretch)
+            self._profile = profile
+            self._length_scale = field.length_scale_
             # One state, expanded so that it takes two matrix-vector products on (M, n):
             # |z - c_i|^2 = |c_i|^2 - 2 c_i . z + |z|^2 and (z - c_i) . t_i = t_i . z - c_i . t_i.
             centres = self._speed[0]
@@ -155,7 +155,7 @@ class FieldEvaluator:
 
     def _speed_ratio_one(self, x: np.ndarray) -> float:
         """s(x) for one user-unit state (n,), into the preallocated buffers."""
-        centres, inverse_width, values, prior, tangents, stretch = self._speed
+        centres, inverse_width, tangents, stretch = self._speed
         state, w = self._speed_state, self._speed_weights
         np.multiply(x, inverse_width, out=state)
         np.dot(centres, state, out=w)
@@ -171,19 +171,11 @@ class FieldEvaluator:
             w += along
         np.negative(w, out=w)
         np.exp(w, out=w)
-        mean = float((w @ values + prior) / (w.sum() + prior))
-        return 1.0 / mean if self._slowness else mean
+        return float(self._profile.from_weights(w))
 
     def _speed_ratio(self, x: np.ndarray) -> np.ndarray:
-        """s(x) (N,) for user-unit states (N, n), as ``SpeedProfile.__call__``."""
-        centres, inverse_width, values, prior, tangents, stretch = self._speed
-        diff = (x * inverse_width)[:, None, :] - centres[None, :, :]
-        exponent = np.einsum('nmk,nmk->nm', diff, diff)
-        if tangents is not None:
-            exponent += stretch * np.einsum('nmk,mk->nm', diff, tangents) ** 2
-        w = np.exp(-exponent)
-        mean = (w @ values + prior) / (w.sum(axis=1) + prior)
-        return 1.0 / mean if self._slowness else mean
+        """s(x) (N,) for user-unit states (N, n): ``SpeedProfile.__call__`` in normalised ones."""
+        return self._profile((x - self._goal) / self._length_scale)
 
     def batch(self, x: np.ndarray, out: np.ndarray = None) -> np.ndarray:
         """Return f(x) for states x (N, n) float64, C-contiguous, unchecked; out (N, n)."""

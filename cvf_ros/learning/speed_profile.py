@@ -127,7 +127,7 @@ def path_tangents(points: np.ndarray) -> np.ndarray:
     """Return unit tangents (K, n) of a sampled path (K, n), K >= 2 (central differences)."""
     tangent = np.gradient(points, axis=0)
     norm = np.linalg.norm(tangent, axis=1, keepdims=True)
-    # A repeated sample (zero difference) takes its neighbour's direction.
+    # Where the path does not move (a zero difference) any unit vector keeps the kernel defined.
     fallback = np.zeros_like(tangent)
     fallback[:, 0] = 1.0
     return np.where(norm > 1e-12, tangent / np.maximum(norm, 1e-300), fallback)
@@ -209,45 +209,38 @@ class SpeedProfile:
         return float(np.exp(-0.5 * PRIOR_DISTANCE ** 2))
 
     def _weights(self, x: np.ndarray, gradient: bool = False) -> tuple:
-        """Return ``(w (N, M), dw/dx (N, M, n) or None)``."""
-        diff = x[:, None, :] - self.centres[None, :, :]                 # (N, M, n)
+        """Return ``(w, dw/dx or None)`` at x: (N, n) -> (N, M), (N, M, n); (n,) -> (M,)."""
+        diff = x[..., None, :] - self.centres                           # (..., M, n)
         if self.tangents is None:
-            w = np.exp(-0.5 * np.einsum('nmk,nmk->nm', diff, diff) / self.bandwidth ** 2)
-            return w, (-w[:, :, None] * diff / self.bandwidth ** 2) if gradient else None
-        along = np.einsum('nmk,mk->nm', diff, self.tangents)             # (N, M)
+            w = np.exp((-0.5 / self.bandwidth ** 2) * np.einsum('...k,...k->...', diff, diff))
+            return w, (-w[..., None] * diff / self.bandwidth ** 2) if gradient else None
+        along = np.einsum('...mk,mk->...m', diff, self.tangents)         # (..., M)
         excess = 1.0 / self.bandwidth ** 2 - 1.0 / self.across ** 2
-        w = np.exp(-0.5 * (np.einsum('nmk,nmk->nm', diff, diff) / self.across ** 2
-                           + excess * along ** 2))
+        w = np.exp((-0.5 / self.across ** 2) * np.einsum('...k,...k->...', diff, diff)
+                   - (0.5 * excess) * along * along)
         if not gradient:
             return w, None
-        return w, -w[:, :, None] * (diff / self.across ** 2
-                                    + excess * along[:, :, None] * self.tangents[None, :, :])
+        return w, -w[..., None] * (diff / self.across ** 2 + excess * along[..., None]
+                                   * self.tangents)
+
+    def from_weights(self, w: np.ndarray):
+        """Return s from kernel weights w: (..., M) -> (...); the prior and the mean applied."""
+        prior = self.prior_weight
+        mean = (w @ self.values + prior) / (w.sum(axis=-1) + prior)
+        return 1.0 / mean if self.slowness else mean
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Return s at normalised states (N, n): (N,)."""
         x = np.atleast_2d(x)
         if self.is_identity:
             return np.ones(len(x))
-        w, _ = self._weights(x)
-        prior = self.prior_weight
-        mean = (w @ self.values + prior) / (w.sum(axis=1) + prior)
-        return 1.0 / mean if self.slowness else mean
+        return self.from_weights(self._weights(x)[0])
 
     def one(self, x: np.ndarray) -> float:
         """Return s at one normalised state (n,), as ``__call__`` (a rollout's hot path)."""
         if self.is_identity:
             return 1.0
-        diff = self.centres - x                                          # (M, n)
-        if self.tangents is None:
-            w = np.exp((-0.5 / self.bandwidth ** 2) * np.einsum('mk,mk->m', diff, diff))
-        else:
-            along = np.einsum('mk,mk->m', diff, self.tangents)
-            excess = 1.0 / self.bandwidth ** 2 - 1.0 / self.across ** 2
-            w = np.exp((-0.5 / self.across ** 2) * np.einsum('mk,mk->m', diff, diff)
-                       - (0.5 * excess) * along * along)
-        prior = self.prior_weight
-        mean = float((w @ self.values + prior) / (w.sum() + prior))
-        return 1.0 / mean if self.slowness else mean
+        return float(self.from_weights(self._weights(x)[0]))
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
         """Return ds/dx at normalised states (N, n): (N, n), per normalised length."""

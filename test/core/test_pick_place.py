@@ -9,9 +9,8 @@ import pytest
 
 @pytest.mark.slow
 @pytest.mark.parametrize('variant', [
-    # The lift at seed 0 runs 10.4 mm from the held-out path on average against 10 (its
-    # other targets are met); over the estimator's seeds 0-3 it ranges 7.4-13.3 mm, as the
-    # stage-2 candidates it chooses between are tied to within 2% (docs/pick_place.md).
+    # The lift at seed 0 is at the 10 mm line and moves with the draw: its stage-2 candidates
+    # are nearly tied (figures in docs/learning.md, "What is still missed").
     pytest.param('lift', marks=pytest.mark.xfail(
         strict=True, reason='mean deviation at the 10 mm line, varying with the draw')),
     'pause'])
