@@ -724,18 +724,18 @@ class _LmiOperators:
         if self.factored:
             self.W, self.C, self.L = f.omega, f.weights, f.basis
         else:
-            T = problem.jacobian_tensor()
+            T = problem.jacobian_tensor()                                  # (m, n, n, r)
             m, r = T.shape[0], T.shape[3]
-            self.T = np.ascontiguousarray(T.transpose(0, 3, 1, 2))        # (m, r, n, n)
-            # (r, m n^2): the map and its adjoint are one matrix-vector product each.
-            self.T_flat = np.ascontiguousarray(T.transpose(3, 0, 1, 2)).reshape(r, m * n * n)
+            # (m n^2, r): the map and its adjoint are one matrix-vector product each, and the
+            # Schur matrix's factor is a batch of (n^2, n^2) products with its (m, n^2, r) view.
+            self.T_flat = np.ascontiguousarray(T).reshape(m * n * n, r)
 
     def apply(self, q: np.ndarray) -> np.ndarray:
         """(m, n, n) ``B_i(q) = Sym J(x_i)``."""
         if self.factored:
             return self.problem.factors.matrices(q)
-        n = self.T.shape[2]
-        return (q @ self.T_flat).reshape(-1, n, n)
+        n = self.problem.n_dims
+        return (self.T_flat @ q).reshape(-1, n, n)
 
     def _quadratic_forms(self, Y: np.ndarray) -> np.ndarray:
         """(m, D) ``w_j^T Y_i w_j``."""
@@ -745,7 +745,7 @@ class _LmiOperators:
         """(r,) ``sum_i <A_ir, Y_i>`` of (m, n, n) matrices Y (any, symmetric part used)."""
         if self.factored:
             return self.L.T @ np.sum(self.C * self._quadratic_forms(Y), axis=0)
-        return self.T_flat @ Y.reshape(-1)
+        return Y.reshape(-1) @ self.T_flat
 
     def schur(self, Z_inv: np.ndarray, Y: np.ndarray) -> tuple:
         """
@@ -768,14 +768,16 @@ class _LmiOperators:
             H = self.L.T @ K @ self.L
             g = (C * self._quadratic_forms(Z_inv @ Y)) @ self.L
             return H, g
-        m, r, n = self.T.shape[:3]
+        n = self.problem.n_dims
+        m, r = Y.shape[0], self.T_flat.shape[1]
         LY = np.linalg.cholesky(Y)
         LZ = np.linalg.cholesky(Z_inv)
-        M = LY.transpose(0, 2, 1)[:, None] @ self.T @ LZ[:, None]        # (m, r, n, n)
-        M = M.reshape(m, r, n * n)
-        X = M.transpose(1, 0, 2).reshape(r, m * n * n)
-        H = X @ X.T
-        g = np.einsum('mrk,mk->mr', M, (LY.transpose(0, 2, 1) @ LZ).reshape(m, n * n))
+        # vec(LY^T A LZ) = K vec(A), K[(a b), (c d)] = LY_ca LZ_db: X^T (m n^2, r) stacks the
+        # scaled constraint matrices, and H_rt = <LY^T A_r LZ, LY^T A_t LZ> = (X X^T)_rt.
+        K = np.einsum('mca,mdb->mabcd', LY, LZ).reshape(m, n * n, n * n)
+        Xt = K @ self.T_flat.reshape(m, n * n, r)                         # (m, n^2, r)
+        H = Xt.reshape(m * n * n, r).T @ Xt.reshape(m * n * n, r)
+        g = np.einsum('mkr,mk->mr', Xt, (LY.transpose(0, 2, 1) @ LZ).reshape(m, n * n))
         return H, g
 
 
