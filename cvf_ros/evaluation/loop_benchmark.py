@@ -201,20 +201,11 @@ def percentiles(values) -> dict:
             'max': float(values.max())}
 
 
-def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.0,
-        retrain: bool = True, work_dir: str = '', trainer_niceness: int = -1,
-        probe: float = 5.0, model_flood_hz: float = 0.0, model_flood_bytes: int = 0,
-        max_model_bytes: int = 0) -> dict:
-    """Run the benchmark; return the figures (see the module docstring)."""
+def _policy_model(work: str) -> tuple:
+    """Fit and save the policy's model; return ``(field, model path, bag of its demos)``."""
     from cvf_ros.data.bags import write_path_bag
     from cvf_ros.learning.field import ContractingVectorField
-    from geometry_msgs.msg import TwistStamped
-    from rclpy.qos import QoSProfile
-    from scipy.spatial import cKDTree
-    from std_srvs.srv import Trigger
 
-    stalls = machine_stalls(probe) if probe > 0 else None
-    work = work_dir or tempfile.mkdtemp(prefix='cvf_loop_benchmark_')
     demos = demonstrations()
     field = ContractingVectorField(kernel='curl_free', n_features=200, bandwidth=0.3,
                                    regularization=1e-4).fit(demos)
@@ -224,14 +215,12 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
     bag = os.path.join(work, 'demos')
     if not os.path.exists(bag):
         write_path_bag(bag, '/demonstrations', demos, dims=('x', 'y'))
-    count = int(flood_hz * duration)
-    expected = field(X0[None, :] + np.arange(count)[:, None] * DX[None, :])
-    tree = cKDTree(expected)
+    return field, model_path, bag
 
-    env = dict(os.environ, PYTHONUNBUFFERED='1')
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    logs = {name: open(os.path.join(work, f'{name}.log'), 'w')
-            for name in ('policy', 'trainer', 'flood', 'model_flood')}
+
+def _start_nodes(model_path: str, bag: str, rate_hz: float, retrain: bool,
+                 trainer_niceness: int, max_model_bytes: int, env: dict, logs: dict) -> dict:
+    """Start ``policy_node`` (and ``trainer_node`` with ``retrain``); return the processes."""
     python = sys.executable
     processes = {
         'policy': _start([python, '-m', 'cvf_ros.nodes.policy_node', '--ros-args',
@@ -250,69 +239,88 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
              '-r', 'model:=benchmark_trained_model']
             + (['-p', f'niceness:={int(trainer_niceness)}'] if trainer_niceness >= 0 else []),
             env, logs['trainer'])
+    return processes
 
-    context, node, executor = client_node('cvf_loop_benchmark')
-    received = []
 
-    def on_command(msg):
-        received.append((time.time_ns(), msg.header.stamp.sec * 1_000_000_000
-                         + msg.header.stamp.nanosec, msg.twist.linear.x, msg.twist.linear.y))
+class _Retrains:
+    """``~/retrain`` called again as soon as each answer comes, with counts and busy time."""
 
-    node.create_subscription(TwistStamped, 'cmd_vel', on_command, QoSProfile(depth=10000))
-    retrains = {'done': 0, 'failed': 0, 'future': None, 'client': None, 'started': 0,
-                'since': 0.0, 'busy_s': 0.0}
-    if retrain:
-        retrains['client'] = node.create_client(Trigger, '/cvf_trainer/retrain')
+    def __init__(self, node):
+        from std_srvs.srv import Trigger
 
-    def spin_until(predicate, timeout):
-        deadline = time.monotonic() + timeout
-        while not predicate() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.01)
-        return predicate()
+        self.request = Trigger.Request()
+        self.client = node.create_client(Trigger, '/cvf_trainer/retrain')
+        self.future, self.since = None, 0.0
+        self.started = self.done = self.failed = 0
+        self.busy_s = 0.0
 
-    try:
-        if not spin_until(lambda: len(received) > 100, 30.0):
-            raise RuntimeError('no cmd_vel from the policy')
-        if retrain and not spin_until(retrains['client'].service_is_ready, 30.0):
-            raise RuntimeError('the trainer did not come up')
-        flood_out = os.path.join(work, 'flood_sent.npy')
-        processes['flood'] = _start([python, '-m', 'cvf_ros.evaluation.loop_benchmark', '--flood',
-                                     '--flood-hz', str(flood_hz), '--duration', str(duration),
-                                     '--out', flood_out], env, logs['flood'])
-        model_flood_out = os.path.join(work, 'model_flood.json')
-        if model_flood_hz > 0:
-            processes['model_flood'] = _start(
-                [python, '-m', 'cvf_ros.evaluation.loop_benchmark', '--model-flood',
-                 '--model-flood-hz', str(model_flood_hz), '--model-flood-bytes',
-                 str(model_flood_bytes), '--duration', str(duration), '--out',
-                 model_flood_out], env, logs['model_flood'])
-        started = time.monotonic()
-        while processes['flood'].poll() is None and time.monotonic() - started < duration + 60:
-            if retrain and (retrains['future'] is None or retrains['future'].done()):
-                if retrains['future'] is not None:
-                    answer = retrains['future'].result()
-                    retrains['done' if answer is not None and answer.success else 'failed'] += 1
-                    retrains['busy_s'] += time.monotonic() - retrains['since']
-                retrains['future'] = retrains['client'].call_async(Trigger.Request())
-                retrains['started'] += 1
-                retrains['since'] = time.monotonic()
-            executor.spin_once(timeout_sec=0.005)
-        flood_s = time.monotonic() - started
-        if retrains['future'] is not None and not retrains['future'].done():
-            retrains['busy_s'] += time.monotonic() - retrains['since']   # still running
-        spin_until(lambda: False, 0.3)   # commands still in flight
-        if processes['flood'].returncode != 0:
-            raise RuntimeError('the pose flood failed; see ' + logs['flood'].name)
-        sent = np.load(flood_out)
-        model_flood_figures = None
-        if model_flood_hz > 0:
-            processes['model_flood'].wait(30)
-            with open(model_flood_out) as handle:
-                model_flood_figures = json.load(handle)
-    finally:
-        tear_down(processes, ('model_flood', 'flood', 'trainer', 'policy'),
-                  (context, node, executor), logs)
+    def poll(self) -> None:
+        """Count a finished call and start the next; nothing while one runs."""
+        if self.future is not None and not self.future.done():
+            return
+        if self.future is not None:
+            answer = self.future.result()
+            if answer is not None and answer.success:
+                self.done += 1
+            else:
+                self.failed += 1
+            self.busy_s += time.monotonic() - self.since
+        self.future = self.client.call_async(self.request)
+        self.started += 1
+        self.since = time.monotonic()
 
+    def finish(self) -> None:
+        """Count the time of a call still running at the end."""
+        if self.future is not None and not self.future.done():
+            self.busy_s += time.monotonic() - self.since
+
+
+def _drive(processes: dict, env: dict, logs: dict, work: str, spin_until, executor,
+           retrains, duration: float, flood_hz: float, model_flood_hz: float,
+           model_flood_bytes: int) -> tuple:
+    """
+    Run the pose flood (and the model flood) to its end, retraining meanwhile.
+
+    Returns ``(stamps sent (N,) ns, model flood figures or None, flood seconds)``.
+    """
+    python = sys.executable
+    flood_out = os.path.join(work, 'flood_sent.npy')
+    processes['flood'] = _start([python, '-m', 'cvf_ros.evaluation.loop_benchmark', '--flood',
+                                 '--flood-hz', str(flood_hz), '--duration', str(duration),
+                                 '--out', flood_out], env, logs['flood'])
+    model_flood_out = os.path.join(work, 'model_flood.json')
+    if model_flood_hz > 0:
+        processes['model_flood'] = _start(
+            [python, '-m', 'cvf_ros.evaluation.loop_benchmark', '--model-flood',
+             '--model-flood-hz', str(model_flood_hz), '--model-flood-bytes',
+             str(model_flood_bytes), '--duration', str(duration), '--out',
+             model_flood_out], env, logs['model_flood'])
+    started = time.monotonic()
+    while processes['flood'].poll() is None and time.monotonic() - started < duration + 60:
+        if retrains is not None:
+            retrains.poll()
+        executor.spin_once(timeout_sec=0.005)
+    flood_s = time.monotonic() - started
+    if retrains is not None:
+        retrains.finish()
+    spin_until(lambda: False, 0.3)   # commands still in flight
+    if processes['flood'].returncode != 0:
+        raise RuntimeError('the pose flood failed; see ' + logs['flood'].name)
+    model_flood_figures = None
+    if model_flood_hz > 0:
+        processes['model_flood'].wait(30)
+        with open(model_flood_out) as handle:
+            model_flood_figures = json.load(handle)
+    return np.load(flood_out), model_flood_figures, flood_s
+
+
+def _command_figures(received: list, sent: np.ndarray, tree, rate_hz: float) -> dict:
+    """
+    Rate, period error and latency figures of the commands ``received`` during the flood.
+
+    ``received``: (receipt ns, stamp ns, vx, vy) per command; ``sent`` (N,) the poses' stamps
+    (ns), ``tree`` a k-d tree of the velocity each pose should produce (its index matches).
+    """
     data = np.array(received, dtype=float).reshape(-1, 4)
     data = data[np.argsort(data[:, 1], kind='stable')]
     flood_start, flood_end = sent[0], sent[-1]
@@ -327,9 +335,7 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
     commands_used = window[matched][first]
     to_command = (commands_used[:, 1] - sent[used]) * 1e-6     # ms
     to_arrival = (commands_used[:, 0] - sent[used]) * 1e-6
-    flood_rate = (len(sent) - 1) / ((flood_end - flood_start) * 1e-9)
     return {
-        'rate_hz': rate_hz, 'duration_s': duration,
         'achieved_rate_hz': achieved, 'commands': int(len(stamps)),
         'finite': bool(np.isfinite(data[:, 2:4]).all()),
         'period_error_ms': percentiles(np.abs(periods - 1.0 / rate_hz) * 1e3),
@@ -337,17 +343,73 @@ def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.
         'pose_to_command_ms': percentiles(to_command),
         'pose_to_arrival_ms': percentiles(to_arrival),
         'matched_commands': int(np.count_nonzero(matched)), 'poses_used': int(len(used)),
-        'flood_hz': flood_hz, 'flood_achieved_hz': flood_rate,
-        'retrains_started': retrains['started'], 'retrains_completed': retrains['done'],
-        'retrains_failed': retrains['failed'],
-        'retrain_busy_fraction': retrains['busy_s'] / flood_s if retrain else 0.0,
+        'flood_achieved_hz': (len(sent) - 1) / ((flood_end - flood_start) * 1e-9)}
+
+
+def run(duration: float = 10.0, rate_hz: float = 1000.0, flood_hz: float = 1000.0,
+        retrain: bool = True, work_dir: str = '', trainer_niceness: int = -1,
+        probe: float = 5.0, model_flood_hz: float = 0.0, model_flood_bytes: int = 0,
+        max_model_bytes: int = 0) -> dict:
+    """Run the benchmark; return the figures (see the module docstring)."""
+    from geometry_msgs.msg import TwistStamped
+    from rclpy.qos import QoSProfile
+    from scipy.spatial import cKDTree
+
+    stalls = machine_stalls(probe) if probe > 0 else None
+    work = work_dir or tempfile.mkdtemp(prefix='cvf_loop_benchmark_')
+    field, model_path, bag = _policy_model(work)
+    count = int(flood_hz * duration)
+    tree = cKDTree(field(X0[None, :] + np.arange(count)[:, None] * DX[None, :]))
+
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    logs = {name: open(os.path.join(work, f'{name}.log'), 'w')
+            for name in ('policy', 'trainer', 'flood', 'model_flood')}
+    processes = _start_nodes(model_path, bag, rate_hz, retrain, trainer_niceness,
+                             max_model_bytes, env, logs)
+    context, node, executor = client_node('cvf_loop_benchmark')
+    received = []
+
+    def on_command(msg):
+        received.append((time.time_ns(), msg.header.stamp.sec * 1_000_000_000
+                         + msg.header.stamp.nanosec, msg.twist.linear.x, msg.twist.linear.y))
+
+    node.create_subscription(TwistStamped, 'cmd_vel', on_command, QoSProfile(depth=10000))
+    retrains = _Retrains(node) if retrain else None
+
+    def spin_until(predicate, timeout):
+        deadline = time.monotonic() + timeout
+        while not predicate() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        return predicate()
+
+    try:
+        if not spin_until(lambda: len(received) > 100, 30.0):
+            raise RuntimeError('no cmd_vel from the policy')
+        if retrain and not spin_until(retrains.client.service_is_ready, 30.0):
+            raise RuntimeError('the trainer did not come up')
+        sent, model_flood_figures, flood_s = _drive(
+            processes, env, logs, work, spin_until, executor, retrains, duration, flood_hz,
+            model_flood_hz, model_flood_bytes)
+    finally:
+        tear_down(processes, ('model_flood', 'flood', 'trainer', 'policy'),
+                  (context, node, executor), logs)
+
+    figures = {'rate_hz': rate_hz, 'duration_s': duration}
+    figures.update(_command_figures(received, sent, tree, rate_hz))
+    figures.update({
+        'flood_hz': flood_hz,
+        'retrains_started': retrains.started if retrain else 0,
+        'retrains_completed': retrains.done if retrain else 0,
+        'retrains_failed': retrains.failed if retrain else 0,
+        'retrain_busy_fraction': retrains.busy_s / flood_s if retrain else 0.0,
         'machine_stalls': stalls, 'work_dir': work,
         'model_flood': None if model_flood_figures is None else {
             'asked_hz': model_flood_hz, 'bytes': model_flood_bytes,
             'max_model_bytes': max_model_bytes,
             'sent_hz': model_flood_figures['sent'] / model_flood_figures['seconds'],
-            'policy_refusals': _refusals(os.path.join(work, 'policy.log'))},
-    }
+            'policy_refusals': _refusals(os.path.join(work, 'policy.log'))}})
+    return figures
 
 
 def _refusals(policy_log: str) -> dict:
