@@ -75,7 +75,18 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     _draw_rollouts(axes[0], field, demos, (xs, ys, X, V), points, (lo, hi), grid_size,
                    extra_path)
 
-    ax = axes[1]
+    _draw_contraction(fig, axes[1], field, demos, X, Y, max_eig)
+    if curl_free:
+        _draw_potential(fig, axes[2], field, states, xs, ys, X, Y, V)
+    for ax in axes:
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect('equal')
+    return _save(fig, path, title, width=160, dpi=110)
+
+
+def _draw_contraction(fig, ax, field, demos, X, Y, max_eig) -> None:
+    """Draw the largest eigenvalue of Sym J over the grid, its zero line and the region."""
     bound = max(abs(max_eig.min()), abs(max_eig.max()))
     contour = ax.contourf(X, Y, max_eig, levels=21, cmap='RdBu_r', vmin=-bound, vmax=bound)
     ax.contour(X, Y, max_eig, levels=[0.0], colors='k', linewidths=1.2)
@@ -85,19 +96,15 @@ def plot_field(field, demos, path: str, title: str = '', grid_size: int = 4,
     _draw_region(ax, field)
     ax.set_title('contraction (blue: contracting; green: certified)')
 
-    if curl_free:
-        ax = axes[2]
-        P = field.potential(states).reshape(X.shape)
-        contour = ax.contourf(X, Y, P, levels=30, cmap='viridis')
-        fig.colorbar(contour, ax=ax, label='potential V')
-        ax.streamplot(xs, ys, V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape),
-                      color='w', density=0.8, linewidth=0.5, arrowsize=0.6)
-        ax.set_title('potential V (f = -grad V)')
-    for ax in axes:
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect('equal')
-    return _save(fig, path, title, width=160, dpi=110)
+
+def _draw_potential(fig, ax, field, states, xs, ys, X, Y, V) -> None:
+    """Draw a curl-free field's potential V over the grid, with the field's streamlines."""
+    P = field.potential(states).reshape(X.shape)
+    contour = ax.contourf(X, Y, P, levels=30, cmap='viridis')
+    fig.colorbar(contour, ax=ax, label='potential V')
+    ax.streamplot(xs, ys, V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape),
+                  color='w', density=0.8, linewidth=0.5, arrowsize=0.6)
+    ax.set_title('potential V (f = -grad V)')
 
 
 def _draw_rollouts(ax, field, demos, grid, points, box, grid_size, extra_path) -> None:
@@ -192,7 +199,16 @@ def plot_field_3d(field, demos, path: str, title: str = '', resolution: int = 30
                 for start in starts]
 
     fig = plt.figure(figsize=(22, 5.4))
-    ax = fig.add_subplot(1, 4, 1, projection='3d')
+    _draw_3d_view(fig.add_subplot(1, 4, 1, projection='3d'), demos, rollouts, starts, goal,
+                  names)
+    for panel, plane in enumerate(PLANES, start=2):
+        _draw_plane(fig.add_subplot(1, 4, panel), field, demos, rollouts, goal, plane,
+                    (lo, hi), resolution, names)
+    return _save(fig, path, title, width=200)
+
+
+def _draw_3d_view(ax, demos, rollouts, starts, goal, names) -> None:
+    """Draw the demonstrations and the rollouts from the box's corners in 3-D."""
     for i, d in enumerate(demos):
         ax.plot(*d.positions.T, 'k-', lw=0.8, label='demonstrations' if i == 0 else None)
     for k, r in enumerate(rollouts):
@@ -206,31 +222,32 @@ def plot_field_3d(field, demos, path: str, title: str = '', resolution: int = 30
     ax.set_title('3-D view')
     ax.legend(loc='upper left', fontsize=7)
 
-    for panel, (i, j) in enumerate(PLANES, start=2):
-        ax = fig.add_subplot(1, 4, panel)
-        us = np.linspace(lo[i], hi[i], resolution)
-        vs = np.linspace(lo[j], hi[j], resolution)
-        U, V = np.meshgrid(us, vs)
-        states = np.tile(goal, (U.size, 1))
-        states[:, i], states[:, j] = U.ravel(), V.ravel()
-        F = field(states)
-        speed = np.linalg.norm(F, axis=1).reshape(U.shape)
-        ax.streamplot(us, vs, F[:, i].reshape(U.shape), F[:, j].reshape(U.shape), color=speed,
-                      cmap='Blues', density=1.0, linewidth=0.7, arrowsize=0.7)
-        for d in demos:
-            ax.plot(d.positions[:, i], d.positions[:, j], 'k.', ms=1.2)
-        for r in rollouts:
-            ax.plot(r[:, i], r[:, j], '-', color='tab:green', lw=1.0)
-        ax.plot(goal[i], goal[j], '*', color='tab:red', ms=12)
-        ax.set_xlim(lo[i], hi[i])
-        ax.set_ylim(lo[j], hi[j])
-        ax.set_aspect('equal')
-        ax.set_xlabel(names[i])
-        ax.set_ylabel(names[j])
-        other = names[3 - i - j]
-        ax.set_title(f'{names[i]}-{names[j]}: field on {other} = {goal[3 - i - j]:.3g} '
-                     '(the goal), paths projected', fontsize=9)
-    return _save(fig, path, title, width=200)
+
+def _draw_plane(ax, field, demos, rollouts, goal, plane, box, resolution, names) -> None:
+    """Draw the field's streamlines on the plane (i, j) through the goal, paths projected."""
+    (i, j), (lo, hi) = plane, box
+    us = np.linspace(lo[i], hi[i], resolution)
+    vs = np.linspace(lo[j], hi[j], resolution)
+    U, V = np.meshgrid(us, vs)
+    states = np.tile(goal, (U.size, 1))
+    states[:, i], states[:, j] = U.ravel(), V.ravel()
+    F = field(states)
+    speed = np.linalg.norm(F, axis=1).reshape(U.shape)
+    ax.streamplot(us, vs, F[:, i].reshape(U.shape), F[:, j].reshape(U.shape), color=speed,
+                  cmap='Blues', density=1.0, linewidth=0.7, arrowsize=0.7)
+    for d in demos:
+        ax.plot(d.positions[:, i], d.positions[:, j], 'k.', ms=1.2)
+    for r in rollouts:
+        ax.plot(r[:, i], r[:, j], '-', color='tab:green', lw=1.0)
+    ax.plot(goal[i], goal[j], '*', color='tab:red', ms=12)
+    ax.set_xlim(lo[i], hi[i])
+    ax.set_ylim(lo[j], hi[j])
+    ax.set_aspect('equal')
+    ax.set_xlabel(names[i])
+    ax.set_ylabel(names[j])
+    other = names[3 - i - j]
+    ax.set_title(f'{names[i]}-{names[j]}: field on {other} = {goal[3 - i - j]:.3g} '
+                 '(the goal), paths projected', fontsize=9)
 
 
 def _frames(q: np.ndarray) -> np.ndarray:
@@ -275,7 +292,6 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8,
     import matplotlib.pyplot as plt
 
     from cvf_ros.evaluation.rollout import rollout
-    from cvf_ros.learning import rotations
     from cvf_ros.learning.pose_space import PoseSpace
 
     space = PoseSpace.from_annotations(field.annotations, field.n_dims_)
@@ -292,10 +308,23 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8,
                 for start in starts]
 
     fig = plt.figure(figsize=(14, 6))
-    ax = fig.add_subplot(1, 2, 1, projection='3d')
+    _draw_pose_rollouts(fig.add_subplot(1, 2, 1, projection='3d'), space, demos, rollouts,
+                        goal, 0.06 * size, duration, n_frames, extra_path)
+    _draw_angles(fig.add_subplot(1, 2, 2), space, demos, rollouts, duration)
+    return _save(fig, path, title, width=160)
+
+
+def _draw_frame(ax, origin, frame, length: float, lw: float) -> None:
+    """Draw the tool frame (3, 3) at ``origin``: x red, y green, z blue, ``length`` long."""
+    for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
+        ax.quiver(*origin[:3], *(length * frame[:, axis]), color=colour, lw=lw)
+
+
+def _draw_pose_rollouts(ax, space, demos, rollouts, goal, length, duration, n_frames,
+                        extra_path) -> None:
+    """Draw the demonstrations and rollouts in 3-D, tool frames along them and at the goal."""
     for i, d in enumerate(demos):
         ax.plot(*d.positions.T, 'k-', lw=0.8, label='demonstrations' if i == 0 else None)
-    length = 0.06 * size
     for k, r in enumerate(rollouts):
         ax.plot(*r.positions[:, :3].T, '-', color='tab:orange', lw=1.0,
                 label='rollouts from their starts' if k == 0 else None)
@@ -303,19 +332,13 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8,
         when = np.linspace(0.0, 1.5 * duration, n_frames)
         index = np.searchsorted(r.times, when).clip(0, len(r.times) - 1)
         for state in r.positions[index]:
-            frame = _frames(space.orientations(state))
-            for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
-                ax.quiver(*state[:3], *(length * frame[:, axis]), color=colour, lw=1.0)
+            _draw_frame(ax, state, _frames(space.orientations(state)), length, 1.0)
     if extra_path is not None:
         positions, orientations = (np.asarray(a, dtype=float) for a in extra_path)
         ax.plot(*positions.T, '-', color='tab:purple', lw=2.0, label='end effector')
         for i in np.linspace(0, len(positions) - 1, n_frames).astype(int):
-            frame = _frames(orientations[i])
-            for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
-                ax.quiver(*positions[i], *(length * frame[:, axis]), color=colour, lw=2.0)
-    goal_frame = _frames(space.goal_orientation)
-    for axis, colour in enumerate(('tab:red', 'tab:green', 'tab:blue')):
-        ax.quiver(*goal[:3], *(1.5 * length * goal_frame[:, axis]), color=colour, lw=2.0)
+            _draw_frame(ax, positions[i], _frames(orientations[i]), length, 2.0)
+    _draw_frame(ax, goal, _frames(space.goal_orientation), 1.5 * length, 2.0)
     ax.scatter(*goal[:3], color='tab:red', marker='*', s=120, label='goal')
     names = list(space.dims)
     ax.set_xlabel(names[0])
@@ -324,7 +347,11 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8,
     ax.set_title('rollouts with the tool frame (x red, y green, z blue)')
     ax.legend(loc='upper left', fontsize=7)
 
-    ax = fig.add_subplot(1, 2, 2)
+
+def _draw_angles(ax, space, demos, rollouts, duration: float) -> None:
+    """Draw the angle (deg) to the goal orientation over time: demonstrations, rollouts."""
+    from cvf_ros.learning import rotations
+
     for i, d in enumerate(demos):
         if d.orientations is not None:
             angle = rotations.angle_between(d.orientations, space.goal_orientation)
@@ -338,7 +365,6 @@ def plot_pose_field(field, demos, path: str, title: str = '', n_frames: int = 8,
     ax.set_xlabel('time (s)')
     ax.set_ylabel('angle to the goal orientation (deg)')
     ax.legend(fontsize=7)
-    return _save(fig, path, title, width=160)
 
 
 def _save(fig, path: str, title: str, width: int, dpi: int = 100) -> str:

@@ -94,3 +94,7 @@ def test_plot_of_a_pose_model_draws_frames(tmp_path):
         n_contraction_points=20), train[:2], pick_place_pose.DIMS)
     out = plot_field(field, train[:2], str(tmp_path / 'pose.png'), title='pose')
     assert (tmp_path / 'pose.png').stat().st_size > 10000 and out.endswith('pose.png')
+    # An end effector's path drawn on top, with its frames (as the closed-loop demo does).
+    path = (train[0].positions[::20], train[0].orientations[::20])
+    plot_field(field, train[:2], str(tmp_path / 'with_path.png'), extra_path=path)
+    assert (tmp_path / 'with_path.png').stat().st_size > (tmp_path / 'pose.png').stat().st_size
