@@ -266,6 +266,7 @@ DIMENSION_CASES = (('pick_and_place', 3), ('Sshape', 3), ('Sshape', 6), ('Sshape
 PREVIOUS_DEFAULT_MAX_DIMS = 3     # SCS baselines beyond: 141 s at n = 6 (not run here)
 FIXED_8D = {'kernel': 'curl_free', 'bandwidth': 0.15, 'regularization': 1e-6,
             'n_features': 300}
+FIXED_2D = {'kernel': 'curl_free', 'bandwidth': 0.3, 'regularization': 1e-4}
 
 
 def demonstrations_for(name: str, n: int) -> list:
@@ -333,6 +334,12 @@ def dimension_speed(progress=print, cases=DIMENSION_CASES) -> dict:
                        'baseline': estimator_fit(demos, solver='scs', **FIXED_8D)}
     say('Sshape n=8 D=300 fixed settings', out['fixed_8d']['ours'])
     say('  SCS', out['fixed_8d']['baseline'])
+    # 2-D with the settings given: the fit is short, so the region is its largest share.
+    demos = load_lasa('Angle')[:4]
+    out['fixed_2d'] = {'ours': estimator_fit(demos, **FIXED_2D),
+                       'baseline': estimator_fit(demos)}
+    say('LASA Angle, settings given', out['fixed_2d']['ours'])
+    say('  the default fit', out['fixed_2d']['baseline'])
     demos = pick_and_place()
     counts = []
     for settings in ({'kernel': 'gaussian_separable', 'bandwidth': 0.1, 'regularization': 1e-4},
@@ -576,6 +583,10 @@ def _dimension_lines(results) -> list:
                          f'{c["baseline_solver"]}, one process:'))
     f = d['fixed_8d']
     lines.append(row('Sshape in R^8, D = 300, settings given', f['ours'], f['baseline'], 'SCS:'))
+    f = d.get('fixed_2d')
+    if f:
+        lines.append(row('LASA Angle (n = 2), settings given', f['ours'], f['baseline'],
+                         'the default fit:'))
     lines += ['', '| 3-D selection | selection | per candidate |', '|---|---|---|']
     for r in d['candidates']:
         lines.append(f'| {r["candidates"]} candidate{"s" * (r["candidates"] > 1)} | '

@@ -463,7 +463,6 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
 ACTIVE_SET_MIN_DIMS = 20     # solve_clarabel imposes LMIs lazily from this dimension on
 ACTIVE_MARGIN = 0.05         # directions within this of binding join a point's subspace
 GROW_THRESHOLD = 1.0         # a point's subspace grows when its LMI is violated by > eps
-CLARABEL_OPTIONS = {}        # further clarabel.DefaultSettings attributes, name -> value
 CLARABEL_STATUS = {'Solved': 'solved', 'AlmostSolved': 'solved_inaccurate'}
 
 
@@ -569,8 +568,6 @@ def _clarabel_once(problem, R, groups, eps, verbose):
     # slightly inexact steps and checks its residuals itself. If it stops short of 'Solved'
     # anyway, the program is solved again with refinement.
     settings.iterative_refinement_enable = False
-    for name, value in CLARABEL_OPTIONS.items():
-        setattr(settings, name, value)
     sol = clarabel.DefaultSolver(P, c, A, b, cone_list, settings).solve()
     if str(sol.status) != 'Solved' and not settings.iterative_refinement_enable:
         settings.iterative_refinement_enable = True
