@@ -55,6 +55,10 @@ class FieldDerivatives:
         self.curl_free = field.kernel_ == 'curl_free'
         # The goal pull -k x shifts every eigenvalue of S by -k; its second derivative is 0.
         self.pull = float(getattr(field, 'goal_pull_', 0.0))
+        # The pull away from the demonstrations is zero within ``near`` of them: the bounds
+        # below are the field's there, and certified balls are kept inside (``room``).
+        away = getattr(field, 'away_pull_', None)
+        self.away = None if away is None or away.is_identity else away
         w_norm = np.linalg.norm(self.omega, axis=1)
         u_norm = np.linalg.norm(self.weights, axis=1)
         self.lipschitz = float(np.sum(u_norm * w_norm ** 2))
@@ -69,7 +73,25 @@ class FieldDerivatives:
     def velocity(self, x: np.ndarray) -> np.ndarray:
         """(N, n) normalised velocities at (N, n) normalised states."""
         z = x @ self.omega.T + self.phase
-        return (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights - self.pull * x
+        v = (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights - self.pull * x
+        return v if self.away is None else v + self.away.term(x)
+
+    def field_max_eigenvalue(self, x: np.ndarray) -> np.ndarray:
+        """(N,) lambda_max of the path field's own Sym J at (N, n) states, away pull included."""
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        n = x.shape[1]
+        sym, _ = self._symmetric_terms()
+        a1, _ = self._derivative_weights(x @ self.omega.T + self.phase)
+        S = (a1 @ sym).reshape(-1, n, n) - self.pull * np.eye(n)
+        if self.away is not None:
+            J = self.away.jacobian(x)
+            S = S + 0.5 * (J + J.transpose(0, 2, 1))
+        return np.linalg.eigvalsh(S)[:, -1]
+
+    def room(self, x: np.ndarray) -> np.ndarray:
+        """(N,) how far a ball around each state may reach where the bounds hold (inf: all)."""
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        return np.full(len(x), np.inf) if self.away is None else self.away.room(x)
 
     def _symmetric_terms(self) -> tuple:
         """
@@ -87,7 +109,11 @@ class FieldDerivatives:
         return self._terms
 
     def max_eigenvalue_and_slope(self, x: np.ndarray) -> tuple:
-        """Return ``(lambda_max(S(x_i)) (N,), G(x_i) (N,))`` at (N, n) normalised states."""
+        """
+        Return ``(lambda_max(S(x_i)) (N,), G(x_i) (N,))`` at (N, n) normalised states.
+
+        Both are the features' and the goal pull's: the field's where ``room(x) > 0``.
+        """
         x = np.atleast_2d(np.asarray(x, dtype=float))
         n = x.shape[1]
         sym, gram = self._symmetric_terms()
@@ -108,7 +134,8 @@ class FieldDerivatives:
         0 where ``x_i`` itself is not that contracting. Normalised units.
         """
         lam, slope = self.max_eigenvalue_and_slope(x)
-        return radii_from_bounds(lam, slope, self.lipschitz, self.curvature, margin)
+        radii = radii_from_bounds(lam, slope, self.lipschitz, self.curvature, margin)
+        return np.minimum(radii, np.maximum(self.room(x), 0.0))
 
 
 def radii_from_bounds(lam, slope, lipschitz: float, curvature: float, margin: float):
@@ -208,11 +235,32 @@ def certify(field, lower, upper, margin: float = DEFAULT_MARGIN, max_evaluations
     sizes = np.tile(size, (len(centres), 1))
     proven_lo, proven_hi, bounds = [], [], []
     evaluations, max_eig, counterexample, refuted_cells = 0, -np.inf, None, 0
+    outside_cells = 0
     while len(centres):
         if evaluations + len(centres) > max_evaluations:
             break
         lam, slope = derivatives.max_eigenvalue_and_slope(centres)
         evaluations += len(centres)
+        # Where the away pull acts the bounds are not the field's: such a cell is refuted by
+        # its centre's own eigenvalue, or left unproven.
+        half = 0.5 * np.linalg.norm(sizes, axis=1)
+        room = derivatives.room(centres)
+        beyond = room <= 0.0
+        if np.any(beyond):
+            lam[beyond] = derivatives.field_max_eigenvalue(centres[beyond])
+            refuting = beyond & (lam > -margin_n)
+            if np.any(refuting):
+                worst = int(np.argmax(np.where(refuting, lam, -np.inf)))
+                if lam[worst] > max_eig:
+                    max_eig = float(lam[worst])
+                    counterexample = centres[worst] * scale + field.goal_
+                refuted_cells += int(np.sum(refuting))
+            outside_cells += int(np.sum(beyond & ~refuting))
+            keep = ~beyond
+            centres, sizes, lam, slope, half, room = (centres[keep], sizes[keep], lam[keep],
+                                                      slope[keep], half[keep], room[keep])
+            if not len(centres):
+                break
         worst = int(np.argmax(lam))
         if lam[worst] > max_eig:
             max_eig = float(lam[worst])
@@ -223,10 +271,10 @@ def certify(field, lower, upper, margin: float = DEFAULT_MARGIN, max_evaluations
         keep = lam <= -margin_n
         refuted_cells += int(np.sum(~keep))
         centres, sizes, lam, slope = centres[keep], sizes[keep], lam[keep], slope[keep]
-        half = 0.5 * np.linalg.norm(sizes, axis=1)
+        half, room = half[keep], room[keep]
         bound = lam + np.minimum(derivatives.lipschitz * half,
                                  slope * half + 0.5 * derivatives.curvature * half ** 2)
-        done = bound <= -margin_n
+        done = (bound <= -margin_n) & (half <= room)
         proven_lo.append(centres[done] - 0.5 * sizes[done])
         proven_hi.append(centres[done] + 0.5 * sizes[done])
         bounds.append(bound[done])
@@ -241,10 +289,13 @@ def certify(field, lower, upper, margin: float = DEFAULT_MARGIN, max_evaluations
     volume = float(np.prod(hi - lo))
     fraction = float(np.sum(np.prod(cells_hi - cells_lo, axis=1)) / volume) if len(cells_lo) \
         else 0.0
-    certified = counterexample is None and len(centres) == 0
+    certified = counterexample is None and len(centres) == 0 and outside_cells == 0
     notes = []
-    if counterexample is None and not certified:
+    if counterexample is None and len(centres):
         notes.append(f'budget of {max_evaluations} cell evaluations reached')
+    if outside_cells:
+        notes.append(f'{outside_cells} cells lie beyond the away pull\'s near distance of the '
+                     'demonstrations, where these bounds do not hold: not certified')
     return Certificate(
         lower=lower, upper=upper, certified=certified, refuted=counterexample is not None,
         counterexample=counterexample, cells_lower=cells_lo * scale + field.goal_,

@@ -83,6 +83,12 @@ class FieldEvaluator:
         # The goal pull -k (x - goal), k in 1/s (0 for fields without one).
         self._pull = getattr(field, 'goal_pull_', 0.0) / field.time_scale_
         self._goal = np.ascontiguousarray(field.goal_, dtype=float)
+        # The pull away from the demonstrations, -(rate / T) a(x~) (x - goal) in user units.
+        away = getattr(field, 'away_pull_', None)
+        self._away = None if away is None or away.is_identity else away
+        if self._away is not None:
+            self._away_rate = self._away.rate / field.time_scale_
+            self._inverse_length = 1.0 / field.length_scale_
         self._angles = np.empty((1, self.n_features))
         self._chunk = max(16, int(CHUNK_BYTES // (8 * self.n_features)))
         if threads is None:
@@ -149,6 +155,11 @@ class FieldEvaluator:
             np.dot(z, self._out, out=out)
         if self._pull:
             out -= self._pull * (x - self._goal)
+        if self._away is not None:
+            offset = x - self._goal
+            a = float(self._away.coefficient(offset * self._inverse_length))
+            if a > 0.0:
+                out -= (self._away_rate * a) * offset
         if self._speed is not None:
             out *= self._speed_ratio_one(x)
         return out
@@ -202,6 +213,10 @@ class FieldEvaluator:
     def _modulate(self, x, out, start, stop) -> None:
         if self._pull:
             out[start:stop] -= self._pull * (x[start:stop] - self._goal)
+        if self._away is not None:
+            offset = x[start:stop] - self._goal
+            a = self._away.coefficient(offset * self._inverse_length)
+            out[start:stop] -= (self._away_rate * a)[:, None] * offset
         if self._speed is not None:
             out[start:stop] *= self._speed_ratio(x[start:stop])[:, None]
 

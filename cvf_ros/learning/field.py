@@ -20,12 +20,13 @@ from typing import Optional
 
 from cvf_ros.learning import model_file
 from cvf_ros.learning.averaging import worst_spread
+from cvf_ros.learning.away_pull import AwayPull
 from cvf_ros.learning.cone_program import is_solved, SOLVER_NAMES, SolverError
 from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAULT_RATE,
                                           DEFAULT_TRUST_TIME, GlobalField, region_starts)
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
-from cvf_ros.learning.fitting import fit_normalised, NormalisedData
+from cvf_ros.learning.fitting import fit_normalised, GOAL_BALL_RADIUS, NormalisedData
 from cvf_ros.learning.selection import CandidateFit
 from cvf_ros.learning.speed_profile import (path_tangents, retime, SpeedProfile,
                                             without_rest)
@@ -112,7 +113,9 @@ class ContractingVectorField:
         where the data say nothing (far from the demonstrations, where the features' part
         fades to noise) the field still heads home and never escapes to infinity. The LMIs
         keep ``Sym J_g <= -tau I``. Fits with further ``equilibria`` have none (a linear pull
-        cannot vanish at two points).
+        cannot vanish at two points). With it, g also has a pull that is zero near the
+        demonstrations and grows away from them (``away_pull.py``; attribute ``away_pull_``),
+        so that no spurious equilibrium stops a start far from them.
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -121,7 +124,8 @@ class ContractingVectorField:
     ``omega_`` (D, n), ``phase_`` (D,), ``theta_``, ``n_dims_``, ``seed_`` (the seed used),
     ``fit_report_`` (dict),
     ``region_`` (the certified ConvergenceRegion, see ``convergence.py``), ``speed_profile_``
-    (the SpeedProfile s, identity when ``speed_profile`` is False).
+    (the SpeedProfile s, identity when ``speed_profile`` is False), ``away_pull_`` (the
+    AwayPull, identity without a goal pull).
     ``annotations`` is a free dict of JSON-able extras (e.g. ``dims``, ``frame_id``) that is
     saved with the model.
 
@@ -253,7 +257,8 @@ class ContractingVectorField:
                     'slack_penalty': self.slack_penalty, 'solver': self.solver,
                     'eps': self.solver_eps, 'max_iters': self.max_iters, 'pull': pull}
         modes = (True, False) if self.speed_profile == 'auto' else (bool(self.speed_profile),)
-        tried = [self._fit_variant(self._variant(demos, goal, data, timed, averaged, seed, mode),
+        tried = [self._fit_variant(self._variant(demos, goal, data, timed, averaged, seed, mode,
+                                                 pull > 0),
                                    eq, settings, timed if len(modes) > 1 else None)
                  for mode in modes]
         best = min(tried, key=lambda t: t['score'])
@@ -276,6 +281,7 @@ class ContractingVectorField:
         self.omega_, self.phase_ = fit['omega'], fit['phase']
         self.theta_ = fit['theta']
         self.goal_pull_ = pull
+        self.away_pull_ = data.away
         self.speed_profile_ = profile
         self.fit_report_ = fit['report']
         self._compile()
@@ -289,17 +295,22 @@ class ContractingVectorField:
                                 averaged=bool(averaged), spread=float(spread),
                                 training_time=time.perf_counter() - start,
                                 selection=selection, speed_profile=speed_choice,
+                                away_pull=None if data.away.is_identity else {
+                                    'anchors': len(data.away.anchors), 'rate': data.away.rate,
+                                    'near': data.away.near, 'far': data.away.far},
                                 region=dict(self.region_.summary(), **stats,
                                             seconds=time.perf_counter() - tic))
         return self
 
     def _variant(self, demos, goal, data, timed, averaged: bool, seed: int,
-                 retimed: bool) -> tuple:
+                 retimed: bool, away: bool) -> tuple:
         """
         Return ``(data, profile, contraction points, demonstration starts)`` of one fit.
 
         ``retimed``: the demonstrations retimed with their speed profile; else as
-        demonstrated, with no profile. Either is scored against ``timed``.
+        demonstrated, with no profile. Either is scored against ``timed``. ``data.away`` is
+        the pull away from the demonstrations (``away_pull``; none unless ``away``), anchored on
+        the fitted samples and the demonstrations.
         """
         profile = SpeedProfile.identity(data.positions.shape[1])
         if retimed:
@@ -311,6 +322,13 @@ class ContractingVectorField:
         demo_starts = np.array([data.positions[s.start] for s in data.demo_slices])
         if averaged:
             data = data.averaged(demos)
+        n = data.positions.shape[1]
+        data.away = AwayPull.identity(n)
+        if away:
+            data.away = AwayPull.from_paths(
+                [data.positions[s] for s in data.demo_slices]
+                + [timed.positions[s] for s in timed.demo_slices],
+                tube_radius=float(self.tube_radius), goal_radius=GOAL_BALL_RADIUS)
         points = data.contraction_points(int(self.n_contraction_points),
                                          np.random.default_rng(seed), float(self.tube_radius))
         return data, profile, points, demo_starts
@@ -394,6 +412,8 @@ class ContractingVectorField:
         self._out = fmap.output_weights(self.theta_) * (self.length_scale_ / self.time_scale_)
         self._curl_free = self.kernel_ == 'curl_free'
         self._pull = getattr(self, 'goal_pull_', 0.0) / self.time_scale_          # 1/s
+        away = getattr(self, 'away_pull_', None)
+        self._away = None if away is None or away.is_identity else away
 
     def _require_fitted(self) -> None:
         if not hasattr(self, 'theta_'):
@@ -422,6 +442,9 @@ class ContractingVectorField:
         v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
         if self._pull:
             v -= self._pull * (x2 - self.goal_)
+        if self._away is not None:
+            v += (self.length_scale_ / self.time_scale_) * self._away.term(
+                (x2 - self.goal_) / self.length_scale_)
         return v
 
     def path_field(self, x) -> np.ndarray:
@@ -469,13 +492,17 @@ class ContractingVectorField:
         J = np.einsum('nd,da,db->nab', d, self._out, self._in)
         if self._pull:
             J -= self._pull * np.eye(self.n_dims_)
+        if self._away is not None:
+            J += self._away.jacobian((x2 - self.goal_) / self.length_scale_) / self.time_scale_
         return J
 
     def potential(self, x) -> np.ndarray:
         """
         Return the potential V of a curl-free field: g = -grad V, V(goal) = 0.
 
-        With a speed profile ``f = -s grad V``: V still decreases along the flow.
+        With a speed profile ``f = -s grad V``: V still decreases along the flow. Where the
+        pull away from the demonstrations acts (``away_pull``: beyond its ``near`` distance of
+        them) g is ``-grad V`` plus that pull's ``-a(x) x``, which V does not include.
 
         Shape () or (N,), units^2 per second.
         """
@@ -551,6 +578,7 @@ class ContractingVectorField:
                   / self.length_scale_, **self.region_.to_arrays()}
         if not self.speed_profile_.is_identity:
             arrays.update(self.speed_profile_.to_arrays())
+        arrays.update(getattr(self, 'away_pull_', AwayPull.identity(self.n_dims_)).to_arrays())
         return model_file.encode(arrays, metadata)
 
     @classmethod
@@ -598,6 +626,10 @@ class ContractingVectorField:
             field.speed_profile_ = SpeedProfile.from_arrays(arrays, n)
         except (KeyError, ValueError) as error:
             raise model_file.ModelFileError(f'model speed profile is unusable: {error}') from None
+        try:
+            field.away_pull_ = AwayPull.from_arrays(arrays, n)       # none in older files
+        except (KeyError, ValueError) as error:
+            raise model_file.ModelFileError(f'model away pull is unusable: {error}') from None
         field._compile()
         return field
 

@@ -54,6 +54,8 @@ OPTIONAL_ARRAYS = {
     'speed_slowness': 1,       # (1,) int: 1 = s averages slowness (1 / ratio); without: ratios
     'speed_tangents': 2,       # (M, n) unit path tangents at the centres (without: isotropic)
     'speed_across': 1,         # (1,) the kernel's width across the path, normalised
+    'away_anchors': 2,         # (A, n) samples the away pull is zero near, normalised
+    'away_scalars': 1,         # (4,) its rate, near and far distances, goal ball radius
 }
 
 
@@ -137,7 +139,7 @@ def with_members(members: dict, extra: dict) -> bytes:
 
 def largest_model_bytes(n_dims: int, n_features: int, region_balls: int = 20000,
                         speed_centres: int = 600, equilibria: int = 16,
-                        metadata_bytes: int = 64 * 1024) -> int:
+                        away_anchors: int = 1500, metadata_bytes: int = 64 * 1024) -> int:
     """
     Return an upper bound on the size of a signed model file, bytes (for a size limit).
 
@@ -147,12 +149,14 @@ def largest_model_bytes(n_dims: int, n_features: int, region_balls: int = 20000,
         few hundred samples measured; 20000 leaves room for long demonstrations).
     :param speed_centres: M, samples of the speed profile (``speed_profile.MAX_CENTRES``).
     :param equilibria: equilibria found besides the goal.
+    :param away_anchors: A, anchors of the away pull (``away_pull.MAX_ANCHORS``).
     :param metadata_bytes: the JSON metadata (settings and fit report: a few KB).
     """
     n, D = int(n_dims), int(n_features)
     floats = (D * n + D + D * n + n + equilibria * n              # omega, phase, theta, goal, eq.
               + region_balls * (n + 2) + 2                        # region
-              + speed_centres * (2 * n + 1) + 3)                  # speed profile
+              + speed_centres * (2 * n + 1) + 3                   # speed profile
+              + away_anchors * n + 4)                             # away pull
     members = len(ARRAYS) + len(OPTIONAL_ARRAYS) + 4
     per_member = 128 + 2 * (46 + 32)     # .npy header, zip local and central entries
     signature = 1024

@@ -77,6 +77,9 @@ def normalised_field(fit: dict, kernel: str, speed=None):
     pull = fit.get('pull', 0.0)
     act = np.sin if kernel == 'curl_free' else np.cos
 
+    # Without the pull away from the demonstrations (away_pull.py): these rollouts stay within
+    # its ``near`` distance of them, where it is zero, but for the displaced starts' first
+    # steps (0.15 off: a = 0.03 of its rate), and it is the costliest term to evaluate.
     def g(x):
         return act((omega @ x if x.ndim == 1 else x @ omega.T) + phase) @ out - pull * x
 

@@ -32,7 +32,13 @@ def sym_max_eig(field, x):
 
 def test_derivatives_match_finite_differences(contracting):
     d = FieldDerivatives(contracting)
-    x = np.random.default_rng(0).normal(size=(6, 2)) * 0.5
+    x = np.random.default_rng(0).normal(size=(200, 2)) * 0.5
+    field_x = x * contracting.length_scale_ + contracting.goal_
+    own = sym_max_eig(contracting, field_x) * contracting.time_scale_
+    np.testing.assert_allclose(d.field_max_eigenvalue(x), own, rtol=1e-9, atol=1e-9)
+    # The bounds' eigenvalue is the field's where the away pull is zero (room > 0).
+    x = x[d.room(x) > 0][:6]
+    assert len(x) == 6
     lam, slope = d.max_eigenvalue_and_slope(x)
     field_x = x * contracting.length_scale_ + contracting.goal_
     np.testing.assert_allclose(lam, sym_max_eig(contracting, field_x) * contracting.time_scale_,
@@ -72,11 +78,25 @@ def check_balls(field):
         inside.append(c + r * rng.uniform(0.5, 1.0, (20, 1)) * u)
     lam, _ = d.max_eigenvalue_and_slope(np.vstack(inside))
     assert lam.max() <= -0.01
+    # The field's own Jacobian (the away pull's included) agrees: the balls lie where it is 0.
+    scale, rate = field.length_scale_, 1.0 / field.time_scale_
+    own = sym_max_eig(field, np.vstack(inside) * scale + field.goal_) / rate
+    assert own.max() <= -0.01
+
+
+def test_far_balls_are_not_certified_where_the_away_pull_acts(contracting):
+    d = FieldDerivatives(contracting)
+    far = np.random.default_rng(6).uniform(-3.0, 3.0, (400, 2))
+    room = d.room(far)
+    assert np.any(room <= 0)
+    assert np.all(d.certified_radii(far)[room <= 0] == 0.0)
+    assert np.all(d.certified_radii(far) <= np.maximum(room, 0.0))
 
 
 def test_contracting_field_is_certified_on_a_box_around_the_goal(contracting):
     g = contracting.goal_
-    half = 0.2 * contracting.length_scale_
+    # A box within the goal's ball, where the away pull is zero: certified as a whole.
+    half = 0.14 * contracting.length_scale_
     cert = certify(contracting, g - half, g + half, margin=0.01)
     assert cert.certified and not cert.refuted
     assert cert.certified_fraction == pytest.approx(1.0)
@@ -85,6 +105,23 @@ def test_contracting_field_is_certified_on_a_box_around_the_goal(contracting):
     xs = np.linspace(-1, 1, 41)
     grid = np.array([[a, b] for a in xs for b in xs]) * half + g
     assert sym_max_eig(contracting, grid).max() <= -0.01
+
+
+def test_without_the_away_pull_a_larger_box_is_certified(contracting):
+    # The same fit without a goal pull has no away pull: the bounds hold everywhere.
+    plain = ContractingVectorField(**dict(contracting.get_params(), goal_pull=0.0)).fit(
+        curved_demos())
+    assert plain.away_pull_.is_identity
+    g, half = plain.goal_, 0.2 * plain.length_scale_
+    cert = certify(plain, g - half, g + half, margin=0.01)
+    assert cert.certified and not cert.refuted and cert.certified_fraction == pytest.approx(1.0)
+    # With it, the cells where it acts are not proven by these bounds: refuted by the field's
+    # own Jacobian at a centre, or left unproven and said so.
+    wide = certify(contracting, g - 2 * half, g + 2 * half, margin=0.01)
+    assert not wide.certified and 0 < wide.certified_fraction < 1
+    assert any('away pull' in note for note in wide.notes)
+    if wide.refuted:
+        assert sym_max_eig(contracting, wide.counterexample)[0] > -0.01
 
 
 def test_box_with_an_expanding_spot_is_refused(expanding):

@@ -69,16 +69,21 @@ def test_curl_free_field_is_minus_gradient_of_its_potential():
     demos = curved_demos(n_dims=3, seed=2)
     field = ContractingVectorField(kernel='curl_free', tau=0.5, **FIXED).fit(demos)
     rng = np.random.default_rng(0)
-    X = rng.normal(scale=0.5, size=(10, 3))
+    # Off the demonstrations (the away pull acts) and on them (it does not).
+    X = np.vstack([rng.normal(scale=0.5, size=(10, 3)), demos[0].positions[::25]])
     eps = 1e-6
     grad = np.stack([(field.potential(X + eps * e) - field.potential(X - eps * e)) / (2 * eps)
                      for e in np.eye(3)], axis=1)
-    # The path field is the gradient flow; the served field f = s g moves along it.
-    np.testing.assert_allclose(field.path_field(X), -grad, atol=1e-6)
+    # The path field is the gradient flow, plus the away pull where it acts; the served field
+    # f = s g moves along it.
+    away = field.away_pull_.term((X - field.goal_) / field.length_scale_) * (
+        field.length_scale_ / field.time_scale_)
+    assert np.any(away != 0) and np.all(away[10:] == 0)
+    np.testing.assert_allclose(field.path_field(X), -grad + away, atol=1e-6)
     np.testing.assert_allclose(field(X), field.speed_ratio(X)[:, None] * field.path_field(X),
                                atol=1e-12)
     assert abs(field.potential(field.goal_)) < 1e-12
-    J = field.path_jacobian(X)
+    J = field.path_jacobian(X[10:])             # a gradient's: symmetric where a = 0
     np.testing.assert_allclose(J, J.transpose(0, 2, 1), atol=1e-12)
 
 

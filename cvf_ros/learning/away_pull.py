@@ -1,0 +1,228 @@
+"""
+A pull towards the goal that only acts away from the demonstrations.
+
+Random Fourier features do not decay away from the data, and where no demonstration goes the
+fitted features and the goal pull can cancel: a spurious equilibrium that stops a start off the
+demonstrations short of the goal. The path field therefore has a second pull that is zero near
+the demonstrations and grows away from them (normalised units, goal at the origin)::
+
+    g(x) = Phi(x)^T theta - (goal_pull + rate a(x)) x,    a(x) = h((d(x) - near) / (far - near))
+
+with ``h(t) = 3 t^2 - 2 t^3`` on [0, 1] (0 below, 1 above: a C^1 step) and ``d(x)`` (Lipschitz,
+with kinks where two anchors are equally near) the distance to
+the nearest *anchor* (the fitted and demonstrated samples, thinned to ``spacing``); a is zero
+in the ball of contraction points around the goal too (``d`` is ``near`` at its edge and grows
+from there, where nearer than the anchors). ``near`` exceeds the tube of
+contraction points plus the anchors' spacing, so a = 0 (and its gradient too) at every sample
+and at every point where the LMIs are imposed: the fit, its LMIs and the region's certificate
+(which only certifies balls where a = 0, ``room``) are those of the field without it.
+The term is fixed, not fitted, and ``-a x`` points to the goal, so far away the field heads
+home at least at ``goal_pull + rate``.
+"""
+
+from typing import Optional
+
+from cvf_ros.learning.speed_profile import thin
+import math
+
+import numpy as np
+
+RATE = 4.0              # the pull's rate far from the demonstrations, 1 / time_scale
+NEAR = 0.1              # a = 0 within this distance of an anchor, normalised length
+FAR = 0.6               # a = 1 beyond this distance
+SPACING = 0.025         # anchors kept at least this far apart along each path
+MAX_ANCHORS = 1500      # beyond, the spacing grows (and ``near`` with it)
+BRUTE_FORCE_PAIRS = 65536   # nearest anchors by one product up to this many pairs, else k-d tree
+
+
+def _thin(path: np.ndarray, spacing: float) -> np.ndarray:
+    """Return the samples of ``path`` (K, n) that ``thin`` keeps (others within 1.5 spacing)."""
+    if len(path) < 3:
+        return path
+    return thin(path, np.arange(len(path), dtype=float), spacing)[0]
+
+
+class AwayPull:
+    """
+    The term ``-rate a(x) x`` of the module docstring, in normalised units (goal at 0).
+
+    Attributes
+    ----------
+        anchors: (A, n) samples that ``a`` is zero near; rate: in 1 / time_scale; near, far:
+        the distances (normalised) where ``a`` leaves 0 and reaches 1; goal_radius: the ball
+        around the goal that counts as near too.
+
+    """
+
+    def __init__(self, anchors: np.ndarray, rate: float, near: float = NEAR, far: float = FAR,
+                 goal_radius: float = 0.0):
+        self.anchors = np.ascontiguousarray(anchors, dtype=float)
+        self.rate, self.near, self.far = float(rate), float(near), float(far)
+        self.goal_radius = float(goal_radius)
+        if self.anchors.ndim != 2:
+            raise ValueError(f'anchors must be (A, n), got shape {self.anchors.shape}')
+        if not (np.all(np.isfinite(self.anchors)) and np.isfinite(self.rate)
+                and self.rate >= 0 and 0 <= self.near < self.far < np.inf
+                and self.goal_radius >= 0):
+            raise ValueError(f'an away pull needs finite anchors, rate >= 0 and 0 <= near < '
+                             f'far, got rate {self.rate}, near {self.near}, far {self.far}, '
+                             f'goal radius {self.goal_radius}')
+        self._build()
+
+    def _build(self) -> None:
+        # Built here, not on first use: evaluators call the pull from several threads.
+        from scipy.spatial import cKDTree
+        self._tree = cKDTree(self.anchors) if len(self.anchors) else None
+        self._norms = np.einsum('ak,ak->a', self.anchors, self.anchors)
+
+    @classmethod
+    def identity(cls, n: int) -> 'AwayPull':
+        """Return the pull that is zero everywhere (fits with further equilibria, old files)."""
+        return cls(np.zeros((0, n)), 0.0)
+
+    @classmethod
+    def from_paths(cls, paths, rate: float = RATE, tube_radius: float = 0.0,
+                   goal_radius: float = 0.0) -> 'AwayPull':
+        """
+        Anchor the pull on ``paths`` (each (K, n), normalised): zero near all of them.
+
+        ``near`` is ``NEAR``, or more where the tube of contraction points (``tube_radius``)
+        plus the anchors' spacing (a dropped sample lies within 1.5 spacing of an anchor)
+        would reach it.
+        """
+        spacing = SPACING
+        while True:
+            anchors = np.vstack([_thin(np.asarray(p, dtype=float), spacing) for p in paths])
+            if len(anchors) <= MAX_ANCHORS:
+                break
+            spacing *= 1.5
+        near = max(NEAR, float(tube_radius) + 2.0 * spacing)
+        return cls(anchors, rate, near, max(FAR, 2.0 * near), goal_radius)
+
+    @property
+    def is_identity(self) -> bool:
+        return self.rate == 0.0 or len(self.anchors) == 0
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state['_tree'] = None          # rebuilt on unpickling: small to the stage-2 workers
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._build()
+
+    def _nearest(self, x: np.ndarray) -> tuple:
+        """Return ``(distance (N,), nearest anchor (N, n))`` for states (N, n)."""
+        if len(x) * len(self.anchors) <= BRUTE_FORCE_PAIRS:
+            # A few states (a batch of rollout steps): |a|^2 - 2 a.x + |x|^2, one product.
+            squared = self._norms[None, :] - 2.0 * (x @ self.anchors.T)
+            index = np.argmin(squared, axis=1)
+            distance = np.sqrt(np.maximum(squared[np.arange(len(x)), index]
+                                          + np.einsum('nk,nk->n', x, x), 0.0))
+            return distance, self.anchors[index]
+        distance, index = self._tree.query(x)
+        return distance, self.anchors[index]
+
+    def _distance(self, x: np.ndarray, gradient: bool = False) -> tuple:
+        """
+        Return ``(d (N,), dd/dx (N, n) or None)``: the nearest anchor's distance, or ``near``
+        plus the distance to the goal ball, whichever is smaller (a = 0 in that ball too).
+        """
+        d, nearest = self._nearest(x)
+        radius = np.linalg.norm(x, axis=1)
+        ball = self.near + np.maximum(radius - self.goal_radius, 0.0)
+        use_ball = (ball < d) & (self.goal_radius > 0.0)
+        d = np.where(use_ball, ball, d)
+        if not gradient:
+            return d, None
+        towards = np.where(use_ball[:, None], x, x - nearest)
+        length = np.where(use_ball, radius, np.linalg.norm(x - nearest, axis=1))
+        return d, towards / np.maximum(length, 1e-300)[:, None]
+
+    def _step(self, x: np.ndarray, gradient: bool = False) -> tuple:
+        """Return ``(a (N,), da/dx (N, n) or None)`` at states (N, n)."""
+        d, dd = self._distance(x, gradient)
+        width = self.far - self.near
+        t = np.clip((d - self.near) / width, 0.0, 1.0)
+        a = t * t * (3.0 - 2.0 * t)
+        if not gradient:
+            return a, None
+        return a, (6.0 * t * (1.0 - t) / width)[:, None] * dd
+
+    def _one(self, x: np.ndarray) -> float:
+        """``a`` at one state (n,) as ``_step``, in few array operations (a rollout step)."""
+        squared = self._norms - 2.0 * (self.anchors @ x)
+        xx = float(x @ x)
+        d = math.sqrt(max(float(squared.min()) + xx, 0.0))
+        if self.goal_radius > 0.0:
+            d = min(d, self.near + max(math.sqrt(xx) - self.goal_radius, 0.0))
+        t = (d - self.near) / (self.far - self.near)
+        if t <= 0.0:
+            return 0.0
+        return 1.0 if t >= 1.0 else t * t * (3.0 - 2.0 * t)
+
+    def coefficient(self, x: np.ndarray) -> np.ndarray:
+        """Return ``a(x)`` in [0, 1]: (n,) -> float, (N, n) -> (N,)."""
+        x = np.asarray(x, dtype=float)
+        if self.is_identity:
+            return 0.0 if x.ndim == 1 else np.zeros(x.shape[:-1])
+        if x.ndim == 1:
+            return self._one(x)
+        if len(x) == 1:
+            return np.array([self._one(x[0])])
+        return self._step(x)[0]
+
+    def term(self, x: np.ndarray) -> np.ndarray:
+        """Return ``-rate a(x) x``: (n,) or (N, n), normalised velocity."""
+        x = np.asarray(x, dtype=float)
+        if self.is_identity:
+            return np.zeros_like(x)
+        if x.ndim == 1:
+            return (-self.rate * self._one(x)) * x
+        if len(x) == 1:
+            return (-self.rate * self._one(x[0])) * x
+        return (-self.rate * self._step(x)[0])[:, None] * x
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """Return ``d(-rate a x)/dx = -rate (a I + x (grad a)^T)`` at (N, n): (N, n, n)."""
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        n = x.shape[1]
+        if self.is_identity:
+            return np.zeros((len(x), n, n))
+        a, grad = self._step(x, gradient=True)
+        return -self.rate * (a[:, None, None] * np.eye(n) + x[:, :, None] * grad[:, None, :])
+
+    def room(self, x: np.ndarray) -> np.ndarray:
+        """Return (N,) how far a ball around x may reach keeping a = 0 (<= 0: a may not be)."""
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        if self.is_identity:
+            return np.full(len(x), np.inf)
+        d, _ = self._nearest(x)
+        return np.maximum(self.near - d, self.goal_radius - np.linalg.norm(x, axis=1))
+
+    def to_arrays(self) -> dict:
+        """Return the arrays for the model file (none for the identity)."""
+        if self.is_identity:
+            return {}
+        return {'away_anchors': self.anchors,
+                'away_scalars': np.array([self.rate, self.near, self.far, self.goal_radius])}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, n: int) -> 'AwayPull':
+        """Rebuild from ``to_arrays``; a file without them (older) has none. ValueError if bad."""
+        if 'away_anchors' not in arrays:
+            return cls.identity(n)
+        anchors = np.asarray(arrays['away_anchors'], dtype=float)
+        scalars = np.asarray(arrays.get('away_scalars', []), dtype=float).reshape(-1)
+        if anchors.ndim != 2 or anchors.shape[1] != n or scalars.shape != (4,):
+            raise ValueError(f'away pull arrays of shapes {anchors.shape}, {scalars.shape} '
+                             f'for n = {n}')
+        return cls(anchors, *scalars)
+
+
+def away_term(away: Optional[AwayPull], x: np.ndarray) -> np.ndarray:
+    """Return ``away.term(x)``, or zeros without one (None or the identity)."""
+    if away is None or away.is_identity:
+        return np.zeros_like(np.asarray(x, dtype=float))
+    return away.term(x)

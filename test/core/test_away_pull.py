@@ -1,0 +1,117 @@
+"""The pull away from the demonstrations: zero near them, a C^1 step, kept in the model file."""
+
+from conftest import curved_demos
+from cvf_ros import ContractingVectorField
+from cvf_ros.learning import model_file
+from cvf_ros.learning.away_pull import AwayPull, FAR, NEAR
+from cvf_ros.learning.fitting import GOAL_BALL_RADIUS
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope='module')
+def fitted():
+    return ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
+                                  regularization=1e-4, n_features=80,
+                                  n_contraction_points=60, seed=0).fit(curved_demos())
+
+
+def line_pull(**kw) -> AwayPull:
+    path = np.column_stack([np.linspace(-1.0, 0.0, 200), np.zeros(200)])
+    return AwayPull.from_paths([path], **kw)
+
+
+def test_zero_near_the_paths_one_far_and_monotone_between():
+    pull = line_pull()
+    near = np.column_stack([np.linspace(-1, 0, 50), np.full(50, 0.99 * NEAR)])
+    assert np.all(pull.coefficient(near) == 0.0)
+    far = np.column_stack([np.linspace(-1, 0, 50), np.full(50, FAR + 0.01)])
+    assert np.allclose(pull.coefficient(far), 1.0)
+    across = np.column_stack([np.full(200, -0.5), np.linspace(0.0, 1.0, 200)])
+    a = pull.coefficient(across)
+    assert np.all(np.diff(a) >= -1e-15) and a[0] == 0.0 and a[-1] == 1.0
+    # The term points to the goal (the origin) and scales with a.
+    x = np.array([-0.5, 0.4])
+    assert np.allclose(pull.term(x), -pull.rate * pull.coefficient(x) * x)
+
+
+def test_goal_ball_counts_as_near():
+    pull, plain = line_pull(goal_radius=GOAL_BALL_RADIUS), line_pull()
+    inside = np.array([0.95 * GOAL_BALL_RADIUS, 0.0])      # past the goal, in its ball
+    assert pull.coefficient(inside) == 0.0 and plain.coefficient(inside) > 0.0
+    # Beyond the ball a grows from its edge as from ``near`` of an anchor.
+    behind = np.array([GOAL_BALL_RADIUS + 0.3, 0.0])
+    assert 0.0 < pull.coefficient(behind) < plain.coefficient(behind)
+    assert pull.room(inside[None])[0] == pytest.approx(0.05 * GOAL_BALL_RADIUS)
+
+
+def test_jacobian_matches_finite_differences():
+    pull = line_pull(goal_radius=0.1)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1.5, 1.0, (200, 2))
+    x = x[pull.coefficient(x) < 1.0]          # the step, where the gradient lives
+    h = 1e-6
+    numeric = np.stack([(pull.term(x + h * e) - pull.term(x - h * e)) / (2 * h)
+                        for e in np.eye(2)], axis=-1)
+    assert np.abs(pull.jacobian(x) - numeric).max() < 1e-5
+
+
+def test_one_state_and_batch_agree():
+    pull = line_pull(goal_radius=0.2)
+    x = np.random.default_rng(1).uniform(-2, 2, (100, 2))
+    one = np.array([pull.coefficient(p) for p in x])
+    assert np.allclose(one, pull.coefficient(x), atol=1e-12)
+
+
+def test_fit_has_no_away_term_at_samples_or_contraction_points(fitted):
+    away = fitted.away_pull_
+    assert not away.is_identity and fitted.fit_report_['away_pull']['anchors'] == len(
+        away.anchors)
+    samples = np.vstack([(d.positions - fitted.goal_) / fitted.length_scale_
+                         for d in curved_demos()])
+    assert np.all(away.coefficient(samples) == 0.0)
+    assert np.all(away.jacobian(samples) == 0.0)
+    # Contraction points lie within the tube of the fitted samples or in the goal ball.
+    rng = np.random.default_rng(3)
+    tube = samples + fitted.tube_radius * rng.uniform(-1, 1, samples.shape) / np.sqrt(2)
+    assert np.all(away.coefficient(tube) == 0.0)
+    ball = rng.standard_normal((200, 2))
+    ball *= GOAL_BALL_RADIUS * rng.uniform(0, 1, (200, 1)) / np.linalg.norm(ball, axis=1,
+                                                                            keepdims=True)
+    assert np.all(away.coefficient(ball) == 0.0)
+
+
+def test_far_from_the_demonstrations_the_field_heads_home(fitted):
+    rng = np.random.default_rng(4)
+    direction = rng.standard_normal((200, 2))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    far = fitted.goal_ + 4.0 * fitted.length_scale_ * direction
+    inward = np.einsum('nk,nk->n', fitted.path_field(far), far - fitted.goal_)
+    assert np.all(inward < 0)
+    # ... and the path Jacobian there includes the pull's (finite differences of path_field).
+    h = 1e-4 * fitted.length_scale_
+    x = far[:10]
+    numeric = np.stack([(fitted.path_field(x + h * e) - fitted.path_field(x - h * e)) / (2 * h)
+                        for e in np.eye(2)], axis=-1)
+    assert np.abs(fitted.path_jacobian(x) - numeric).max() < 1e-5 * np.abs(numeric).max()
+
+
+def test_model_file_keeps_it_and_older_files_have_none(fitted):
+    again = ContractingVectorField.from_bytes(fitted.to_bytes())
+    x = fitted.goal_ + np.random.default_rng(5).uniform(-3, 3, (300, 2)) * fitted.length_scale_
+    assert np.array_equal(again(x), fitted(x))
+    arrays, meta = model_file.decode(fitted.to_bytes())
+    older = {k: v for k, v in arrays.items() if not k.startswith('away_')}
+    old = ContractingVectorField.from_bytes(model_file.encode(older, meta))
+    assert old.away_pull_.is_identity
+    assert np.array_equal(old(fitted.goal_ + 0.01), fitted(fitted.goal_ + 0.01))   # near: same
+    broken = dict(arrays, away_scalars=np.array([4.0, 0.6, 0.1, 0.0]))              # near > far
+    with pytest.raises(model_file.ModelFileError, match='away pull'):
+        ContractingVectorField.from_bytes(model_file.encode(broken, meta))
+
+
+def test_no_goal_pull_no_away_pull():
+    field = ContractingVectorField(kernel='curl_free', bandwidth=0.3, regularization=1e-4,
+                                   n_features=60, n_contraction_points=40, goal_pull=0.0,
+                                   seed=0).fit(curved_demos())
+    assert field.away_pull_.is_identity and field.fit_report_['away_pull'] is None
