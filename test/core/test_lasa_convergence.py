@@ -3,7 +3,7 @@
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.convergence_survey import (all_shapes, ENLARGE, GOAL_RADIUS, GRID_SIZE,
                                                    HORIZON)
-from cvf_ros.evaluation.metrics import GlobalFieldSystem, grid_starts
+from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem, grid_starts
 from cvf_ros.learning.field import ContractingVectorField
 import numpy as np
 import pytest
@@ -24,6 +24,12 @@ def test_every_start_reaches_the_goal(shape):
     missed = [s for s in starts if not system.simulate(s, horizon, goal=field.goal_,
                                                        goal_radius=GOAL_RADIUS).reached]
     assert not missed, f'{len(missed)} of {len(starts)} starts missed the 1 mm ball: {missed[:3]}'
+    # The learned field alone reaches it from every demonstration's start too (with the pull
+    # away from the demonstrations, Multi_Models_3's test starts no longer stall on the way).
+    alone = FieldSystem(field)
+    stalled = [d.name for d in demos if not alone.simulate(
+        d.positions[0], horizon, goal=field.goal_, goal_radius=GOAL_RADIUS).reached]
+    assert not stalled, f'the field alone stops short of the goal from {stalled}'
     # The goal is a constraint point: the field contracts at the equilibrium itself (to SCS's
     # tolerance on the normalised LMI), so the goal is locally exponentially stable under f.
     J = field.jacobian(field.goal_) * field.time_scale_
