@@ -73,6 +73,7 @@ class AwayPull:
         # Built here, not on first use: evaluators call the pull from several threads.
         from scipy.spatial import cKDTree
         self._tree = cKDTree(self.anchors) if len(self.anchors) else None
+        self._last = 0         # index of the anchor found nearest to the last single state
         self._norms = np.einsum('ak,ak->a', self.anchors, self.anchors)
 
     @classmethod
@@ -151,10 +152,16 @@ class AwayPull:
         return a, (6.0 * t * (1.0 - t) / width)[:, None] * dd
 
     def _one(self, x: np.ndarray) -> float:
-        """``a`` at one state (n,) as ``_step``, in few array operations (a rollout step)."""
+        """``a`` at one state (n,) as ``_step``, in few array operations (a control tick)."""
+        # Any anchor bounds d from above: the last one found nearest usually settles a = 0 for
+        # the next state of a rollout or a control loop without a search (exact either way).
+        step = self.anchors[self._last] - x
+        if float(step @ step) <= self.near * self.near:
+            return 0.0
         squared = self._norms - 2.0 * (self.anchors @ x)
+        self._last = int(np.argmin(squared))
         xx = float(x @ x)
-        d = math.sqrt(max(float(squared.min()) + xx, 0.0))
+        d = math.sqrt(max(float(squared[self._last]) + xx, 0.0))
         if self.goal_radius > 0.0:
             d = min(d, self.near + max(math.sqrt(xx) - self.goal_radius, 0.0))
         t = (d - self.near) / (self.far - self.near)
