@@ -79,3 +79,20 @@ def test_the_blocker_blocks():
     # The test above would pass vacuously if the finder let the peers through.
     done = run_python('import dtaidistance\n')
     assert done.returncode != 0 and 'blocked by the test' in done.stderr
+
+
+def test_package_xml_declares_every_ros_package_the_code_imports():
+    import ast
+    import xml.etree.ElementTree as ElementTree
+
+    imported = set()
+    for path in PACKAGE.rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) and node.module
+                     else [])
+            imported.update(n.split('.')[0] for n in names)
+    ros = {m for m in imported if m == 'rclpy' or m.endswith(('_msgs', '_srvs', '_interfaces'))}
+    declared = {e.text for e in ElementTree.parse(ROOT / 'package.xml').getroot()
+                if e.tag in ('depend', 'exec_depend')}
+    assert ros and not ros - declared, f'package.xml lacks {sorted(ros - declared)}'
