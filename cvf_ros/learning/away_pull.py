@@ -20,11 +20,10 @@ The term is fixed, not fitted, and ``-a x`` points to the goal, so far away the 
 home at least at ``goal_pull + rate``.
 """
 
+import math
 from typing import Optional
 
 from cvf_ros.learning.speed_profile import thin
-import math
-
 import numpy as np
 
 RATE = 4.0              # the pull's rate far from the demonstrations, 1 / time_scale
@@ -127,8 +126,10 @@ class AwayPull:
 
     def _distance(self, x: np.ndarray, gradient: bool = False) -> tuple:
         """
-        Return ``(d (N,), dd/dx (N, n) or None)``: the nearest anchor's distance, or ``near``
-        plus the distance to the goal ball, whichever is smaller (a = 0 in that ball too).
+        Return ``(d (N,), dd/dx (N, n) or None)``, the distance that ``a`` steps on.
+
+        The nearest anchor's distance, or ``near`` plus the distance to the goal ball,
+        whichever is smaller (a = 0 in that ball too).
         """
         d, nearest = self._nearest(x)
         radius = np.linalg.norm(x, axis=1)
@@ -152,7 +153,7 @@ class AwayPull:
         return a, (6.0 * t * (1.0 - t) / width)[:, None] * dd
 
     def _one(self, x: np.ndarray) -> float:
-        """``a`` at one state (n,) as ``_step``, in few array operations (a control tick)."""
+        """Return ``a`` at one state (n,) as ``_step``, in few array operations (a tick)."""
         # Any anchor bounds d from above: the last one found nearest usually settles a = 0 for
         # the next state of a rollout or a control loop without a search (exact either way).
         step = self.anchors[self._last] - x

@@ -294,7 +294,7 @@ def certify(field, lower, upper, margin: float = DEFAULT_MARGIN, max_evaluations
     if counterexample is None and len(centres):
         notes.append(f'budget of {max_evaluations} cell evaluations reached')
     if outside_cells:
-        notes.append(f'{outside_cells} cells lie beyond the away pull\'s near distance of the '
+        notes.append(f"{outside_cells} cells lie beyond the away pull's near distance of the "
                      'demonstrations, where these bounds do not hold: not certified')
     return Certificate(
         lower=lower, upper=upper, certified=certified, refuted=counterexample is not None,

@@ -14,7 +14,7 @@ PACKAGE = ROOT / 'cvf_ros'
 BENCHMARK_PEERS = ('movement_primitives', 'dtaidistance', 'pytransform3d')
 
 # A meta-path finder that makes the peers unimportable, as on a runtime install.
-BLOCKER = f'''
+BLOCKER = f"""
 import importlib.abc, sys
 class Blocked(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
@@ -22,7 +22,7 @@ class Blocked(importlib.abc.MetaPathFinder):
             raise ModuleNotFoundError(f'No module named {{name!r}} (blocked by the test)')
         return None
 sys.meta_path.insert(0, Blocked())
-'''
+"""
 
 
 def modules_under(folder: str) -> list:
