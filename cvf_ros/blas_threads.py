@@ -3,10 +3,8 @@
 import os
 import sys
 
-# The matrices are small (D = 200 features): on a shared 2-core machine OpenBLAS's second
-# thread spins against the other processes. `cvf train --lasa Angle` took 2.9-3.2 s as a whole
-# process with numpy's default 2 threads and 1.4-1.6 s with one on a quiet machine, and 3.7-13 s
-# against 1.5 s with one more busy process.
+# The matrices are small (D = 200 features): on a shared machine OpenBLAS's further threads spin
+# against the other processes and slow a fit down (measured in docs/speed.md).
 THREAD_VARIABLES = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
 
 

@@ -14,20 +14,20 @@ with ``threads > 1`` the chunks are shared by a thread pool (numpy releases the 
 ufuncs and BLAS calls). Results equal ``field(x)`` to rounding (float64, same formula).
 
 numpy's float64 ``sin`` and ``cos`` call the scalar libm (numpy 1.25 took their SIMD versions
-out for accuracy), 16-24 ns an angle here, but its float64 ``tan`` is vectorised where numpy
-dispatches AVX-512 (SVML, 2.3 ns). Where it does, float64 batches use the half-angle identity
+out for accuracy), but its float64 ``tan`` is vectorised where numpy dispatches AVX-512
+(SVML). Where it does, float64 batches use the half-angle identity
 
     cos a = 2 / (1 + tan(a/2)^2) - 1,     sin a = cos(a - pi/2)
 
 with the halving and the pi/2 folded into the weights and bias (halving is exact in binary):
-in place, about 5x faster per angle, within a few 1e-16 of libm in absolute terms (the
-field's error is absolute: angles enter through a weighted sum). tan(a/2) is finite for every
-float a (pi/2 is not a float), so no pole is ever hit.
+in place, faster per angle than libm (docs/speed.md) and within a few 1e-16 of it in
+absolute terms (the field's error is absolute: angles enter through a weighted sum). tan(a/2)
+is finite for every float a (pi/2 is not a float), so no pole is ever hit.
 
 ``batch_dtype=np.float32`` computes batches in single precision: numpy's float32 ``sin`` and
-``cos`` are vectorised (SIMD) everywhere, with a relative error of about 1e-6 (measured by the
-speed benchmark): for grids, plots and sampling, not for the control loop (``one`` is always
-float64 with libm).
+``cos`` are vectorised (SIMD) everywhere, with a relative error near single precision's (the
+speed benchmark reports it): for grids, plots and sampling, not for the control loop (``one``
+is always float64 with libm).
 """
 
 from concurrent.futures import ThreadPoolExecutor

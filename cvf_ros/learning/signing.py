@@ -10,8 +10,8 @@ is newer than that of the model it runs, so neither a forged model nor a replaye
 (validly signed, but superseded) can take over.
 
 Why Ed25519 and not HMAC-SHA256: with a shared HMAC secret every policy host could sign models
-for all the others; with Ed25519 a policy's key file can only verify. Both verify a 4 MB model
-in about 2.5 ms here (docs/security.md), far below the cost of admitting the model.
+for all the others; with Ed25519 a policy's key file can only verify. Verifying costs far less
+than admitting the model (docs/security.md).
 
 Key files are PEM, as ``openssl genpkey -algorithm ed25519`` writes them (private) and
 ``openssl pkey -pubout`` (public). A private key file must be readable by its owner only; a

@@ -146,7 +146,7 @@ PARAMETERS = (
 
 # Periods missed in a stall of up to this many seconds are made up (published back to back, each
 # from the latest pose); after a longer stall the schedule restarts from now. Virtual machines
-# and loaded hosts deschedule processes for up to ~0.2 s now and then (measured on a 2-core VM).
+# and loaded hosts deschedule processes for a good part of a second now and then.
 MAX_CATCH_UP_S = 0.25
 
 CMD_VEL_DEPTH = 100
