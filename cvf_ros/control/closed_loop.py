@@ -155,7 +155,8 @@ class HybridLoop:
         return field(x)
 
     def rollout(self, x0: np.ndarray, t: float, horizon: float, steps: int,
-                goal: np.ndarray, tolerance: float) -> np.ndarray:
+                goal: np.ndarray, tolerance: float,
+                between: Optional[Callable[[], None]] = None) -> np.ndarray:
         """
         Integrate the loop from ``x0`` with the midpoint rule, from its current state.
 
@@ -168,6 +169,8 @@ class HybridLoop:
         :param steps: number of steps of ``horizon / steps`` seconds.
         :param goal: (n,) attractor; integration stops once within ``tolerance`` of it.
         :param tolerance: distance to the goal at which to stop.
+        :param between: called after each step (a thread's chance to pause; the points do not
+            depend on it).
         :returns: (K, n) points, K <= steps + 1, starting with ``x0``.
         """
         dt = horizon / steps
@@ -184,4 +187,6 @@ class HybridLoop:
             points.append(x)
             if math.dist(x, goal) <= tolerance:
                 break
+            if between is not None:
+                between()
         return np.array(points)

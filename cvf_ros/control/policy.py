@@ -182,12 +182,14 @@ class PolicyController:
         return velocity
 
     def predict(self, x: np.ndarray, now: float, horizon: float, steps: int,
-                orientation: Optional[np.ndarray] = None) -> Optional[tuple]:
+                orientation: Optional[np.ndarray] = None,
+                between: Optional[Callable[[], None]] = None) -> Optional[tuple]:
         """
         Roll the current model's closed loop out from a pose (any thread).
 
         :param x: (k,) position on the commanded position axes.
         :param orientation: (4,) its unit quaternion (needed with orientation).
+        :param between: called after each rollout step (``ClosedLoop.rollout``).
         :returns: ``(positions (K, k), orientations (K, 4) or None)`` from the pose, or None
             when there is no model.
         """
@@ -197,7 +199,7 @@ class PolicyController:
         space = model.space
         start = x if self._turn is None else space.states(x, orientation)
         points = model.loop.rollout(start, now, horizon, steps, model.goal,
-                                    self.limits.goal_tolerance)
+                                    self.limits.goal_tolerance, between)
         if self._turn is None:
             return points, None
         return points[:, :self._k], space.orientations(points)

@@ -236,7 +236,7 @@ def twist_to_velocity(msg: TwistStamped, expected_frame: str = '') -> np.ndarray
 
 def rollout_to_path(points: np.ndarray, dims: Sequence[str], stamp: Time, frame_id: str,
                     base: Optional[np.ndarray] = None, dt: float = 0.0,
-                    orientations: Optional[np.ndarray] = None) -> Path:
+                    orientations: Optional[np.ndarray] = None, between=None) -> Path:
     """
     Convert an (N, k) rollout on the position axes of ``dims`` to a nav_msgs/Path.
 
@@ -247,6 +247,8 @@ def rollout_to_path(points: np.ndarray, dims: Sequence[str], stamp: Time, frame_
     :param base: (3,) position giving the axes not in ``dims`` (default zeros).
     :param dt: seconds between consecutive points; pose i is stamped ``stamp + i dt``.
     :param orientations: (N, 4) unit quaternions of the poses (default identity).
+    :param between: optional callable called after each pose is built (a thread's chance to
+        pause).
     """
     index = list(split_dims(dims)[0])
     points = np.asarray(points, dtype=float)
@@ -273,6 +275,8 @@ def rollout_to_path(points: np.ndarray, dims: Sequence[str], stamp: Time, frame_
         o = pose.pose.orientation
         o.x, o.y, o.z, o.w = (float(v) for v in q)
         msg.poses.append(pose)
+        if between is not None:
+            between()
     return msg
 
 

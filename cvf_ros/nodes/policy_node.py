@@ -62,6 +62,7 @@ import time
 from cvf_ros.control.admission import ModelSlot, summary, UntrustedModel
 from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
+from cvf_ros.control.pacing import TickSlices
 from cvf_ros.control.policy import Limits, PolicyController
 from cvf_ros.control.speed_limits import fit_limits
 from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
@@ -187,6 +188,7 @@ class PolicyNode(Node):
             report=lambda message: self.get_logger().error(message, throttle_duration_sec=2.0),
             enabled=self.params['start_enabled'])
         self._warned = {}                    # kind of bad input -> when last warned
+        self._slices = TickSlices()
         self._ticks, self._poses = RateMeter(), RateMeter()
         self._view = ViewChange()
 
@@ -294,6 +296,7 @@ class PolicyNode(Node):
                     return
                 self.get_logger().error(f'command tick failed: {error}',
                                         throttle_duration_sec=2.0)
+            self._slices.tick_done()
 
     def _set_realtime(self, priority: int, name: str) -> None:
         """Run the calling thread with SCHED_FIFO at ``priority`` if the system allows it."""
@@ -546,13 +549,16 @@ class PolicyNode(Node):
             return
         # The closed loop's own state machine stepped along: what the robot will do from here.
         horizon, steps = self.params['prediction_horizon'], self.params['prediction_steps']
+        self._slices.start()
         predicted = self._controller.predict(pose[0][self._index], now, horizon, steps,
-                                             pose[3])
+                                             pose[3], between=self._slices)
         if predicted is None:
             return
         points, orientations = predicted
         msg = rollout_to_path(points, self._dims, self.get_clock().now().to_msg(), pose[1],
-                              base=pose[0], dt=horizon / steps, orientations=orientations)
+                              base=pose[0], dt=horizon / steps, orientations=orientations,
+                              between=self._slices)
+        self._slices()
         self._path_pub.publish(msg)
 
     def close(self) -> None:

@@ -9,6 +9,7 @@ from cvf_ros import ContractingVectorField
 from cvf_ros.control.admission import admit, ModelSlot
 from cvf_ros.control.closed_loop import HybridLoop, Mode
 from cvf_ros.control.limiter import clamp, ramp, VelocityLimiter
+from cvf_ros.control.pacing import TickSlices
 from cvf_ros.control.policy import Limits, PolicyController, simulate
 import numpy as np
 import pytest
@@ -147,6 +148,33 @@ def test_rollout_steps_a_copy_of_the_state_machine(field):
     dt = 30 * field.time_scale_ / 600
     expected = x + dt * field(x + 0.5 * dt * field(x))
     np.testing.assert_allclose(points[1], expected, rtol=1e-12)
+
+
+def test_rollout_calls_between_after_each_step_and_its_points_do_not_depend_on_it(field):
+    loop = HybridLoop(field, field.global_field())
+    x, calls = far_point(field), []
+    args = (x, 0.0, 30 * field.time_scale_, 200, field.goal_, 1e-3 * field.length_scale_)
+    paced = loop.rollout(*args, between=lambda: calls.append(1))
+    np.testing.assert_array_equal(paced, loop.rollout(*args))
+    assert len(paced) - 2 <= len(calls) <= len(paced) - 1
+
+
+def test_tick_slices_run_within_a_slice_then_wait_for_the_next_tick():
+    now = [0.0]
+    slices = TickSlices(slice_s=1.0, timeout=30.0, clock=lambda: now[0])
+    slices.start()
+    now[0] = 0.5
+    slices()                          # within the slice: returns at once, no tick needed
+    now[0] = 1.5                      # the slice is spent: wait for the end of a tick
+    released = threading.Event()
+    worker = threading.Thread(target=lambda: (slices(), released.set()))
+    worker.start()
+    assert not released.wait(0.3)     # blocked while no tick has ended
+    slices.tick_done()
+    assert released.wait(30.0)
+    worker.join()
+    now[0] = 2.0
+    slices()                          # a new slice began when it went on
 
 
 def test_concurrent_resets_while_ticking_never_raise(field):
