@@ -155,7 +155,8 @@ class AwayPull:
     def _one(self, x: np.ndarray) -> float:
         """Return ``a`` at one state (n,) as ``_step``, in few array operations (a tick)."""
         # Any anchor bounds d from above: the last one found nearest usually settles a = 0 for
-        # the next state of a rollout or a control loop without a search (exact either way).
+        # the next state of a rollout or a control loop without a search (exact either way,
+        # also when another thread's call has just replaced the index).
         step = self.anchors[self._last] - x
         if float(step @ step) <= self.near * self.near:
             return 0.0

@@ -76,13 +76,15 @@ class FieldDerivatives:
         v = (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights - self.pull * x
         return v if self.away is None else v + self.away.term(x)
 
+    def _feature_symmetric(self, a1: np.ndarray, n: int) -> np.ndarray:
+        """(N, n, n) Sym J of the features alone, from a'(z) (N, D)."""
+        return (a1 @ self._symmetric_terms()[0]).reshape(-1, n, n)
+
     def field_max_eigenvalue(self, x: np.ndarray) -> np.ndarray:
         """(N,) lambda_max of the path field's own Sym J at (N, n) states, away pull included."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
-        n = x.shape[1]
-        sym, _ = self._symmetric_terms()
         a1, _ = self._derivative_weights(x @ self.omega.T + self.phase)
-        S = (a1 @ sym).reshape(-1, n, n) - self.pull * np.eye(n)
+        S = self._feature_symmetric(a1, x.shape[1]) - self.pull * np.eye(x.shape[1])
         if self.away is not None:
             J = self.away.jacobian(x)
             S = S + 0.5 * (J + J.transpose(0, 2, 1))
@@ -116,13 +118,13 @@ class FieldDerivatives:
         """
         x = np.atleast_2d(np.asarray(x, dtype=float))
         n = x.shape[1]
-        sym, gram = self._symmetric_terms()
+        gram = self._symmetric_terms()[1]
         lam, slope = np.empty(len(x)), np.empty(len(x))
         for start in range(0, len(x), _CHUNK):
             block = x[start:start + _CHUNK]
             a1, a2 = self._derivative_weights(block @ self.omega.T + self.phase)
             lam[start:start + len(block)] = np.linalg.eigvalsh(
-                (a1 @ sym).reshape(-1, n, n))[:, -1] - self.pull
+                self._feature_symmetric(a1, n))[:, -1] - self.pull
             slope[start:start + len(block)] = np.sqrt(np.maximum(
                 np.einsum('nj,nj->n', a2 @ gram, a2), 0.0))
         return lam, slope
@@ -241,26 +243,12 @@ def certify(field, lower, upper, margin: float = DEFAULT_MARGIN, max_evaluations
             break
         lam, slope = derivatives.max_eigenvalue_and_slope(centres)
         evaluations += len(centres)
-        # Where the away pull acts the bounds are not the field's: such a cell is refuted by
-        # its centre's own eigenvalue, or left unproven.
-        half = 0.5 * np.linalg.norm(sizes, axis=1)
+        # Where the away pull acts the bounds are not the field's: there a centre's own
+        # eigenvalue can refute its cell, and a cell it does not refute is left unproven.
         room = derivatives.room(centres)
         beyond = room <= 0.0
         if np.any(beyond):
             lam[beyond] = derivatives.field_max_eigenvalue(centres[beyond])
-            refuting = beyond & (lam > -margin_n)
-            if np.any(refuting):
-                worst = int(np.argmax(np.where(refuting, lam, -np.inf)))
-                if lam[worst] > max_eig:
-                    max_eig = float(lam[worst])
-                    counterexample = centres[worst] * scale + field.goal_
-                refuted_cells += int(np.sum(refuting))
-            outside_cells += int(np.sum(beyond & ~refuting))
-            keep = ~beyond
-            centres, sizes, lam, slope, half, room = (centres[keep], sizes[keep], lam[keep],
-                                                      slope[keep], half[keep], room[keep])
-            if not len(centres):
-                break
         worst = int(np.argmax(lam))
         if lam[worst] > max_eig:
             max_eig = float(lam[worst])
@@ -270,8 +258,11 @@ def certify(field, lower, upper, margin: float = DEFAULT_MARGIN, max_evaluations
         # with the others so that the certified region is as large as the budget allows.
         keep = lam <= -margin_n
         refuted_cells += int(np.sum(~keep))
-        centres, sizes, lam, slope = centres[keep], sizes[keep], lam[keep], slope[keep]
-        half, room = half[keep], room[keep]
+        outside_cells += int(np.sum(keep & beyond))
+        keep &= ~beyond
+        centres, sizes, lam, slope, room = (centres[keep], sizes[keep], lam[keep], slope[keep],
+                                            room[keep])
+        half = 0.5 * np.linalg.norm(sizes, axis=1)
         bound = lam + np.minimum(derivatives.lipschitz * half,
                                  slope * half + 0.5 * derivatives.curvature * half ** 2)
         done = (bound <= -margin_n) & (half <= room)

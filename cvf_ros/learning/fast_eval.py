@@ -142,8 +142,9 @@ class FieldEvaluator:
         """
         Return f(x) for one state x, shape (n,) float64, unchecked.
 
-        ``out`` (n,) receives the result if given (no allocation at all); the internal
-        angle buffer makes this method unsafe to call from two threads at once.
+        ``out`` (n,) receives the result if given (no allocation for the features and the
+        speed profile; the pull away from the demonstrations takes a few small arrays); the
+        internal angle buffer makes this method unsafe to call from two threads at once.
         """
         z = self._angles[0]
         np.dot(x, self._weights, out=z)

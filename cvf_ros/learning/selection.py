@@ -79,7 +79,8 @@ def normalised_field(fit: dict, kernel: str, speed=None):
 
     # Without the pull away from the demonstrations (away_pull.py): these rollouts stay within
     # its ``near`` distance of them, where it is zero, but for the displaced starts' first
-    # steps (0.15 off: a = 0.03 of its rate), and it is the costliest term to evaluate.
+    # steps (PERTURBATIONS, just past ``near``: a small fraction of its rate there), and it is
+    # the costliest term to evaluate.
     def g(x):
         return act((omega @ x if x.ndim == 1 else x @ omega.T) + phase) @ out - pull * x
 

@@ -147,7 +147,7 @@ PARAMETERS = (
 
 # Periods missed in a stall of up to this many seconds are made up (published back to back, each
 # from the latest pose); after a longer stall the schedule restarts from now. Virtual machines
-# and loaded hosts deschedule processes for a good part of a second now and then.
+# and loaded hosts deschedule processes for some tenths of a second now and then.
 MAX_CATCH_UP_S = 0.25
 
 CMD_VEL_DEPTH = 100
@@ -296,7 +296,7 @@ class PolicyNode(Node):
                     return
                 self.get_logger().error(f'command tick failed: {error}',
                                         throttle_duration_sec=2.0)
-            self._slices.tick_done()
+            self._slices.tick_done()     # an Event.set: the prediction may run its next slice
 
     def _set_realtime(self, priority: int, name: str) -> None:
         """Run the calling thread with SCHED_FIFO at ``priority`` if the system allows it."""

@@ -24,8 +24,8 @@ def test_every_start_reaches_the_goal(shape):
     missed = [s for s in starts if not system.simulate(s, horizon, goal=field.goal_,
                                                        goal_radius=GOAL_RADIUS).reached]
     assert not missed, f'{len(missed)} of {len(starts)} starts missed the 1 mm ball: {missed[:3]}'
-    # The learned field alone reaches it from every demonstration's start too (with the pull
-    # away from the demonstrations, Multi_Models_3's test starts no longer stall on the way).
+    # The learned field alone reaches it from every demonstration's start too, the held-out
+    # ones included (Multi_Models' start where no training demonstration goes).
     alone = FieldSystem(field)
     stalled = [d.name for d in demos if not alone.simulate(
         d.positions[0], horizon, goal=field.goal_, goal_radius=GOAL_RADIUS).reached]
