@@ -113,16 +113,15 @@ class AwayPull:
         self._build()
 
     def _nearest(self, x: np.ndarray) -> tuple:
-        """Return ``(distance (N,), nearest anchor (N, n))`` for states (N, n)."""
+        """Return ``(distance (N,), nearest anchor's index (N,))`` for states (N, n)."""
         if len(x) * len(self.anchors) <= BRUTE_FORCE_PAIRS:
             # A few states (a batch of rollout steps): |a|^2 - 2 a.x + |x|^2, one product.
-            squared = self._norms[None, :] - 2.0 * (x @ self.anchors.T)
+            squared = self._norms - 2.0 * (x @ self.anchors.T)
             index = np.argmin(squared, axis=1)
-            distance = np.sqrt(np.maximum(squared[np.arange(len(x)), index]
-                                          + np.einsum('nk,nk->n', x, x), 0.0))
-            return distance, self.anchors[index]
+            closest = np.take_along_axis(squared, index[:, None], axis=1)[:, 0]
+            return np.sqrt(np.maximum(closest + np.einsum('nk,nk->n', x, x), 0.0)), index
         distance, index = self._tree.query(x)
-        return distance, self.anchors[index]
+        return distance, index
 
     def _distance(self, x: np.ndarray, gradient: bool = False) -> tuple:
         """
@@ -131,21 +130,26 @@ class AwayPull:
         The nearest anchor's distance, or ``near`` plus the distance to the goal ball,
         whichever is smaller (a = 0 in that ball too).
         """
-        d, nearest = self._nearest(x)
+        d, index = self._nearest(x)
+        if self.goal_radius <= 0.0 and not gradient:
+            return d, None
         radius = np.linalg.norm(x, axis=1)
         ball = self.near + np.maximum(radius - self.goal_radius, 0.0)
         use_ball = (ball < d) & (self.goal_radius > 0.0)
         d = np.where(use_ball, ball, d)
         if not gradient:
             return d, None
-        towards = np.where(use_ball[:, None], x, x - nearest)
-        length = np.where(use_ball, radius, np.linalg.norm(x - nearest, axis=1))
+        away = x - self.anchors[index]
+        towards = np.where(use_ball[:, None], x, away)
+        length = np.where(use_ball, radius, np.linalg.norm(away, axis=1))
         return d, towards / np.maximum(length, 1e-300)[:, None]
 
     def _step(self, x: np.ndarray, gradient: bool = False) -> tuple:
         """Return ``(a (N,), da/dx (N, n) or None)`` at states (N, n)."""
         d, dd = self._distance(x, gradient)
         width = self.far - self.near
+        if not gradient and float(d.max()) <= self.near:
+            return np.zeros(len(x)), None          # near the demonstrations: the usual case
         t = np.clip((d - self.near) / width, 0.0, 1.0)
         a = t * t * (3.0 - 2.0 * t)
         if not gradient:

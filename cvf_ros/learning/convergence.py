@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 from cvf_ros.learning.certificate import DEFAULT_MARGIN, FieldDerivatives
 import numpy as np
-from scipy.integrate import solve_ivp
+from scipy.integrate import RK45
 from scipy.spatial import cKDTree
 
 DEFAULT_RATE = 0.5          # k of the correction, in 1 / time_scale_
@@ -123,12 +123,37 @@ class ConvergenceRegion:
         best = int(np.argmax(relative))
         return int(near[best]), float(relative[best])
 
-    def distance(self, x: np.ndarray) -> float:
-        """Return a lower bound on the distance from x (n,) to the region (0 inside; inf empty)."""
+    def relative_depths(self, points: np.ndarray) -> tuple:
+        """
+        Return ``(ball (m,), relative depth (m,))``: :meth:`deepest` for points (m, n).
+
+        Points near no ball get ``(-1, -inf)``.
+        """
+        points = np.asarray(points, dtype=float)
+        ball = np.full(len(points), -1)
+        best = np.full(len(points), -np.inf)
+        if self._tree is None or not len(points):
+            return ball, best
+        pairs = cKDTree(points).sparse_distance_matrix(self._tree, self._max_radius,
+                                                       output_type='ndarray')
+        relative = 1.0 - pairs['v'] / self.radii[pairs['j']]
+        np.maximum.at(best, pairs['i'], relative)
+        hit = relative == best[pairs['i']]
+        ball[pairs['i'][hit]] = pairs['j'][hit]
+        return ball, best
+
+    def distance(self, x: np.ndarray):
+        """
+        Return a lower bound on the distance from x to the region (0 inside; inf if empty).
+
+        x (n,) gives a float, (m, n) an (m,) array.
+        """
+        x = np.asarray(x, dtype=float)
         if self._tree is None:
-            return np.inf
+            return np.inf if x.ndim == 1 else np.full(len(x), np.inf)
         nearest, _ = self._tree.query(x)
-        return max(float(nearest) - self._max_radius, 0.0)
+        bound = np.maximum(nearest - self._max_radius, 0.0)
+        return float(bound) if x.ndim == 1 else bound
 
     def contains(self, x: np.ndarray, grow: float = 0.0) -> bool:
         """Whether the normalised state x (n,) is inside the (grown) region."""
@@ -176,61 +201,103 @@ def region_starts(positions: np.ndarray, demo_starts: np.ndarray, rng,
     return np.vstack([demo_starts, near])
 
 
-def _sample_rollout(velocity, start, stop, horizon, spacing, stalled=None):
+def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
+                    spacing: float) -> list:
     """
-    Roll out and return ``(states (K, n) spaced by <= spacing, whether stop ended it)``.
+    Roll ``velocity`` out from every start (S, n) at once; return ``[(samples (K, n), ended)]``.
 
-    ``stop(x)`` and ``stalled(x, v)`` (optional, ``v`` the velocity at x) are terminal events
-    that fall through zero: the first ends the rollout as arrived, the second as not.
+    The rollouts are one stacked ODE (RK45), restarted on the rest whenever some end: a rollout
+    ends at its first sample where ``stop(states (k, n)) (k,)`` holds (``ended`` True), or not
+    arrived at a step end where ``stalled(x (k, n), v (k, n)) (k,)`` holds (``v`` the step's
+    mean velocity), at the horizon, or if the integrator fails. Each step is cut into pieces of
+    equal time whose share of the step's chord is at most ``spacing``; along a curved step two
+    consecutive samples can be slightly further apart (far inside the 2 delta the tubes leave).
+    The tolerances (rtol 1e-7, atol 1e-9) bound the RMS error norm over all the rollouts, so a
+    rollout's own can be up to sqrt(S) times larger: still orders of magnitude below delta.
     """
-    last = [None, None]    # the last state and its velocity: RK45 ends a step with them
+    starts = np.asarray(starts, dtype=float)
+    count, n = starts.shape
+    ids, states = [np.arange(count)], [starts]       # every sample, with its rollout's index
+    arrived = stop(starts)
+    active = np.flatnonzero(~arrived)
+    t, y, first_step = 0.0, starts[active].ravel(), None
+    while len(active):
+        solver = RK45(lambda _t, s: velocity(s.reshape(-1, n)).ravel(), t, y, horizon,
+                      rtol=1e-7, atol=1e-9, first_step=first_step)
+        ended = np.zeros(len(active), bool)
+        while not ended.any() and solver.status == 'running':
+            y_old = solver.y.reshape(-1, n)
+            solver.step()
+            if solver.status == 'failed':
+                break
+            y_new = solver.y.reshape(-1, n)
+            # Each rollout's step cut into ceil(chord / spacing) pieces, evaluated together.
+            pieces = np.maximum(1, np.ceil(np.linalg.norm(y_new - y_old, axis=1)
+                                           / spacing).astype(int))
+            row = np.repeat(np.arange(len(active)), pieces)
+            fraction = (np.arange(len(row)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+                        + 1) / pieces[row]
+            times, column = np.unique(solver.t_old + fraction * (solver.t - solver.t_old),
+                                      return_inverse=True)
+            step_states = solver.dense_output()(times).reshape(len(active), n, -1)
+            step_states = step_states[row, :, column]                # (P, n), time-ordered
+            hit = stop(step_states)
+            first_hit = np.full(len(active), len(row))
+            np.minimum.at(first_hit, row[hit], np.flatnonzero(hit))
+            keep = np.arange(len(row)) <= first_hit[row]
+            ids.append(active[row[keep]])
+            states.append(step_states[keep])
+            done = first_hit < len(row)
+            arrived[active[done]] = True
+            ended |= done | stalled(y_new, (y_new - y_old) / (solver.t - solver.t_old))
+        if solver.status != 'running':
+            ended[:] = True
+        t, first_step = solver.t, solver.step_size or None
+        y = solver.y.reshape(-1, n)[~ended].ravel()
+        active = active[~ended]
+    ids, states = np.concatenate(ids), np.vstack(states)
+    order = np.argsort(ids, kind='stable')
+    split = np.split(states[order], np.cumsum(np.bincount(ids, minlength=count))[:-1])
+    return list(zip(split, arrived.tolist()))
 
-    def rhs(_t, x):
-        last[0], last[1] = x.copy(), velocity(x[None, :])[0]
-        return last[1]
 
-    def event(_t, x):
-        return stop(x)
-    event.terminal = True
-    event.direction = -1
-    events = [event]
-    if stalled is not None:
-        def stall(_t, x):
-            known = last[0] is not None and np.array_equal(last[0], x)
-            return stalled(x, last[1] if known else velocity(x[None, :])[0])
-        stall.terminal = True
-        stall.direction = -1
-        events.append(stall)
-    sol = solve_ivp(rhs, (0.0, horizon), start, method='RK45', rtol=1e-7, atol=1e-9,
-                    events=events, dense_output=True)
-    times = sol.t
-    arrived = sol.status == 1 and len(sol.t_events[0]) > 0
-    ended = [t[0] for t in sol.t_events if len(t)] if sol.status == 1 else []
-    if ended:
-        times = np.append(times[times < min(ended)], min(ended))
-    states = sol.sol(times).T if sol.sol is not None else sol.y.T
-    # Subdivide each step so consecutive samples are at most ``spacing`` apart.
-    chords = np.linalg.norm(np.diff(states, axis=0), axis=1)
-    pieces = np.maximum(1, np.ceil(chords / spacing).astype(int))
-    fine = [times[:1]] + [np.linspace(a, b, k + 1)[1:] for a, b, k in
-                          zip(times[:-1], times[1:], pieces)]
-    fine_t = np.concatenate(fine)
-    samples = sol.sol(fine_t).T if sol.sol is not None else states
-    return samples, arrived
+def _stalled(x: np.ndarray, velocity: np.ndarray, horizon: float,
+             region: ConvergenceRegion) -> np.ndarray:
+    """(k,) whether states x (k, n) could not reach ``region`` within ``horizon`` at velocity."""
+    return horizon * np.linalg.norm(velocity, axis=1) < region.distance(x)
 
 
-def _reach_margin(x: np.ndarray, velocity: np.ndarray, horizon: float,
-                  region: ConvergenceRegion, balls: np.ndarray) -> float:
+def _add_tube(region: ConvergenceRegion, start: np.ndarray, samples: np.ndarray,
+              derivatives: FieldDerivatives, margin: float, stats: dict) -> ConvergenceRegion:
     """
-    Return > 0 while x (n,) could reach ``region`` within ``horizon`` at its present speed.
+    Return the region with the tube of one rollout (samples (K, n) from ``start``) added.
 
-    The sign is that of ``horizon |v| - distance(x, region)``; the distance to an equilibrium's
-    ball centre (``balls``, (k, n), an upper bound on the distance to the region) settles most
-    calls without a search of the region.
+    The rollout is cut where it is first deep in a ball of ``region``; one that never is did
+    not converge and adds nothing. Counts go to ``stats``.
     """
-    travel = horizon * float(np.linalg.norm(velocity))
-    cheap = travel - float(np.min(np.linalg.norm(balls - x, axis=1)))
-    return cheap if cheap > 0.0 else travel - region.distance(x)
+    stats['rollouts'] += 1
+    if region.contains(start):
+        stats['certified_starts'] += 1
+        return region
+    best, relative = region.relative_depths(samples)
+    deep = np.flatnonzero(relative >= DEEP)
+    if not len(deep):
+        return region
+    stats['converged'] += 1
+    samples, best = samples[:deep[0] + 1], int(best[deep[0]])
+    entry_depth = relative[deep[0]] * float(region.radii[best])    # absolute depth there
+    spacing = region.spacing
+    rho = np.minimum.accumulate(derivatives.certified_radii(samples, margin)[::-1])[::-1]
+    rho = np.minimum(rho - 2.0 * spacing, entry_depth)
+    keep = rho > 0
+    if not np.any(keep):
+        return region
+    if keep[0]:
+        stats['certified_starts'] += 1
+    owner = np.full(int(keep.sum()), region.equilibrium[best])
+    return ConvergenceRegion(np.vstack([region.centres, samples[keep]]),
+                             np.concatenate([region.radii, rho[keep]]), spacing,
+                             np.concatenate([region.equilibrium, owner]), margin)
 
 
 def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
@@ -246,54 +313,32 @@ def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
     derivatives = FieldDerivatives(field)
     equilibria = (field.equilibria_ - field.goal_) / field.length_scale_      # (k, n)
     eq_radii = derivatives.certified_radii(equilibria, margin)
-    centres, radii, owners = [], [], []
     # Certified balls around the equilibria: a state there converges (the lemma with
     # gamma = the equilibrium itself).
     if eq_radii.max() > 0:
         spacing = min(spacing, 0.25 * float(eq_radii.max()))
-    for i, r in enumerate(eq_radii):
-        if r > 0:
-            centres.append(equilibria[i:i + 1])
-            radii.append(np.array([r]))
-            owners.append(np.array([i]))
     stats = {'rollouts': 0, 'converged': 0, 'certified_starts': 0,
              'equilibrium_radii': eq_radii.tolist()}
-    if not centres:
+    holds = eq_radii > 0
+    if not np.any(holds):
         return ConvergenceRegion.empty(field.n_dims_), stats
-    region = ConvergenceRegion(np.vstack(centres), np.concatenate(radii), spacing,
-                               np.concatenate(owners), margin)
-    balls = region.centres.copy()     # the equilibria's balls: always part of the region
-    for start in np.asarray(starts, dtype=float):
-        stats['rollouts'] += 1
-        if region.contains(start):
-            stats['certified_starts'] += 1
-            continue
-        # Roll out until the state is deep in a ball of the region (half its radius in), so
-        # that every state within the final tube radius of it is inside that ball too.
-        # A rollout that could not reach the region within the horizon even at its present
-        # speed has stalled (at a spurious equilibrium, typically): it is given up there rather
-        # than integrated to the horizon, where stiff steps near that equilibrium cost the most.
-        samples, stopped = _sample_rollout(
-            derivatives.velocity, start, lambda x: DEEP - max(region.deepest(x)[1], -1.0),
-            horizon, spacing, stalled=lambda x, v: _reach_margin(x, v, horizon, region, balls))
-        if not stopped:
-            continue
-        stats['converged'] += 1
-        best, relative = region.deepest(samples[-1])
-        entry_depth = relative * float(region.radii[best])    # absolute depth in that ball
-        owner = int(region.equilibrium[best])
-        r = derivatives.certified_radii(samples, margin)
-        rho = np.minimum.accumulate(r[::-1])[::-1] - 2.0 * spacing
-        rho = np.minimum(rho, entry_depth)
-        keep = rho > 0
-        if not np.any(keep):
-            continue
-        if keep[0]:
-            stats['certified_starts'] += 1
-        region = ConvergenceRegion(np.vstack([region.centres, samples[keep]]),
-                                   np.concatenate([region.radii, rho[keep]]), spacing,
-                                   np.concatenate([region.equilibrium,
-                                                   np.full(int(keep.sum()), owner)]), margin)
+    region = ConvergenceRegion(equilibria[holds], eq_radii[holds], spacing,
+                               np.flatnonzero(holds), margin)
+    starts = np.asarray(starts, dtype=float)
+    # Every start is rolled out (one stacked ODE) until it is deep in an equilibrium's ball
+    # (half its radius in, so that every state within the final tube radius of it is inside
+    # that ball too); a rollout that could not reach those balls within the horizon even at its
+    # present speed has stalled (at a spurious equilibrium, typically) and is given up there,
+    # rather than integrated to the horizon in stiff steps near that equilibrium. Then, start
+    # by start, each rollout is cut where it is first deep in the region built so far (one
+    # batch of rollouts to the equilibria costs fewer steps than batches that stop at the
+    # growing region: the stiffest rollout sets the steps of each batch).
+    balls = region
+    rollouts = _batch_rollouts(
+        derivatives.velocity, starts, lambda x: balls.relative_depths(x)[1] >= DEEP,
+        lambda x, v: _stalled(x, v, horizon, balls), horizon, spacing)
+    for start, (samples, _) in zip(starts, rollouts):
+        region = _add_tube(region, start, samples, derivatives, margin, stats)
     return region, stats
 
 

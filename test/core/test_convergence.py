@@ -4,7 +4,7 @@ from conftest import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
 from cvf_ros.evaluation.rollout import rollout
-from cvf_ros.learning.convergence import ConvergenceRegion
+from cvf_ros.learning.convergence import _batch_rollouts, ConvergenceRegion
 from cvf_ros.learning.model_file import ModelFileError
 from hypothesis import example, given, HealthCheck, settings, strategies as st
 import numpy as np
@@ -12,6 +12,51 @@ import pytest
 
 QUICK = {'bandwidth': 0.3, 'regularization': 1e-4, 'n_features': 60,
          'n_contraction_points': 60}
+
+
+SPIRAL = np.array([[-1.0, 2.0], [-2.0, -1.0]])     # x(t) = |x0| e^-t at angle theta0 - 2t
+
+
+def test_batch_rollouts_follow_each_flow_and_end_each_on_its_own():
+    # Three spiral starts and one at a stable spurious equilibrium (1.5, 0) of a field that
+    # is the spiral elsewhere: the spirals arrive inside |x| < 0.1 on the exact solution,
+    # sampled about `spacing` apart; the stalled one ends not arrived and leaves the
+    # others' integration alone.
+    spurious = np.array([1.5, 0.0])
+
+    def velocity(x):
+        v = x @ SPIRAL.T
+        near = np.linalg.norm(x - spurious, axis=1) < 0.3
+        v[near] = -(x[near] - spurious)
+        return v
+
+    starts = np.array([[1.0, 0.0], [0.0, -0.8], [-0.5, 0.5], spurious + 0.01])
+    spacing = 0.01
+    result = _batch_rollouts(
+        velocity, starts, lambda x: np.linalg.norm(x, axis=1) < 0.1,
+        lambda x, v: 30.0 * np.linalg.norm(v, axis=1) < np.linalg.norm(x, axis=1), 30.0,
+        spacing)
+    assert [arrived for _, arrived in result] == [True, True, True, False]
+    for start, (samples, arrived) in zip(starts[:3], result):
+        assert np.allclose(samples[0], start)
+        radius = np.linalg.norm(samples, axis=1)
+        assert radius[-1] < 0.1 and np.all(radius[:-1] >= 0.1)
+        assert np.max(np.linalg.norm(np.diff(samples, axis=0), axis=1)) <= 1.1 * spacing
+        t = -np.log(radius / np.linalg.norm(start))
+        angle = np.arctan2(start[1], start[0]) - 2.0 * t
+        exact = radius[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+        assert np.max(np.linalg.norm(samples - exact, axis=1)) < 1e-5
+    assert np.linalg.norm(result[3][0][-1] - spurious) < 0.02
+
+
+def test_relative_depths_are_deepest_point_by_point():
+    rng = np.random.default_rng(3)
+    region = ConvergenceRegion(rng.uniform(-1, 1, (40, 2)), rng.uniform(0.05, 0.3, 40), 0.01,
+                               np.zeros(40, int), 0.01)
+    points = rng.uniform(-1.3, 1.3, (200, 2))
+    ball, relative = region.relative_depths(points)
+    for p, i, r in zip(points, ball, relative):
+        assert (i, r) == pytest.approx(region.deepest(p))
 
 
 @pytest.fixture(scope='module', params=['curl_free', 'gaussian_separable'])
