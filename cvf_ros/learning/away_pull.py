@@ -73,6 +73,7 @@ class AwayPull:
         from scipy.spatial import cKDTree
         self._tree = cKDTree(self.anchors) if len(self.anchors) else None
         self._last = 0         # index of the anchor found nearest to the last single state
+        self._last_rows = np.zeros(0, int)    # and to each state of the last batch
         self._norms = np.einsum('ak,ak->a', self.anchors, self.anchors)
 
     @classmethod
@@ -118,20 +119,21 @@ class AwayPull:
             # A few states (a batch of rollout steps): |a|^2 - 2 a.x + |x|^2, one product.
             squared = self._norms - 2.0 * (x @ self.anchors.T)
             index = np.argmin(squared, axis=1)
-            closest = np.take_along_axis(squared, index[:, None], axis=1)[:, 0]
+            closest = squared[np.arange(len(x)), index]
             return np.sqrt(np.maximum(closest + np.einsum('nk,nk->n', x, x), 0.0)), index
-        distance, index = self._tree.query(x)
-        return distance, index
+        return self._tree.query(x)
 
     def _distance(self, x: np.ndarray, gradient: bool = False) -> tuple:
         """
         Return ``(d (N,), dd/dx (N, n) or None)``, the distance that ``a`` steps on.
 
         The nearest anchor's distance, or ``near`` plus the distance to the goal ball,
-        whichever is smaller (a = 0 in that ball too).
+        whichever is smaller (a = 0 in that ball too). Without the gradient, when every
+        anchor distance is within ``near``, those are returned (a = 0 either way).
         """
         d, index = self._nearest(x)
-        if self.goal_radius <= 0.0 and not gradient:
+        self._last_rows = index
+        if not gradient and (self.goal_radius <= 0.0 or float(d.max()) <= self.near):
             return d, None
         radius = np.linalg.norm(x, axis=1)
         ball = self.near + np.maximum(radius - self.goal_radius, 0.0)
@@ -146,6 +148,15 @@ class AwayPull:
 
     def _step(self, x: np.ndarray, gradient: bool = False) -> tuple:
         """Return ``(a (N,), da/dx (N, n) or None)`` at states (N, n)."""
+        if not gradient:
+            # As in ``_one``: each state's anchor found nearest in the last batch of as many
+            # states (a rollout's next stage) bounds d from above, and settles a = 0 when all
+            # are within ``near`` (exact either way; another thread's batch only makes it miss).
+            last = self._last_rows
+            if len(last) == len(x):
+                gap = self.anchors[last] - x
+                if float(np.einsum('nk,nk->n', gap, gap).max()) <= self.near * self.near:
+                    return np.zeros(len(x)), None
         d, dd = self._distance(x, gradient)
         width = self.far - self.near
         if not gradient and float(d.max()) <= self.near:

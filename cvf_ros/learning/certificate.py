@@ -22,6 +22,7 @@ of ``length_scale_``, rates in units of ``1 / time_scale_``.
 from dataclasses import dataclass, field as dataclass_field
 import itertools
 
+from cvf_ros.learning.fast_eval import sin_and_cos
 from cvf_ros.learning.features import RandomFeatureMap
 import numpy as np
 
@@ -66,14 +67,16 @@ class FieldDerivatives:
 
     def _derivative_weights(self, z: np.ndarray) -> tuple:
         """(a'(z), a''(z)) for the activation of this kernel."""
+        sine, cosine = sin_and_cos(z)
         if self.curl_free:                 # a = sin
-            return np.cos(z), -np.sin(z)
-        return -np.sin(z), -np.cos(z)      # a = cos
+            return cosine, -sine
+        return -sine, -cosine              # a = cos
 
     def velocity(self, x: np.ndarray) -> np.ndarray:
         """(N, n) normalised velocities at (N, n) normalised states."""
-        z = x @ self.omega.T + self.phase
-        v = (np.sin(z) if self.curl_free else np.cos(z)) @ self.weights - self.pull * x
+        sine, cosine = sin_and_cos(x @ self.omega.T + self.phase, sin=self.curl_free,
+                                   cos=not self.curl_free)
+        v = (sine if self.curl_free else cosine) @ self.weights - self.pull * x
         return v if self.away is None else v + self.away.term(x)
 
     def _feature_symmetric(self, a1: np.ndarray, n: int) -> np.ndarray:

@@ -59,6 +59,7 @@ DEFAULT_TRUST_TIME = 2.0    # the learned field runs unchanged this long, in tim
 SAMPLE_SPACING = 0.01       # delta, in length_scale_
 ROLLOUT_HORIZON = 30.0      # in time_scale_ (the paper's 30 T)
 DEEP = 0.5                  # a rollout stops this deep (relative) inside a ball of the region
+BRUTE_FORCE_PAIRS = 20000   # point-ball pairs below which distances beat a tree search
 
 
 @dataclass
@@ -134,6 +135,12 @@ class ConvergenceRegion:
         best = np.full(len(points), -np.inf)
         if self._tree is None or not len(points):
             return ball, best
+        if len(points) * len(self.radii) <= BRUTE_FORCE_PAIRS:
+            gaps = np.linalg.norm(points[:, None, :] - self.centres[None], axis=2)
+            relative = np.where(gaps <= self._max_radius, 1.0 - gaps / self.radii, -np.inf)
+            ball = np.argmax(relative, axis=1)
+            best = relative[np.arange(len(points)), ball]
+            return np.where(np.isfinite(best), ball, -1), best
         pairs = cKDTree(points).sparse_distance_matrix(self._tree, self._max_radius,
                                                        output_type='ndarray')
         relative = 1.0 - pairs['v'] / self.radii[pairs['j']]

@@ -48,6 +48,26 @@ CHUNK_BYTES = 256 * 1024      # angles per chunk: about half an L2 cache
 PARALLEL_MIN_STATES = 8192    # below this a thread pool costs more than it saves
 
 
+def sin_and_cos(z: np.ndarray, sin: bool = True, cos: bool = True) -> tuple:
+    """
+    Return ``(sin z or None, cos z or None)``, elementwise float64.
+
+    Where numpy's tan is vectorised, both come from one ``t = tan(z / 2)``: ``sin z = 2 t / (1 +
+    t^2)``, ``cos z = 2 / (1 + t^2) - 1`` (the module docstring's identity; within a few 1e-16
+    of libm in absolute terms, tested); elsewhere from numpy's sin and cos.
+    """
+    if not VECTORISED_TAN:
+        return (np.sin(z) if sin else None), (np.cos(z) if cos else None)
+    t = np.tan(0.5 * z)
+    inverse = t * t
+    inverse += 1.0
+    np.divide(2.0, inverse, out=inverse)          # 2 / (1 + t^2)
+    sine = t * inverse if sin else None
+    if cos:
+        inverse -= 1.0
+    return sine, (inverse if cos else None)
+
+
 class FieldEvaluator:
     """
     Evaluate a fitted ``ContractingVectorField`` without per-call overhead.

@@ -63,6 +63,21 @@ def test_one_state_and_batch_agree():
     assert np.allclose(one, pull.coefficient(x), atol=1e-12)
 
 
+def test_batch_anchor_cache_never_changes_a_value():
+    # The cache of each state's nearest anchor only settles a = 0 when every cached anchor is
+    # within `near`; batches of the same length that move away (or jump) still get a > 0.
+    rng = np.random.default_rng(2)
+    pull, fresh = line_pull(goal_radius=GOAL_BALL_RADIUS), line_pull(goal_radius=GOAL_BALL_RADIUS)
+    x = np.column_stack([rng.uniform(-1.0, 0.0, 24), np.zeros(24)])
+    for offset in (0.0, 0.5 * NEAR, 0.99 * NEAR, 1.5 * NEAR, 0.5 * (NEAR + FAR), FAR, 0.0):
+        moved = x + np.array([0.0, offset])
+        assert np.array_equal(pull.coefficient(moved), fresh._step(moved)[0])
+        fresh._last_rows = np.zeros(0, int)
+    jumped = np.column_stack([rng.uniform(-1.0, 0.0, 24), rng.uniform(-1.0, 1.0, 24)])
+    assert np.array_equal(pull.coefficient(jumped), fresh._step(jumped)[0])
+    assert np.any(pull.coefficient(jumped) > 0.0)
+
+
 def test_fit_has_no_away_term_at_samples_or_contraction_points(fitted):
     away = fitted.away_pull_
     assert not away.is_identity and fitted.fit_report_['away_pull']['anchors'] == len(

@@ -49,11 +49,12 @@ def test_batch_rollouts_follow_each_flow_and_end_each_on_its_own():
     assert np.linalg.norm(result[3][0][-1] - spurious) < 0.02
 
 
-def test_relative_depths_are_deepest_point_by_point():
+@pytest.mark.parametrize('n_points', [200, 1000])      # the brute-force and the tree search
+def test_relative_depths_are_deepest_point_by_point(n_points):
     rng = np.random.default_rng(3)
     region = ConvergenceRegion(rng.uniform(-1, 1, (40, 2)), rng.uniform(0.05, 0.3, 40), 0.01,
                                np.zeros(40, int), 0.01)
-    points = rng.uniform(-1.3, 1.3, (200, 2))
+    points = rng.uniform(-1.3, 1.3, (n_points, 2))
     ball, relative = region.relative_depths(points)
     for p, i, r in zip(points, ball, relative):
         assert (i, r) == pytest.approx(region.deepest(p))

@@ -87,3 +87,17 @@ def test_both_float64_batch_paths_equal_the_estimator(field, half_angle):
     fast = FieldEvaluator(field, threads=1, half_angle=half_angle)
     assert fast.half_angle is half_angle
     assert close(fast.batch(X), field(X))
+
+
+@pytest.mark.parametrize('vectorised', [True, False])
+def test_sin_and_cos_match_libm_to_rounding(monkeypatch, vectorised):
+    import cvf_ros.learning.fast_eval as fast_eval
+
+    monkeypatch.setattr(fast_eval, 'VECTORISED_TAN', vectorised)
+    z = np.random.default_rng(5).uniform(-60.0, 60.0, (300, 40))
+    z[0, :6] = [0.0, np.pi, -np.pi, np.pi / 2, 3 * np.pi, np.nextafter(np.pi, 0.0)]
+    sine, cosine = fast_eval.sin_and_cos(z)
+    assert np.max(np.abs(sine - np.sin(z))) < 1e-15
+    assert np.max(np.abs(cosine - np.cos(z))) < 1e-15
+    assert fast_eval.sin_and_cos(z, cos=False)[1] is None
+    assert np.array_equal(fast_eval.sin_and_cos(z, sin=False)[1], cosine)
