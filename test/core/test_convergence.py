@@ -58,6 +58,7 @@ def test_relative_depths_are_deepest_point_by_point(n_points):
     ball, relative = region.relative_depths(points)
     for p, i, r in zip(points, ball, relative):
         assert (i, r) == pytest.approx(region.deepest(p))
+    assert np.array_equal(region.distance(points), [region.distance(p) for p in points])
 
 
 @pytest.fixture(scope='module', params=['curl_free', 'gaussian_separable'])
