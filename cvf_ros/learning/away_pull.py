@@ -148,6 +148,8 @@ class AwayPull:
 
     def _step(self, x: np.ndarray, gradient: bool = False) -> tuple:
         """Return ``(a (N,), da/dx (N, n) or None)`` at states (N, n)."""
+        if not len(x):
+            return np.zeros(0), (np.zeros((0, x.shape[1])) if gradient else None)
         if not gradient:
             # As in ``_one``: each state's anchor found nearest in the last batch of as many
             # states (a rollout's next stage) bounds d from above, and settles a = 0 when all

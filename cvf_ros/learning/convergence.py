@@ -216,7 +216,8 @@ def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
     The rollouts are one stacked ODE (RK45), restarted on the rest whenever some end: a rollout
     ends at its first sample where ``stop(states (k, n)) (k,)`` holds (``ended`` True), or not
     arrived at a step end where ``stalled(x (k, n), v (k, n)) (k,)`` holds (``v`` the step's
-    mean velocity), at the horizon, or if the integrator fails. Each step is cut into pieces of
+    mean velocity), or at the horizon; if the integrator fails (its step below rounding), every
+    rollout still running ends there, not arrived (a smaller region, never a wrong one). Each step is cut into pieces of
     equal time whose share of the step's chord is at most ``spacing``; along a curved step two
     consecutive samples can be slightly further apart (far inside the 2 delta the tubes leave).
     The tolerances (rtol 1e-7, atol 1e-9) bound the RMS error norm over all the rollouts, so a
@@ -259,7 +260,9 @@ def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
             ended |= done | stalled(y_new, (y_new - y_old) / (solver.t - solver.t_old))
         if solver.status != 'running':
             ended[:] = True
-        t, first_step = solver.t, solver.step_size or None
+        # The next solver starts with the last step, shortened to what is left of the horizon.
+        t = solver.t
+        first_step = min(solver.step_size, horizon - t) if solver.step_size else None
         y = solver.y.reshape(-1, n)[~ended].ravel()
         active = active[~ended]
     ids, states = np.concatenate(ids), np.vstack(states)

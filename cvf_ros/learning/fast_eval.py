@@ -53,8 +53,8 @@ def sin_and_cos(z: np.ndarray, sin: bool = True, cos: bool = True) -> tuple:
     Return ``(sin z or None, cos z or None)``, elementwise float64.
 
     Where numpy's tan is vectorised, both come from one ``t = tan(z / 2)``: ``sin z = 2 t / (1 +
-    t^2)``, ``cos z = 2 / (1 + t^2) - 1`` (the module docstring's identity; within a few 1e-16
-    of libm in absolute terms, tested); elsewhere from numpy's sin and cos.
+    t^2)``, ``cos z = 2 / (1 + t^2) - 1`` (the half-angle identities of the module docstring;
+    within a few 1e-16 of libm in absolute terms, tested); elsewhere from numpy's sin and cos.
     """
     if not VECTORISED_TAN:
         return (np.sin(z) if sin else None), (np.cos(z) if cos else None)

@@ -73,9 +73,24 @@ def test_batch_anchor_cache_never_changes_a_value():
         moved = x + np.array([0.0, offset])
         assert np.array_equal(pull.coefficient(moved), fresh._step(moved)[0])
         fresh._last_rows = np.zeros(0, int)
+    # The shortcut fires: a batch moved by half of `near` needs no search.
+    searches = []
+    search = pull._nearest
+    pull._nearest = lambda states: searches.append(len(states)) or search(states)
+    pull.coefficient(x)
+    assert np.all(pull.coefficient(x + np.array([0.0, 0.5 * NEAR])) == 0.0)
+    assert len(searches) <= 1
+    del pull._nearest
     jumped = np.column_stack([rng.uniform(-1.0, 0.0, 24), rng.uniform(-1.0, 1.0, 24)])
     assert np.array_equal(pull.coefficient(jumped), fresh._step(jumped)[0])
     assert np.any(pull.coefficient(jumped) > 0.0)
+
+
+def test_no_states_give_empty_results():
+    pull = line_pull(goal_radius=GOAL_BALL_RADIUS)
+    none = np.zeros((0, 2))
+    assert pull.coefficient(none).shape == (0,) and pull.term(none).shape == (0, 2)
+    assert pull.jacobian(none).shape == (0, 2, 2) and pull.room(none).shape == (0,)
 
 
 def test_fit_has_no_away_term_at_samples_or_contraction_points(fitted):

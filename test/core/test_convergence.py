@@ -49,6 +49,21 @@ def test_batch_rollouts_follow_each_flow_and_end_each_on_its_own():
     assert np.linalg.norm(result[3][0][-1] - spurious) < 0.02
 
 
+def test_batch_rollouts_restart_near_the_horizon_and_end_there():
+    # x' = -x, |x| < 0.39 to arrive, horizon 1: the first start arrives at t = 0.94, where
+    # the solver restarts on the others with less than its last step left; the second arrives
+    # at 0.999, the third runs to the horizon without arriving.
+    radius, horizon = 0.39, 1.0
+    starts = np.array([[1.0, 0.0], [radius * np.exp(0.999 * horizon), 0.0], [0.0, 5.0]])
+    result = _batch_rollouts(lambda x: -x, starts, lambda x: np.linalg.norm(x, axis=1) < radius,
+                             lambda x, v: np.zeros(len(x), bool), horizon, 0.01)
+    assert [arrived for _, arrived in result] == [True, True, False]
+    assert np.allclose(result[2][0][-1], starts[2] * np.exp(-horizon), rtol=1e-5)
+    everywhere = _batch_rollouts(lambda x: -x, starts, lambda x: np.ones(len(x), bool),
+                                 lambda x, v: np.zeros(len(x), bool), horizon, 0.01)
+    assert [(len(samples), arrived) for samples, arrived in everywhere] == [(1, True)] * 3
+
+
 @pytest.mark.parametrize('n_points', [200, 1000])      # the brute-force and the tree search
 def test_relative_depths_are_deepest_point_by_point(n_points):
     rng = np.random.default_rng(3)
