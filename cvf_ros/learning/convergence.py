@@ -211,15 +211,16 @@ def region_starts(positions: np.ndarray, demo_starts: np.ndarray, rng,
 def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
                     spacing: float) -> list:
     """
-    Roll ``velocity`` out from every start (S, n) at once; return ``[(samples (K, n), ended)]``.
+    Roll ``velocity`` out from every start (S, n) at once; return ``[(samples (K, n), arrived)]``.
 
     The rollouts are one stacked ODE (RK45), restarted on the rest whenever some end: a rollout
-    ends at its first sample where ``stop(states (k, n)) (k,)`` holds (``ended`` True), or not
+    ends at its first sample where ``stop(states (k, n)) (k,)`` holds (``arrived``), or not
     arrived at a step end where ``stalled(x (k, n), v (k, n)) (k,)`` holds (``v`` the step's
     mean velocity), or at the horizon; if the integrator fails (its step below rounding), every
-    rollout still running ends there, not arrived (a smaller region, never a wrong one). Each step is cut into pieces of
-    equal time whose share of the step's chord is at most ``spacing``; along a curved step two
-    consecutive samples can be slightly further apart (far inside the 2 delta the tubes leave).
+    rollout still running ends there, not arrived (a smaller region, never a wrong one). Each
+    step is cut into pieces of equal time whose share of the step's chord is at most
+    ``spacing``; along a curved step two consecutive samples can be slightly further apart (far
+    inside the 2 delta the tubes leave).
     The tolerances (rtol 1e-7, atol 1e-9) bound the RMS error norm over all the rollouts, so a
     rollout's own can be up to sqrt(S) times larger: still orders of magnitude below delta.
     """
