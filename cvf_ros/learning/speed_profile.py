@@ -38,7 +38,7 @@ from scipy.interpolate import PchipInterpolator
 
 MIN_RATIO = 0.1        # s(x) >= this: the robot leaves its start at a tenth of the path speed
 THINNING = 0.005       # kept samples are this fraction of the path length apart (noise, pauses)
-BANDWIDTH = 0.08       # s(x)'s kernel width along the path, normalised length
+BANDWIDTH = 0.12       # s(x)'s kernel width along the path, normalised length
 ACROSS = 0.2           # and across it: the speed varies with progress, hardly across the path
 PRIOR_DISTANCE = 3.0   # kernel widths from every sample beyond which s falls back to 1
 MAX_CENTRES = 600      # samples s(x) keeps (a stride over all of them)

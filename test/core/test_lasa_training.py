@@ -12,10 +12,8 @@ import pytest
 
 # The target: test trajectory error (demos 4-6) within 10% of the paper's better CVF.
 PAPER_BETTER_CVF_MM = {'Angle': 3.19, 'CShape': 8.13, 'GShape': 5.82, 'JShape_2': 4.89}
-# Missed (docs/learning.md): the field follows the training demonstrations' timing, and on
-# GShape the test demonstrations are 15% slower (mean duration 6.37 s against 5.56), which the
-# time-aligned error counts; the paths themselves are within 1.5 mm.
-TIMING_MISSES = {'GShape'}
+# Shapes expected to miss it (an xfail that must fail): none at the default seed.
+TIMING_MISSES = set()
 
 
 def mean_test_error(field, demos):

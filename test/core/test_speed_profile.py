@@ -5,8 +5,8 @@ from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.evaluation.pick_place import make_variant, minimum_jerk
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.model_file import decode, encode
-from cvf_ros.learning.speed_profile import (MIN_RATIO, path_tangents, retime, SpeedProfile,
-                                            thin, without_rest)
+from cvf_ros.learning.speed_profile import (ACROSS, BANDWIDTH, MIN_RATIO, path_tangents,
+                                            retime, SpeedProfile, thin, without_rest)
 import numpy as np
 import pytest
 
@@ -127,10 +127,14 @@ def test_the_profile_varies_along_the_path_and_hardly_across_it():
     centres = np.stack([line, np.zeros_like(line)], axis=1)
     ratios = np.where(line < 0.1, 0.1, 1.0)
     profile = SpeedProfile.from_samples(centres, ratios, path_tangents(centres))
-    start, beside, ahead = np.array([[0.0, 0.0], [0.0, 0.3], [0.3, 0.0]])
+    # Beside the start and ahead past the slow part, both 2.5-3.75 kernel widths along the path
+    # (BANDWIDTH) away, but beside within 2.25 widths across it (ACROSS).
+    start, beside, ahead = np.array([[0.0, 0.0], [0.0, 3.75 * BANDWIDTH],
+                                     [0.1 + 2.5 * BANDWIDTH, 0.0]])
+    assert 3.75 * BANDWIDTH <= 2.25 * ACROSS
     s = profile(np.array([start, beside, ahead]))
-    # A start 0.3 beside the demonstrated one leaves nearly as slowly; 0.3 along the path is past
-    # the slow part (the isotropic kernel, as wide as along the path, leaves it faster).
+    # A start beside the demonstrated one leaves nearly as slowly; ahead is past the slow part
+    # (the isotropic kernel, as wide as along the path, leaves beside faster).
     assert s[1] < 2.0 * s[0] and s[0] < 0.2
     assert s[2] > 0.9
     isotropic = SpeedProfile.from_samples(centres, ratios)
