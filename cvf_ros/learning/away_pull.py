@@ -161,8 +161,6 @@ class AwayPull:
                     return np.zeros(len(x)), None
         d, dd = self._distance(x, gradient)
         width = self.far - self.near
-        if not gradient and float(d.max()) <= self.near:
-            return np.zeros(len(x)), None          # near the demonstrations: the usual case
         t = np.clip((d - self.near) / width, 0.0, 1.0)
         a = t * t * (3.0 - 2.0 * t)
         if not gradient:

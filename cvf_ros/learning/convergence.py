@@ -59,7 +59,6 @@ DEFAULT_TRUST_TIME = 2.0    # the learned field runs unchanged this long, in tim
 SAMPLE_SPACING = 0.01       # delta, in length_scale_
 ROLLOUT_HORIZON = 30.0      # in time_scale_ (the paper's 30 T)
 DEEP = 0.5                  # a rollout stops this deep (relative) inside a ball of the region
-BRUTE_FORCE_PAIRS = 20000   # point-ball pairs below which distances beat a tree search
 
 
 @dataclass
@@ -110,37 +109,18 @@ class ConvergenceRegion:
         near, gaps = self._near(x, self._max_radius + grow)
         return float(np.max(self.radii[near] + grow - gaps)) if len(near) else -np.inf
 
-    def deepest(self, x: np.ndarray) -> tuple:
-        """
-        Return ``(i, relative depth)`` of the ball x is relatively deepest in.
-
-        The relative depth ``1 - |x - centres_i| / radii_i`` is 1 at a centre, > 0 inside;
-        ``(-1, -inf)`` when no ball is near.
-        """
-        near, gaps = self._near(x, self._max_radius)
-        if not len(near):
-            return -1, -np.inf
-        relative = 1.0 - gaps / self.radii[near]
-        best = int(np.argmax(relative))
-        return int(near[best]), float(relative[best])
-
     def relative_depths(self, points: np.ndarray) -> tuple:
         """
-        Return ``(ball (m,), relative depth (m,))``: :meth:`deepest` for points (m, n).
+        Return ``(ball (m,), relative depth (m,))`` of the ball each point (m, n) is deepest in.
 
-        Points near no ball get ``(-1, -inf)``.
+        The relative depth ``1 - |x - centres_i| / radii_i`` is 1 at a centre, > 0 inside;
+        points near no ball get ``(-1, -inf)``.
         """
         points = np.asarray(points, dtype=float)
         ball = np.full(len(points), -1)
         best = np.full(len(points), -np.inf)
         if self._tree is None or not len(points):
             return ball, best
-        if len(points) * len(self.radii) <= BRUTE_FORCE_PAIRS:
-            gaps = np.linalg.norm(points[:, None, :] - self.centres[None], axis=2)
-            relative = np.where(gaps <= self._max_radius, 1.0 - gaps / self.radii, -np.inf)
-            ball = np.argmax(relative, axis=1)
-            best = relative[np.arange(len(points)), ball]
-            return np.where(np.isfinite(best), ball, -1), best
         pairs = cKDTree(points).sparse_distance_matrix(self._tree, self._max_radius,
                                                        output_type='ndarray')
         relative = 1.0 - pairs['v'] / self.radii[pairs['j']]
@@ -211,10 +191,10 @@ def region_starts(positions: np.ndarray, demo_starts: np.ndarray, rng,
 def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
                     spacing: float) -> list:
     """
-    Roll ``velocity`` out from every start (S, n) at once; return ``[(samples (K, n), arrived)]``.
+    Roll ``velocity`` out from every start (S, n) at once; return each one's samples (K, n).
 
     The rollouts are one stacked ODE (RK45), restarted on the rest whenever some end: a rollout
-    ends at its first sample where ``stop(states (k, n)) (k,)`` holds (``arrived``), or not
+    ends at its first sample where ``stop(states (k, n)) (k,)`` holds (arrived), or not
     arrived at a step end where ``stalled(x (k, n), v (k, n)) (k,)`` holds (``v`` the step's
     mean velocity), or at the horizon; if the integrator fails (its step below rounding), every
     rollout still running ends there, not arrived (a smaller region, never a wrong one). Each
@@ -227,8 +207,7 @@ def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
     starts = np.asarray(starts, dtype=float)
     count, n = starts.shape
     ids, states = [np.arange(count)], [starts]       # every sample, with its rollout's index
-    arrived = stop(starts)
-    active = np.flatnonzero(~arrived)
+    active = np.flatnonzero(~stop(starts))
     t, y, first_step = 0.0, starts[active].ravel(), None
     while len(active):
         solver = RK45(lambda _t, s: velocity(s.reshape(-1, n)).ravel(), t, y, horizon,
@@ -256,9 +235,8 @@ def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
             keep = np.arange(len(row)) <= first_hit[row]
             ids.append(active[row[keep]])
             states.append(step_states[keep])
-            done = first_hit < len(row)
-            arrived[active[done]] = True
-            ended |= done | stalled(y_new, (y_new - y_old) / (solver.t - solver.t_old))
+            mean_velocity = (y_new - y_old) / (solver.t - solver.t_old)
+            ended |= (first_hit < len(row)) | stalled(y_new, mean_velocity)
         if solver.status != 'running':
             ended[:] = True
         # The next solver starts with the last step, shortened to what is left of the horizon.
@@ -268,8 +246,7 @@ def _batch_rollouts(velocity, starts: np.ndarray, stop, stalled, horizon: float,
         active = active[~ended]
     ids, states = np.concatenate(ids), np.vstack(states)
     order = np.argsort(ids, kind='stable')
-    split = np.split(states[order], np.cumsum(np.bincount(ids, minlength=count))[:-1])
-    return list(zip(split, arrived.tolist()))
+    return np.split(states[order], np.cumsum(np.bincount(ids, minlength=count))[:-1])
 
 
 def _stalled(x: np.ndarray, velocity: np.ndarray, horizon: float,
@@ -348,7 +325,7 @@ def build_region(field, starts: np.ndarray, margin: float = DEFAULT_MARGIN,
     rollouts = _batch_rollouts(
         derivatives.velocity, starts, lambda x: balls.relative_depths(x)[1] >= DEEP,
         lambda x, v: _stalled(x, v, horizon, balls), horizon, spacing)
-    for start, (samples, _) in zip(starts, rollouts):
+    for start, samples in zip(starts, rollouts):
         region = _add_tube(region, start, samples, derivatives, margin, stats)
     return region, stats
 

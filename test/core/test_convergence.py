@@ -32,12 +32,16 @@ def test_batch_rollouts_follow_each_flow_and_end_each_on_its_own():
 
     starts = np.array([[1.0, 0.0], [0.0, -0.8], [-0.5, 0.5], spurious + 0.01])
     spacing = 0.01
+
+    def stop(x):
+        return np.linalg.norm(x, axis=1) < 0.1
+
     result = _batch_rollouts(
-        velocity, starts, lambda x: np.linalg.norm(x, axis=1) < 0.1,
+        velocity, starts, stop,
         lambda x, v: 30.0 * np.linalg.norm(v, axis=1) < np.linalg.norm(x, axis=1), 30.0,
         spacing)
-    assert [arrived for _, arrived in result] == [True, True, True, False]
-    for start, (samples, arrived) in zip(starts[:3], result):
+    assert [bool(stop(samples[-1:])[0]) for samples in result] == [True, True, True, False]
+    for start, samples in zip(starts[:3], result):
         assert np.allclose(samples[0], start)
         radius = np.linalg.norm(samples, axis=1)
         assert radius[-1] < 0.1 and np.all(radius[:-1] >= 0.1)
@@ -46,7 +50,7 @@ def test_batch_rollouts_follow_each_flow_and_end_each_on_its_own():
         angle = np.arctan2(start[1], start[0]) - 2.0 * t
         exact = radius[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
         assert np.max(np.linalg.norm(samples - exact, axis=1)) < 1e-5
-    assert np.linalg.norm(result[3][0][-1] - spurious) < 0.02
+    assert np.linalg.norm(result[3][-1] - spurious) < 0.02
 
 
 def test_batch_rollouts_restart_near_the_horizon_and_end_there():
@@ -55,24 +59,34 @@ def test_batch_rollouts_restart_near_the_horizon_and_end_there():
     # at 0.999, the third runs to the horizon without arriving.
     radius, horizon = 0.39, 1.0
     starts = np.array([[1.0, 0.0], [radius * np.exp(0.999 * horizon), 0.0], [0.0, 5.0]])
-    result = _batch_rollouts(lambda x: -x, starts, lambda x: np.linalg.norm(x, axis=1) < radius,
-                             lambda x, v: np.zeros(len(x), bool), horizon, 0.01)
-    assert [arrived for _, arrived in result] == [True, True, False]
-    assert np.allclose(result[2][0][-1], starts[2] * np.exp(-horizon), rtol=1e-5)
+
+    def stop(x):
+        return np.linalg.norm(x, axis=1) < radius
+
+    result = _batch_rollouts(lambda x: -x, starts, stop, lambda x, v: np.zeros(len(x), bool),
+                             horizon, 0.01)
+    assert [bool(stop(samples[-1:])[0]) for samples in result] == [True, True, False]
+    assert np.allclose(result[2][-1], starts[2] * np.exp(-horizon), rtol=1e-5)
     everywhere = _batch_rollouts(lambda x: -x, starts, lambda x: np.ones(len(x), bool),
                                  lambda x, v: np.zeros(len(x), bool), horizon, 0.01)
-    assert [(len(samples), arrived) for samples, arrived in everywhere] == [(1, True)] * 3
+    assert [len(samples) for samples in everywhere] == [1] * 3
 
 
-@pytest.mark.parametrize('n_points', [200, 1000])      # the brute-force and the tree search
-def test_relative_depths_are_deepest_point_by_point(n_points):
+def test_relative_depths_are_the_deepest_ball_point_by_point():
     rng = np.random.default_rng(3)
     region = ConvergenceRegion(rng.uniform(-1, 1, (40, 2)), rng.uniform(0.05, 0.3, 40), 0.01,
                                np.zeros(40, int), 0.01)
-    points = rng.uniform(-1.3, 1.3, (n_points, 2))
+    points = rng.uniform(-1.3, 1.3, (1000, 2))
     ball, relative = region.relative_depths(points)
     for p, i, r in zip(points, ball, relative):
-        assert (i, r) == pytest.approx(region.deepest(p))
+        # Every ball whose centre is within the largest radius, by definition.
+        gaps = np.linalg.norm(region.centres - p, axis=1)
+        near = np.flatnonzero(gaps <= region.radii.max())
+        if not len(near):
+            assert (i, r) == (-1, -np.inf)
+            continue
+        depths = 1.0 - gaps[near] / region.radii[near]
+        assert (i, r) == pytest.approx((near[np.argmax(depths)], depths.max()))
     assert np.array_equal(region.distance(points), [region.distance(p) for p in points])
 
 
