@@ -219,38 +219,19 @@ def lmi_vectorisation(n_dims: int) -> tuple:
     return np.array(rows), 's'
 
 
-def contraction_constraints(problem: ContractionProblem) -> tuple:
-    """
-    SCS constraint data ``(A, b, cone)`` for the LMIs and the slack signs.
-
-    Variables are ``x = [q (r), s (m)]``; SCS's form is ``A x + z = b, z in K``.
-    """
-    r, m, n = problem.n_params, problem.n_points, problem.n_dims
-    hard = problem.slack_penalty <= 0
-    n_slack = 0 if hard else m
-    if m == 0:
-        return sp.csc_matrix((0, r)), np.zeros(0), {}
-    E, kind = lmi_vectorisation(n)
-    v = E.shape[0]
-    eye_vec = E @ np.eye(n).reshape(-1)                                     # (v,)
+def lmi_rows(problem: ContractionProblem) -> np.ndarray:
+    """(m v, r) dense rows of the LMIs' parameter part, point by point in cone layout."""
+    m, n, r = problem.n_points, problem.n_dims, problem.n_params
+    E, _ = lmi_vectorisation(n)
     T = problem.jacobian_tensor().reshape(m, n * n, r)
-    blocks = np.einsum('vk,mkr->mvr', E, T).reshape(m * v, r)             # dense, vectorised
-    A_q = sp.csc_matrix(blocks)
-    b_lmi = np.tile(-problem.tau * eye_vec, m)
-    if hard:
-        A = A_q
-        b = b_lmi
-    else:
-        # Slack column i enters its own block with -E vec(I).
-        rows = (np.arange(m)[:, None] * v + np.arange(v)[None, :]).reshape(-1)
-        cols = np.repeat(np.arange(m), v)
-        vals = -np.tile(eye_vec, m)
-        A_s = sp.csc_matrix((vals, (rows, cols)), shape=(m * v, m))
-        A_lmi = sp.hstack([A_q, A_s], format='csc')
-        # s_i >= 0 as -s_i + z = 0, z >= 0.
-        A_sign = sp.hstack([sp.csc_matrix((m, r)), -sp.eye(m, format='csc')], format='csc')
-        A = sp.vstack([A_sign, A_lmi], format='csc')
-        b = np.concatenate([np.zeros(m), b_lmi])
+    return np.einsum('vk,mkr->mvr', E, T).reshape(m * E.shape[0], r)
+
+
+def _lmi_offsets_and_cones(problem: ContractionProblem, n_slack: int) -> tuple:
+    """``(b_lmi (m v,), eye_vec (v,), cone)``: the LMI rows' offsets and SCS's cone sizes."""
+    m, n = problem.n_points, problem.n_dims
+    E, kind = lmi_vectorisation(n)
+    eye_vec = E @ np.eye(n).reshape(-1)                                     # (v,)
     cone = {}
     if kind == 'l':
         cone['l'] = n_slack + m
@@ -258,7 +239,35 @@ def contraction_constraints(problem: ContractionProblem) -> tuple:
         if n_slack:
             cone['l'] = n_slack
         cone[kind] = [n] * m if kind == 's' else [3] * m
-    return A, b, cone
+    return np.tile(-problem.tau * eye_vec, m), eye_vec, cone
+
+
+def contraction_constraints(problem: ContractionProblem) -> tuple:
+    """
+    SCS constraint data ``(A, b, cone)`` for the LMIs and the slack signs.
+
+    Variables are ``x = [q (r), s (m)]``; SCS's form is ``A x + z = b, z in K``.
+    """
+    r, m = problem.n_params, problem.n_points
+    hard = problem.slack_penalty <= 0
+    n_slack = 0 if hard else m
+    if m == 0:
+        return sp.csc_matrix((0, r)), np.zeros(0), {}
+    b_lmi, eye_vec, cone = _lmi_offsets_and_cones(problem, n_slack)
+    A_q = sp.csc_matrix(lmi_rows(problem))
+    if hard:
+        return A_q, b_lmi, cone
+    # Slack column i enters its own block with -E vec(I).
+    v = len(eye_vec)
+    rows = (np.arange(m)[:, None] * v + np.arange(v)[None, :]).reshape(-1)
+    cols = np.repeat(np.arange(m), v)
+    vals = -np.tile(eye_vec, m)
+    A_s = sp.csc_matrix((vals, (rows, cols)), shape=(m * v, m))
+    A_lmi = sp.hstack([A_q, A_s], format='csc')
+    # s_i >= 0 as -s_i + z = 0, z >= 0.
+    A_sign = sp.hstack([sp.csc_matrix((m, r)), -sp.eye(m, format='csc')], format='csc')
+    A = sp.vstack([A_sign, A_lmi], format='csc')
+    return A, np.concatenate([np.zeros(m), b_lmi]), cone
 
 
 # solver='auto': SCS up to this dimension, the interior-point method ``solve_ipm`` above. n = 2
@@ -351,10 +360,18 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
     import scs
 
     r, m = problem.n_params, problem.n_points
-    M, M_inv, Q_u = precondition
-    A, b, cone = contraction_constraints(replace(problem, slack_penalty=0.0) if hard else problem)
-    if M is not None:
-        A = sp.hstack([sp.csc_matrix(A[:, :r].toarray() @ M), A[:, r:]], format='csc')
+    M, to_u, Q_u = precondition
+    if hard and M is not None and m:
+        # Parameter columns only, every entry dense: q = M u folded into them, and the CSC
+        # matrix built directly (scipy's conversion of a dense array scans it for zeros).
+        columns = np.ascontiguousarray((lmi_rows(problem) @ M).T)          # (r, m v)
+        A = _dense_columns_csc(columns, 0, columns.shape[1])
+        b, _, cone = _lmi_offsets_and_cones(problem, 0)
+    else:
+        A, b, cone = contraction_constraints(replace(problem, slack_penalty=0.0) if hard
+                                             else problem)
+        if M is not None:
+            A = sp.hstack([sp.csc_matrix(A[:, :r].toarray() @ M), A[:, r:]], format='csc')
     n_sign = 0 if hard else m                           # sign rows come first, then the LMIs
     P = sp.block_diag([2.0 * Q_u, sp.csc_matrix((n_sign, n_sign))], format='csc')
     c = np.concatenate([problem.linear if M is None else M @ problem.linear,
@@ -374,7 +391,7 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
                            s=_project_onto_cones(b - A @ x, cone))
     else:
         q0, slack0, y_lmi, s_lmi = start
-        x = np.concatenate([q0 if M_inv is None else M_inv @ q0, slack0[:n_sign]])
+        x = np.concatenate([q0 if to_u is None else to_u(q0), slack0[:n_sign]])
         y = np.concatenate([_sign_duals(problem, y_lmi)[:n_sign], y_lmi])
         s = np.concatenate([np.maximum(slack0, 0.0)[:n_sign], s_lmi])
         sol = solver.solve(warm_start=True, x=x, y=y, s=s)
@@ -426,9 +443,13 @@ def solve_scs(problem: ContractionProblem, eps: float = 1e-4, max_iters: int = 2
     lam, V = np.linalg.eigh(Q)
     lam = np.maximum(lam, 1e-12 * max(float(lam.max()), 1e-300))
     M = (V * lam ** -SCS_PRECONDITION) @ V.T
-    M_inv = (V * lam ** SCS_PRECONDITION) @ V.T
+    root = lam ** SCS_PRECONDITION
+
+    def to_u(q):                                  # u = Q^(1/4) q, for a warm start
+        return V @ (root * (V.T @ q))
+
     Q_u = (V * lam ** (1.0 - 2.0 * SCS_PRECONDITION)) @ V.T
-    precondition = (M, M_inv, Q_u)
+    precondition = (M, to_u, Q_u)
     n_rows = m * lmi_vectorisation(problem.n_dims)[0].shape[0]
     n_sign = m if soft else 0                 # warm vectors: slack / sign rows, then the LMIs
     start = None
