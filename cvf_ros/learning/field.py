@@ -257,10 +257,20 @@ class ContractingVectorField:
                     'slack_penalty': self.slack_penalty, 'solver': self.solver,
                     'eps': self.solver_eps, 'max_iters': self.max_iters, 'pull': pull}
         modes = (True, False) if self.speed_profile == 'auto' else (bool(self.speed_profile),)
-        tried = [self._fit_variant(self._variant(demos, goal, data, timed, averaged, seed, mode,
-                                                 pull > 0),
-                                   eq, settings, timed if len(modes) > 1 else None)
-                 for mode in modes]
+        # Each variant's candidates go to the workers as soon as its stage 1 is done, so the
+        # next variant is prepared (and its candidates queued) while they fit.
+        started = []
+        try:
+            for mode in modes:
+                started.append(self._start_variant(self._variant(
+                    demos, goal, data, timed, averaged, seed, mode, pull > 0), eq, settings))
+            tried = [self._finish_variant(s, timed if len(modes) > 1 else None)
+                     for s in started]
+        except BaseException:
+            for s in started:
+                if s['selection'] is not None and s['selection']['pending'] is not None:
+                    s['selection']['pending'].cancel()
+            raise
         best = min(tried, key=lambda t: t['score'])
         fit, selection, (data, profile, _, demo_starts) = (best['fit'], best['selection'],
                                                            best['variant'])
@@ -333,28 +343,43 @@ class ContractingVectorField:
                                          np.random.default_rng(seed), float(self.tube_radius))
         return data, profile, points, demo_starts
 
-    def _fit_variant(self, variant: tuple, eq, settings: dict, scored) -> dict:
+    def _start_variant(self, variant: tuple, eq, settings: dict) -> dict:
         """
-        Choose the settings (or take the given ones) and fit one variant of ``_variant``.
+        Start fitting one variant of ``_variant``: a selection's stage 1, its candidates queued.
+
+        Returns the state :meth:`_finish_variant` completes (the given settings: nothing yet).
+        """
+        from cvf_ros.learning.selection import start_selection
+
+        data, profile, points, _ = variant
+        fit_with = CandidateFit(fit_normalised, data, eq, points, settings, say=self._say)
+        selection = None
+        if self.kernel == 'auto' or self.bandwidth is None or self.regularization is None:
+            self._say('choosing settings from the data (held-out validation)'
+                      + ('' if profile.is_identity else ', speed learned apart'))
+            selection = start_selection(self, data, eq, fit_with)
+        return {'variant': variant, 'fit_with': fit_with, 'selection': selection}
+
+    def _finish_variant(self, started: dict, scored) -> dict:
+        """
+        Choose the settings (or take the given ones): the variant :meth:`_start_variant` began.
 
         Returns ``{'fit', 'selection', 'variant', 'settings' (kernel, bandwidth, lambda),
         'score'}``: the mean rollout error on ``scored`` (inf if the solve failed; 0 when
         ``scored`` is None: nothing to compare).
         """
-        from cvf_ros.learning.selection import rollout_errors, select_and_fit
+        from cvf_ros.learning.selection import finish_selection, rollout_errors
 
-        data, profile, points, _ = variant
-        fit_with = CandidateFit(fit_normalised, data, eq, points, settings, say=self._say)
+        variant = started['variant']
+        profile = variant[1]
         selection = None
-        kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization
-        if kernel == 'auto' or bandwidth is None or reg is None:
-            self._say('choosing settings from the data (held-out validation)'
-                      + ('' if profile.is_identity else ', speed learned apart'))
-            fit, selection = select_and_fit(self, data, eq, fit_with)
+        if started['selection'] is not None:
+            fit, selection = finish_selection(started['selection'])
             kernel, bandwidth, reg = (selection['kernel'], selection['bandwidth'],
                                       selection['regularization'])
         else:
-            fit = fit_with(kernel, bandwidth, reg)
+            kernel, bandwidth, reg = self.kernel, self.bandwidth, self.regularization
+            fit = started['fit_with'](kernel, bandwidth, reg)
         if not is_solved(fit['result'].status):
             raise SolverError(f'solver {fit["result"].solver} failed: status '
                               f'{fit["result"].status}', fit['result'].status)

@@ -300,6 +300,17 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         the chosen kernel's is returned (no refit).
 
     """
+    return finish_selection(start_selection(estimator, data, equilibria, fit_fn))
+
+
+def start_selection(estimator, data, equilibria, fit_fn) -> dict:
+    """
+    Stage 1 of :func:`select_and_fit`, and stage 2's candidates handed to the workers.
+
+    Returns the state :func:`finish_selection` completes. Between the two this process is
+    free (e.g. to start another selection, whose candidates queue behind these on the same
+    workers); the fits and the choice are those of :func:`select_and_fit` either way.
+    """
     start = time.perf_counter()
     kernels = KERNELS if estimator.kernel == 'auto' else (estimator.kernel,)
     bandwidths = BANDWIDTHS if estimator.bandwidth is None else (estimator.bandwidth,)
@@ -316,7 +327,7 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         for bandwidth in bandwidths:
             rows = [r for r in stage1 if r['kernel'] == kernel and r['bandwidth'] == bandwidth]
             candidates.append(min(rows, key=lambda r: r['velocity_error']))
-    stage2, reason = [], 'given'
+    pending = None
     if len(candidates) > 1:
         # Rollouts are scored against the demonstrations themselves, also when the field is
         # fitted to their average (then they are data the fit did not see).
@@ -324,10 +335,19 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
         # demonstrations' own timing, not the retimed data g was fitted to.
         scored = data.scored if data.scored is not None else (
             data.validation if data.validation is not None else data)
+        pending = submit_candidates(fit_fn, candidates, scored, data.positions.shape[1],
+                                    estimator._say, speed=data.speed)
+    return {'estimator': estimator, 'fit_fn': fit_fn, 'stage1': stage1,
+            'candidates': candidates, 'pending': pending, 'start': start}
+
+
+def finish_selection(state: dict) -> tuple:
+    """Gather stage 2 of :func:`start_selection`, choose; ``(final fit, selection report)``."""
+    estimator, candidates, pending = state['estimator'], state['candidates'], state['pending']
+    stage2, reason = [], 'given'
+    if pending is not None:
         best, fits = {}, {}     # per kernel: the best row and fit so far (only those are kept)
-        for c, (candidate_fit, per_demo) in zip(candidates, fit_candidates(
-                fit_fn, candidates, scored, data.positions.shape[1], estimator._say,
-                speed=data.speed)):
+        for c, (candidate_fit, per_demo) in zip(candidates, pending.results()):
             row = dict(c, trajectory_error=float(np.mean(per_demo)),
                        per_demo=per_demo.tolist())
             stage2.append(row)
@@ -346,11 +366,11 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
     else:
         best = candidates[0]
         kernel = best['kernel']
-        fit = fit_fn(kernel, best['bandwidth'], best['regularization'])
+        fit = state['fit_fn'](kernel, best['bandwidth'], best['regularization'])
     report = {'kernel': kernel, 'bandwidth': best['bandwidth'],
               'regularization': best['regularization'], 'kernel_chosen_by': reason,
-              'velocity_cv': stage1, 'rollout_scores': stage2,
-              'time': time.perf_counter() - start}
+              'velocity_cv': state['stage1'], 'rollout_scores': stage2,
+              'time': time.perf_counter() - state['start']}
     return fit, report
 
 
@@ -422,32 +442,72 @@ def fit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
     run (e.g. no process can be started), the candidates run here. A candidate's own error
     (e.g. too few features) is raised as if it had run here.
     """
+    return submit_candidates(fit_fn, candidates, scored, n_dims, say, workers, speed).results()
+
+
+class PendingCandidates:
+    """Stage-2 candidates handed to the worker processes (or left to run here): ``results()``."""
+
+    def __init__(self, fit_fn, candidates, scored, speed, futures, say):
+        self.fit_fn, self.candidates, self.scored, self.speed = fit_fn, candidates, scored, speed
+        self.futures, self.say = futures, say
+
+    def results(self) -> list:
+        """Return :func:`fit_candidates`' list, waiting for the workers if they fit them."""
+        say = self.say
+        if self.futures is not None:
+            say_each = getattr(self.fit_fn, 'describe', None)
+            try:
+                results = []
+                for c, future in zip(self.candidates, self.futures):
+                    results.append(future.result())
+                    if say is not None and say_each is not None:
+                        say('  ' + say_each(c['kernel'], c['bandwidth'], c['regularization']))
+                return results
+            except (BrokenProcessPool, OSError, pickle.PicklingError) as error:
+                self._unavailable(error)
+        # One BLAS thread, as on the workers: a sum's order, and so the last bits, must not
+        # depend on where a candidate ran.
+        with _one_blas_thread():
+            return [_fit_and_score(self.fit_fn, c, self.scored, self.speed)
+                    for c in self.candidates]
+
+    def cancel(self) -> None:
+        """Drop the candidates no worker has started (their results are not wanted)."""
+        for future in self.futures or ():
+            future.cancel()
+
+    def _unavailable(self, error) -> None:
+        self.cancel()
+        self.futures = None
+        shutdown_workers()
+        if self.say is not None:
+            self.say(f'worker processes unavailable ({type(error).__name__}: {error}): '
+                     'fitting here')
+
+
+def submit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
+                      workers=None, speed=None) -> PendingCandidates:
+    """
+    Hand the candidates of :func:`fit_candidates` to the workers; its list is ``results()``.
+
+    The candidates queue on the process-wide pool: a second call before the first one's
+    results are gathered queues its own behind them, which keeps the workers busy.
+    """
     if workers is None:
         workers = MAX_WORKERS if MAX_WORKERS is not None else usable_cpus()
     workers = min(int(workers), len(candidates))
+    pending = PendingCandidates(fit_fn, candidates, scored, speed, None, say)
     if workers > 1 and n_dims >= PARALLEL_MIN_DIMS and _picklable((fit_fn, scored, speed)):
-        say_each = getattr(fit_fn, 'describe', None)
         if say is not None:
             say(f'fitting {len(candidates)} candidates on {workers} worker processes')
         try:
             pool = worker_pool(workers)
-            futures = [pool.submit(_fit_and_score, fit_fn, c, scored, speed)
-                       for c in candidates]
-            results = []
-            for c, future in zip(candidates, futures):
-                results.append(future.result())
-                if say is not None and say_each is not None:
-                    say('  ' + say_each(c['kernel'], c['bandwidth'], c['regularization']))
-            return results
+            pending.futures = [pool.submit(_fit_and_score, fit_fn, c, scored, speed)
+                               for c in candidates]
         except (BrokenProcessPool, OSError, pickle.PicklingError) as error:
-            shutdown_workers()
-            if say is not None:
-                say(f'worker processes unavailable ({type(error).__name__}: {error}): '
-                    'fitting here')
-    # One BLAS thread, as on the workers: a sum's order, and so the last bits, must not depend
-    # on where a candidate ran.
-    with _one_blas_thread():
-        return [_fit_and_score(fit_fn, c, scored, speed) for c in candidates]
+            pending._unavailable(error)
+    return pending
 
 
 @contextlib.contextmanager

@@ -27,8 +27,12 @@ def test_candidates_on_workers_give_the_same_selection(monkeypatch):
     for workers in (1, 2):
         monkeypatch.setattr(selection, 'MAX_WORKERS', workers)
         field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(demos)
-        reports.append((field.fit_report_['selection'], field.theta_))
-    (one, theta_one), (two, theta_two) = reports
+        reports.append((field.fit_report_['selection'], field.theta_,
+                        field.fit_report_['speed_profile']))
+    (one, theta_one, speed_one), (two, theta_two, speed_two) = reports
+    # With the speed profile's two variants, the second's candidates queue behind the first's
+    # on the workers: both variants' scores, and the choice between them, are as one by one.
+    assert speed_one is not None and speed_two == speed_one
     assert two['rollout_scores'] == one['rollout_scores']
     assert (two['kernel'], two['bandwidth'], two['regularization'], two['kernel_chosen_by']) == (
         one['kernel'], one['bandwidth'], one['regularization'], one['kernel_chosen_by'])
