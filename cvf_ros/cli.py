@@ -29,6 +29,7 @@ demonstration with a quaternion that is not a rotation is then rejected with the
 """
 
 import argparse
+import gc
 import os
 import sys
 import time
@@ -316,6 +317,9 @@ def main(argv=None) -> int:
     finally:
         if starting is not None:
             starting.join(timeout=30.0)
+        # The interpreter's last collection at exit would walk every object the command left
+        # (a tenth of a second after a fit); none of them holds anything that must be closed.
+        gc.freeze()
 
 
 def _run(args) -> int:

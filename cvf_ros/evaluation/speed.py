@@ -375,12 +375,18 @@ def whole_process(progress=print) -> dict:
                                    'scs'],
             'lasa_angle': train + ['--lasa', 'Angle']}
         for key, command in runs.items():
-            start = time.perf_counter()
-            done = subprocess.run(command, capture_output=True, text=True)
-            out[key] = time.perf_counter() - start
-            if done.returncode != 0:
-                progress(f'{key}: failed ({done.returncode}): {done.stderr.strip()[-300:]}')
-                out[key] = float('nan')
+            # Output to a file, not a pipe: the time ends when the command returns, as a shell
+            # waits for it (a pipe's reader also waits for the workers' fork server, which
+            # holds the pipe open while it tears down after the command has exited).
+            with tempfile.TemporaryFile() as output:
+                start = time.perf_counter()
+                done = subprocess.run(command, stdout=output, stderr=output)
+                out[key] = time.perf_counter() - start
+                if done.returncode != 0:
+                    output.seek(0)
+                    tail = output.read().decode(errors='replace').strip()[-300:]
+                    progress(f'{key}: failed ({done.returncode}): {tail}')
+                    out[key] = float('nan')
     progress(f'cvf train --bag (3-D, {sum(d.n_samples for d in pick_and_place())} samples): '
              f'{out["bag_3d"]:.2f} s whole process (--solver scs {out["bag_3d_scs"]:.2f} s, '
              f'{out["bag_3d_scs"] / out["bag_3d"]:.1f}x); cvf train --lasa Angle '

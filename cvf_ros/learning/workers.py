@@ -13,6 +13,7 @@ import multiprocessing
 import os
 import sys
 import threading
+import time
 import types
 from typing import Optional
 
@@ -21,9 +22,11 @@ def usable_cpus() -> int:
     """
     Return how many CPUs this process may run on (affinity mask) that others leave idle.
 
-    The 1-minute load average counts this process too: on a machine already running as many
-    processes as it has CPUs, more workers only share the same CPUs (slower than one after
-    the other, with the pickling on top).
+    Busy CPUs are the 1-minute load average less this process: on a machine already running
+    as many processes as it has CPUs, more workers only share the same CPUs (slower than one
+    after the other, with the pickling on top). Right after a heavy command has ended that
+    average still counts it for a minute, so where the number of processes running now is
+    known (``/proc/stat``) and is lower, that is taken instead.
     """
     try:
         cpus = len(os.sched_getaffinity(0))
@@ -33,7 +36,32 @@ def usable_cpus() -> int:
         busy = max(0, int(round(os.getloadavg()[0])) - 1)
     except (AttributeError, OSError):
         busy = 0
+    running = _running_now()
+    if running is not None:
+        busy = min(busy, running)
     return max(1, cpus - busy)
+
+
+def _running_now(reads: int = 3) -> Optional[int]:
+    """
+    Runnable tasks besides the caller, or None without ``/proc/stat``.
+
+    Its ``procs_running`` counts the reading thread too; the least of a few reads a
+    millisecond apart, since a single read catches short-lived tasks as well.
+    """
+    counts = []
+    for i in range(reads):
+        try:
+            with open('/proc/stat', 'rb') as stat:
+                line = next((row for row in stat if row.startswith(b'procs_running ')), None)
+        except OSError:
+            return None
+        if line is None:
+            return None
+        counts.append(max(0, int(line.split()[1]) - 1))
+        if i + 1 < reads:
+            time.sleep(0.001)
+    return min(counts)
 
 
 # What the fork server imports once for every process it forks.

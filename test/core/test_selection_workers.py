@@ -1,5 +1,10 @@
 """Stage 2 on worker processes: the same fits, scores and choice as one after another."""
 
+import os
+import subprocess
+import sys
+import time
+
 from cvf_ros.learning import selection
 from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.field import ContractingVectorField
@@ -65,3 +70,36 @@ def _normalised(demos):
     data = NormalisedData.from_demonstrations(demos, demos[0].positions[-1])
     points = data.contraction_points(20, np.random.default_rng(0))
     return data, np.zeros((1, 3)), points
+
+
+def test_usable_cpus_sees_a_stale_load_average_through_the_processes_running_now(monkeypatch):
+    from cvf_ros.learning import workers
+
+    cpus = len(os.sched_getaffinity(0))
+    # A heavy command that has just ended: the load average still counts it, nothing runs.
+    monkeypatch.setattr(os, 'getloadavg', lambda: (8.0, 8.0, 8.0))
+    monkeypatch.setattr(workers, '_running_now', lambda: 0)
+    assert workers.usable_cpus() == cpus
+    # Processes running now that the average has not caught up with yet: it is kept.
+    monkeypatch.setattr(os, 'getloadavg', lambda: (1.0, 1.0, 1.0))
+    monkeypatch.setattr(workers, '_running_now', lambda: 8)
+    assert workers.usable_cpus() == cpus
+    # Where neither is low, at least one CPU is usable.
+    monkeypatch.setattr(os, 'getloadavg', lambda: (64.0, 64.0, 64.0))
+    monkeypatch.setattr(workers, '_running_now', lambda: 64)
+    assert workers.usable_cpus() == 1
+
+
+def test_processes_running_now_counts_a_busy_child():
+    from cvf_ros.learning import workers
+
+    assert workers._running_now() >= 0
+    child = subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+    try:
+        time.sleep(0.3)
+        # Any of the reads catches the spinning child on its CPU (a read that happens to find
+        # it preempted would only lower the least of them, so several are tried).
+        assert max(workers._running_now() for _ in range(20)) >= 1
+    finally:
+        child.kill()
+        child.wait()
