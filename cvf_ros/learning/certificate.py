@@ -100,17 +100,24 @@ class FieldDerivatives:
 
     def _symmetric_terms(self) -> tuple:
         """
-        ``(S (D, n^2), M (D, D))``: Sym J(x) = a'(z) @ S and G(x)^2 = a''(z)^T M a''(z).
+        ``(S (D, n^2), Q, stacked)``: Sym J(x) = a'(z) @ S, and G(x)^2 from a''(z) and Q.
 
         ``S_j = Sym(u_j w_j^T)``; d Sym J / dx_k = sum_j a''_j w_jk S_j, so ``G^2 = sum_k
-        |d Sym J / dx_k|_F^2 = sum_jl a''_j a''_l (w_j . w_l) <S_j, S_l>_F``: M is
-        ``(W W^T) o (S S^T)``, built once per field, and no (N, n, n, n) derivative exists.
+        |d Sym J / dx_k|_F^2``. Where n^3 <= D (``stacked``), Q is the (D, n^3) stack of
+        ``w_jk S_j`` over k and ``G^2 = |a'' @ Q|^2`` (n^3 per feature); otherwise Q is the
+        (D, D) matrix ``(W W^T) o (S S^T)`` and ``G^2 = a''^T Q a''`` (D per feature). Built
+        once per field; no (N, n, n, n) derivative exists.
         """
         if getattr(self, '_terms', None) is None:
-            n = self.omega.shape[1]
+            D, n = self.omega.shape
             uw = self.weights[:, :, None] * self.omega[:, None, :]              # (D, n, n)
             sym = (0.5 * (uw + uw.transpose(0, 2, 1))).reshape(-1, n * n)
-            self._terms = (sym, (self.omega @ self.omega.T) * (sym @ sym.T))
+            stacked = n ** 3 <= D
+            if stacked:
+                terms = (self.omega[:, :, None] * sym[:, None, :]).reshape(D, n ** 3)
+            else:
+                terms = (self.omega @ self.omega.T) * (sym @ sym.T)
+            self._terms = (sym, terms, stacked)
         return self._terms
 
     def max_eigenvalue_and_slope(self, x: np.ndarray) -> tuple:
@@ -121,15 +128,19 @@ class FieldDerivatives:
         """
         x = np.atleast_2d(np.asarray(x, dtype=float))
         n = x.shape[1]
-        gram = self._symmetric_terms()[1]
+        _, terms, stacked = self._symmetric_terms()
         lam, slope = np.empty(len(x)), np.empty(len(x))
         for start in range(0, len(x), _CHUNK):
             block = x[start:start + _CHUNK]
             a1, a2 = self._derivative_weights(block @ self.omega.T + self.phase)
-            lam[start:start + len(block)] = np.linalg.eigvalsh(
-                self._feature_symmetric(a1, n))[:, -1] - self.pull
-            slope[start:start + len(block)] = np.sqrt(np.maximum(
-                np.einsum('nj,nj->n', a2 @ gram, a2), 0.0))
+            lam[start:start + len(block)] = _largest_eigenvalues(
+                self._feature_symmetric(a1, n)) - self.pull
+            if stacked:
+                derivatives = a2 @ terms                           # (N, n^3): d Sym J / dx_k
+                squared = np.einsum('nj,nj->n', derivatives, derivatives)
+            else:
+                squared = np.maximum(np.einsum('nj,nj->n', a2 @ terms, a2), 0.0)
+            slope[start:start + len(block)] = np.sqrt(squared)
         return lam, slope
 
     def certified_radii(self, x: np.ndarray, margin: float = DEFAULT_MARGIN) -> np.ndarray:
@@ -141,6 +152,14 @@ class FieldDerivatives:
         lam, slope = self.max_eigenvalue_and_slope(x)
         radii = radii_from_bounds(lam, slope, self.lipschitz, self.curvature, margin)
         return np.minimum(radii, np.maximum(self.room(x), 0.0))
+
+
+def _largest_eigenvalues(symmetric: np.ndarray) -> np.ndarray:
+    """(N,) largest eigenvalues of symmetric (N, n, n) matrices; closed form for n = 2."""
+    if symmetric.shape[-1] == 2:
+        a, b, c = symmetric[:, 0, 0], symmetric[:, 0, 1], symmetric[:, 1, 1]
+        return 0.5 * (a + c) + np.hypot(0.5 * (a - c), b)
+    return np.linalg.eigvalsh(symmetric)[:, -1]
 
 
 def radii_from_bounds(lam, slope, lipschitz: float, curvature: float, margin: float):

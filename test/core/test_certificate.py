@@ -58,6 +58,20 @@ def test_derivatives_match_finite_differences(contracting):
         assert slope[i] == pytest.approx(np.sqrt(sum(np.sum(a ** 2) for a in parts)), rel=1e-5)
 
 
+def test_both_forms_of_the_slope_agree(contracting):
+    # G^2 from the n^3 derivatives (n^3 <= D) and from the (D, D) quadratic form (else).
+    stacked = FieldDerivatives(contracting)
+    assert stacked._symmetric_terms()[2]
+    quadratic = FieldDerivatives(contracting)
+    sym = quadratic._symmetric_terms()[0]
+    quadratic._terms = (sym, (quadratic.omega @ quadratic.omega.T) * (sym @ sym.T), False)
+    x = np.random.default_rng(1).normal(size=(300, 2))
+    lam, slope = stacked.max_eigenvalue_and_slope(x)
+    lam_q, slope_q = quadratic.max_eigenvalue_and_slope(x)
+    np.testing.assert_array_equal(lam, lam_q)
+    np.testing.assert_allclose(slope, slope_q, rtol=1e-10)
+
+
 def test_certified_balls_really_contract(contracting, expanding):
     # Sample points in each certified ball, out to its edge: all must contract by the margin.
     # A bound that is too optimistic (a wrong L1 or M2) makes this fail.
