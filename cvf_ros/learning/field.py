@@ -267,9 +267,10 @@ class ContractingVectorField:
             tried = [self._finish_variant(s, timed if len(modes) > 1 else None)
                      for s in started]
         except BaseException:
+            from cvf_ros.learning.selection import cancel_selection
             for s in started:
-                if s['selection'] is not None and s['selection']['pending'] is not None:
-                    s['selection']['pending'].cancel()
+                if s['selection'] is not None:
+                    cancel_selection(s['selection'])
             raise
         best = min(tried, key=lambda t: t['score'])
         fit, selection, (data, profile, _, demo_starts) = (best['fit'], best['selection'],

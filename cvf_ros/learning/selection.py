@@ -341,6 +341,12 @@ def start_selection(estimator, data, equilibria, fit_fn) -> dict:
             'candidates': candidates, 'pending': pending, 'start': start}
 
 
+def cancel_selection(state: dict) -> None:
+    """Drop the candidates of :func:`start_selection` that no worker has started."""
+    if state['pending'] is not None:
+        state['pending'].cancel()
+
+
 def finish_selection(state: dict) -> tuple:
     """Gather stage 2 of :func:`start_selection`, choose; ``(final fit, selection report)``."""
     estimator, candidates, pending = state['estimator'], state['candidates'], state['pending']

@@ -8,6 +8,7 @@ import time
 from cvf_ros.learning import selection
 from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.fitting import fit_normalised
 import numpy as np
 
 
@@ -103,3 +104,22 @@ def test_processes_running_now_counts_a_busy_child():
     finally:
         child.kill()
         child.wait()
+
+
+def test_a_cancelled_selection_leaves_the_workers_to_the_next_fit(monkeypatch):
+    monkeypatch.setattr(selection, 'MAX_WORKERS', 2)
+    demos = lifted_demos()
+    estimator = ContractingVectorField(n_features=60, n_contraction_points=40, seed=0)
+    estimator.seed_ = 0
+    data, equilibria, points = _normalised(demos)
+    settings = {'n_features': 60, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
+                'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000, 'pull': 2.0}
+    fit_fn = selection.CandidateFit(fit_normalised, data, equilibria, points, settings)
+    state = selection.start_selection(estimator, data, equilibria, fit_fn)
+    assert state['pending'] is not None and state['pending'].futures
+    selection.cancel_selection(state)
+    # Candidates already running finish; the rest are dropped, and a new fit is served.
+    field = ContractingVectorField(n_features=60, n_contraction_points=40, seed=0,
+                                   speed_profile=False).fit(demos)
+    assert field.fit_report_['selection']['rollout_scores']
+    selection.shutdown_workers()
