@@ -26,7 +26,9 @@ def usable_cpus() -> int:
     as many processes as it has CPUs, more workers only share the same CPUs (slower than one
     after the other, with the pickling on top). Right after a heavy command has ended that
     average still counts it for a minute, so where the number of processes running now is
-    known (``/proc/stat``) and is lower, that is taken instead.
+    known (``/proc/stat``) and is lower, that is taken instead, unless this process is niced:
+    a background job (the trainer's fits beside a running policy) keeps to the average, which
+    also counts the periodic processes (a 500 Hz control loop) that a momentary read misses.
     """
     try:
         cpus = len(os.sched_getaffinity(0))
@@ -36,10 +38,18 @@ def usable_cpus() -> int:
         busy = max(0, int(round(os.getloadavg()[0])) - 1)
     except (AttributeError, OSError):
         busy = 0
-    running = _running_now()
+    running = None if niced() else _running_now()
     if running is not None:
         busy = min(busy, running)
     return max(1, cpus - busy)
+
+
+def niced() -> bool:
+    """Whether this process runs at a lower priority than the default (nice > 0)."""
+    try:
+        return os.getpriority(os.PRIO_PROCESS, 0) > 0
+    except (AttributeError, OSError):
+        return False
 
 
 def _running_now(reads: int = 3) -> Optional[int]:
