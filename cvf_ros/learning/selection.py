@@ -37,6 +37,7 @@ demonstration out of stage 2 costs four times the fits and chose no better on LA
 outside the benchmark (README).
 """
 
+from concurrent.futures import CancelledError
 from concurrent.futures.process import BrokenProcessPool
 import contextlib
 import pickle
@@ -470,7 +471,9 @@ class PendingCandidates:
                     if say is not None and say_each is not None:
                         say('  ' + say_each(c['kernel'], c['bandwidth'], c['regularization']))
                 return results
-            except (BrokenProcessPool, OSError, pickle.PicklingError) as error:
+            except (BrokenProcessPool, CancelledError, OSError, pickle.PicklingError) as error:
+                # CancelledError: the pool was shut down meanwhile (another selection's
+                # fallback, with these candidates queued behind its own).
                 self._unavailable(error)
         # One BLAS thread, as on the workers: a sum's order, and so the last bits, must not
         # depend on where a candidate ran.

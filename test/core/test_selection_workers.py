@@ -129,3 +129,20 @@ def test_a_cancelled_selection_leaves_the_workers_to_the_next_fit(monkeypatch):
                                    speed_profile=False).fit(demos)
     assert field.fit_report_['selection']['rollout_scores']
     selection.shutdown_workers()
+
+
+def test_candidates_queued_on_a_pool_that_shuts_down_are_fitted_here(monkeypatch):
+    monkeypatch.setattr(selection, 'MAX_WORKERS', 2)
+    demos = lifted_demos(count=2)
+    data, equilibria, points = _normalised(demos)
+    settings = {'n_features': 40, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
+                'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000, 'pull': 2.0}
+    fit_fn = selection.CandidateFit(fit_normalised, data, equilibria, points, settings)
+    candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
+                  for b in (0.2, 0.3, 0.4, 0.5)]
+    pending = selection.submit_candidates(fit_fn, candidates, data, 3, workers=2)
+    assert pending.futures
+    selection.shutdown_workers()          # what another selection's fallback does
+    results = pending.results()
+    here = selection.fit_candidates(fit_fn, candidates, data, 3, workers=1)
+    assert [r[1].tolist() for r in results] == [r[1].tolist() for r in here]
