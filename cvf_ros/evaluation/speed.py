@@ -122,18 +122,23 @@ def training_speed(progress=print, repeat=3) -> dict:
     # The default protocol (the average, contraction tube), then all samples (average=False).
     for prefix, average, tube in (('', True, DEFAULT_TUBE_RADIUS), ('all_samples_', False, 0.0)):
         for solver in ('scs', 'clarabel'):
-            seconds, fit = _timed(lambda: constrained_fit(demos, solver=solver, average=average,
-                                                          tube_radius=tube),
-                                  repeat=repeat)
+            solves = []       # the cone program's own share: built and solved (solve_time)
+
+            def one_fit():
+                fit = constrained_fit(demos, solver=solver, average=average, tube_radius=tube)
+                solves.append(fit['report']['solve_time'])
+                return fit
+            seconds, fit = _timed(one_fit, repeat=repeat)
             r = fit['report']
             out[prefix + solver] = {
-                'fit_seconds': seconds, 'iterations': r['solver_iterations'],
+                'fit_seconds': seconds, 'solve_seconds': min(solves),
+                'iterations': r['solver_iterations'],
                 'status': r['solver_status'], 'fit_error': r['fit_error'],
                 'max_constraint_eigenvalue': r['max_constraint_eigenvalue'],
                 'max_slack': r['max_slack']}
-            progress(f'fit{" of all samples" if prefix else ""} ({solver}): {seconds:.3f} s, '
-                     f'{r["solver_iterations"]} iterations, {r["solver_status"]}, fit error '
-                     f'{r["fit_error"]:.4f}, max eig(Sym J) '
+            progress(f'fit{" of all samples" if prefix else ""} ({solver}): {seconds:.3f} s '
+                     f'(solve {min(solves):.3f} s), {r["solver_iterations"]} iterations, '
+                     f'{r["solver_status"]}, fit error {r["fit_error"]:.4f}, max eig(Sym J) '
                      f'{r["max_constraint_eigenvalue"]:+.4f} (tau 0.1), max slack '
                      f'{r["max_slack"]:.1e}')
     estimator, _ = _timed(lambda: ContractingVectorField(**TRAINING).fit(demos))
@@ -486,8 +491,11 @@ def format_table(results) -> str:
     for solver, label in (('scs', 'SCS (default: the average, tube)'),
                           ('clarabel', 'Clarabel (the average, tube)')):
         ours, every = t[solver], t['all_samples_' + solver]
-        lines.append(f'| LASA fit, {label} | {ours["fit_seconds"]:.3f} s, {ours["iterations"]} '
-                     f'it | all samples, {label.split()[0]} {every["fit_seconds"]:.3f} s | '
+        solve = (f' (solve {ours["solve_seconds"]:.3f} s)' if 'solve_seconds' in ours
+                 else '')
+        lines.append(f'| LASA fit, {label} | {ours["fit_seconds"]:.3f} s{solve}, '
+                     f'{ours["iterations"]} it | all samples, {label.split()[0]} '
+                     f'{every["fit_seconds"]:.3f} s | '
                      f'{ours["fit_seconds"] / every["fit_seconds"]:.1f}x the time | <= 0.5 s |')
     lines += [
         f'| LASA fit of all samples, SCS / Clarabel | '
