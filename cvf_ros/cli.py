@@ -318,7 +318,8 @@ def main(argv=None) -> int:
         if starting is not None:
             starting.join(timeout=30.0)
         # The interpreter's last collection at exit would walk every object the command left
-        # (a tenth of a second after a fit); none of them holds anything that must be closed.
+        # (docs/speed.md: a noticeable part of a short fit's time); none of them holds anything
+        # that must be closed.
         gc.freeze()
 
 

@@ -491,9 +491,8 @@ def format_table(results) -> str:
     for solver, label in (('scs', 'SCS (default: the average, tube)'),
                           ('clarabel', 'Clarabel (the average, tube)')):
         ours, every = t[solver], t['all_samples_' + solver]
-        solve = (f' (solve {ours["solve_seconds"]:.3f} s)' if 'solve_seconds' in ours
-                 else '')
-        lines.append(f'| LASA fit, {label} | {ours["fit_seconds"]:.3f} s{solve}, '
+        lines.append(f'| LASA fit, {label} | {ours["fit_seconds"]:.3f} s (solve '
+                     f'{ours["solve_seconds"]:.3f} s), '
                      f'{ours["iterations"]} it | all samples, {label.split()[0]} '
                      f'{every["fit_seconds"]:.3f} s | '
                      f'{ours["fit_seconds"] / every["fit_seconds"]:.1f}x the time | <= 0.5 s |')

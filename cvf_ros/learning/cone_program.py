@@ -367,11 +367,9 @@ def _scs_once(problem, hard, precondition, start, eps, max_iters, verbose, ridge
         columns = np.ascontiguousarray((lmi_rows(problem) @ M).T)          # (r, m v)
         A = _dense_columns_csc(columns, 0, columns.shape[1])
         b, _, cone = _lmi_offsets_and_cones(problem, 0)
-    else:
+    else:                       # solve_scs preconditions the hard program only (M is None)
         A, b, cone = contraction_constraints(replace(problem, slack_penalty=0.0) if hard
                                              else problem)
-        if M is not None:
-            A = sp.hstack([sp.csc_matrix(A[:, :r].toarray() @ M), A[:, r:]], format='csc')
     n_sign = 0 if hard else m                           # sign rows come first, then the LMIs
     P = sp.block_diag([2.0 * Q_u, sp.csc_matrix((n_sign, n_sign))], format='csc')
     c = np.concatenate([problem.linear if M is None else M @ problem.linear,

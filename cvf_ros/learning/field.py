@@ -27,7 +27,8 @@ from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAU
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, GOAL_BALL_RADIUS, NormalisedData
-from cvf_ros.learning.selection import CandidateFit
+from cvf_ros.learning.selection import (cancel_selection, CandidateFit, finish_selection,
+                                        rollout_errors, start_selection)
 from cvf_ros.learning.speed_profile import (path_tangents, retime, SpeedProfile,
                                             without_rest)
 import numpy as np
@@ -267,7 +268,6 @@ class ContractingVectorField:
             tried = [self._finish_variant(s, timed if len(modes) > 1 else None)
                      for s in started]
         except BaseException:
-            from cvf_ros.learning.selection import cancel_selection
             for s in started:
                 if s['selection'] is not None:
                     cancel_selection(s['selection'])
@@ -350,8 +350,6 @@ class ContractingVectorField:
 
         Returns the state :meth:`_finish_variant` completes (the given settings: nothing yet).
         """
-        from cvf_ros.learning.selection import start_selection
-
         data, profile, points, _ = variant
         fit_with = CandidateFit(fit_normalised, data, eq, points, settings, say=self._say)
         selection = None
@@ -369,8 +367,6 @@ class ContractingVectorField:
         'score'}``: the mean rollout error on ``scored`` (inf if the solve failed; 0 when
         ``scored`` is None: nothing to compare).
         """
-        from cvf_ros.learning.selection import finish_selection, rollout_errors
-
         variant = started['variant']
         profile = variant[1]
         selection = None

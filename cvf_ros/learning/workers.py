@@ -38,13 +38,13 @@ def usable_cpus() -> int:
         busy = max(0, int(round(os.getloadavg()[0])) - 1)
     except (AttributeError, OSError):
         busy = 0
-    running = None if niced() else _running_now()
+    running = None if _niced() else _running_now()
     if running is not None:
         busy = min(busy, running)
     return max(1, cpus - busy)
 
 
-def niced() -> bool:
+def _niced() -> bool:
     """Whether this process runs at a lower priority than the default (nice > 0)."""
     try:
         return os.getpriority(os.PRIO_PROCESS, 0) > 0

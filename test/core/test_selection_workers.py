@@ -88,9 +88,9 @@ def test_usable_cpus_sees_a_stale_load_average_through_the_processes_running_now
     # A niced process (the trainer's fits beside a policy) keeps to the load average.
     monkeypatch.setattr(os, 'getloadavg', lambda: (8.0, 8.0, 8.0))
     monkeypatch.setattr(workers, '_running_now', lambda: 0)
-    monkeypatch.setattr(workers, 'niced', lambda: True)
+    monkeypatch.setattr(workers, '_niced', lambda: True)
     assert workers.usable_cpus() == max(1, cpus - 7)
-    monkeypatch.setattr(workers, 'niced', lambda: False)
+    monkeypatch.setattr(workers, '_niced', lambda: False)
     # Where neither is low, at least one CPU is usable.
     monkeypatch.setattr(os, 'getloadavg', lambda: (64.0, 64.0, 64.0))
     monkeypatch.setattr(workers, '_running_now', lambda: 64)
