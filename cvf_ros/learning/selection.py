@@ -69,8 +69,8 @@ def normalised_field(fit: dict, kernel: str, speed=None):
     """
     Return the fitted field of ``fit_normalised`` as a callable on normalised states.
 
-    The path field ``g`` takes (n,) or (K, n) states; ``speed`` (a SpeedProfile) multiplies
-    it, for one state (n,): the field ``f = s g`` the user gets.
+    Both take (n,) or (K, n) states: the path field ``g``, or with ``speed`` (a SpeedProfile)
+    the field ``f = s g`` the user gets.
     """
     fmap = RandomFeatureMap(kernel, fit['omega'], fit['phase'])
     out = fmap.output_weights(fit['theta'])
@@ -87,16 +87,38 @@ def normalised_field(fit: dict, kernel: str, speed=None):
 
     if speed is None or speed.is_identity:
         return g
-    return lambda x: g(x) * speed.one(x)
+
+    def f(x):
+        return g(x) * (speed.one(x) if x.ndim == 1 else speed(x)[:, None])
+    return f
 
 
-def rollout_error(field, start, positions, times) -> float:
-    """Mean distance between a rollout of ``field`` from ``start`` and ``positions``."""
-    sol = solve_ivp(lambda _, x: field(x), (times[0], times[-1]), start, t_eval=times,
-                    rtol=1e-4, atol=1e-6)
-    if sol.y.shape[1] < len(times):        # the integration failed: worst score
-        return float('inf')
-    return float(np.mean(np.linalg.norm(sol.y.T - positions, axis=1)))
+def rollout_errors_from_starts(field, scored) -> np.ndarray:
+    """
+    Return (n_demos,): each demonstration's mean distance to a rollout from its start.
+
+    Each at its own times (from 0); inf where the integration failed before its end.
+
+    All starts are integrated at once, as one system of (n_demos, n) states (``field`` takes
+    (K, n) states), up to the longest demonstration: one call of the field per stage instead
+    of one per demonstration. The step control is on the RMS of all states' errors, so the
+    tolerances are divided by sqrt(n_demos): each rollout's own local error stays within them.
+    """
+    starts = np.array([scored.positions[piece.start] for piece in scored.demo_slices])
+    k, n = starts.shape
+    end = max(float(times[-1]) for times in scored.times)
+    scale = 1.0 / np.sqrt(k)
+    sol = solve_ivp(lambda _, y: field(y.reshape(k, n)).reshape(-1), (0.0, end),
+                    starts.reshape(-1), dense_output=True, rtol=1e-4 * scale,
+                    atol=1e-6 * scale)
+    reached = float(sol.t[-1])
+    errors = np.full(k, np.inf)
+    for i, (piece, times) in enumerate(zip(scored.demo_slices, scored.times)):
+        if sol.status != 0 and times[-1] > reached:     # failed before this one's end
+            continue
+        states = sol.sol(times)[i * n:(i + 1) * n].T if len(times) > 1 else starts[i][None]
+        errors[i] = np.mean(np.linalg.norm(states - scored.positions[piece], axis=1))
+    return errors
 
 
 def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, seed,
@@ -171,15 +193,12 @@ def rollout_errors(fit: dict, kernel: str, scored, speed=None) -> np.ndarray:
     Stage 2's scores of one fit: (n_demos,) rollout errors on ``scored``; inf if failed.
 
     Per demonstration, the mean distance of the rollout from its start to it at equal times
-    (``rollout_error``), plus ``perturbed_errors`` from the displaced starts. ``speed``: the
-    SpeedProfile the field will be served with (``normalised_field``).
+    (``rollout_errors_from_starts``), plus ``perturbed_errors`` from the displaced starts.
+    ``speed``: the SpeedProfile the field will be served with (``normalised_field``).
     """
     if not is_solved(fit['result'].status):
         return np.full(scored.n_demos, np.inf)
-    field = normalised_field(fit, kernel, speed)
-    errors = np.array([rollout_error(field, scored.positions[piece.start],
-                                     scored.positions[piece], times)
-                       for piece, times in zip(scored.demo_slices, scored.times)])
+    errors = rollout_errors_from_starts(normalised_field(fit, kernel, speed), scored)
     errors = errors + perturbed_errors(fit, kernel, scored)
     return np.where(np.isfinite(errors), errors, np.inf)
 
