@@ -28,9 +28,11 @@ PROTOCOLS = {
     'curl-free': {'kernel': 'curl_free'},
     'DMP baseline': DMP,
 }
-# What the speed profile (chosen, always, never) and the goal pull each bring (docs/learning.md).
+# What the speed profile (chosen, always, never), the goal pull and the displaced copies each
+# bring (docs/learning.md).
 LEARNING_PROTOCOLS = {
     'default': {},
+    'no displaced copies': {'displaced_copies': 0.0},
     'speed profile always': {'speed_profile': True},
     'timing as demonstrated': {'speed_profile': False},
     'no goal pull': {'goal_pull': 0.0},

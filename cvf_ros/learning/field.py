@@ -25,10 +25,11 @@ from cvf_ros.learning.cone_program import is_solved, SOLVER_NAMES, SolverError
 from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAULT_RATE,
                                           DEFAULT_TRUST_TIME, GlobalField, region_starts)
 from cvf_ros.learning.demonstrations import validate_demonstrations
+from cvf_ros.learning.displaced_copies import displaced_copies
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, GOAL_BALL_RADIUS, NormalisedData
-from cvf_ros.learning.selection import (cancel_selection, CandidateFit, finish_selection,
-                                        rollout_errors, start_selection)
+from cvf_ros.learning.selection import (cancel_selection, CandidateFit, clearly_lower,
+                                        finish_selection, rollout_errors, start_selection)
 from cvf_ros.learning.speed_profile import (path_tangents, retime, SpeedProfile,
                                             without_rest)
 import numpy as np
@@ -38,6 +39,7 @@ DEFAULT_TAU = 0.1
 AVERAGE_SPREAD = 0.3        # 'auto' averages demos that stay this close to their average
 DEFAULT_TUBE_RADIUS = 0.05  # contraction points around the fitted curve, normalised
 DEFAULT_GOAL_PULL = 2.0     # the field's own pull towards the goal, 1 / time_scale
+DEFAULT_COPY_WEIGHT = 0.1   # the displaced copies' weight against the fitted samples'
 
 
 class ContractingVectorField:
@@ -105,9 +107,10 @@ class ContractingVectorField:
         contracting path field ``g`` is fitted to the demonstrations retimed so that their
         speed never increases, and ``f = s g`` restores the demonstrated speed with a
         positive scalar ``s(x)``, which keeps ``g``'s paths, equilibria and certified region.
-        False: ``f = g`` fitted to the demonstrations' own timing. 'auto' (default): both, at
-        the settings selection chose with the profile, and the one whose rollouts follow the
-        demonstrations (in their own timing) closer is kept (``fit_report_['speed_profile']``).
+        False: ``f = g`` fitted to the demonstrations' own timing. 'auto' (default): both,
+        each with its own selection, and the profile is kept unless the rollouts without it
+        follow the demonstrations (in their own timing) closer by more than one standard
+        error of the paired per-demonstration difference (``fit_report_['speed_profile']``).
     goal_pull
         rate (1 / mean demonstration duration) of a fixed pull towards the goal that the
         field has on top of its random features, ``g = Phi^T theta - goal_pull (x - goal)``:
@@ -117,6 +120,10 @@ class ContractingVectorField:
         cannot vanish at two points). With it, g also has a pull that is zero near the
         demonstrations and grows away from them (``away_pull.py``; attribute ``away_pull_``),
         so that no spurious equilibrium stops a start far from them.
+    displaced_copies
+        total least-squares weight (a fraction of the fitted samples') of copies of the
+        fitted demonstrations displaced at their start, the displacement fading along the
+        path (``displaced_copies.py``): how a start off the demonstrations joins them. 0: none.
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -139,7 +146,8 @@ class ContractingVectorField:
                  max_iters: int = 20000, convergence_rate: float = DEFAULT_RATE,
                  trust_time: float = DEFAULT_TRUST_TIME, average='auto',
                  tube_radius: float = DEFAULT_TUBE_RADIUS, speed_profile='auto',
-                 goal_pull: float = DEFAULT_GOAL_PULL, progress=None):
+                 goal_pull: float = DEFAULT_GOAL_PULL,
+                 displaced_copies: float = DEFAULT_COPY_WEIGHT, progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -157,6 +165,7 @@ class ContractingVectorField:
         self.tube_radius = tube_radius
         self.speed_profile = speed_profile
         self.goal_pull = goal_pull
+        self.displaced_copies = displaced_copies
         self.progress = progress
         self.annotations = {}
 
@@ -168,7 +177,7 @@ class ContractingVectorField:
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
             'max_iters', 'convergence_rate', 'trust_time', 'average', 'tube_radius',
-            'speed_profile', 'goal_pull')}
+            'speed_profile', 'goal_pull', 'displaced_copies')}
 
     def _check_settings(self) -> None:
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(
@@ -199,6 +208,8 @@ class ContractingVectorField:
             raise ValueError(f"average must be True, False or 'auto', got {self.average!r}")
         if not (np.isfinite(self.goal_pull) and self.goal_pull >= 0):
             raise ValueError(f'goal_pull must be >= 0, got {self.goal_pull}')
+        if not (np.isfinite(self.displaced_copies) and self.displaced_copies >= 0):
+            raise ValueError(f'displaced_copies must be >= 0, got {self.displaced_copies}')
         if self.speed_profile not in (True, False, 'auto'):
             raise ValueError("speed_profile must be True, False or 'auto', got "
                              f'{self.speed_profile!r}')
@@ -272,7 +283,10 @@ class ContractingVectorField:
                 if s['selection'] is not None:
                     cancel_selection(s['selection'])
             raise
-        best = min(tried, key=lambda t: t['score'])
+        best = tried[0]
+        if len(tried) > 1 and tried[1]['score'] < tried[0]['score'] and clearly_lower(
+                tried[1]['per_demo'], tried[0]['per_demo']):
+            best = tried[1]
         fit, selection, (data, profile, _, demo_starts) = (best['fit'], best['selection'],
                                                            best['variant'])
         kernel, bandwidth, reg = best['settings']
@@ -280,7 +294,9 @@ class ContractingVectorField:
         if len(tried) > 1:
             speed_choice = {'used': not profile.is_identity,
                             'rollout_error_with': tried[0]['score'],
-                            'rollout_error_without': tried[1]['score']}
+                            'rollout_error_without': tried[1]['score'],
+                            'per_demo_with': [float(e) for e in tried[0]['per_demo']],
+                            'per_demo_without': [float(e) for e in tried[1]['per_demo']]}
             self._say(f'speed profile {"kept" if speed_choice["used"] else "dropped"}: rollout '
                       f'error {tried[0]["score"]:.4f} with it, {tried[1]["score"]:.4f} without')
         self.kernel_, self.bandwidth_, self.regularization_ = kernel, float(bandwidth), float(reg)
@@ -306,6 +322,8 @@ class ContractingVectorField:
                                 averaged=bool(averaged), spread=float(spread),
                                 training_time=time.perf_counter() - start,
                                 selection=selection, speed_profile=speed_choice,
+                                displaced_copies=0 if data.copies is None
+                                else len(data.copies[0]),
                                 away_pull=None if data.away.is_identity else {
                                     'anchors': len(data.away.anchors), 'rate': data.away.rate,
                                     'near': data.away.near, 'far': data.away.far},
@@ -334,6 +352,9 @@ class ContractingVectorField:
         if averaged:
             data = data.averaged(demos)
         n = data.positions.shape[1]
+        if self.displaced_copies > 0:
+            data.copies = displaced_copies(data.positions, data.velocities, data.demo_slices,
+                                           float(self.displaced_copies))
         data.away = AwayPull.identity(n)
         if away:
             data.away = AwayPull.from_paths(
@@ -364,8 +385,8 @@ class ContractingVectorField:
         Choose the settings (or take the given ones): the variant :meth:`_start_variant` began.
 
         Returns ``{'fit', 'selection', 'variant', 'settings' (kernel, bandwidth, lambda),
-        'score'}``: the mean rollout error on ``scored`` (inf if the solve failed; 0 when
-        ``scored`` is None: nothing to compare).
+        'score', 'per_demo'}``: the rollout errors on ``scored`` per demonstration (inf where
+        a rollout failed) and their mean (0 when ``scored`` is None: nothing to compare).
         """
         variant = started['variant']
         profile = variant[1]
@@ -380,10 +401,11 @@ class ContractingVectorField:
         if not is_solved(fit['result'].status):
             raise SolverError(f'solver {fit["result"].solver} failed: status '
                               f'{fit["result"].status}', fit['result'].status)
-        score = 0.0 if scored is None else float(np.mean(rollout_errors(
-            fit, kernel, scored, None if profile.is_identity else profile)))
+        per_demo = np.zeros(1) if scored is None else rollout_errors(
+            fit, kernel, scored, None if profile.is_identity else profile)
         return {'fit': fit, 'selection': selection, 'variant': variant,
-                'settings': (kernel, bandwidth, reg), 'score': score}
+                'settings': (kernel, bandwidth, reg), 'score': float(np.mean(per_demo)),
+                'per_demo': per_demo}
 
     def _retimed(self, demos, goal, length_scale: float, time_scale: float) -> tuple:
         """Return the demonstrations retimed (speed never increasing) and the profile s."""

@@ -35,12 +35,15 @@ class NormalisedData:
         scored: optional NormalisedData of the demonstrations in their own timing, when these
             arrays are retimed (``speed_profile.py``): selection scores rollouts against it.
         speed: optional SpeedProfile the fitted field is served with (f = s g).
+        copies: optional ``(positions (K, n), velocities (K, n), weights (K,))`` that join
+            the least squares beside the samples (``displaced_copies.py``), or None.
 
     """
 
     validation = None
     scored = None
     speed = None
+    copies = None
 
     def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
                  time_scale):
@@ -163,10 +166,17 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
                          f'must vanish at the {len(equilibria)} equilibria (goal included): '
                          f'use more features')
     G, h, yy = fmap.normal_equations(data.positions, data.velocities + pull * data.positions)
-    yy = max(yy, 1e-300)
     speed2 = max(float(np.sum(data.velocities ** 2)), 1e-300)
-    quadratic = basis.T @ G @ basis / yy + regularization * np.eye(basis.shape[1])
-    linear = -2.0 * (basis.T @ h) / yy
+    # The program's least squares: the samples and, at their weights, the displaced copies
+    # (lambda relative to both); the fit error reported below is the samples' alone.
+    G_all, h_all, yy_all = G, h, yy
+    if data.copies is not None and len(data.copies[0]):
+        x_c, v_c, w_c = data.copies
+        G_c, h_c, yy_c = fmap.normal_equations(x_c, v_c + pull * x_c, w_c)
+        G_all, h_all, yy_all = G + G_c, h + h_c, yy + yy_c
+    yy_all = max(yy_all, 1e-300)
+    quadratic = basis.T @ G_all @ basis / yy_all + regularization * np.eye(basis.shape[1])
+    linear = -2.0 * (basis.T @ h_all) / yy_all
     factors = None
     if len(points) and kernel == 'curl_free' and n > 2:
         # J(x_i) = sum_j c cos(w_j . x_i + b_j) theta_j w_j w_j^T (features.jacobian_design):

@@ -44,6 +44,7 @@ import pickle
 import time
 
 from cvf_ros.learning.cone_program import is_solved
+from cvf_ros.learning.displaced_copies import start_normals
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.workers import shutdown_workers, usable_cpus, worker_pool
 import numpy as np
@@ -208,19 +209,16 @@ def perturbed_starts(scored, distances=PERTURBATIONS) -> tuple:
     Return starts displaced across each demonstration's first direction: (K, n), (K,) owner.
 
     Per demonstration and distance, both ways along each of up to two directions normal to the
-    heading from its start to its first sample 2% of its extent away (one direction in 2-D):
+    heading (``displaced_copies.start_normals``; one direction in 2-D):
     deterministic, no random draw.
     """
     starts, owner = [], []
     n = scored.positions.shape[1]
     for k, piece in enumerate(scored.demo_slices):
         positions = scored.positions[piece]
-        steps = np.linalg.norm(positions - positions[0], axis=1)
-        moved = np.flatnonzero(steps > 0.02 * max(float(steps.max()), 1e-300))
-        if len(moved) == 0 or n < 2:
+        basis = start_normals(positions)
+        if basis is None:
             continue
-        heading = (positions[moved[0]] - positions[0]) / steps[moved[0]]
-        basis = np.linalg.qr(np.column_stack([heading, np.eye(n)]))[0][:, 1:min(n, 3)]
         for distance in distances:
             for normal in basis.T:
                 for sign in (1.0, -1.0):
@@ -272,6 +270,20 @@ def perturbed_errors(fit: dict, kernel: str, scored) -> np.ndarray:
     return scores
 
 
+def clearly_lower(lower: np.ndarray, higher: np.ndarray) -> bool:
+    """
+    Return whether per-demonstration errors ``lower`` beat ``higher`` beyond the noise.
+
+    True when their paired difference's mean exceeds one standard error, or when fewer than
+    two demonstrations (or a failed rollout) leave no standard error to compare with.
+    """
+    lower, higher = np.asarray(lower, dtype=float), np.asarray(higher, dtype=float)
+    if len(lower) < 2 or not (np.all(np.isfinite(lower)) and np.all(np.isfinite(higher))):
+        return True
+    diff = higher - lower
+    return float(np.mean(diff)) > float(np.std(diff, ddof=1) / np.sqrt(len(diff)))
+
+
 def choose_kernel(best: dict) -> tuple:
     """
     Stage 3: ``(kernel, reason)`` from each kernel's best stage-2 row.
@@ -292,11 +304,7 @@ def choose_kernel(best: dict) -> tuple:
     if not np.isfinite(score(first)):
         return first, 'no candidate succeeded'
     lower, higher = (np.asarray(best[k]['per_demo'], dtype=float) for k in (first, second))
-    if len(lower) < 2 or not (np.all(np.isfinite(lower)) and np.all(np.isfinite(higher))):
-        return first, 'rollouts'
-    diff = higher - lower
-    standard_error = float(np.std(diff, ddof=1) / np.sqrt(len(diff)))
-    if float(np.mean(diff)) > standard_error:
+    if clearly_lower(lower, higher):
         return first, 'rollouts'
     by_velocity = min((first, second), key=lambda k: best[k]['velocity_error'])
     return by_velocity, 'velocity error (rollouts tied within one standard error)'

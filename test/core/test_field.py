@@ -7,7 +7,7 @@ from conftest import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.model_file import largest_model_bytes, MAX_EXPANDED_BYTES, ModelFileError
-from cvf_ros.learning.selection import choose_kernel
+from cvf_ros.learning.selection import choose_kernel, clearly_lower
 from cvf_ros.learning.speed_profile import MAX_CENTRES
 import numpy as np
 import pytest
@@ -386,11 +386,25 @@ def test_bad_seeds_are_refused(seed):
         ContractingVectorField(seed=seed).fit(curved_demos())
 
 
-def test_auto_speed_profile_keeps_the_variant_whose_rollouts_follow_closer():
+def test_clearly_lower_needs_a_paired_difference_beyond_one_standard_error():
+    base = np.array([0.20, 0.25, 0.30, 0.22])
+    assert clearly_lower(base - 0.02, base)
+    # Lower on average, but by less than the spread of the differences.
+    assert not clearly_lower(base + np.array([-0.10, 0.08, -0.06, 0.05]), base)
+    assert not clearly_lower(base, base)
+    # Nothing to compare the noise with: the mean decides (the caller's).
+    assert clearly_lower([0.1], [0.2])
+    assert clearly_lower(base, np.append(base[:3], np.inf))
+
+
+def test_auto_speed_profile_is_dropped_only_for_rollouts_clearly_closer_without_it():
     demos = curved_demos(seed=5)
     field = ContractingVectorField(n_features=60, n_contraction_points=40).fit(demos)
     choice = field.fit_report_['speed_profile']
-    assert choice['used'] == (choice['rollout_error_with'] <= choice['rollout_error_without'])
+    dropped = (choice['rollout_error_without'] < choice['rollout_error_with']
+               and clearly_lower(choice['per_demo_without'], choice['per_demo_with']))
+    assert choice['used'] == (not dropped)
+    assert choice['rollout_error_with'] == pytest.approx(np.mean(choice['per_demo_with']))
     assert choice['used'] == (not field.speed_profile_.is_identity)
     # Each variant alone gives the same field as the one 'auto' kept.
     alone = ContractingVectorField(n_features=60, n_contraction_points=40,
