@@ -1,6 +1,7 @@
 """Shared fixtures: small synthetic demonstrations that converge to a goal."""
 
 from cvf_ros.learning.demonstrations import Demonstration
+from cvf_ros.learning.fitting import NormalisedData
 import numpy as np
 import pytest
 
@@ -23,6 +24,13 @@ def curved_demos(n_dims=2, n_demos=3, n_samples=200, goal=None, scale=1.0, seed=
         pos = ((1 - s) ** 2)[:, None] * start + (2 * s * (1 - s))[:, None] * mid
         demos.append(Demonstration(goal + scale * pos, t, name=f'synthetic[{i}]'))
     return demos
+
+
+def normalised_curves(n_dims: int) -> NormalisedData:
+    """``curved_demos`` normalised about their mean end, as a fit sees them."""
+    demos = curved_demos(n_dims=n_dims)
+    goal = np.mean([d.positions[-1] for d in demos], axis=0)
+    return NormalisedData.from_demonstrations(demos, goal)
 
 
 @pytest.fixture

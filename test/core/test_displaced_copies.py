@@ -1,24 +1,17 @@
 """Displaced copies of the fitted demonstrations: a prior on how a start off them joins them."""
 
-from conftest import curved_demos
+from conftest import curved_demos, normalised_curves
 from cvf_ros.learning import displaced_copies as copies
 from cvf_ros.learning.field import ContractingVectorField
-from cvf_ros.learning.fitting import NormalisedData
 from cvf_ros.learning.selection import perturbed_starts
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 
-def normalised(n_dims: int) -> NormalisedData:
-    demos = curved_demos(n_dims=n_dims)
-    goal = np.mean([d.positions[-1] for d in demos], axis=0)
-    return NormalisedData.from_demonstrations(demos, goal)
-
-
 @pytest.mark.parametrize('n_dims, per_demo', [(2, 2), (3, 4), (6, 4)])
 def test_copies_start_displaced_across_the_heading_and_end_on_the_path(n_dims, per_demo):
-    data = normalised(n_dims)
+    data = normalised_curves(n_dims)
     x, v, w = copies.displaced_copies(data.positions, data.velocities, data.demo_slices, 0.1,
                                       stride=1)
     assert x.shape == v.shape == (per_demo * data.n_samples, n_dims)
@@ -41,7 +34,7 @@ def test_copies_start_displaced_across_the_heading_and_end_on_the_path(n_dims, p
 
 
 def test_copy_velocities_are_the_time_derivatives_of_the_copies():
-    data = normalised(2)
+    data = normalised_curves(2)
     piece = data.demo_slices[0]
     times = data.times[0]
     x, v, _ = copies.displaced_copies(data.positions[piece], data.velocities[piece],
@@ -54,7 +47,7 @@ def test_copy_velocities_are_the_time_derivatives_of_the_copies():
 
 
 def test_start_normals_are_those_of_the_displaced_starts():
-    data = normalised(3)
+    data = normalised_curves(3)
     starts, owner = perturbed_starts(data)
     for k, piece in enumerate(data.demo_slices):
         normals = copies.start_normals(data.positions[piece])

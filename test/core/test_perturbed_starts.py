@@ -1,21 +1,15 @@
 """Stage 2 also scores rollouts from starts displaced off the demonstrations."""
 
-from conftest import curved_demos
+from conftest import normalised_curves
 from cvf_ros.learning import selection
-from cvf_ros.learning.fitting import fit_normalised, NormalisedData
+from cvf_ros.learning.fitting import fit_normalised
 import numpy as np
 import pytest
 
 
-def normalised(n_dims: int) -> NormalisedData:
-    demos = curved_demos(n_dims=n_dims)
-    goal = np.mean([d.positions[-1] for d in demos], axis=0)
-    return NormalisedData.from_demonstrations(demos, goal)
-
-
 @pytest.mark.parametrize('n_dims, per_demo', [(2, 2), (3, 4), (5, 4)])
 def test_displaced_starts_lie_across_the_initial_direction(n_dims, per_demo):
-    data = normalised(n_dims)
+    data = normalised_curves(n_dims)
     starts, owner = selection.perturbed_starts(data)
     assert len(starts) == per_demo * data.n_demos * len(selection.PERTURBATIONS)
     for start, k in zip(starts, owner):
@@ -29,7 +23,7 @@ def test_displaced_starts_lie_across_the_initial_direction(n_dims, per_demo):
 
 
 def test_a_field_that_leaves_the_path_scores_worse_than_one_that_rejoins_it():
-    data = normalised(2)
+    data = normalised_curves(2)
     eq = np.zeros((1, 2))
     points = data.contraction_points(60, np.random.default_rng(0))
     fit = fit_normalised(data, eq, points, 'gaussian_separable', 80, 0.3, 1e-4, 0.5, 0,
@@ -55,7 +49,7 @@ def _one_rollout_error(field, start, positions, times) -> float:
 
 @pytest.mark.parametrize('n_dims', [2, 3])
 def test_the_starts_rolled_out_at_once_score_as_each_one_alone(n_dims):
-    data = normalised(n_dims)
+    data = normalised_curves(n_dims)
     eq = np.zeros((1, n_dims))
     points = data.contraction_points(60, np.random.default_rng(0))
     fit = fit_normalised(data, eq, points, 'gaussian_separable', 80, 0.3, 1e-4, 0.5, 0,
@@ -71,7 +65,7 @@ def test_the_starts_rolled_out_at_once_score_as_each_one_alone(n_dims):
 
 
 def test_a_rollout_that_fails_scores_inf_only_where_it_had_not_ended():
-    data = normalised(2)
+    data = normalised_curves(2)
     starts = np.array([data.positions[p.start] for p in data.demo_slices])
     # x' = |x| x leaves every start to infinity at t = 1 / |x0|: the joint solve fails at the
     # earliest of those, after the first demonstration's end and before the others'.
