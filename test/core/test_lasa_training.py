@@ -37,7 +37,7 @@ def test_default_field_reaches_the_goal_and_the_papers_test_error(shape):
         # A known miss stays visible: reported as expected to fail, and once it is met the
         # test fails until the shape is taken off the list.
         assert not within, f'{shape} now meets the target: take it off TARGET_MISSES'
-        pytest.xfail(f'{error:.2f} mm, over 1.1x the paper\'s {PAPER_BETTER_CVF_MM[shape]} mm')
+        pytest.xfail(f'{error:.2f} mm, over 1.1x the paper ({PAPER_BETTER_CVF_MM[shape]} mm)')
     assert within
 
 

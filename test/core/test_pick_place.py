@@ -8,12 +8,7 @@ import pytest
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('variant', [
-    # The lift at seed 0 is at the 10 mm line and moves with the draw: its stage-2 candidates
-    # are nearly tied (figures in docs/learning.md, "What is still missed").
-    pytest.param('lift', marks=pytest.mark.xfail(
-        strict=True, reason='mean deviation at the 10 mm line, varying with the draw')),
-    'pause'])
+@pytest.mark.parametrize('variant', ['lift', 'swerve', 'pause'])
 def test_default_field_reproduces_the_held_out_motion(variant):
     train, held_out = make_variant(variant, seed=0)
     goal = np.mean([d.positions[-1] for d in train], axis=0)
