@@ -283,6 +283,8 @@ class ContractingVectorField:
                 if s['selection'] is not None:
                     cancel_selection(s['selection'])
             raise
+        # The profile (tried[0]) is kept unless the rollouts without it are closer beyond the
+        # noise: on held-out demonstrations the demonstrated timing does worse (learning.md).
         best = tried[0]
         if len(tried) > 1 and tried[1]['score'] < tried[0]['score'] and clearly_lower(
                 tried[1]['per_demo'], tried[0]['per_demo']):
