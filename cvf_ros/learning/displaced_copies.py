@@ -23,7 +23,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-OFFSET = 0.15          # displacement at the start, normalised length (stage 2's displaced starts)
+OFFSET = 0.15          # displacement at the start, normalised length (also stage 2's starts)
 STRIDE = 4             # every STRIDE-th sample is copied: the copies are smooth
 
 

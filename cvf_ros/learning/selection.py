@@ -44,7 +44,7 @@ import pickle
 import time
 
 from cvf_ros.learning.cone_program import is_solved
-from cvf_ros.learning.displaced_copies import start_normals
+from cvf_ros.learning.displaced_copies import OFFSET, start_normals
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.workers import shutdown_workers, usable_cpus, worker_pool
 import numpy as np
@@ -61,7 +61,7 @@ PARALLEL_MIN_DIMS = 2
 MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
 # Stage 2 also rolls out from starts displaced across each demonstration's initial direction
 # by these distances (normalised length), scored by their distance to the demonstrated path.
-PERTURBATIONS = (0.15,)
+PERTURBATIONS = (OFFSET,)   # the displaced copies' offset: the starts they teach the fit
 PERTURBED_HORIZON = 2.0    # the displaced rollouts run for this many demonstration durations
 PERTURBED_STEPS = 100      # fixed RK4 steps over that horizon, all displaced starts at once
 
@@ -117,7 +117,7 @@ def rollout_errors_from_starts(field, scored) -> np.ndarray:
     for i, (piece, times) in enumerate(zip(scored.demo_slices, scored.times)):
         if sol.status != 0 and times[-1] > reached:     # failed before this one's end
             continue
-        states = sol.sol(times)[i * n:(i + 1) * n].T if len(times) > 1 else starts[i][None]
+        states = sol.sol(times)[i * n:(i + 1) * n].T
         errors[i] = np.mean(np.linalg.norm(states - scored.positions[piece], axis=1))
     return errors
 

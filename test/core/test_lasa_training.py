@@ -12,8 +12,8 @@ import pytest
 
 # The target: test trajectory error (demos 4-6) within 10% of the paper's better CVF.
 PAPER_BETTER_CVF_MM = {'Angle': 3.19, 'CShape': 8.13, 'GShape': 5.82, 'JShape_2': 4.89}
-# Shapes expected to miss it (an xfail that must fail): GShape, whose bandwidth the selection
-# takes at 0.2 with the displaced copies (docs/learning.md, what is still missed).
+# Shapes known to miss it (reported as expected failures; one that meets it fails the test):
+# GShape, whose bandwidth the selection takes at 0.2 (docs/learning.md, what is still missed).
 TARGET_MISSES = {'GShape'}
 
 
