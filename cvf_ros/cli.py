@@ -7,7 +7,8 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] [--frame-id F] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
-    cvf benchmark --pick-place [--orientation] [--shapes lift,swerve,pause] [--json OUT]
+    cvf benchmark --pick-place [--orientation [--seeds 0,1,2]] [--shapes lift,swerve,pause]
+        [--json OUT]
     cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
@@ -166,6 +167,17 @@ def _print_and_save(table: str, rows, json_path) -> int:
     return 0
 
 
+def _seeds(text: str) -> list:
+    """Return the integers of a comma-separated ``--seeds``; ValueError if there are none."""
+    try:
+        seeds = [int(s) for s in _csv(text)]
+    except ValueError:
+        seeds = []
+    if not seeds:
+        raise ValueError(f'--seeds must be comma-separated integers, got {text!r}')
+    return seeds
+
+
 def cmd_benchmark(args) -> int:
     if args.speed:
         from cvf_ros.evaluation.speed import main as speed_main
@@ -175,6 +187,8 @@ def cmd_benchmark(args) -> int:
         raise ValueError('--set and --jobs apply to --protocols only')
     if args.orientation and not args.pick_place:
         raise ValueError('--orientation applies to --pick-place only')
+    if args.seeds is not None and not (args.protocols or args.orientation):
+        raise ValueError('--seeds applies to --protocols and --pick-place --orientation only')
     if args.pick_place:
         from cvf_ros.evaluation import pick_place
         variants = _csv(args.shapes) if args.shapes else list(pick_place.VARIANTS)
@@ -182,6 +196,11 @@ def cmd_benchmark(args) -> int:
         if unknown:
             raise ValueError(f'--shapes for --pick-place are variants out of '
                              f'{", ".join(pick_place.VARIANTS)}, got {", ".join(unknown)}')
+        if args.orientation and args.seeds is not None:
+            from cvf_ros.evaluation import pick_place_pose
+            rows = pick_place_pose.weight_survey(variants, _seeds(args.seeds),
+                                                 progress=lambda m: _say('[cvf] ' + m))
+            return _print_and_save(pick_place_pose.format_weight_survey(rows), rows, args.json)
         if args.orientation:
             from cvf_ros.evaluation import pick_place_pose
             results = pick_place_pose.run_benchmark(variants,
@@ -198,12 +217,7 @@ def cmd_benchmark(args) -> int:
     if args.protocols:
         from cvf_ros.evaluation.protocol_survey import (format_protocol_survey, PROTOCOL_SETS,
                                                         run_protocol_survey)
-        try:
-            seeds = [int(s) for s in _csv(args.seeds)]
-        except ValueError:
-            seeds = []
-        if not seeds:
-            raise ValueError(f'--seeds must be comma-separated integers, got {args.seeds!r}')
+        seeds = _seeds('0,1' if args.seeds is None else args.seeds)
         if surveyed == []:
             raise ValueError(f'--shapes must name at least one shape, got {args.shapes!r}')
         if args.jobs < 1:
@@ -275,7 +289,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument('--protocols', action='store_true',
                        help='test errors of the default and other fitting protocols on the 26 '
                             'LASA shapes outside the benchmark (--shapes, --seeds)')
-    bench.add_argument('--seeds', default='0,1', help='seeds for --protocols (default 0,1)')
+    bench.add_argument('--seeds', default=None,
+                       help='seeds for --protocols (default 0,1); with --pick-place '
+                            '--orientation: the generator seeds of the orientation weight '
+                            'survey (each with estimator seeds 0 and 1) instead of the '
+                            'benchmark')
     bench.add_argument('--set', default='defaults',
                        help='protocols for --protocols: the defaults against other kernels, '
                             'all samples and the DMP (defaults), the contraction tube variants '

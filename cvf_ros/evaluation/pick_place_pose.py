@@ -248,6 +248,65 @@ def run_variant(variant: str, seed: int = 0, weights: Sequence[float] = WEIGHTS,
     return {'methods': results, 'fit_seconds': timings, 'weights': ablation}
 
 
+def weight_survey(variants=pick_place.VARIANTS, seeds: Sequence[int] = (0, 1, 2),
+                  estimator_seeds: Sequence[int] = (0, 1), weights: Sequence[float] = WEIGHTS,
+                  progress=print) -> List[dict]:
+    """
+    Score the coupled field alone at each orientation weight, over seeds of both kinds.
+
+    One row per (variant, generator seed, estimator seed, weight): the field with every
+    default but its seed, fitted to :func:`make_task` at that weight and scored from the
+    held-out start. Row keys: ``variant, seed, estimator_seed, weight, passes`` (target ->
+    met) and the scores of :func:`score_pose` (m, rad).
+    """
+    from cvf_ros.evaluation.metrics import FieldSystem
+    from cvf_ros.learning.field import ContractingVectorField
+
+    rows = []
+    for variant in variants:
+        for seed in seeds:
+            train, held_out = make_pose_variant(variant, seed)
+            for estimator_seed in estimator_seeds:
+                progress(f'[{variant}] generator seed {seed}, estimator seed {estimator_seed}: '
+                         f'weights {", ".join(f"{w:g}" for w in weights)}')
+                for weight in weights:
+                    task = make_task(train, weight)
+                    field = ContractingVectorField(seed=estimator_seed).fit(task.states,
+                                                                            goal=task.goal)
+                    result = _rollout(FieldSystem(field), task, held_out, train)
+                    rows.append(dict(result, variant=variant, seed=int(seed),
+                                     estimator_seed=int(estimator_seed), weight=float(weight)))
+    return rows
+
+
+def format_weight_survey(rows: Sequence[dict]) -> str:
+    """
+    Markdown table of :func:`weight_survey`: one line per weight, over all its rows.
+
+    Targets met (of all), runs meeting every target, per variant the targets met, and the
+    means of the mean deviation (mm), the largest and the mean angle deviation (deg).
+    """
+    variants = list(dict.fromkeys(r['variant'] for r in rows))
+    lines = ['| orientation weight | targets met | runs meeting all | '
+             + ' | '.join(variants) + ' | mean deviation | max angle deviation '
+             '| mean angle deviation |', '|---' * (6 + len(variants)) + '|']
+
+    def met(group):
+        return (f'{sum(sum(r["passes"].values()) for r in group)}/'
+                f'{sum(len(r["passes"]) for r in group)}')
+
+    for weight in sorted({r['weight'] for r in rows}):
+        group = [r for r in rows if r['weight'] == weight]
+        every = sum(all(r['passes'].values()) for r in group)
+        per_variant = [met([r for r in group if r['variant'] == v]) for v in variants]
+        lines.append(
+            f'| {weight:g} | {met(group)} | {every}/{len(group)} | ' + ' | '.join(per_variant)
+            + f' | {1e3 * np.mean([r["mean_deviation"] for r in group]):.2f} mm '
+            f'| {math.degrees(np.mean([r["max_angle_deviation"] for r in group])):.2f} deg '
+            f'| {math.degrees(np.mean([r["mean_angle_deviation"] for r in group])):.2f} deg |')
+    return '\n'.join(lines)
+
+
 def run_benchmark(variants=pick_place.VARIANTS, seed: int = 0, progress=print,
                   weights: Sequence[float] = WEIGHTS, **settings) -> dict:
     """Every variant with :func:`default_methods` and the weight ablation: {variant: ...}."""

@@ -36,8 +36,8 @@ ORIENTATION_AXES = ('rx', 'ry', 'rz')
 # The orientation scale is ORIENTATION_WEIGHT x the RMS distance to the goal over the RMS angle
 # to it, with the angle floored at ANGLE_FLOOR (rad): demonstrations that hardly turn must not
 # have their sensor noise blown up. The weight trades position accuracy against orientation
-# accuracy; the ablation that chose it is in docs/orientation.md.
-ORIENTATION_WEIGHT = 0.5
+# accuracy; the survey over seeds that chose it is in docs/orientation.md.
+ORIENTATION_WEIGHT = 1.0
 ANGLE_FLOOR = 0.1
 # The rotation vector jumps at pi from the goal; demonstrations stay clear of that.
 MAX_DEMONSTRATED_ANGLE = 0.9 * math.pi
