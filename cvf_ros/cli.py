@@ -179,16 +179,22 @@ def _seeds(text: str) -> list:
 
 
 def cmd_benchmark(args) -> int:
-    if args.speed:
-        from cvf_ros.evaluation.speed import main as speed_main
-        return speed_main(json_path=args.json)
-    surveyed = None if args.shapes in ('all', None) else _csv(args.shapes)
+    modes = [flag for flag, on in (('--speed', args.speed), ('--pick-place', args.pick_place),
+                                   ('--convergence', args.convergence),
+                                   ('--protocols', args.protocols)) if on]
+    if len(modes) > 1:
+        raise ValueError(f'choose one of --speed, --pick-place, --convergence and --protocols, '
+                         f'got {" ".join(modes)}')
     if not args.protocols and (args.set != 'defaults' or args.jobs != 1):
         raise ValueError('--set and --jobs apply to --protocols only')
     if args.orientation and not args.pick_place:
         raise ValueError('--orientation applies to --pick-place only')
     if args.seeds is not None and not (args.protocols or args.orientation):
         raise ValueError('--seeds applies to --protocols and --pick-place --orientation only')
+    if args.speed:
+        from cvf_ros.evaluation.speed import main as speed_main
+        return speed_main(json_path=args.json)
+    surveyed = None if args.shapes in ('all', None) else _csv(args.shapes)
     if args.pick_place:
         from cvf_ros.evaluation import pick_place
         variants = _csv(args.shapes) if args.shapes else list(pick_place.VARIANTS)

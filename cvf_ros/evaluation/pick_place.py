@@ -158,9 +158,9 @@ def score(positions: np.ndarray, times: np.ndarray, train: List[Demonstration],
 def passes(result: Dict[str, float]) -> Dict[str, bool]:
     """Each target of the benchmark: deviation <= 10 mm, <= 2 mm below, reached, duration."""
     low, high = 0.8 * result['demo_duration_min'], 1.2 * result['demo_duration_max']
-    return {'deviation': result['mean_deviation'] <= 0.010,
-            'table': result['below_place'] >= -TABLE_MARGIN,
-            'reached': result['reached'],
+    return {'deviation': bool(result['mean_deviation'] <= 0.010),
+            'table': bool(result['below_place'] >= -TABLE_MARGIN),
+            'reached': bool(result['reached']),
             'duration': bool(result['reached'] and low <= result['duration'] <= high)}
 
 

@@ -102,8 +102,8 @@ def score_pose(states: np.ndarray, times: np.ndarray, space: PoseSpace,
 def passes_pose(result: Dict[str, float]) -> Dict[str, bool]:
     """Return :func:`pick_place.passes` and the orientation targets: final, along the path."""
     out = pick_place.passes(result)
-    out.update(final_angle=result['final_angle'] <= FINAL_ANGLE,
-               orientation=result['max_angle_deviation'] <= ANGLE_DEVIATION)
+    out.update(final_angle=bool(result['final_angle'] <= FINAL_ANGLE),
+               orientation=bool(result['max_angle_deviation'] <= ANGLE_DEVIATION))
     return out
 
 
@@ -257,7 +257,7 @@ def weight_survey(variants=pick_place.VARIANTS, seeds: Sequence[int] = (0, 1, 2)
     One row per (variant, generator seed, estimator seed, weight): the field with every
     default but its seed, fitted to :func:`make_task` at that weight and scored from the
     held-out start. Row keys: ``variant, seed, estimator_seed, weight, passes`` (target ->
-    met) and the scores of :func:`score_pose` (m, rad).
+    met) and the scores of :func:`score_pose` (m, s, rad).
     """
     from cvf_ros.evaluation.metrics import FieldSystem
     from cvf_ros.learning.field import ContractingVectorField

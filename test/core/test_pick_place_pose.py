@@ -89,6 +89,8 @@ def test_coupled_pose_field_keeps_the_orientation_on_the_held_out_lift():
         # the test fails until it is taken off KNOWN_MISSES.
         for target in KNOWN_MISSES:
             assert not passes[target], f'{target} is now met: take it off KNOWN_MISSES'
+        # The miss stays near the target (5.4 deg measured): a worse orientation fails here.
+        assert math.degrees(result['max_angle_deviation']) <= 6.0
     if KNOWN_MISSES:
         pytest.xfail(f'known misses {sorted(KNOWN_MISSES)}: max angle deviation '
                      f'{math.degrees(result["max_angle_deviation"]):.1f} deg')
@@ -136,8 +138,10 @@ def test_weight_survey_table_counts_the_targets_of_each_weight():
 @pytest.mark.parametrize('args,message', [
     (['--convergence', '--seeds', '0'], '--seeds applies to --protocols and --pick-place'),
     (['--pick-place', '--seeds', '0'], '--seeds applies to --protocols and --pick-place'),
-    (['--pick-place', '--orientation', '--seeds', 'x'], '--seeds must be')])
-def test_seeds_outside_the_surveys_are_refused(args, message, tmp_path):
+    (['--speed', '--seeds', '0'], '--seeds applies to --protocols and --pick-place'),
+    (['--pick-place', '--orientation', '--seeds', 'x'], '--seeds must be'),
+    (['--protocols', '--pick-place', '--seeds', '0'], 'choose one of --speed, --pick-place')])
+def test_seeds_or_modes_that_do_not_combine_are_refused(args, message, tmp_path):
     done = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', *args],
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 2
