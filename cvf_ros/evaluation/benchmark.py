@@ -9,20 +9,30 @@ contraction constraints (the paper's Figure 1, middle); the closed-loop column i
 field run as the globally convergent closed loop of ``cvf_ros.learning.convergence``.
 ``PAPER`` holds the paper's numbers (its DMP column and its CVF-CF / CVF-GS columns) for the
 README's side-by-side table.
+
+One row is not the paper's: ``TestTrajectoryErrorAfterRest``, the test trajectory error with
+each held-out demonstration's initial rest cut off (``speed_profile.without_rest``: the samples
+before it leaves the first by 0.5 % of its path's length) and the rollout started where it
+moves, every method fitted as for the other rows except the DMP, which is fitted to the
+average of the training demonstrations cut the same way. The paper's metric compares positions
+at equal times from the first sample; LASA's demonstrations creep for up to 0.3 s before they
+move, which a DMP of their average replays and a field does not.
 """
 
 import json
 import time
 
 from cvf_ros.data.lasa import load_lasa
-from cvf_ros.evaluation.baselines import evaluate_dmp
-from cvf_ros.evaluation.metrics import (evaluate_field, evaluate_system, GlobalFieldSystem,
-                                        METRIC_KEYS)
+from cvf_ros.evaluation.baselines import DMPSystem, evaluate_dmp, fit_dmp
+from cvf_ros.evaluation.metrics import (evaluate_field, evaluate_system, FieldSystem,
+                                        GlobalFieldSystem, METRIC_KEYS, reproduce)
 from cvf_ros.learning.field import ContractingVectorField
+from cvf_ros.learning.speed_profile import without_rest
 import numpy as np
 
 SHAPES = ('Angle', 'CShape', 'GShape', 'JShape_2')
-ROWS = METRIC_KEYS[:11] + ('TrainingTime', 'IntegrationSpeed')
+AFTER_REST = 'TestTrajectoryErrorAfterRest'
+ROWS = METRIC_KEYS[:11] + ('TrainingTime', 'IntegrationSpeed', AFTER_REST)
 METHODS = ('DMP', 'Regression', 'CVF-CF', 'CVF-GS', 'CVF-GS closed loop')
 
 # The paper's Tables (DMP column; CVF-CF and CVF-GS from the columns it shows).
@@ -90,7 +100,21 @@ def benchmark_shape(shape: str, progress=print) -> dict:
                                      n_contraction_points=0)
             results['Regression'] = dict(evaluate_field(plain, train, test, goal),
                                          TrainingTime=seconds)
+            systems = {'CVF-GS': FieldSystem(field),
+                       'CVF-GS closed loop': GlobalFieldSystem(field.global_field()),
+                       'Regression': FieldSystem(plain)}
+        else:
+            systems = {'CVF-CF': FieldSystem(field)}
+        for name, system in systems.items():
+            results[name][AFTER_REST] = after_rest_error(system, test)
+    cut_train = [without_rest(d) for d in train]
+    results['DMP'][AFTER_REST] = after_rest_error(DMPSystem(fit_dmp(cut_train, goal).dmp), test)
     return {'metrics': results, 'settings': settings}
+
+
+def after_rest_error(system, test) -> float:
+    """Mean test trajectory error (demo unit) from where each demonstration leaves its rest."""
+    return float(np.mean(reproduce(system, [without_rest(d) for d in test]).trajectory_errors))
 
 
 def run_benchmark(shapes=SHAPES, progress=print) -> dict:

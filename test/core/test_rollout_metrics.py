@@ -4,7 +4,8 @@ import time
 
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.metrics import (dtw_distances, dtw_to_demonstrations, evaluate_field,
-                                        grid_starts, METRIC_KEYS, sampling_period)
+                                        FieldSystem, grid_starts, METRIC_KEYS, reproduce,
+                                        sampling_period)
 from cvf_ros.evaluation.rollout import rollout, rollout_batch
 from cvf_ros.learning.demonstrations import Demonstration
 from dtaidistance import dtw_ndim
@@ -299,3 +300,17 @@ def test_a_field_that_fails_mid_flight_gives_nan_errors_not_a_crash():
     assert np.isnan(metrics['DistanceToGoal'])
     assert metrics['NumberReachedGoal'] == 0
     assert metrics['GridFractionReachedGoal'] == 0.0
+
+
+def test_error_after_the_rest_starts_where_the_demonstration_moves():
+    from cvf_ros.evaluation.benchmark import after_rest_error
+
+    # x' = -x from (1, 1), after 0.3 s at rest: the field reproduces the motion exactly once
+    # started where it moves, and leads it by 0.3 s when started at the first sample.
+    t = np.arange(0.0, 3.0, 0.01)
+    motion = np.exp(-t)[:, None] * np.ones((1, 2))
+    positions = np.vstack([np.ones((30, 2)), motion[1:]])
+    demo = Demonstration(positions, np.arange(len(positions)) * 0.01)
+    system = FieldSystem(lambda x: -x, rtol=1e-9, atol=1e-12)
+    assert after_rest_error(system, [demo]) < 1e-3
+    assert reproduce(system, [demo]).trajectory_errors[0] > 0.05
