@@ -10,7 +10,11 @@ field run as the globally convergent closed loop of ``cvf_ros.learning.convergen
 ``PAPER`` holds the paper's numbers (its DMP column and its CVF-CF / CVF-GS columns) for the
 README's side-by-side table.
 
-One row is not the paper's: ``TestTrajectoryErrorAfterRest``, the test trajectory error with
+Three rows are not the paper's. ``GridDTWDNearGoal`` and ``GridDTWDNearStart`` split
+GridDTWD between the grid starts nearer the goal than the demonstrations' mean start and the
+others: DTW matches every sample of a demonstration to some sample of the rollout, so a short
+rollout home from beside the goal is charged the whole demonstrated motion's distance from it.
+``TestTrajectoryErrorAfterRest`` is the test trajectory error with
 each held-out demonstration's initial rest cut off (``speed_profile.without_rest``: the samples
 before it leaves the first by 0.5 % of its path's length) and the rollout started where it
 moves, every method fitted as for the other rows except the DMP, which is fitted to the
@@ -24,15 +28,18 @@ import time
 
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.baselines import DMPSystem, evaluate_dmp, fit_dmp
-from cvf_ros.evaluation.metrics import (evaluate_field, evaluate_system, FieldSystem,
-                                        GlobalFieldSystem, METRIC_KEYS, reproduce)
+from cvf_ros.evaluation.metrics import (dtw_distances, evaluate_field, evaluate_system,
+                                        FieldSystem, GlobalFieldSystem, grid_rollouts,
+                                        grid_starts, METRIC_KEYS, reproduce)
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.speed_profile import without_rest
 import numpy as np
 
 SHAPES = ('Angle', 'CShape', 'GShape', 'JShape_2')
 AFTER_REST = 'TestTrajectoryErrorAfterRest'
-ROWS = METRIC_KEYS[:11] + ('TrainingTime', 'IntegrationSpeed', AFTER_REST)
+GRID_SPLIT = ('GridDTWDNearGoal', 'GridDTWDNearStart')
+PAPER_ROWS = METRIC_KEYS[:11] + ('TrainingTime', 'IntegrationSpeed')   # the paper's tables
+ROWS = PAPER_ROWS[:11] + GRID_SPLIT + PAPER_ROWS[11:] + (AFTER_REST,)
 METHODS = ('DMP', 'Regression', 'CVF-CF', 'CVF-GS', 'CVF-GS closed loop')
 
 # The paper's Tables (DMP column; CVF-CF and CVF-GS from the columns it shows).
@@ -63,7 +70,7 @@ _PAPER_ROWS = {
         'CVF-GS': [4.10, 9.31, 5.42, 11.51, 2.28, 3.79, 7, 3.62, 1.0, 1.0, 10009.24, 25.20,
                    0.02]},
 }
-PAPER = {shape: {method: dict(zip(ROWS, values)) for method, values in table.items()}
+PAPER = {shape: {method: dict(zip(PAPER_ROWS, values)) for method, values in table.items()}
          for shape, table in _PAPER_ROWS.items()}
 
 
@@ -107,9 +114,27 @@ def benchmark_shape(shape: str, progress=print) -> dict:
             systems = {'CVF-CF': FieldSystem(field)}
         for name, system in systems.items():
             results[name][AFTER_REST] = after_rest_error(system, test)
+            results[name].update(grid_dtwd_split(system, demos, goal))
+    results['DMP'].update(grid_dtwd_split(DMPSystem(fit_dmp(train, goal).dmp), demos, goal))
     cut_train = [without_rest(d) for d in train]
     results['DMP'][AFTER_REST] = after_rest_error(DMPSystem(fit_dmp(cut_train, goal).dmp), test)
     return {'metrics': results, 'settings': settings}
+
+
+def grid_dtwd_split(system, demos, goal) -> dict:
+    """
+    Return GridDTWD (demo unit) over the grid starts nearer the goal, and over the others.
+
+    Nearer the goal: closer to it than to the mean of the demonstrations' starts. The rollouts
+    and distances are those of ``metrics.grid_metrics`` (4 x 4 grid, 1 mm goal ball).
+    """
+    starts = grid_starts(demos)
+    mean_start = np.mean([d.positions[0] for d in demos], axis=0)
+    near = (np.linalg.norm(starts - goal, axis=1)
+            < np.linalg.norm(starts - mean_start, axis=1))
+    distances = dtw_distances([r.positions for r in grid_rollouts(system, demos, goal)], demos)
+    return {GRID_SPLIT[0]: float(np.mean(distances[near])) if near.any() else float('nan'),
+            GRID_SPLIT[1]: float(np.mean(distances[~near])) if (~near).any() else float('nan')}
 
 
 def after_rest_error(system, test) -> float:
