@@ -19,8 +19,8 @@ each held-out demonstration's initial rest cut off (``speed_profile.without_rest
 before it leaves the first by 0.5 % of its path's length) and the rollout started where it
 moves, every method fitted as for the other rows except the DMP, which is fitted to the
 average of the training demonstrations cut the same way. The paper's metric compares positions
-at equal times from the first sample; LASA's demonstrations creep for up to 0.3 s before they
-move, which a DMP of their average replays and a field does not.
+at equal times from the first sample; LASA's demonstrations creep before they move, which a
+DMP of their average replays and a field does not (docs/learning.md).
 """
 
 import json

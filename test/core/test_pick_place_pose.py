@@ -61,8 +61,7 @@ def test_cartesian_dmp_runs_from_the_held_out_start_to_the_goal_pose():
 
 
 # Targets this draw (lift, generator and estimator seed 0) misses with the defaults: the
-# orientation, 5.4 deg at worst against 5 (docs/orientation.md: over 18 draws the default
-# weight meets every target in 17).
+# orientation, by a fraction of a degree (docs/orientation.md: the weight survey over draws).
 KNOWN_MISSES = {'orientation'}
 
 
@@ -89,7 +88,7 @@ def test_coupled_pose_field_keeps_the_orientation_on_the_held_out_lift():
         # the test fails until it is taken off KNOWN_MISSES.
         for target in KNOWN_MISSES:
             assert not passes[target], f'{target} is now met: take it off KNOWN_MISSES'
-        # The miss stays near the target (5.4 deg measured): a worse orientation fails here.
+        # The miss stays within a degree of the target: a worse orientation fails here.
         assert math.degrees(result['max_angle_deviation']) <= 6.0
     if KNOWN_MISSES:
         pytest.xfail(f'known misses {sorted(KNOWN_MISSES)}: max angle deviation '
