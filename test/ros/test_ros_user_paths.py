@@ -211,8 +211,9 @@ def test_policy_start_enabled_frame_refusal_fitted_limit_diagnostics_and_markers
     timer = bed.node.create_timer(0.01, lambda: pose_pub.publish(pose_msg(start)))
     bed.wait_for(lambda: status_of(diagnostics, name) and status_of(
         diagnostics, name)[1]['state'] == 'disabled', 20.0, 'the disabled state')
-    assert len(commands) > 50 and not any(
-        m.twist.linear.x or m.twist.linear.y for _, m in list(commands))
+    # The state can be reported before many commands are out: wait for them, then check them.
+    bed.wait_for(lambda: len(commands) > 50, 20.0, 'commands while disabled')
+    assert not any(m.twist.linear.x or m.twist.linear.y for _, m in list(commands))
     assert bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=True)).success
     seen = len(commands)
     bed.wait_for(lambda: len(commands) > seen + 200, 30.0, 'commands after enabling')
