@@ -274,6 +274,25 @@ class TestBed:
         return codes
 
 
+def recorded_poses(diagnostics, since: float) -> int:
+    """
+    Return the poses the trainer's recording holds, by its last ``/diagnostics`` status.
+
+    Only a status stamped after ``since`` (wall-clock seconds, as ``time.time()``) counts, so
+    that it was taken after the poses were sent; -1 while there is none, or no recording.
+
+    :param diagnostics: what :meth:`TestBed.collect` gathers of DiagnosticArray.
+    """
+    for _, msg in reversed(list(diagnostics)):
+        if msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec <= since:
+            return -1
+        for status in msg.status:
+            if status.name == 'cvf_trainer: demonstrations and training':
+                recording = {kv.key: kv.value for kv in status.values}['recording']
+                return int(recording.split()[1]) if recording.startswith('yes, ') else -1
+    return -1
+
+
 def synthetic_demonstrations(scale: float = 0.1, n_demos: int = 3, samples: int = 200):
     """
     Smooth 2-D motions converging to the origin, in metres (``scale`` is the start radius).

@@ -100,10 +100,15 @@ def test_policy_refuses_poses_with_bad_quaternions_and_keeps_commanding(bed, tmp
     msg = PoseStamped()
     msg.header.frame_id = 'world'
     msg.pose.orientation.w = 1.3
-    for _ in range(20):
+
+    # The pose topic is best effort and the policy may match this new writer after it saw the
+    # policy: resend until the refusal shows, as a burst could all be lost.
+    def refused():
         pub.publish(msg)
         time.sleep(0.02)
-    bed.wait_for(lambda: 'norm 1.3' in policy.output(), 10.0, 'the refusal of a non-unit pose')
+        return 'norm 1.3' in policy.output()
+
+    bed.wait_for(refused, 10.0, 'the refusal of a non-unit pose')
     assert policy.alive()
 
 

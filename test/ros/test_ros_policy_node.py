@@ -102,8 +102,10 @@ def test_rate_limits_and_pose_timeout(bed, model_file):
     # Stale pose: commands ramp to exactly zero within the acceleration limit.
     feeder.stop()
     stopped_at = time.monotonic()
-    time.sleep(0.3 + MAX_SPEED / MAX_ACCEL + 0.5)
-    after = [(t, m) for t, m in commands if t > stopped_at]
+    # The zero can reach this process late on a loaded machine: wait for it, then check it.
+    bed.wait_for(lambda: commands[-1][0] > stopped_at and not linear(commands[-1][1]).any(),
+                 10.0, 'zero cmd_vel with a stale pose')
+    after = [(t, m) for t, m in list(commands) if t > stopped_at]
     speeds = np.array([np.linalg.norm(linear(m)) for _, m in after])
     assert speeds[-1] == 0.0, f'still commanding {speeds[-1]} m/s with a stale pose'
     assert speeds[:10].min() > 0.0, 'dropped to zero before pose_timeout'
@@ -131,10 +133,10 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
     bed.wait_for_subscribers(model_pub)
     # A corrupt model is rejected and the node keeps running, still without a model.
     model_pub.publish(UInt8MultiArray(data=array.array('B', b'not a model file at all')))
-    time.sleep(0.5)
+    bed.wait_for(lambda: 'rejected model from the model topic' in bed.processes[0].output(),
+                 10.0, 'the rejection of the corrupt model')
     assert bed.processes[0].alive()
     assert not linear(commands[-1][1]).any()
-    assert 'rejected model from the model topic' in bed.processes[0].output()
 
     model_pub.publish(UInt8MultiArray(data=array.array('B', field.to_bytes())))
     bed.wait_for(lambda: linear(commands[-1][1]).any(), 10.0, 'motion after the model arrived')
@@ -150,9 +152,11 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
     assert np.linalg.norm(points[-1] - field.goal_) < 0.2 * np.linalg.norm(START - field.goal_)
 
     # ... published at most 10 times a second, from a thread that does not slow cmd_vel.
-    time.sleep(1.6)
-    now = time.monotonic()
-    recent = [t for t, _ in predicted if t > now - 1.5]
+    # Counted by publisher stamps over 1.5 s wholly received: arrival times bunch under load.
+    first = stamp(predicted[-1][1])
+    bed.wait_for(lambda: stamp(predicted[-1][1]) > first + 1.6, 10.0, '1.6 s of predicted paths')
+    stamps = np.array([stamp(m) for _, m in list(predicted)])
+    recent = stamps[(stamps > first) & (stamps <= first + 1.5)]
     assert 5 <= len(recent) <= 16, f'{len(recent)} predicted paths in 1.5 s'
 
     # Bad poses are ignored (logged), the node keeps commanding from the good ones.
@@ -187,12 +191,13 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
     feeder.xy = goal + np.array([0.0006, 0.0])
     bed.wait_for(lambda: not linear(commands[-1][1]).any(), 5.0, 'zero cmd_vel at the goal')
     feeder.xy = START
+    # Moving again first, so that the zero waited for below is the disable's, not the goal's.
+    bed.wait_for(lambda: linear(commands[-1][1]).any(), 5.0, 'motion away from the goal')
 
-    # enable false: zero twists; true: commanding again.
+    # enable false: zero twists (waited for: they can arrive late); true: commanding again.
     answer = bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=False))
     assert answer.success
-    time.sleep(0.2)
-    assert not linear(commands[-1][1]).any()
+    bed.wait_for(lambda: not linear(commands[-1][1]).any(), 10.0, 'zero cmd_vel after disabling')
     assert bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=True)).success
     bed.wait_for(lambda: linear(commands[-1][1]).any(), 5.0, 'motion after enable')
 
@@ -239,8 +244,11 @@ def test_parameters_validated_at_start_and_run_time(bed):
     # rate_hz changes at run time.
     result = set_parameter(bed, 'rate_hz', 100.0, ParameterType.PARAMETER_DOUBLE)
     assert result.successful, result.reason
-    time.sleep(1.5)
-    stamps = np.array([stamp(m) for _, m in commands])
+    changed = time.time()   # the node took the new rate before answering
+    # By stamps, from 0.5 s after the change: the commands can arrive late on a loaded machine.
+    bed.wait_for(lambda: stamp(commands[-1][1]) > changed + 1.5, 10.0,
+                 'commands 1.5 s after the change')
+    stamps = np.array([stamp(m) for _, m in list(commands)])
     end = stamps[-1]
     rate = np.count_nonzero(stamps > end - 1.0)
     assert 90 <= rate <= 110, f'{rate} commands in the last second after rate_hz := 100'

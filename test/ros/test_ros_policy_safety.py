@@ -174,8 +174,14 @@ def test_bad_models_poses_and_goals_are_refused_with_their_reason(bed, fields):
         0.005, lambda: [pose_pub.publish(m) for m, _ in bad_poses])
     for _, reason in bad_poses:
         bed.wait_for(lambda: reason in policy.output(), 10.0, reason)
-    bed.wait_for(lambda: time.monotonic() - stopped > 0.6, 5.0, 'the pose timeout')
-    after = [m for t, m in list(commands) if t > stopped + 0.4]
+    # The last good pose reaches the node, and its last commands this process, late on a
+    # loaded machine: wait for the zero, then check it holds through 100 ticks of the flood.
+    bed.wait_for(lambda: commands[-1][0] > stopped and not linear(commands[-1][1]).any(), 10.0,
+                 'the pose timeout')
+    first_zero = next(k for k, (t, m) in enumerate(list(commands))
+                      if t > stopped and not linear(m).any())
+    bed.wait_for(lambda: len(commands) > first_zero + 100, 10.0, 'commands on bad poses only')
+    after = [m for _, m in list(commands)[first_zero:]]
     assert after and not any(linear(m).any() for m in after), 'moved on bad poses only'
     flood.cancel()
     assert policy.alive()
@@ -207,10 +213,13 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
         return v if speed <= limit else v * (limit / speed)
 
     bed.wait_for(settled_on(clamp(field(START))), 30.0, 'the clamped command of the field')
-    events = {}
+    events = {}   # name -> [commands received before it, commands received once it settled]
 
     def mark(name):
-        events[name] = len(commands)
+        events[name] = [len(commands), None]
+
+    def settled(name):
+        events[name][1] = len(commands)
 
     # Model swap: a different field, a different direction; the command ramps over.
     assert np.linalg.norm(clamp(other(START)) - clamp(field(START))) > 5 * max_dv
@@ -219,6 +228,7 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
     mark('swap')
     model_pub.publish(UInt8MultiArray(data=array.array('B', other.to_bytes())))
     bed.wait_for(settled_on(clamp(other(START))), 10.0, 'the command of the swapped model')
+    settled('swap')
 
     # Goal change: the attractor jumps, the command ramps.
     goal = np.array([0.1, -0.1])
@@ -228,19 +238,23 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
     mark('goal')
     goal_pub.publish(pose_msg(goal))
     bed.wait_for(settled_on(clamp(moved(START))), 10.0, 'the command of the moved goal')
+    settled('goal')
 
     # Disable: ramps down to zero; enable: ramps up again.
     mark('disable')
     assert bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=False)).success
     bed.wait_for(settled_on(np.zeros(2), 0.0), 10.0, 'zero after disable')
+    settled('disable')
     mark('enable')
     assert bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=True)).success
     bed.wait_for(settled_on(clamp(moved(START))), 10.0, 'the command after enable')
+    settled('enable')
 
     # Stale pose: ramps to zero.
     mark('stale')
     feeding.cancel()
     bed.wait_for(settled_on(np.zeros(2), 0.0), 10.0, 'zero with a stale pose')
+    settled('stale')
     feeding = bed.node.create_timer(0.005, lambda: pose_pub.publish(pose_msg(at['xy'])))
     bed.wait_for(settled_on(clamp(moved(START))), 10.0, 'the command after the pose returns')
 
@@ -265,10 +279,11 @@ def test_limits_hold_through_swap_goal_enable_and_a_lowered_limit(bed, fields):
     assert steps.max() <= max_dv * (1 + 1e-6)
     assert not velocities[:, 2].any()
     # Each transition really was rate limited (else the test could not fail): it took several
-    # ticks at the full step.
-    for name, index in events.items():
-        window = steps[max(index - 20, 0):]
-        full_steps = np.count_nonzero(window[:400] > 0.99 * max_dv)
+    # ticks at the full step. Its window ends where it was seen settled, not a fixed count on:
+    # the service call before it, the model swap and late commands can take longer than that.
+    for name, (start, end) in events.items():
+        window = steps[max(start - 20, 0):end]
+        full_steps = np.count_nonzero(window > 0.99 * max_dv)
         assert full_steps >= 3, f'{name}: only {full_steps} full-size steps, no ramp seen'
 
     # Lowering max_linear_speed below the current speed: the new limit holds from the next tick.

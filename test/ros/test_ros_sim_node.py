@@ -21,6 +21,17 @@ def position(msg):
     return (msg.pose.position.x, msg.pose.position.y, msg.pose.position.z)
 
 
+def stamp(msg):
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
+def wait_for_pose_after(bed, poses, after, what):
+    """Wait for a pose the sim stamped after ``after`` (time.time()); return the latest."""
+    # By stamp, not by arrival: on a loaded machine the latest pose here can be an old one.
+    bed.wait_for(lambda: poses and stamp(poses[-1][1]) > after, 10.0, what)
+    return poses[-1][1]
+
+
 def test_sim_integrates_commands_and_resets(bed):
     poses = bed.collect(PoseStamped, 'pose')
     bed.start('sim_node', initial_position=[0.1, 0.2], rate_hz=100.0, frame_id='world',
@@ -51,18 +62,19 @@ def test_sim_integrates_commands_and_resets(bed):
     while time.monotonic() - start < 1.0:
         cmd.publish(twist(vx=0.1, vy=-0.05))
         time.sleep(0.02)
-    time.sleep(0.6)   # past cmd_timeout: the end effector must have stopped
-    x, y, _ = position(poses[-1][1])
+    # 0.6 s on, past cmd_timeout: the end effector must have stopped.
+    stopped = wait_for_pose_after(bed, poses, time.time() + 0.6, 'a pose 0.6 s on')
+    x, y, _ = position(stopped)
     # 1 s of commands plus at most cmd_timeout of coasting on the last one.
     assert 0.1 + 0.09 < x < 0.1 + 0.1 * 1.35, f'x = {x}'
     assert 0.2 - 0.05 * 1.35 < y < 0.2 - 0.045, f'y = {y}'
-    time.sleep(0.3)
-    assert position(poses[-1][1]) == pytest.approx((x, y, 0.0)), 'kept moving after timeout'
+    later = wait_for_pose_after(bed, poses, stamp(stopped) + 0.3, 'a pose 0.3 s later')
+    assert position(later) == pytest.approx((x, y, 0.0)), 'kept moving after timeout'
 
     answer = bed.call(Trigger, '/cvf_sim/reset')
     assert answer.success, answer.message
-    time.sleep(0.2)
-    assert position(poses[-1][1]) == pytest.approx((0.1, 0.2, 0.0))
+    reset = wait_for_pose_after(bed, poses, time.time(), 'a pose after the reset')
+    assert position(reset) == pytest.approx((0.1, 0.2, 0.0))
 
 
 def test_sim_turns_on_the_unit_quaternion(bed):
@@ -88,7 +100,8 @@ def test_sim_turns_on_the_unit_quaternion(bed):
     while time.monotonic() - start < 2.0:
         cmd.publish(msg)
         time.sleep(0.02)
-    time.sleep(0.5)   # past cmd_timeout: it has stopped turning
+    # 0.5 s on, past cmd_timeout: it has stopped turning.
+    wait_for_pose_after(bed, poses, time.time() + 0.5, 'a pose 0.5 s on')
     q = orientation()
     assert abs(np.linalg.norm(q) - 1.0) < 1e-12
     # A world-frame turn about z after the initial turn about y: q = exp(angle z) * q0.
@@ -98,5 +111,5 @@ def test_sim_turns_on_the_unit_quaternion(bed):
 
     answer = bed.call(Trigger, '/cvf_sim/reset')
     assert answer.success, answer.message
-    time.sleep(0.2)
+    wait_for_pose_after(bed, poses, time.time(), 'a pose after the reset')
     assert rotations.angle_between(orientation(), start_q) < 1e-9

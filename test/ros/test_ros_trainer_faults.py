@@ -13,6 +13,7 @@ import time
 from cvf_ros.data.bags import write_path_bag
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import demonstration_to_path
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -20,7 +21,7 @@ import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from ros_harness import synthetic_demonstrations
+from ros_harness import recorded_poses, synthetic_demonstrations
 from rosbags.rosbag2 import Writer
 from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import UInt8MultiArray
@@ -176,6 +177,7 @@ def test_persisted_demonstrations_and_kill_9_during_fit_and_write(bed, tmp_path)
     model_path = str(tmp_path / 'models' / 'model.npz')
     data_dir = str(tmp_path / 'data')
     params = dict(dims=DIMS, model_path=model_path, data_dir=data_dir, **QUICK)
+    diagnostics = bed.collect(DiagnosticArray, '/diagnostics')
     trainer = bed.start('trainer_node', **params)
     pub = bed.publisher(Path, 'demonstrations')
     bed.wait_for_subscribers(pub)
@@ -202,7 +204,11 @@ def test_persisted_demonstrations_and_kill_9_during_fit_and_write(bed, tmp_path)
         msg.pose.orientation.w = 1.0
         pose_pub.publish(msg)
         time.sleep(0.01)
-    time.sleep(0.2)
+    # The niced trainer's pose thread can lag the poses on a loaded machine: stop once its
+    # status says it holds them (a few may be lost in DDS), not a fixed time after them.
+    sent = time.time()
+    bed.wait_for(lambda: recorded_poses(diagnostics, sent) >= len(recorded.positions) - 3, 30.0,
+                 'the trainer to hold the recorded poses')
     answer = bed.call(Trigger, '/cvf_trainer/stop_recording')
     assert answer.success and '4 demonstrations held' in answer.message, answer.message
     stored = sorted(os.listdir(data_dir))

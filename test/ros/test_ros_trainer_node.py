@@ -7,6 +7,7 @@ import time
 from cvf_ros.data.bags import write_path_bag, write_pose_bag
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.nodes.conversions import demonstration_to_path
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Path
 import numpy as np
@@ -14,7 +15,7 @@ import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from ros_harness import synthetic_demonstrations
+from ros_harness import recorded_poses, synthetic_demonstrations
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -105,8 +106,11 @@ def test_bags_topic_retrain_and_late_policy(bed, tmp_path):
     results = bed.call(SetParameters, '/cvf_trainer/set_parameters', request).results
     assert all(r.successful for r in results), results
     other_client = bed.client(Trigger, '/cvf_trainer/retrain')
+    fits = bed.processes[0].output().count('fitting on ')
     first = retrain.call_async(Trigger.Request())
-    time.sleep(0.05)
+    # Sent once the first one fits: sent a fixed time after it, it can reach the trainer first.
+    bed.wait_for(lambda: bed.processes[0].output().count('fitting on ') > fits, 30.0,
+                 'the first retrain to fit')
     second = other_client.call_async(Trigger.Request())
     bed.wait_for(second.done, 10.0, 'the second retrain answer')
     assert not second.result().success and 'busy' in second.result().message
@@ -123,6 +127,7 @@ def test_bags_topic_retrain_and_late_policy(bed, tmp_path):
 
 def test_recording_clear_and_failed_retrain(bed, tmp_path):
     model_path = str(tmp_path / 'model.npz')
+    diagnostics = bed.collect(DiagnosticArray, '/diagnostics')
     bed.start('trainer_node', dims=['x', 'y'], model_path=model_path, **QUICK)
     pose_pub = bed.publisher(PoseStamped, 'pose')
     start_recording = bed.client(Trigger, '/cvf_trainer/start_recording')
@@ -152,11 +157,15 @@ def test_recording_clear_and_failed_retrain(bed, tmp_path):
         again = bed.call(Trigger, '/cvf_trainer/start_recording', client=start_recording)
         assert not again.success and 'already recording' in again.message
         stream(demo, bad_every=10 if k == 1 else 0)
-        time.sleep(0.2)
+        streamed = time.time()
+        expected = 60 if k == 0 else 54
+        # The niced trainer's pose thread can lag the stream on a loaded machine: stop once
+        # its status says it holds them, else the last ones come after the stop.
+        bed.wait_for(lambda: recorded_poses(diagnostics, streamed) >= expected - 3, 30.0,
+                     f'the trainer to hold the poses of recording {k}')
         answer = bed.call(Trigger, '/cvf_trainer/stop_recording')
         assert answer.success, answer.message
         kept = int(answer.message.split(': ')[1].split(' poses')[0])
-        expected = 60 if k == 0 else 54
         assert expected - 3 <= kept <= expected, answer.message   # a few may be lost in DDS
         assert f'{k + 1} demonstrations held' in answer.message
 

@@ -7,11 +7,13 @@ from cvf_ros.learning import rotations
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.pose_space import PoseSpace
 from cvf_ros.nodes.conversions import demonstration_to_path
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from ros_harness import recorded_poses
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -45,6 +47,7 @@ def with_orientations(path: Path, quaternions) -> Path:
 
 def test_a_six_dimensional_trainer_learns_the_pose_from_paths_and_a_recording(bed, tmp_path):
     models = bed.collect(UInt8MultiArray, 'model', LATCHED)
+    diagnostics = bed.collect(DiagnosticArray, '/diagnostics')
     bed.start('trainer_node', dims=POSE, **QUICK)
     pub = bed.publisher(Path, 'demonstrations')
     pose_pub = bed.publisher(PoseStamped, 'pose')
@@ -80,7 +83,11 @@ def test_a_six_dimensional_trainer_learns_the_pose_from_paths_and_a_recording(be
         unset = k % 10 == 5
         o.x, o.y, o.z, o.w = (0.0, 0.0, 0.0, 0.0) if unset else (float(v) for v in quaternion)
         pose_pub.publish(msg)
-    time.sleep(0.2)
+    # The niced trainer's pose thread can lag the stream on a loaded machine: stop once its
+    # status says it holds the 45 set poses (a few may be lost in DDS).
+    streamed = time.time()
+    bed.wait_for(lambda: recorded_poses(diagnostics, streamed) >= 45 - 3, 30.0,
+                 'the trainer to hold the recorded poses')
     answer = bed.call(Trigger, '/cvf_trainer/stop_recording')
     assert answer.success, answer.message
     assert '3 demonstrations held' in answer.message and 'zero-norm' in answer.message

@@ -51,6 +51,10 @@ def publish_model(publisher, data: bytes) -> None:
     publisher.publish(UInt8MultiArray(data=array.array('B', data)))
 
 
+def stamp(msg):
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
 def command_at(bed, commands, pose_pub, position, after: float):
     """Publish ``position`` as the pose until a command computed after ``after`` arrives."""
     msg = PoseStamped()
@@ -62,7 +66,9 @@ def command_at(bed, commands, pose_pub, position, after: float):
         msg.header.stamp = bed.node.get_clock().now().to_msg()
         pose_pub.publish(msg)
         time.sleep(0.02)
-        fresh = [m for t, m in list(commands) if t > after + 0.1]
+        # By the publisher's stamp (``after`` is time.time()): a command computed before a
+        # model swap can still arrive 0.1 s after it on a loaded machine.
+        fresh = [m for _, m in list(commands) if stamp(m) > after + 0.1]
         if len(fresh) > 5 and (fresh[-1].twist.linear.x or fresh[-1].twist.linear.y):
             return np.array([fresh[-1].twist.linear.x, fresh[-1].twist.linear.y])
     raise AssertionError('no command from the pose')
@@ -101,7 +107,7 @@ def test_policy_with_a_key_refuses_forged_replayed_and_oversize_models(bed, tmp_
                              bed.node.get_subscriptions_info_by_topic(model_pub.topic_name)),
                  20.0, 'the policy node named in the graph')
     time.sleep(0.5)
-    assert follows(command_at(bed, commands, pose_pub, POSE, time.monotonic()), field_b, POSE)
+    assert follows(command_at(bed, commands, pose_pub, POSE, time.time()), field_b, POSE)
 
     tampered = dict(model_file.read_members(current))
     tampered['goal.npy'] = model_file.npy_bytes(GOAL_A)
@@ -125,19 +131,19 @@ def test_policy_with_a_key_refuses_forged_replayed_and_oversize_models(bed, tmp_
         assert 'WARN' in lines[0] and 'publisher /cvf_test_driver' in lines[0], lines[0]
     assert 'larger than max_model_bytes 200000' in log
     # Still the trusted model, commanding from the same pose.
-    assert follows(command_at(bed, commands, pose_pub, POSE, time.monotonic()), field_b, POSE)
+    assert follows(command_at(bed, commands, pose_pub, POSE, time.time()), field_b, POSE)
 
     # ~/reload checks the file's signature too.
     model_file.write_atomically(model_path, field_a.to_bytes())
     answer = bed.call(Trigger, '/cvf_policy/reload')
     assert not answer.success and 'not signed' in answer.message, answer.message
-    assert follows(command_at(bed, commands, pose_pub, POSE, time.monotonic()), field_b, POSE)
+    assert follows(command_at(bed, commands, pose_pub, POSE, time.time()), field_b, POSE)
 
     # A newer signed model is taken (the counter check is no blanket refusal).
     publish_model(model_pub, sign_model(field_a.to_bytes(), key, 3))
     bed.wait_for(lambda: 'model from the model topic (' in policy.output(), 20.0,
                  'the newer signed model')
-    assert follows(command_at(bed, commands, pose_pub, POSE, time.monotonic()), field_a, POSE)
+    assert follows(command_at(bed, commands, pose_pub, POSE, time.time()), field_a, POSE)
     assert policy.alive()
 
 

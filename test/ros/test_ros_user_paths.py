@@ -108,7 +108,16 @@ def test_recording_listing_dropping_gate_diagnostics_and_markers_of_the_trainer(
         first.publish(pose_msg(point, stamp=now))
         second.publish(pose_msg(point + 0.05, stamp=now))
         time.sleep(0.01)
-    time.sleep(0.3)
+
+    # The niced trainer matches the second writer and takes the poses in its own time, after
+    # the writer matched it: stop once its status shows both publishers and poses held.
+    def recording_with_two():
+        values = (status_of(diagnostics, 'cvf_trainer: demonstrations and training')
+                  or (None, {}))[1]
+        return (values.get('pose publishers') == '2'
+                and values.get('recording', 'no') not in ('no', 'yes, 0 poses'))
+
+    bed.wait_for(recording_with_two, 30.0, 'the trainer to record with two publishers')
     answer = bed.call(Trigger, '/cvf_trainer/stop_recording')
     assert not answer.success, answer.message
     assert answer.message.startswith('recording[0] rejected: 2 publishers were on pose'), (
