@@ -18,6 +18,12 @@ and at every point where the LMIs are imposed: the fit, its LMIs and the region'
 (which only certifies balls where a = 0, ``room``) are those of the field without it.
 The term is fixed, not fitted, and ``-a x`` points to the goal, so far away the field heads
 home at least at ``goal_pull + rate``.
+
+The rate is the first of ``RATES`` at which the path field takes every start of a check (quasi-
+random starts over the anchors' box, ``check_starts`` and ``unreached``) to the goal, else the
+first: a fit whose features would cancel the weak pull somewhere in the box gets the stronger
+one where that removes every stall. A stronger pull that removes only some bends the paths of
+starts off the demonstrations towards the goal for nothing (docs/learning.md).
 """
 
 import math
@@ -27,6 +33,12 @@ from cvf_ros.learning.speed_profile import thin
 import numpy as np
 
 RATE = 4.0              # the pull's rate far from the demonstrations, 1 / time_scale
+RATES = (4.0, 8.0)      # tried in turn by the fit until no check start stalls (else the first)
+CHECK_STARTS = 64       # quasi-random starts over the anchors' box, grown by CHECK_PAD a side
+CHECK_PAD = 0.15
+CHECK_HORIZON = 30.0    # normalised time (mean demonstration durations)
+CHECK_STEP = 0.02       # fixed RK4 step, normalised time
+CHECK_GOAL = 0.02       # a check rollout has reached the goal within this normalised distance
 NEAR = 0.1              # a = 0 within this distance of an anchor, normalised length
 FAR = 0.6               # a = 1 beyond this distance
 SPACING = 0.025         # anchors kept at least this far apart along each path
@@ -99,6 +111,10 @@ class AwayPull:
             spacing *= 1.5
         near = max(NEAR, float(tube_radius) + 2.0 * spacing)
         return cls(anchors, rate, near, max(FAR, 2.0 * near), goal_radius)
+
+    def with_rate(self, rate: float) -> 'AwayPull':
+        """Return the same pull (anchors, distances) at another rate."""
+        return AwayPull(self.anchors, rate, self.near, self.far, self.goal_radius)
 
     @property
     def is_identity(self) -> bool:
@@ -250,3 +266,50 @@ def away_term(away: Optional[AwayPull], x: np.ndarray) -> np.ndarray:
     if away is None or away.is_identity:
         return np.zeros_like(np.asarray(x, dtype=float))
     return away.term(x)
+
+
+def check_starts(anchors: np.ndarray, rng: np.random.Generator,
+                 n_starts: int = CHECK_STARTS) -> np.ndarray:
+    """
+    Return (n_starts, n) quasi-random starts (scrambled Halton) over the box of ``anchors``.
+
+    The box is grown by ``CHECK_PAD`` of its size on each side: starts off the demonstrations
+    but among them, where a user would start the robot.
+    """
+    from scipy.stats import qmc
+    lower, upper = anchors.min(0), anchors.max(0)
+    pad = CHECK_PAD * (upper - lower)
+    unit = qmc.Halton(d=anchors.shape[1], scramble=True, seed=rng).random(int(n_starts))
+    return lower - pad + unit * (upper - lower + 2.0 * pad)
+
+
+def unreached(path_field, starts: np.ndarray, horizon: float = CHECK_HORIZON,
+              step: float = CHECK_STEP, goal_radius: float = CHECK_GOAL) -> np.ndarray:
+    """
+    (N,) bool: which rollouts from ``starts`` (N, n) do not reach the goal (the origin).
+
+    ``path_field`` maps normalised states (N, n) to normalised velocities. Fixed-step RK4 of
+    all starts at once for ``horizon``; a rollout counts as reached once within
+    ``goal_radius``. It stops early once every rollout left has stalled (moved less than
+    ``goal_radius`` / 10 in the last 50 steps): a spurious equilibrium.
+    """
+    x = np.array(starts, dtype=float)
+    alive = np.linalg.norm(x, axis=1) > goal_radius
+    before = x.copy()
+    with np.errstate(over='ignore', invalid='ignore'):
+        for k in range(int(np.ceil(horizon / step))):
+            if not alive.any():
+                break
+            z = x[alive]
+            k1 = path_field(z)
+            k2 = path_field(z + 0.5 * step * k1)
+            k3 = path_field(z + 0.5 * step * k2)
+            k4 = path_field(z + step * k3)
+            x[alive] = z + (step / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            alive &= np.isfinite(x).all(axis=1) & (np.linalg.norm(x, axis=1) > goal_radius)
+            if k % 50 == 49:
+                moved = np.linalg.norm(x[alive] - before[alive], axis=1)
+                if np.all(moved < 0.1 * goal_radius):
+                    break
+                before = x.copy()
+    return alive | ~np.isfinite(x).all(axis=1)

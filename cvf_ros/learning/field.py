@@ -20,7 +20,7 @@ from typing import Optional
 
 from cvf_ros.learning import model_file
 from cvf_ros.learning.averaging import worst_spread
-from cvf_ros.learning.away_pull import AwayPull
+from cvf_ros.learning.away_pull import AwayPull, check_starts, RATES, unreached
 from cvf_ros.learning.cone_program import is_solved, SOLVER_NAMES, SolverError
 from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAULT_RATE,
                                           DEFAULT_TRUST_TIME, GlobalField, region_starts)
@@ -314,6 +314,7 @@ class ContractingVectorField:
         self.speed_profile_ = profile
         self.fit_report_ = fit['report']
         self._compile()
+        check = self._choose_away_rate(np.random.default_rng([seed, 2]))
         self._say('certifying the region where the field is kept as learned')
         tic = time.perf_counter()
         starts = region_starts(data.positions, demo_starts, np.random.default_rng([seed, 1]))
@@ -326,9 +327,9 @@ class ContractingVectorField:
                                 selection=selection, speed_profile=speed_choice,
                                 displaced_copies=0 if data.copies is None
                                 else len(data.copies[0]),
-                                away_pull=None if data.away.is_identity else {
-                                    'anchors': len(data.away.anchors), 'rate': data.away.rate,
-                                    'near': data.away.near, 'far': data.away.far},
+                                away_pull=None if check is None else dict(
+                                    check, anchors=len(self.away_pull_.anchors),
+                                    near=self.away_pull_.near, far=self.away_pull_.far),
                                 region=dict(self.region_.summary(), **stats,
                                             seconds=time.perf_counter() - tic))
         return self
@@ -366,6 +367,39 @@ class ContractingVectorField:
         points = data.contraction_points(int(self.n_contraction_points),
                                          np.random.default_rng(seed), float(self.tube_radius))
         return data, profile, points, demo_starts
+
+    def _choose_away_rate(self, rng: np.random.Generator) -> Optional[dict]:
+        """
+        Set the away pull's rate: the first of ``RATES`` that leaves no check start stalled.
+
+        If every rate leaves some, the first (the weakest). The pull is zero near the
+        demonstrations, so the fit and its rollouts from the demonstrated starts are the same at
+        any rate (``away_pull.py``). Returns the report's figures, None without a pull.
+        """
+        if self._away is None:
+            return None
+        pull = self._away
+        starts = check_starts(pull.anchors, rng)
+        scale = self.time_scale_ / self.length_scale_
+
+        def path_field(z):      # normalised states -> normalised velocities
+            return self._path_velocity(z * self.length_scale_ + self.goal_) * scale
+
+        stalled = {}
+        for rate in RATES:
+            self.away_pull_ = pull.with_rate(rate)
+            self._compile()
+            stalled[rate] = int(np.sum(unreached(path_field, starts)))
+            if stalled[rate] == 0:
+                break
+        rate = rate if stalled[rate] == 0 else RATES[0]
+        if rate != RATES[0] or stalled[rate]:
+            self._say(f'away pull at rate {rate:g}: {stalled[rate]} of {len(starts)} check '
+                      f'starts stall ({", ".join(f"{r:g}: {k}" for r, k in stalled.items())})')
+        self.away_pull_ = pull.with_rate(rate)
+        self._compile()
+        return {'rate': rate, 'check_starts': len(starts), 'stalled': stalled[rate],
+                'stalled_by_rate': {f'{r:g}': k for r, k in stalled.items()}}
 
     def _start_variant(self, variant: tuple, eq, settings: dict) -> dict:
         """

@@ -2,8 +2,11 @@
 
 from conftest import curved_demos
 from cvf_ros import ContractingVectorField
+from cvf_ros.data.lasa import load_lasa
+from cvf_ros.evaluation.metrics import FieldSystem, grid_starts, HORIZON_FACTOR
 from cvf_ros.learning import model_file
-from cvf_ros.learning.away_pull import AwayPull, FAR, NEAR
+from cvf_ros.learning.away_pull import (AwayPull, check_starts, FAR, NEAR, RATES,
+                                        unreached)
 from cvf_ros.learning.fitting import GOAL_BALL_RADIUS
 import numpy as np
 import pytest
@@ -145,3 +148,55 @@ def test_no_goal_pull_no_away_pull():
                                    n_features=60, n_contraction_points=40, goal_pull=0.0,
                                    seed=0).fit(curved_demos())
     assert field.away_pull_.is_identity and field.fit_report_['away_pull'] is None
+
+
+def test_unreached_tells_a_stall_from_a_start_that_gets_home():
+    p = np.array([2.0, 0.0])
+
+    def field(z):       # heads home, except within 0.5 of p: an attracting point there
+        inside = np.linalg.norm(z - p, axis=1) < 0.5
+        return np.where(inside[:, None], -(z - p), -z)
+
+    starts = np.array([[2.2, 0.1], [1.8, -0.2], [-1.0, 1.0], [0.5, -1.0], [0.0, 0.0]])
+    assert unreached(field, starts).tolist() == [True, True, False, False, False]
+    # A rollout that blows up has not reached the goal either.
+    assert unreached(lambda z: z * z, np.array([[1.0, 1.0]]), horizon=5.0).tolist() == [True]
+
+
+def test_check_starts_cover_the_anchors_box_grown_a_little():
+    anchors = np.random.default_rng(0).uniform([-2.0, 0.0, 1.0], [1.0, 1.0, 3.0], (500, 3))
+    starts = check_starts(anchors, np.random.default_rng(1))
+    lower, upper = anchors.min(0), anchors.max(0)
+    pad = 0.15 * (upper - lower)
+    assert starts.shape == (64, 3)
+    assert np.all(starts >= lower - pad) and np.all(starts <= upper + pad)
+    assert np.any(starts < lower, axis=0).all() and np.any(starts > upper, axis=0).all()
+    assert np.array_equal(starts, check_starts(anchors, np.random.default_rng(1)))
+
+
+def test_fitted_rate_is_the_first_without_a_stalled_check_start(fitted):
+    report = fitted.fit_report_['away_pull']
+    stalled = {float(r): k for r, k in report['stalled_by_rate'].items()}
+    assert list(stalled) == list(RATES[:len(stalled)])
+    assert fitted.away_pull_.rate == report['rate']
+    if report['stalled'] == 0:
+        assert report['rate'] == max(stalled) and all(k > 0 for r, k in stalled.items()
+                                                      if r < report['rate'])
+    else:       # no rate clears the check: the weakest is kept
+        assert len(stalled) == len(RATES) and all(k > 0 for k in stalled.values())
+        assert report['rate'] == RATES[0] and report['stalled'] == stalled[RATES[0]]
+
+
+@pytest.mark.slow
+def test_gshape_gets_a_stronger_pull_and_every_grid_start_reaches_the_goal():
+    # GShape's fit cancels the weakest pull at one corner of the paper's 4x4 grid (a spurious
+    # equilibrium 0.35 from the samples); the check finds it and the next rate removes it.
+    demos = load_lasa('GShape')
+    field = ContractingVectorField().fit(demos[:4])
+    report = field.fit_report_['away_pull']
+    assert report['stalled_by_rate'][f'{RATES[0]:g}'] > 0 and report['stalled'] == 0
+    horizon = HORIZON_FACTOR * float(np.mean([d.duration for d in demos]))
+    system = FieldSystem(field)
+    reached = [system.simulate(s, horizon, goal=field.goal_, goal_radius=1.0).reached
+               for s in grid_starts(demos, 4)]
+    assert reached == [True] * 16

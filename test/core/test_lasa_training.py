@@ -5,7 +5,7 @@ import sys
 
 from cvf_ros import ContractingVectorField
 from cvf_ros.data.lasa import load_lasa
-from cvf_ros.evaluation.metrics import FieldSystem, goal_reaching, reproduce
+from cvf_ros.evaluation.metrics import FieldSystem, goal_reaching, grid_rollouts, reproduce
 import numpy as np
 import pytest
 
@@ -28,6 +28,9 @@ def test_default_field_reaches_the_goal_and_the_papers_test_error(shape):
     field = ContractingVectorField().fit(demos[:4])
     results = goal_reaching(FieldSystem(field), demos, np.zeros(2), goal_radius=1.0)
     assert [r.reached for r in results] == [True] * 7
+    # The learned field alone (no closed loop) takes every start of the paper's 4x4 grid home.
+    grid = grid_rollouts(FieldSystem(field), demos, np.zeros(2), goal_radius=1.0)
+    assert [r.reached for r in grid] == [True] * 16
     # The learned goal is the mean end point: LASA's origin to within a millimetre.
     assert np.linalg.norm(field.goal_) < 1.0
     error = mean_test_error(field, demos[4:])
