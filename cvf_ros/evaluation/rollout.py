@@ -172,7 +172,9 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
     with np.errstate(over='ignore', invalid='ignore'):
         sol = solve_ivp(rhs, (0.0, duration), start, method=method, t_eval=t_eval,
                         events=events, rtol=rtol, atol=atol, **options)
-    times, positions = sol.t, sol.y.T
+    # With t_eval, scipy leaves t and y as empty lists when the run ends before its first time.
+    times = np.asarray(sol.t, dtype=float).reshape(-1)
+    positions = np.asarray(sol.y, dtype=float).reshape(n, -1).T
     reached, time_to_goal = False, float('nan')
     message = sol.message
     if goal_radius is not None and sol.status == 1 and len(sol.t_events[0]):
@@ -185,6 +187,8 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
         if times.size == 0 or times[-1] < sol.t_events[-1][0]:
             times = np.append(times, sol.t_events[-1][0])
             positions = np.vstack([positions, sol.y_events[-1][:1]])
+    if times.size == 0:         # failed before the first requested time: only the start is known
+        times, positions = np.zeros(1), start[None, :].copy()
     return Rollout(times, positions, reached, time_to_goal, sol.status >= 0, message)
 
 

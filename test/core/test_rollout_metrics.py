@@ -65,6 +65,19 @@ def test_goal_event_stops_on_the_ball():
                                10.0 * np.exp(-RATE * sampled.times[:-1]), rtol=1e-5)
 
 
+def test_run_that_ends_before_the_first_requested_time():
+    # The goal ball is entered at t = ln(10) / 2 = 1.15 s, before t_eval's first time: the
+    # rollout holds the event alone (scipy leaves its t and y as empty lists then).
+    start = np.array([6.0, 8.0])
+    result = rollout(contracting, start, 10.0, t_eval=[5.0, 6.0], goal=GOAL, goal_radius=1.0)
+    assert result.reached and result.times.tolist() == [result.time_to_goal]
+    assert result.positions.shape == (1, 2)
+    assert np.linalg.norm(result.final_position) == pytest.approx(1.0, abs=1e-6)
+    # x' = x^2 from 1 blows up at t = 1, before t = 1.5: a failure that keeps the start.
+    failed = rollout(lambda x: x ** 2, [1.0], 2.0, t_eval=[1.5])
+    assert not failed.success and failed.positions.tolist() == [[1.0]]
+
+
 def test_goal_not_reached_within_the_horizon():
     result = rollout(contracting, [100.0, 0.0], 1.0, goal=GOAL, goal_radius=1.0)
     assert not result.reached and np.isnan(result.time_to_goal)
