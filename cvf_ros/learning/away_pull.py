@@ -21,9 +21,9 @@ home at least at ``goal_pull + rate``.
 
 The rate is the first of ``RATES`` at which the path field takes every start of a check (quasi-
 random starts over the anchors' box, ``check_starts`` and ``unreached``) to the goal, else the
-first: a fit whose features would cancel the weak pull somewhere in the box gets the stronger
-one where that removes every stall. A stronger pull that removes only some bends the paths of
-starts off the demonstrations towards the goal for nothing (docs/learning.md).
+one that leaves the fewest stalled: a fit whose features would cancel the weak pull somewhere
+in the box gets the stronger one. Stronger rates than ``RATES`` bend the paths of starts off the
+demonstrations towards the goal more than they help (docs/learning.md).
 """
 
 import math
@@ -33,7 +33,7 @@ from cvf_ros.learning.speed_profile import thin
 import numpy as np
 
 RATE = 4.0              # the pull's rate far from the demonstrations, 1 / time_scale
-RATES = (4.0, 8.0)      # tried in turn by the fit until no check start stalls (else the first)
+RATES = (4.0, 8.0)      # tried in turn by the fit until no check start stalls (else the fewest)
 CHECK_STARTS = 64       # quasi-random starts over the anchors' box, grown by CHECK_PAD a side
 CHECK_PAD = 0.15
 CHECK_HORIZON = 30.0    # normalised time (mean demonstration durations)
@@ -271,15 +271,23 @@ def away_term(away: Optional[AwayPull], x: np.ndarray) -> np.ndarray:
 def check_starts(anchors: np.ndarray, rng: np.random.Generator,
                  n_starts: int = CHECK_STARTS) -> np.ndarray:
     """
-    Return (n_starts, n) quasi-random starts (scrambled Halton) over the box of ``anchors``.
+    Return (n_starts, n) quasi-random starts over the box of ``anchors``.
 
     The box is grown by ``CHECK_PAD`` of its size on each side: starts off the demonstrations
-    but among them, where a user would start the robot.
+    but among them, where a user would start the robot. The points are the additive recurrence
+    ``frac(u + k alpha)`` with ``alpha_j = phi^-(j + 1)``, ``phi`` the root of ``phi^(n + 1) =
+    phi + 1`` (Roberts' generalised golden ratio: low discrepancy in any n), shifted by a
+    uniform ``u`` from ``rng``; scipy.stats' Halton would add that module's import to every
+    ``cvf train``.
     """
-    from scipy.stats import qmc
+    n = anchors.shape[1]
+    phi = 2.0
+    for _ in range(60):         # fixed point of phi = (1 + phi)^(1 / (n + 1)), converges fast
+        phi = (1.0 + phi) ** (1.0 / (n + 1))
+    alpha = phi ** -np.arange(1.0, n + 1.0)
+    unit = (rng.uniform(size=n) + np.arange(int(n_starts))[:, None] * alpha) % 1.0
     lower, upper = anchors.min(0), anchors.max(0)
     pad = CHECK_PAD * (upper - lower)
-    unit = qmc.Halton(d=anchors.shape[1], scramble=True, seed=rng).random(int(n_starts))
     return lower - pad + unit * (upper - lower + 2.0 * pad)
 
 

@@ -372,7 +372,8 @@ class ContractingVectorField:
         """
         Set the away pull's rate: the first of ``RATES`` that leaves no check start stalled.
 
-        If every rate leaves some, the first (the weakest). The pull is zero near the
+        If every rate leaves some, the one that leaves the fewest (the weaker on a tie). The
+        pull is zero near the
         demonstrations, so the fit and its rollouts from the demonstrated starts are the same at
         any rate (``away_pull.py``). Returns the report's figures, None without a pull.
         """
@@ -392,7 +393,7 @@ class ContractingVectorField:
             stalled[rate] = int(np.sum(unreached(path_field, starts)))
             if stalled[rate] == 0:
                 break
-        rate = rate if stalled[rate] == 0 else RATES[0]
+        rate = min(stalled, key=lambda r: (stalled[r], r))
         if rate != RATES[0] or stalled[rate]:
             self._say(f'away pull at rate {rate:g}: {stalled[rate]} of {len(starts)} check '
                       f'starts stall ({", ".join(f"{r:g}: {k}" for r, k in stalled.items())})')

@@ -182,9 +182,9 @@ def test_fitted_rate_is_the_first_without_a_stalled_check_start(fitted):
     if report['stalled'] == 0:
         assert report['rate'] == max(stalled) and all(k > 0 for r, k in stalled.items()
                                                       if r < report['rate'])
-    else:       # no rate clears the check: the weakest is kept
-        assert len(stalled) == len(RATES) and all(k > 0 for k in stalled.values())
-        assert report['rate'] == RATES[0] and report['stalled'] == stalled[RATES[0]]
+    else:       # no rate clears the check: the one that leaves the fewest
+        assert len(stalled) == len(RATES) and report['stalled'] == min(stalled.values())
+        assert report['rate'] == min(r for r, k in stalled.items() if k == report['stalled'])
 
 
 @pytest.mark.slow
