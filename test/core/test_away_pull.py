@@ -174,7 +174,7 @@ def test_check_starts_cover_the_anchors_box_grown_a_little():
     assert np.array_equal(starts, check_starts(anchors, np.random.default_rng(1)))
 
 
-def test_fitted_rate_is_the_first_without_a_stalled_check_start(fitted):
+def test_fitted_rate_is_the_one_the_check_picks(fitted):
     report = fitted.fit_report_['away_pull']
     stalled = {float(r): k for r, k in report['stalled_by_rate'].items()}
     assert list(stalled) == list(RATES[:len(stalled)])
@@ -189,8 +189,9 @@ def test_fitted_rate_is_the_first_without_a_stalled_check_start(fitted):
 
 @pytest.mark.slow
 def test_gshape_gets_a_stronger_pull_and_every_grid_start_reaches_the_goal():
-    # GShape's fit cancels the weakest pull at one corner of the paper's 4x4 grid (a spurious
-    # equilibrium 0.35 from the samples); the check finds it and the next rate removes it.
+    # GShape's fit cancels the weakest pull near one corner of the paper's 4x4 grid (a spurious
+    # equilibrium off the samples, where the pull is partial); the check finds it and the next
+    # rate removes it.
     demos = load_lasa('GShape')
     field = ContractingVectorField().fit(demos[:4])
     report = field.fit_report_['away_pull']
