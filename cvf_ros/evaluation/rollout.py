@@ -134,7 +134,8 @@ def rollout(field: Callable[[np.ndarray], np.ndarray], start, duration: float, t
     ------
         ValueError: bad start, duration, t_eval, goal or radius, or a field that does not
             return an (n,) velocity. A non-finite velocity (at the start or later) is not an
-            error: the Rollout then has ``success=False`` and stops where it happened.
+            error: the Rollout then has ``success=False`` and stops where it happened (at
+            its last requested time before it; at the start if there was none).
 
     """
     start = _vector(start, 'start')

@@ -32,10 +32,11 @@ from typing import Optional
 from cvf_ros.learning.speed_profile import thin
 import numpy as np
 
-RATE = 4.0              # the pull's rate far from the demonstrations, 1 / time_scale
-RATES = (4.0, 8.0)      # tried in turn by the fit until no check start stalls (else the fewest)
+RATE = 4.0              # the weakest rate far from the demonstrations, 1 / time_scale
+RATES = (RATE, 2 * RATE)    # tried in turn by the fit until no check start stalls (else fewest)
 CHECK_STARTS = 64       # quasi-random starts over the anchors' box, grown by CHECK_PAD a side
 CHECK_PAD = 0.15
+FLAT_AXIS = 0.01        # an axis narrower than this fraction of the widest is padded as it
 CHECK_HORIZON = 30.0    # normalised time (mean demonstration durations)
 CHECK_STEP = 0.02       # fixed RK4 step, normalised time
 CHECK_GOAL = 0.02       # a check rollout has reached the goal within this normalised distance
@@ -273,8 +274,9 @@ def check_starts(anchors: np.ndarray, rng: np.random.Generator,
     """
     Return (n_starts, n) quasi-random starts over the box of ``anchors``.
 
-    The box is grown by ``CHECK_PAD`` of its size on each side: starts off the demonstrations
-    but among them, where a user would start the robot. The points are the additive recurrence
+    The box is grown by ``CHECK_PAD`` of its size on each side (of the widest size along an axis
+    narrower than ``FLAT_AXIS`` of it): starts off the demonstrations but among them, where a
+    user would start the robot. The points are the additive recurrence
     ``frac(u + k alpha)`` with ``alpha_j = phi^-(j + 1)``, ``phi`` the root of ``phi^(n + 1) =
     phi + 1`` (Roberts' generalised golden ratio: low discrepancy in any n), shifted by a
     uniform ``u`` from ``rng``; scipy.stats' Halton would add that module's import to every
@@ -287,8 +289,12 @@ def check_starts(anchors: np.ndarray, rng: np.random.Generator,
     alpha = phi ** -np.arange(1.0, n + 1.0)
     unit = (rng.uniform(size=n) + np.arange(int(n_starts))[:, None] * alpha) % 1.0
     lower, upper = anchors.min(0), anchors.max(0)
-    pad = CHECK_PAD * (upper - lower)
-    return lower - pad + unit * (upper - lower + 2.0 * pad)
+    extent = upper - lower
+    # A flat axis (a planar motion recorded in 3-D, an orientation that does not turn) is
+    # padded as the widest, so that starts off the plane are checked too.
+    flat = extent < FLAT_AXIS * extent.max()
+    pad = CHECK_PAD * np.where(flat, extent.max(), extent)
+    return lower - pad + unit * (extent + 2.0 * pad)
 
 
 def unreached(path_field, starts: np.ndarray, horizon: float = CHECK_HORIZON,

@@ -373,9 +373,9 @@ class ContractingVectorField:
         Set the away pull's rate: the first of ``RATES`` that leaves no check start stalled.
 
         If every rate leaves some, the one that leaves the fewest (the weaker on a tie). The
-        pull is zero near the
-        demonstrations, so the fit and its rollouts from the demonstrated starts are the same at
-        any rate (``away_pull.py``). Returns the report's figures, None without a pull.
+        pull is zero near the demonstrations, so the fit and its rollouts from the demonstrated
+        starts are the same at any rate (``away_pull.py``). Returns the report's figures, None
+        without a pull.
         """
         if self._away is None:
             return None

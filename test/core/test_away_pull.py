@@ -172,11 +172,28 @@ def test_check_starts_cover_the_anchors_box_grown_a_little():
     assert np.all(starts >= lower - pad) and np.all(starts <= upper + pad)
     assert np.any(starts < lower, axis=0).all() and np.any(starts > upper, axis=0).all()
     assert np.array_equal(starts, check_starts(anchors, np.random.default_rng(1)))
+    # Spread over the box, not along a line: every octant of it holds some.
+    octant = ((starts - (lower + upper) / 2) > 0) @ np.array([1, 2, 4])
+    assert set(octant.tolist()) == set(range(8))
+    # A flat axis (a planar motion in 3-D) is padded as the widest: starts leave the plane.
+    planar = anchors * np.array([1.0, 1.0, 0.0]) + np.array([0.0, 0.0, 0.3])
+    off = check_starts(planar, np.random.default_rng(1))[:, 2] - 0.3
+    assert np.abs(off).max() > 0.1 * 3.0 and np.abs(off).max() <= 0.15 * 3.0 + 1e-12
 
 
 def test_fitted_rate_is_the_one_the_check_picks(fitted):
     report = fitted.fit_report_['away_pull']
     stalled = {float(r): k for r, k in report['stalled_by_rate'].items()}
+    # The counts are the check's: its starts (seed 0's) rolled out again at each rate.
+    pull = fitted.away_pull_
+    starts = check_starts(pull.anchors, np.random.default_rng([0, 2]))
+    for rate, count in stalled.items():
+        field = ContractingVectorField.from_bytes(fitted.to_bytes())
+        field.away_pull_ = pull.with_rate(rate)
+        field._compile()
+        scale = field.time_scale_ / field.length_scale_
+        assert count == int(np.sum(unreached(lambda z: field.path_field(
+            z * field.length_scale_ + field.goal_) * scale, starts)))
     assert list(stalled) == list(RATES[:len(stalled)])
     assert fitted.away_pull_.rate == report['rate']
     if report['stalled'] == 0:
@@ -196,6 +213,7 @@ def test_gshape_gets_a_stronger_pull_and_every_grid_start_reaches_the_goal():
     field = ContractingVectorField().fit(demos[:4])
     report = field.fit_report_['away_pull']
     assert report['stalled_by_rate'][f'{RATES[0]:g}'] > 0 and report['stalled'] == 0
+    assert ContractingVectorField.from_bytes(field.to_bytes()).away_pull_.rate == RATES[1]
     horizon = HORIZON_FACTOR * float(np.mean([d.duration for d in demos]))
     system = FieldSystem(field)
     reached = [system.simulate(s, horizon, goal=field.goal_, goal_radius=1.0).reached

@@ -73,6 +73,12 @@ def test_run_that_ends_before_the_first_requested_time():
     assert result.reached and result.times.tolist() == [result.time_to_goal]
     assert result.positions.shape == (1, 2)
     assert np.linalg.norm(result.final_position) == pytest.approx(1.0, abs=1e-6)
+    # A stop event before the first requested time (|x| = 5 at t = ln(2) / 2): the event alone.
+    stopped = rollout(contracting, start, 10.0, t_eval=[5.0, 6.0],
+                      stop=lambda x: float(np.linalg.norm(x)) - 5.0)
+    assert not stopped.reached and stopped.message == 'stop event'
+    assert stopped.times == pytest.approx([np.log(2.0) / RATE], rel=1e-5)
+    assert np.linalg.norm(stopped.final_position) == pytest.approx(5.0, rel=1e-5)
     # x' = x^2 from 1 blows up at t = 1, before t = 1.5: a failure that keeps the start.
     failed = rollout(lambda x: x ** 2, [1.0], 2.0, t_eval=[1.5])
     assert not failed.success and failed.positions.tolist() == [[1.0]]

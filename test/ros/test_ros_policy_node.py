@@ -101,13 +101,19 @@ def test_rate_limits_and_pose_timeout(bed, model_file):
 
     # Stale pose: commands ramp to exactly zero within the acceleration limit.
     feeder.stop()
-    stopped_at = time.monotonic()
-    # The zero can reach this process late on a loaded machine: wait for it, then check it.
+    stopped_at, stopped_wall = time.monotonic(), time.time()
+    # The zero can reach this process late on a loaded machine: wait for it and 50 commands
+    # more, then check by the node's stamps that it came in time and held.
     bed.wait_for(lambda: commands[-1][0] > stopped_at and not linear(commands[-1][1]).any(),
                  10.0, 'zero cmd_vel with a stale pose')
+    seen = len(commands)
+    bed.wait_for(lambda: len(commands) > seen + 50, 10.0, 'commands after the zero')
     after = [(t, m) for t, m in list(commands) if t > stopped_at]
     speeds = np.array([np.linalg.norm(linear(m)) for _, m in after])
-    assert speeds[-1] == 0.0, f'still commanding {speeds[-1]} m/s with a stale pose'
+    first_zero = int(np.flatnonzero(speeds == 0.0)[0])
+    assert not speeds[first_zero:].any(), 'moved again with a stale pose'
+    late = stamp(after[first_zero][1]) - stopped_wall
+    assert late <= 0.3 + MAX_SPEED / MAX_ACCEL + 0.5, f'zero {late:.2f} s after the last pose'
     assert speeds[:10].min() > 0.0, 'dropped to zero before pose_timeout'
     steps = np.abs(np.diff(speeds))
     assert steps.max() <= MAX_ACCEL / RATE_HZ * (1 + 1e-6), 'ramp exceeded max_linear_accel'
@@ -196,8 +202,13 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
 
     # enable false: zero twists (waited for: they can arrive late); true: commanding again.
     answer = bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=False))
+    answered = time.time()
     assert answer.success
     bed.wait_for(lambda: not linear(commands[-1][1]).any(), 10.0, 'zero cmd_vel after disabling')
+    # ... stamped by the node within 0.2 s of the answer (the ramp takes a tick here).
+    last_moving = next(m for _, m in reversed(list(commands)) if linear(m).any())
+    first_zero = [m for _, m in list(commands) if stamp(m) > stamp(last_moving)][0]
+    assert stamp(first_zero) - answered <= 0.2, 'zero twists came late after disabling'
     assert bed.call(SetBool, '/cvf_policy/enable', SetBool.Request(data=True)).success
     bed.wait_for(lambda: linear(commands[-1][1]).any(), 5.0, 'motion after enable')
 

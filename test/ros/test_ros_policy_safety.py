@@ -169,7 +169,7 @@ def test_bad_models_poses_and_goals_are_refused_with_their_reason(bed, fields):
                   'orientation'),
                  (pose_msg([0.3, 0.3], frame='map'),
                   "ignoring every pose in frame 'map': 'world' is the frame_id parameter")]
-    stopped = time.monotonic()
+    stopped, stopped_wall = time.monotonic(), time.time()
     flood = bed.node.create_timer(
         0.005, lambda: [pose_pub.publish(m) for m, _ in bad_poses])
     for _, reason in bad_poses:
@@ -183,6 +183,8 @@ def test_bad_models_poses_and_goals_are_refused_with_their_reason(bed, fields):
     bed.wait_for(lambda: len(commands) > first_zero + 100, 10.0, 'commands on bad poses only')
     after = [m for _, m in list(commands)[first_zero:]]
     assert after and not any(linear(m).any() for m in after), 'moved on bad poses only'
+    # ... and the node stamped the first zero within 0.4 s of the last good pose.
+    assert stamp(after[0]) - stopped_wall <= 0.4, 'zero came late after the good poses stopped'
     flood.cancel()
     assert policy.alive()
 
