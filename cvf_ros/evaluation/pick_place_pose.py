@@ -266,11 +266,11 @@ def weight_survey(variants=pick_place.VARIANTS, seeds: Sequence[int] = (0, 1, 2)
     for variant in variants:
         for seed in seeds:
             train, held_out = make_pose_variant(variant, seed)
+            tasks = {weight: make_task(train, weight) for weight in weights}
             for estimator_seed in estimator_seeds:
                 progress(f'[{variant}] generator seed {seed}, estimator seed {estimator_seed}: '
                          f'weights {", ".join(f"{w:g}" for w in weights)}')
-                for weight in weights:
-                    task = make_task(train, weight)
+                for weight, task in tasks.items():
                     field = ContractingVectorField(seed=estimator_seed).fit(task.states,
                                                                             goal=task.goal)
                     result = _rollout(FieldSystem(field), task, held_out, train)

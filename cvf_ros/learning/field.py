@@ -383,22 +383,23 @@ class ContractingVectorField:
         starts = check_starts(pull.anchors, rng)
         scale = self.time_scale_ / self.length_scale_
 
-        def path_field(z):      # normalised states -> normalised velocities
-            return self._path_velocity(z * self.length_scale_ + self.goal_) * scale
+        def path_field(z, rate):    # normalised states -> velocities, the pull at ``rate``
+            # The pull's term is linear in its rate: the field is left as it is until chosen.
+            g = self._path_velocity(z * self.length_scale_ + self.goal_) * scale
+            return g + (rate / pull.rate - 1.0) * pull.term(z)
 
         stalled = {}
         for rate in RATES:
-            self.away_pull_ = pull.with_rate(rate)
-            self._compile()
-            stalled[rate] = int(np.sum(unreached(path_field, starts)))
+            stalled[rate] = int(np.sum(unreached(lambda z: path_field(z, rate), starts)))
             if stalled[rate] == 0:
                 break
         rate = min(stalled, key=lambda r: (stalled[r], r))
         if rate != RATES[0] or stalled[rate]:
             self._say(f'away pull at rate {rate:g}: {stalled[rate]} of {len(starts)} check '
                       f'starts stall ({", ".join(f"{r:g}: {k}" for r, k in stalled.items())})')
-        self.away_pull_ = pull.with_rate(rate)
-        self._compile()
+        if rate != pull.rate:
+            self.away_pull_ = pull.with_rate(rate)
+            self._compile()
         return {'rate': rate, 'check_starts': len(starts), 'stalled': stalled[rate],
                 'stalled_by_rate': {f'{r:g}': k for r, k in stalled.items()}}
 
