@@ -27,7 +27,7 @@ from cvf_ros.learning.convergence import (build_region, ConvergenceRegion, DEFAU
 from cvf_ros.learning.demonstrations import validate_demonstrations
 from cvf_ros.learning.displaced_copies import displaced_copies
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
-from cvf_ros.learning.fitting import fit_normalised, GOAL_BALL_RADIUS, NormalisedData
+from cvf_ros.learning.fitting import fit_normalised, goal_ball_radius, NormalisedData
 from cvf_ros.learning.selection import (cancel_selection, CandidateFit, clearly_lower,
                                         finish_selection, rollout_errors, start_selection)
 from cvf_ros.learning.speed_profile import (path_tangents, retime, SpeedProfile,
@@ -40,6 +40,8 @@ AVERAGE_SPREAD = 0.3        # 'auto' averages demos that stay this close to thei
 DEFAULT_TUBE_RADIUS = 0.05  # contraction points around the fitted curve, normalised
 DEFAULT_GOAL_PULL = 2.0     # the field's own pull towards the goal, 1 / time_scale
 DEFAULT_COPY_WEIGHT = 0.1   # the displaced copies' weight against the fitted samples'
+CONTRACTION_MODES = ('auto', 'full', 'transverse')
+TRANSVERSE_SEARCH = 0.5     # a full fit's error above this: try transverse LMIs
 
 
 class ContractingVectorField:
@@ -124,6 +126,15 @@ class ContractingVectorField:
         total least-squares weight (a fraction of the fitted samples') of copies of the
         fitted demonstrations displaced at their start, the displacement fading along the
         path (``displaced_copies.py``): how a start off the demonstrations joins them. 0: none.
+    contraction
+        where the LMIs bound the path field's symmetric Jacobian: 'full' (``Sym J_g <= -tau
+        I``, the paper's), 'transverse' (outside the goal's ball only across the demonstrated
+        direction, ``P Sym J_g P``: neighbouring paths converge onto each other while the flow
+        may turn back along the path, as a motion that leaves the goal's side before it
+        returns must) or 'auto' (default): full, unless the full fit misses more than half the
+        demonstrated velocity (its fit error) and transverse LMIs, with settings chosen again,
+        follow the demonstrations closer beyond the noise (the rule of ``speed_profile``;
+        ``fit_report_['contraction']``, None when not tried).
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -147,7 +158,8 @@ class ContractingVectorField:
                  trust_time: float = DEFAULT_TRUST_TIME, average='auto',
                  tube_radius: float = DEFAULT_TUBE_RADIUS, speed_profile='auto',
                  goal_pull: float = DEFAULT_GOAL_PULL,
-                 displaced_copies: float = DEFAULT_COPY_WEIGHT, progress=None):
+                 displaced_copies: float = DEFAULT_COPY_WEIGHT, contraction: str = 'auto',
+                 progress=None):
         self.kernel = kernel
         self.n_features = n_features
         self.bandwidth = bandwidth
@@ -166,6 +178,7 @@ class ContractingVectorField:
         self.speed_profile = speed_profile
         self.goal_pull = goal_pull
         self.displaced_copies = displaced_copies
+        self.contraction = contraction
         self.progress = progress
         self.annotations = {}
 
@@ -177,7 +190,7 @@ class ContractingVectorField:
             'kernel', 'n_features', 'bandwidth', 'regularization', 'tau',
             'n_contraction_points', 'seed', 'slack_penalty', 'solver', 'solver_eps',
             'max_iters', 'convergence_rate', 'trust_time', 'average', 'tube_radius',
-            'speed_profile', 'goal_pull', 'displaced_copies')}
+            'speed_profile', 'goal_pull', 'displaced_copies', 'contraction')}
 
     def _check_settings(self) -> None:
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(
@@ -213,6 +226,9 @@ class ContractingVectorField:
         if self.speed_profile not in (True, False, 'auto'):
             raise ValueError("speed_profile must be True, False or 'auto', got "
                              f'{self.speed_profile!r}')
+        if self.contraction not in CONTRACTION_MODES:
+            raise ValueError(f'contraction must be one of {CONTRACTION_MODES}, got '
+                             f'{self.contraction!r}')
         if self.solver not in SOLVERS:
             raise ValueError(f'solver must be one of {SOLVERS}, got {self.solver!r}')
 
@@ -267,7 +283,8 @@ class ContractingVectorField:
         pull = float(self.goal_pull) if len(extra) == 0 else 0.0
         settings = {'n_features': self.n_features, 'tau': self.tau, 'seed': seed,
                     'slack_penalty': self.slack_penalty, 'solver': self.solver,
-                    'eps': self.solver_eps, 'max_iters': self.max_iters, 'pull': pull}
+                    'eps': self.solver_eps, 'max_iters': self.max_iters, 'pull': pull,
+                    'transverse': self.contraction == 'transverse'}
         modes = (True, False) if self.speed_profile == 'auto' else (bool(self.speed_profile),)
         # Each variant's candidates go to the workers as soon as its stage 1 is done, so the
         # next variant is prepared (and its candidates queued) while they fit.
@@ -289,6 +306,9 @@ class ContractingVectorField:
         if len(tried) > 1 and tried[1]['score'] < tried[0]['score'] and clearly_lower(
                 tried[1]['per_demo'], tried[0]['per_demo']):
             best = tried[1]
+        contraction_choice = None
+        if self.contraction == 'auto':
+            best, contraction_choice = self._choose_contraction(best, eq, settings, timed)
         fit, selection, (data, profile, _, demo_starts) = (best['fit'], best['selection'],
                                                            best['variant'])
         kernel, bandwidth, reg = best['settings']
@@ -325,6 +345,7 @@ class ContractingVectorField:
                                 averaged=bool(averaged), spread=float(spread),
                                 training_time=time.perf_counter() - start,
                                 selection=selection, speed_profile=speed_choice,
+                                contraction=contraction_choice,
                                 displaced_copies=0 if data.copies is None
                                 else len(data.copies[0]),
                                 away_pull=None if check is None else dict(
@@ -358,15 +379,58 @@ class ContractingVectorField:
         if self.displaced_copies > 0:
             data.copies = displaced_copies(data.positions, data.velocities, data.demo_slices,
                                            float(self.displaced_copies))
+        data.ball_radius = goal_ball_radius([data.positions[s] for s in data.demo_slices])
         data.away = AwayPull.identity(n)
         if away:
             data.away = AwayPull.from_paths(
                 [data.positions[s] for s in data.demo_slices]
                 + [timed.positions[s] for s in timed.demo_slices],
-                tube_radius=float(self.tube_radius), goal_radius=GOAL_BALL_RADIUS)
+                tube_radius=float(self.tube_radius), goal_radius=data.ball_radius)
         points = data.contraction_points(int(self.n_contraction_points),
                                          np.random.default_rng(seed), float(self.tube_radius))
         return data, profile, points, demo_starts
+
+    def _choose_contraction(self, best: dict, eq, settings: dict, timed) -> tuple:
+        """
+        Keep the full LMIs unless they cannot follow the motion and transverse ones can.
+
+        Where the full fit misses more than ``TRANSVERSE_SEARCH`` of the demonstrated velocity
+        (its fit error), the variant ``best`` kept is fitted again, settings chosen anew, with
+        the LMIs outside the goal's ball only across the demonstrated direction
+        (``fitting.transverse_projectors``). Both are scored by stage 2's rollouts on
+        ``timed``; the transverse fit is kept only when its per-demonstration errors are lower
+        beyond one standard error of the paired difference (``clearly_lower``). Returns
+        ``(best, the report's figures)``, None for the figures when nothing was tried.
+        """
+        data, profile, points, _ = best['variant']
+        if not len(points) or best['fit']['report']['fit_error'] <= TRANSVERSE_SEARCH:
+            return best, None
+        speed = None if profile.is_identity else profile
+        full = rollout_errors(best['fit'], best['settings'][0], timed, speed)
+        self._say(f'fit error {best["fit"]["report"]["fit_error"]:.2f}: fitting with the '
+                  f'contraction constraints across the path only')
+        started = self._start_variant(best['variant'], eq, dict(settings, transverse=True))
+        try:
+            other = self._finish_variant(started, timed)
+        except SolverError:
+            other = None                               # the full fit stands
+        except BaseException:
+            if started['selection'] is not None:
+                cancel_selection(started['selection'])
+            raise
+        across = (np.full(len(full), np.inf) if other is None
+                  else rollout_errors(other['fit'], other['settings'][0], timed, speed))
+        used = bool(np.mean(across) < np.mean(full) and clearly_lower(across, full))
+        choice = {'used': 'transverse' if used else 'full',
+                  'full_fit_error': float(best['fit']['report']['fit_error']),
+                  'rollout_error_full': float(np.mean(full)),
+                  'rollout_error_transverse': float(np.mean(across))}
+        self._say(f'contraction {choice["used"]}: rollout error {choice["rollout_error_full"]:.4f}'
+                  f' with the full constraints, {choice["rollout_error_transverse"]:.4f} across '
+                  f'the path only')
+        if used:
+            best = dict(other, per_demo=across, score=float(np.mean(across)))
+        return best, choice
 
     def _choose_away_rate(self, rng: np.random.Generator) -> Optional[dict]:
         """
@@ -670,6 +734,7 @@ class ContractingVectorField:
         try:
             settings = {k: v for k, v in meta['settings'].items()
                         if k in cls().get_params()}
+            settings.setdefault('contraction', 'full')     # older files: the full LMIs only
             field = cls(**settings)
             field.kernel_ = str(meta['kernel'])
             field.bandwidth_ = float(meta['bandwidth'])

@@ -10,9 +10,11 @@ from cvf_ros.learning.cone_program import ContractionProblem, LowRankJacobians, 
 from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
 import numpy as np
+from scipy.spatial import cKDTree
 
 GOAL_BALL_POINTS = 25       # contraction points near the goal (see contraction_points)
-GOAL_BALL_RADIUS = 0.2      # in units of the RMS distance to the goal
+GOAL_BALL_RADIUS = 0.2      # in units of the RMS distance to the goal, at most
+RETURN_MARGIN = 0.05        # a path that leaves the goal by more than this returns to it
 
 
 def scalar_features(kernel: str, n_features: int, n_dims: int) -> int:
@@ -44,6 +46,7 @@ class NormalisedData:
     scored = None
     speed = None
     copies = None
+    ball_radius = GOAL_BALL_RADIUS
 
     def __init__(self, positions, velocities, demo_slices, times, goal, length_scale,
                  time_scale):
@@ -116,7 +119,7 @@ class NormalisedData:
         (m, n) points where the LMIs are imposed.
 
         A uniform sample of the demonstration samples, plus the goal and ``GOAL_BALL_POINTS``
-        - 1 drawn uniformly in a ball of radius ``GOAL_BALL_RADIUS`` around it: contraction on a
+        - 1 drawn uniformly in a ball of radius ``ball_radius`` around it: contraction on a
         convex set around the equilibrium makes |x - goal| decrease there, so rollouts that
         come near the goal cannot stall short of it. With ``tube_radius`` > 0 every second
         sample is moved uniformly within that distance, so the LMIs cover a tube around the
@@ -131,7 +134,7 @@ class NormalisedData:
                          replace=False)
         direction = rng.standard_normal((n_ball, n))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        radius = GOAL_BALL_RADIUS * rng.uniform(0.0, 1.0, (n_ball, 1)) ** (1.0 / n)
+        radius = self.ball_radius * rng.uniform(0.0, 1.0, (n_ball, 1)) ** (1.0 / n)
         # The first is the goal itself: a ball sample can miss the equilibrium by enough for a
         # bandwidth-0.1 field to expand there (BendedLine: Sym J eigenvalue +0.02 at the goal).
         radius[0] = 0.0
@@ -144,15 +147,64 @@ class NormalisedData:
         return np.vstack([samples, radius * direction])
 
 
+def goal_ball_radius(paths) -> float:
+    """
+    Radius (normalised) of the goal's ball of contraction points: ``GOAL_BALL_RADIUS`` or less.
+
+    Contraction on a ball around the equilibrium makes ``|x - goal|`` decrease in it, so no
+    part of a demonstrated path that still leaves the goal (moves more than ``RETURN_MARGIN``
+    further from it later) may lie in the ball, nor near its edge, where the field could not
+    turn from heading home to the demonstrated direction: the radius is at most half the
+    distance to the goal of the nearest such sample. ``paths``: (T_i, n) goal-relative arrays.
+    """
+    radius = GOAL_BALL_RADIUS
+    for path in paths:
+        distance = np.linalg.norm(path, axis=1)
+        if len(distance) < 2:
+            continue
+        later = np.maximum.accumulate(distance[::-1])[::-1]             # max over j >= i
+        leaves = np.append(later[1:], 0.0) - distance > RETURN_MARGIN
+        if leaves.any():
+            radius = min(radius, 0.5 * float(distance[leaves].min()))
+    return radius
+
+
+def transverse_projectors(data: NormalisedData, points: np.ndarray) -> np.ndarray:
+    """
+    (m, n, n) projectors ``I - t t^T`` off the demonstrated direction at each contraction point.
+
+    ``t`` is the unit velocity of the nearest fitted sample. Inside the goal's ball (radius
+    ``data.ball_radius``), and where that sample hardly moves, the projector is the identity:
+    there the full LMI keeps ``|x - goal|`` decreasing and the direction is noise.
+    """
+    m, n = points.shape
+    projectors = np.broadcast_to(np.eye(n), (m, n, n)).copy()
+    if m == 0 or data.n_samples == 0:
+        return projectors
+    _, nearest = cKDTree(data.positions).query(points)
+    velocity = data.velocities[nearest]
+    speed = np.linalg.norm(velocity, axis=1)
+    typical = float(np.median(np.linalg.norm(data.velocities, axis=1)))
+    along = (np.linalg.norm(points, axis=1) > data.ball_radius) & (speed > 1e-3 * typical)
+    t = velocity[along] / speed[along, None]
+    projectors[along] -= t[:, :, None] * t[:, None, :]
+    return projectors
+
+
 def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features, bandwidth,
                    regularization, tau, seed, slack_penalty=10.0, solver='auto', eps=1e-4,
-                   max_iters=20000, pull=0.0) -> dict:
+                   max_iters=20000, pull=0.0, transverse=False) -> dict:
     """
     One fit with fixed settings in normalised coordinates.
 
     The field is ``g(x) = Phi(x)^T theta - pull x``: the random features fit the residual of
     a fixed pull towards the goal (rate ``pull``), so where the data say nothing g still
     heads home, and the LMIs on the features' part are ``Sym J <= (pull - tau) I``.
+
+    ``transverse``: outside the goal's ball the LMIs bound ``P Sym J P`` instead, ``P`` the
+    projector off the demonstrated direction (``transverse_projectors``): neighbouring paths
+    still converge onto each other, but the flow may speed up, slow down or turn back along
+    the path, which a path that leaves the goal before it returns needs.
 
     Returns a dict with ``omega``, ``phase``, ``theta`` (full parameters), ``result``
     (SolveResult) and ``report`` (JSON-able numbers for the fit report).
@@ -178,7 +230,13 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     quadratic = basis.T @ G_all @ basis / yy_all + regularization * np.eye(basis.shape[1])
     linear = -2.0 * (basis.T @ h_all) / yy_all
     factors = None
-    if len(points) and kernel == 'curl_free' and n > 2:
+    if len(points) and transverse:
+        # Dense (m, n, n, r): the projection mixes the factored form's rank-one terms.
+        jac = fmap.jacobian_design(points)
+        sym = 0.5 * (jac + jac.transpose(0, 2, 1, 3))
+        P = transverse_projectors(data, points)
+        sym_q = np.einsum('mab,mbcp,mcd,pr->madr', P, sym, P, basis, optimize=True)
+    elif len(points) and kernel == 'curl_free' and n > 2:
         # J(x_i) = sum_j c cos(w_j . x_i + b_j) theta_j w_j w_j^T (features.jacobian_design):
         # (m, D) weights instead of an (m, n, n, D) tensor; solvers build only what they need.
         factors = LowRankJacobians(fmap.scale * np.cos(points @ omega.T + phase), omega, basis)
@@ -203,7 +261,7 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     report = {
         'kernel': kernel, 'bandwidth': float(bandwidth), 'regularization': float(regularization),
         'tau': float(tau), 'pull': float(pull), 'n_features': int(n_features),
-        'n_contraction_points': len(points),
+        'n_contraction_points': len(points), 'transverse': bool(transverse),
         'solver': result.solver, 'solver_status': result.status,
         'solver_iterations': result.iterations, 'solve_time': result.solve_time,
         'solver_rounds': result.rounds, 'cone_rows': result.cone_rows,

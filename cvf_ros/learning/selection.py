@@ -427,6 +427,7 @@ class CandidateFit:
         self.fit = fit
         self.data, self.equilibria, self.points = data, equilibria, points
         self.settings = {name: settings[name] for name in self.SETTINGS}
+        self.settings['transverse'] = bool(settings.get('transverse', False))
         self.say = say
 
     def describe(self, kernel, bandwidth, regularization) -> str:
@@ -442,7 +443,8 @@ class CandidateFit:
         s = self.settings
         return self.fit(self.data, self.equilibria, self.points, kernel, s['n_features'],
                         bandwidth, regularization, s['tau'], s['seed'], s['slack_penalty'],
-                        s['solver'], s['eps'], s['max_iters'], pull=s['pull'])
+                        s['solver'], s['eps'], s['max_iters'], pull=s['pull'],
+                        transverse=s['transverse'])
 
     def __getstate__(self) -> dict:
         return dict(self.__dict__, say=None)

@@ -1,0 +1,127 @@
+"""Contraction across the path only, and a goal's ball clear of the paths that leave the goal."""
+
+from conftest import normalised_curves
+from cvf_ros import ContractingVectorField
+from cvf_ros.evaluation.metrics import FieldSystem
+from cvf_ros.learning import model_file
+from cvf_ros.learning.demonstrations import Demonstration
+from cvf_ros.learning.features import RandomFeatureMap
+from cvf_ros.learning.fitting import (fit_normalised, GOAL_BALL_RADIUS, goal_ball_radius,
+                                      transverse_projectors)
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+
+def over_wall_demos(gap=0.2, count=3, samples=300):
+    """
+    Return a pick beside its place: up 1, across ``gap``, down; minimum-jerk, rest to rest.
+
+    The start is ``gap`` from the goal, and the first leg climbs away from it.
+    """
+    rng = np.random.default_rng(0)
+    demos = []
+    for i in range(count):
+        duration = 2.5 + 0.3 * i
+        t = np.linspace(0.0, duration, samples)
+        u = t / duration
+        s = u ** 3 * (10 - 15 * u + 6 * u ** 2)
+        path = np.stack([gap * s, np.sin(np.pi * s) ** 0.7], axis=1)
+        path += (1 - s)[:, None] * rng.normal(0.0, 0.01, 2)
+        demos.append(Demonstration(path, t, name=f'over_wall[{i}]'))
+    return demos
+
+
+def test_the_ball_keeps_its_radius_for_paths_that_head_home():
+    rng = np.random.default_rng(0)
+    straight = np.linspace([2.0, 0.5], [0.0, 0.0], 200)
+    straight[-20:] += rng.normal(0.0, 0.005, (20, 2))       # jitter at the goal: no return
+    assert goal_ball_radius([straight]) == GOAL_BALL_RADIUS
+    assert goal_ball_radius([]) == GOAL_BALL_RADIUS
+
+
+def test_the_ball_is_half_the_distance_of_the_nearest_sample_that_leaves_the_goal():
+    up = np.linspace([0.3, 0.0], [0.3, 2.0], 100)          # leaves: 0.3 from the goal
+    down = np.linspace([0.0, 2.0], [0.0, 0.0], 100)
+    assert goal_ball_radius([np.vstack([up, down])]) == pytest.approx(0.15)
+    # A second path that heads home does not widen it again.
+    assert goal_ball_radius([down, np.vstack([up, down])]) == pytest.approx(0.15)
+
+
+def test_projectors_remove_the_demonstrated_direction_outside_the_goal_ball():
+    data = normalised_curves(3)
+    points = np.vstack([data.positions[::25], np.zeros((1, 3))])
+    P = transverse_projectors(data, points)
+    _, nearest = cKDTree(data.positions).query(points)
+    tangents = data.velocities[nearest]
+    speed = np.linalg.norm(tangents, axis=1)
+    across = ((np.linalg.norm(points, axis=1) > data.ball_radius)
+              & (speed > 1e-3 * np.median(np.linalg.norm(data.velocities, axis=1))))
+    # The first sample is at rest (no direction) and the last point is the goal.
+    assert across.sum() >= 5 and not across[0] and not across[-1]
+    np.testing.assert_allclose(np.einsum('mab,mb->ma', P[across], tangents[across]), 0.0,
+                               atol=1e-12)
+    np.testing.assert_allclose(np.einsum('mab,mbc->mac', P, P), P, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.matrix_rank(P[across]), 2)
+    np.testing.assert_array_equal(P[~across], np.broadcast_to(np.eye(3), P[~across].shape))
+
+
+@pytest.mark.parametrize('kernel', ['gaussian_separable', 'curl_free'])
+def test_a_transverse_fit_bounds_the_jacobian_across_the_path_only(kernel):
+    data = normalised_curves(3)
+    points = data.contraction_points(60, np.random.default_rng(0), 0.05)
+    pull, tau = 2.0, 0.1
+    fit = fit_normalised(data, np.zeros((1, 3)), points, kernel, 60, 0.3, 1e-4, tau, 0,
+                         slack_penalty=0.0, pull=pull, transverse=True)
+    assert fit['report']['transverse'] and fit['result'].status == 'solved'
+    jac = RandomFeatureMap(kernel, fit['omega'], fit['phase']).jacobian_design(points)
+    sym = 0.5 * (jac + jac.transpose(0, 2, 1, 3)) @ fit['theta'] - pull * np.eye(3)
+    P = transverse_projectors(data, points)
+    across = np.einsum('mab,mbc,mcd->mad', P, sym, P) - tau * (np.eye(3) - P)
+    # The path field's Sym J is <= -tau I across the path (the solver's tolerance aside).
+    assert np.linalg.eigvalsh(across).max() <= -tau + 1e-3
+
+
+def _rollouts(field, demos):
+    """Per demonstration: (its mean distance to the rollout from its start, rollout top)."""
+    out = []
+    for demo in demos:
+        horizon = 30 * demo.duration
+        run = FieldSystem(field).simulate(demo.positions[0], horizon,
+                                          t_eval=np.arange(0.0, horizon, 0.01),
+                                          goal=field.goal_, goal_radius=0.005)
+        assert run.reached
+        out.append((cKDTree(run.positions).query(demo.positions)[0].mean(),
+                    run.positions[:, 1].max()))
+    return np.array(out)
+
+
+@pytest.mark.slow
+def test_a_motion_over_a_wall_beside_the_goal_is_followed():
+    demos = over_wall_demos()
+    field = ContractingVectorField(seed=0).fit(demos)
+    assert field.fit_report_['contraction']['used'] == 'transverse'
+    covered = _rollouts(field, demos)
+    assert covered[:, 0].max() < 0.02 and covered[:, 1].min() > 0.9
+    # With the paper's LMIs the field heads home under the wall's top instead.
+    full = ContractingVectorField(seed=0, contraction='full').fit(demos)
+    assert full.fit_report_['contraction'] is None
+    assert _rollouts(full, demos)[:, 1].max() < 0.5
+
+
+def test_contraction_setting_is_checked_kept_and_older_files_load_with_full():
+    with pytest.raises(ValueError, match='contraction'):
+        ContractingVectorField(contraction='sideways').fit(over_wall_demos(count=2))
+    settings = {'kernel': 'gaussian_separable', 'bandwidth': 0.3, 'regularization': 1e-4,
+                'n_features': 40, 'n_contraction_points': 40, 'speed_profile': False}
+    field = ContractingVectorField(contraction='transverse', **settings).fit(
+        over_wall_demos(count=2, samples=100))
+    assert field.fit_report_['transverse'] and field.fit_report_['contraction'] is None
+    loaded = ContractingVectorField.from_bytes(field.to_bytes())
+    assert loaded.get_params()['contraction'] == 'transverse'
+    states = np.random.default_rng(0).uniform(-0.2, 1.0, (5, 2))
+    np.testing.assert_array_equal(loaded(states), field(states))
+    arrays, meta = model_file.decode(field.to_bytes())
+    del meta['settings']['contraction']                    # a file from before the setting
+    older = ContractingVectorField.from_bytes(model_file.encode(arrays, meta))
+    assert older.get_params()['contraction'] == 'full'
