@@ -42,6 +42,7 @@ DEFAULT_GOAL_PULL = 2.0     # the field's own pull towards the goal, 1 / time_sc
 DEFAULT_COPY_WEIGHT = 0.1   # the displaced copies' weight against the fitted samples'
 CONTRACTION_MODES = ('auto', 'full', 'transverse')
 TRANSVERSE_SEARCH = 0.5     # a full fit's error above this: try transverse LMIs
+TRANSVERSE_GAIN = 0.5       # kept only if their fit error is at most this fraction of it
 
 
 class ContractingVectorField:
@@ -133,8 +134,8 @@ class ContractingVectorField:
         may turn back along the path, as a motion that leaves the goal's side before it
         returns must) or 'auto' (default): full, unless the full fit misses more than half the
         demonstrated velocity (its fit error) and transverse LMIs, with settings chosen again,
-        follow the demonstrations closer beyond the noise (the rule of ``speed_profile``;
-        ``fit_report_['contraction']``, None when not tried).
+        halve that miss and follow the demonstrations closer beyond the noise (the rule of
+        ``speed_profile``; ``fit_report_['contraction']``, None when not tried).
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -397,9 +398,10 @@ class ContractingVectorField:
         Where the full fit misses more than ``TRANSVERSE_SEARCH`` of the demonstrated velocity
         (its fit error), the variant ``best`` kept is fitted again, settings chosen anew, with
         the LMIs outside the goal's ball only across the demonstrated direction
-        (``fitting.transverse_projectors``). Both are scored by stage 2's rollouts on
-        ``timed``; the transverse fit is kept only when its per-demonstration errors are lower
-        beyond one standard error of the paired difference (``clearly_lower``). Returns
+        (``fitting.transverse_projectors``). The transverse fit is kept only when its fit error
+        is at most ``TRANSVERSE_GAIN`` of the full fit's and stage 2's rollouts on ``timed``
+        have per-demonstration errors lower beyond one standard error of the paired difference
+        (``clearly_lower``). Returns
         ``(best, the report's figures)``, None for the figures when nothing was tried.
         """
         data, profile, points, _ = best['variant']
@@ -420,9 +422,14 @@ class ContractingVectorField:
             raise
         across = (np.full(len(full), np.inf) if other is None
                   else rollout_errors(other['fit'], other['settings'][0], timed, speed))
-        used = bool(np.mean(across) < np.mean(full) and clearly_lower(across, full))
+        error = best['fit']['report']['fit_error']
+        error_across = np.inf if other is None else other['fit']['report']['fit_error']
+        # Noisy velocities miss by as much whatever the LMIs (a 5 cm motion with 0.5 mm noise:
+        # 0.60 and 0.57): only a fit the transverse LMIs let follow the motion is a different one.
+        used = bool(error_across <= TRANSVERSE_GAIN * error and np.mean(across) < np.mean(full)
+                    and clearly_lower(across, full))
         choice = {'used': 'transverse' if used else 'full',
-                  'full_fit_error': float(best['fit']['report']['fit_error']),
+                  'fit_error_full': float(error), 'fit_error_transverse': float(error_across),
                   'rollout_error_full': float(np.mean(full)),
                   'rollout_error_transverse': float(np.mean(across))}
         self._say(f'contraction {choice["used"]}: rollout error {choice["rollout_error_full"]:.4f}'
