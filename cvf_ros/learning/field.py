@@ -697,6 +697,7 @@ class ContractingVectorField:
                 f'{fitted}, '
                 f'{self.kernel_} D={self.theta_.shape[0]}, bandwidth={self.bandwidth_:.3g}, '
                 f'lambda={self.regularization_:.3g}, tau={self.tau_:.3g}, '
+                f'{"LMIs across the path only, " if r.get("transverse") else ""}'
                 f'fit error {r.get("fit_error", float("nan")):.3f}, '
                 f'solve {r.get("solve_time", float("nan")):.2f} s, '
                 f'status {r.get("solver_status", "?")}, max slack '

@@ -101,11 +101,12 @@ def test_a_motion_over_a_wall_beside_the_goal_is_followed():
     demos = over_wall_demos()
     field = ContractingVectorField(seed=0).fit(demos)
     assert field.fit_report_['contraction']['used'] == 'transverse'
+    assert 'LMIs across the path only' in field.summary()
     covered = _rollouts(field, demos)
     assert covered[:, 0].max() < 0.02 and covered[:, 1].min() > 0.9
     # With the paper's LMIs the field heads home under the wall's top instead.
     full = ContractingVectorField(seed=0, contraction='full').fit(demos)
-    assert full.fit_report_['contraction'] is None
+    assert full.fit_report_['contraction'] is None and 'across' not in full.summary()
     assert _rollouts(full, demos)[:, 1].max() < 0.5
 
 
