@@ -29,7 +29,8 @@ from cvf_ros.learning.displaced_copies import displaced_copies
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, goal_ball_radius, NormalisedData
 from cvf_ros.learning.selection import (cancel_selection, CandidateFit, clearly_lower,
-                                        finish_selection, rollout_errors, start_selection)
+                                        finish_selection, normalised_field, perturbed_starts,
+                                        rollout_errors, start_selection)
 from cvf_ros.learning.speed_profile import (path_tangents, retime, SpeedProfile,
                                             without_rest)
 import numpy as np
@@ -399,9 +400,10 @@ class ContractingVectorField:
         (its fit error), the variant ``best`` kept is fitted again, settings chosen anew, with
         the LMIs outside the goal's ball only across the demonstrated direction
         (``fitting.transverse_projectors``). The transverse fit is kept only when its fit error
-        is at most ``TRANSVERSE_GAIN`` of the full fit's and stage 2's rollouts on ``timed``
+        is at most ``TRANSVERSE_GAIN`` of the full fit's, stage 2's rollouts on ``timed``
         have per-demonstration errors lower beyond one standard error of the paired difference
-        (``clearly_lower``). Returns
+        (``clearly_lower``), and its path field leaves no more of the demonstrated and
+        displaced starts short of the goal (``away_pull.unreached``) than the full one. Returns
         ``(best, the report's figures)``, None for the figures when nothing was tried.
         """
         data, profile, points, _ = best['variant']
@@ -428,8 +430,16 @@ class ContractingVectorField:
         # 0.60 and 0.57): only a fit the transverse LMIs let follow the motion is a different one.
         used = bool(error_across <= TRANSVERSE_GAIN * error and np.mean(across) < np.mean(full)
                     and clearly_lower(across, full))
+        # Without contraction along the path the flow may stop on it: never trade arriving for
+        # shape (from the demonstrated and displaced starts, as the away pull's check does).
+        stalls = {'full': self._stalls(best['fit'], best['settings'][0], data.away, timed)}
+        if used:
+            stalls['transverse'] = self._stalls(other['fit'], other['settings'][0], data.away,
+                                                timed)
+            used = stalls['transverse'] <= stalls['full']
         choice = {'used': 'transverse' if used else 'full',
                   'fit_error_full': float(error), 'fit_error_transverse': float(error_across),
+                  'stalled_starts': stalls,
                   'rollout_error_full': float(np.mean(full)),
                   'rollout_error_transverse': float(np.mean(across))}
         self._say(f'contraction {choice["used"]}: rollout error {choice["rollout_error_full"]:.4f}'
@@ -438,6 +448,14 @@ class ContractingVectorField:
         if used:
             best = dict(other, per_demo=across, score=float(np.mean(across)))
         return best, choice
+
+    @staticmethod
+    def _stalls(fit: dict, kernel: str, away: AwayPull, scored) -> int:
+        """How many of the demonstrated and displaced starts the path field leaves unreached."""
+        starts = np.vstack([[scored.positions[piece.start] for piece in scored.demo_slices],
+                            perturbed_starts(scored)[0]])
+        g = normalised_field(fit, kernel)
+        return int(np.sum(unreached(lambda z: g(z) + away.term(z), starts)))
 
     def _choose_away_rate(self, rng: np.random.Generator) -> Optional[dict]:
         """
