@@ -133,10 +133,12 @@ class ContractingVectorField:
         I``, the paper's), 'transverse' (outside the goal's ball only across the demonstrated
         direction, ``P Sym J_g P``: neighbouring paths converge onto each other while the flow
         may turn back along the path, as a motion that leaves the goal's side before it
-        returns must) or 'auto' (default): full, unless the full fit misses more than half the
-        demonstrated velocity (its fit error) and transverse LMIs, with settings chosen again,
-        halve that miss and follow the demonstrations closer beyond the noise (the rule of
-        ``speed_profile``; ``fit_report_['contraction']``, None when not tried).
+        returns must; the goal's ball kept clear of the paths that still leave the goal) or
+        'auto' (default): full, unless the full fit misses more than half the demonstrated
+        velocity (its fit error) and a transverse fit, settings chosen again, halves that miss,
+        follows the demonstrations closer beyond the noise (the rule of ``speed_profile``) and
+        leaves no more starts short of the goal (``fit_report_['contraction']``, None when not
+        tried).
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -293,8 +295,10 @@ class ContractingVectorField:
         started = []
         try:
             for mode in modes:
-                started.append(self._start_variant(self._variant(
-                    demos, goal, data, timed, averaged, seed, mode, pull > 0), eq, settings))
+                variant = self._variant(demos, goal, data, timed, averaged, seed, mode, pull > 0)
+                if self.contraction == 'transverse':
+                    variant = self._cleared_variant(variant, timed, seed)
+                started.append(self._start_variant(variant, eq, settings))
             tried = [self._finish_variant(s, timed if len(modes) > 1 else None)
                      for s in started]
         except BaseException:
@@ -381,39 +385,62 @@ class ContractingVectorField:
         if self.displaced_copies > 0:
             data.copies = displaced_copies(data.positions, data.velocities, data.demo_slices,
                                            float(self.displaced_copies))
-        data.ball_radius = goal_ball_radius([data.positions[s] for s in data.demo_slices])
         data.away = AwayPull.identity(n)
         if away:
-            data.away = AwayPull.from_paths(
-                [data.positions[s] for s in data.demo_slices]
-                + [timed.positions[s] for s in timed.demo_slices],
-                tube_radius=float(self.tube_radius), goal_radius=data.ball_radius)
+            data.away = self._away_pull(data, timed)
+        points = data.contraction_points(int(self.n_contraction_points),
+                                         np.random.default_rng(seed), float(self.tube_radius))
+        return data, profile, points, demo_starts
+
+    def _away_pull(self, data, timed) -> AwayPull:
+        """Return the pull away from the demonstrations, anchored on fitted and timed samples."""
+        return AwayPull.from_paths(
+            [data.positions[s] for s in data.demo_slices]
+            + [timed.positions[s] for s in timed.demo_slices],
+            tube_radius=float(self.tube_radius), goal_radius=data.ball_radius)
+
+    def _cleared_variant(self, variant: tuple, timed, seed: int) -> tuple:
+        """
+        Return ``variant`` with its goal's ball clear of the paths that still leave the goal.
+
+        The ball's radius is ``fitting.goal_ball_radius``; the contraction points are drawn
+        again with the same seed (the same points but for the ball's), the away pull's ball
+        is the same.
+        """
+        data, profile, _, demo_starts = variant
+        data = copy.copy(data)
+        data.ball_radius = goal_ball_radius([data.positions[s] for s in data.demo_slices])
+        if not data.away.is_identity:
+            data.away = self._away_pull(data, timed)
         points = data.contraction_points(int(self.n_contraction_points),
                                          np.random.default_rng(seed), float(self.tube_radius))
         return data, profile, points, demo_starts
 
     def _choose_contraction(self, best: dict, eq, settings: dict, timed) -> tuple:
         """
-        Keep the full LMIs unless they cannot follow the motion and transverse ones can.
+        Keep the fit as it is unless it cannot follow the motion and a transverse one can.
 
-        Where the full fit misses more than ``TRANSVERSE_SEARCH`` of the demonstrated velocity
-        (its fit error), the variant ``best`` kept is fitted again, settings chosen anew, with
-        the LMIs outside the goal's ball only across the demonstrated direction
-        (``fitting.transverse_projectors``). The transverse fit is kept only when its fit error
-        is at most ``TRANSVERSE_GAIN`` of the full fit's, stage 2's rollouts on ``timed``
-        have per-demonstration errors lower beyond one standard error of the paired difference
+        Where the fit misses more than ``TRANSVERSE_SEARCH`` of the demonstrated velocity (its
+        fit error), the variant ``best`` kept is fitted again, settings chosen anew, with its
+        goal's ball clear of the paths that still leave the goal (``_cleared_variant``) and
+        the LMIs outside it only across the demonstrated direction
+        (``fitting.transverse_projectors``). That fit is kept only when its fit error is at
+        most ``TRANSVERSE_GAIN`` of the first's, stage 2's rollouts on ``timed`` have
+        per-demonstration errors lower beyond one standard error of the paired difference
         (``clearly_lower``), and its path field leaves no more of the demonstrated and
-        displaced starts short of the goal (``away_pull.unreached``) than the full one. Returns
-        ``(best, the report's figures)``, None for the figures when nothing was tried.
+        displaced starts short of the goal (``away_pull.unreached``). Returns ``(best, the
+        report's figures)``, None for the figures when nothing was tried.
         """
         data, profile, points, _ = best['variant']
         if not len(points) or best['fit']['report']['fit_error'] <= TRANSVERSE_SEARCH:
             return best, None
         speed = None if profile.is_identity else profile
         full = rollout_errors(best['fit'], best['settings'][0], timed, speed)
+        variant = self._cleared_variant(best['variant'], timed, settings['seed'])
         self._say(f'fit error {best["fit"]["report"]["fit_error"]:.2f}: fitting with the '
-                  f'contraction constraints across the path only')
-        started = self._start_variant(best['variant'], eq, dict(settings, transverse=True))
+                  "contraction constraints across the path only, the goal's ball "
+                  f'{variant[0].ball_radius:.3g}')
+        started = self._start_variant(variant, eq, dict(settings, transverse=True))
         try:
             other = self._finish_variant(started, timed)
         except SolverError:
@@ -434,11 +461,12 @@ class ContractingVectorField:
         # shape (from the demonstrated and displaced starts, as the away pull's check does).
         stalls = {'full': self._stalls(best['fit'], best['settings'][0], data.away, timed)}
         if used:
-            stalls['transverse'] = self._stalls(other['fit'], other['settings'][0], data.away,
-                                                timed)
+            stalls['transverse'] = self._stalls(other['fit'], other['settings'][0],
+                                                variant[0].away, timed)
             used = stalls['transverse'] <= stalls['full']
         choice = {'used': 'transverse' if used else 'full',
                   'fit_error_full': float(error), 'fit_error_transverse': float(error_across),
+                  'goal_ball_radius': float(variant[0].ball_radius),
                   'stalled_starts': stalls,
                   'rollout_error_full': float(np.mean(full)),
                   'rollout_error_transverse': float(np.mean(across))}

@@ -1,6 +1,6 @@
 """Contraction across the path only, and a goal's ball clear of the paths that leave the goal."""
 
-from conftest import normalised_curves
+from conftest import curved_demos, normalised_curves
 from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation.metrics import FieldSystem
 from cvf_ros.learning import model_file
@@ -100,8 +100,11 @@ def _rollouts(field, demos):
 def test_a_motion_over_a_wall_beside_the_goal_is_followed():
     demos = over_wall_demos()
     field = ContractingVectorField(seed=0).fit(demos)
-    assert field.fit_report_['contraction']['used'] == 'transverse'
-    assert 'LMIs across the path only' in field.summary()
+    choice = field.fit_report_['contraction']
+    assert choice['used'] == 'transverse' and 'LMIs across the path only' in field.summary()
+    assert choice['fit_error_transverse'] <= 0.5 * choice['fit_error_full']
+    assert choice['stalled_starts']['transverse'] <= choice['stalled_starts']['full']
+    assert choice['goal_ball_radius'] < GOAL_BALL_RADIUS    # the start is 0.2 from the goal
     covered = _rollouts(field, demos)
     assert covered[:, 0].max() < 0.02 and covered[:, 1].min() > 0.9
     # With the paper's LMIs the field heads home under the wall's top instead.
@@ -126,3 +129,13 @@ def test_contraction_setting_is_checked_kept_and_older_files_load_with_full():
     del meta['settings']['contraction']                    # a file from before the setting
     older = ContractingVectorField.from_bytes(model_file.encode(arrays, meta))
     assert older.get_params()['contraction'] == 'full'
+
+
+def test_a_fit_that_follows_its_motion_is_left_as_the_full_constraints_give_it():
+    settings = {'n_features': 60, 'n_contraction_points': 60, 'seed': 0}
+    demos = curved_demos()
+    auto = ContractingVectorField(**settings).fit(demos)
+    full = ContractingVectorField(contraction='full', **settings).fit(demos)
+    assert auto.fit_report_['fit_error'] <= 0.5 and auto.fit_report_['contraction'] is None
+    np.testing.assert_array_equal(auto.theta_, full.theta_)
+    assert auto.away_pull_.goal_radius == full.away_pull_.goal_radius == GOAL_BALL_RADIUS
