@@ -453,8 +453,8 @@ class ContractingVectorField:
                   else rollout_errors(other['fit'], other['settings'][0], timed, speed))
         error = best['fit']['report']['fit_error']
         error_across = np.inf if other is None else other['fit']['report']['fit_error']
-        # Noisy velocities miss by as much whatever the LMIs (a 5 cm motion with 0.5 mm noise:
-        # 0.60 and 0.57): only a fit the transverse LMIs let follow the motion is a different one.
+        # Noisy velocities miss by about as much whatever the LMIs: only a fit that the
+        # transverse LMIs let follow the motion is a different one (learning.md).
         used = bool(error_across <= TRANSVERSE_GAIN * error and np.mean(across) < np.mean(full)
                     and clearly_lower(across, full))
         # Without contraction along the path the flow may stop on it: never trade arriving for
