@@ -29,6 +29,7 @@ demonstrations towards the goal more than they help (docs/learning.md).
 import math
 from typing import Optional
 
+from cvf_ros.learning.fixed_step import rk4_step
 from cvf_ros.learning.speed_profile import thin
 import numpy as np
 
@@ -314,12 +315,7 @@ def unreached(path_field, starts: np.ndarray, horizon: float = CHECK_HORIZON,
         for k in range(int(np.ceil(horizon / step))):
             if not alive.any():
                 break
-            z = x[alive]
-            k1 = path_field(z)
-            k2 = path_field(z + 0.5 * step * k1)
-            k3 = path_field(z + 0.5 * step * k2)
-            k4 = path_field(z + step * k3)
-            x[alive] = z + (step / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            x[alive] = rk4_step(path_field, x[alive], step)
             alive &= np.isfinite(x).all(axis=1) & (np.linalg.norm(x, axis=1) > goal_radius)
             if k % 50 == 49:
                 moved = np.linalg.norm(x[alive] - before[alive], axis=1)

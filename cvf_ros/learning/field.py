@@ -295,10 +295,8 @@ class ContractingVectorField:
         started = []
         try:
             for mode in modes:
-                variant = self._variant(demos, goal, data, timed, averaged, seed, mode, pull > 0)
-                if self.contraction == 'transverse':
-                    variant = self._cleared_variant(variant, timed, seed)
-                started.append(self._start_variant(variant, eq, settings))
+                started.append(self._start_variant(self._variant(
+                    demos, goal, data, timed, averaged, seed, mode, pull > 0), eq, settings))
             tried = [self._finish_variant(s, timed if len(modes) > 1 else None)
                      for s in started]
         except BaseException:
@@ -385,9 +383,9 @@ class ContractingVectorField:
         if self.displaced_copies > 0:
             data.copies = displaced_copies(data.positions, data.velocities, data.demo_slices,
                                            float(self.displaced_copies))
-        data.away = AwayPull.identity(n)
-        if away:
-            data.away = self._away_pull(data, timed)
+        if self.contraction == 'transverse':
+            data.ball_radius = goal_ball_radius([data.positions[s] for s in data.demo_slices])
+        data.away = self._away_pull(data, timed) if away else AwayPull.identity(n)
         points = data.contraction_points(int(self.n_contraction_points),
                                          np.random.default_rng(seed), float(self.tube_radius))
         return data, profile, points, demo_starts
@@ -428,18 +426,19 @@ class ContractingVectorField:
         most ``TRANSVERSE_GAIN`` of the first's, stage 2's rollouts on ``timed`` have
         per-demonstration errors lower beyond one standard error of the paired difference
         (``clearly_lower``), and its path field leaves no more of the demonstrated and
-        displaced starts short of the goal (``away_pull.unreached``). Returns ``(best, the
-        report's figures)``, None for the figures when nothing was tried.
+        displaced starts short of the goal (``away_pull.unreached``; counted only when the
+        first two hold). Returns ``(best, the report's figures)``, None for the figures when
+        nothing was tried.
         """
         data, profile, points, _ = best['variant']
-        if not len(points) or best['fit']['report']['fit_error'] <= TRANSVERSE_SEARCH:
+        error = best['fit']['report']['fit_error']
+        if not len(points) or error <= TRANSVERSE_SEARCH:
             return best, None
         speed = None if profile.is_identity else profile
         full = rollout_errors(best['fit'], best['settings'][0], timed, speed)
         variant = self._cleared_variant(best['variant'], timed, settings['seed'])
-        self._say(f'fit error {best["fit"]["report"]["fit_error"]:.2f}: fitting with the '
-                  "contraction constraints across the path only, the goal's ball "
-                  f'{variant[0].ball_radius:.3g}')
+        self._say(f'fit error {error:.2f}: fitting with the contraction constraints across the '
+                  f"path only, the goal's ball {variant[0].ball_radius:.3g}")
         started = self._start_variant(variant, eq, dict(settings, transverse=True))
         try:
             other = self._finish_variant(started, timed)
@@ -451,7 +450,6 @@ class ContractingVectorField:
             raise
         across = (np.full(len(full), np.inf) if other is None
                   else rollout_errors(other['fit'], other['settings'][0], timed, speed))
-        error = best['fit']['report']['fit_error']
         error_across = np.inf if other is None else other['fit']['report']['fit_error']
         # Noisy velocities miss by about as much whatever the LMIs: only a fit that the
         # transverse LMIs let follow the motion is a different one (learning.md).
@@ -459,10 +457,11 @@ class ContractingVectorField:
                     and clearly_lower(across, full))
         # Without contraction along the path the flow may stop on it: never trade arriving for
         # shape (from the demonstrated and displaced starts, as the away pull's check does).
-        stalls = {'full': self._stalls(best['fit'], best['settings'][0], data.away, timed)}
+        stalls = None
         if used:
-            stalls['transverse'] = self._stalls(other['fit'], other['settings'][0],
-                                                variant[0].away, timed)
+            stalls = {'full': self._stalls(best['fit'], best['settings'][0], data.away, timed),
+                      'transverse': self._stalls(other['fit'], other['settings'][0],
+                                                 variant[0].away, timed)}
             used = stalls['transverse'] <= stalls['full']
         choice = {'used': 'transverse' if used else 'full',
                   'fit_error_full': float(error), 'fit_error_transverse': float(error_across),

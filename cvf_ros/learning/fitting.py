@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 GOAL_BALL_POINTS = 25       # contraction points near the goal (see contraction_points)
 GOAL_BALL_RADIUS = 0.2      # in units of the RMS distance to the goal, at most
-RETURN_MARGIN = 0.05        # a path that leaves the goal by more than this returns to it
+RETURN_MARGIN = 0.05        # a sample still leaves the goal if the path later gets this further
 
 
 def scalar_features(kernel: str, n_features: int, n_dims: int) -> int:
@@ -230,21 +230,17 @@ def fit_normalised(data: NormalisedData, equilibria, points, kernel, n_features,
     quadratic = basis.T @ G_all @ basis / yy_all + regularization * np.eye(basis.shape[1])
     linear = -2.0 * (basis.T @ h_all) / yy_all
     factors = None
-    if len(points) and transverse:
-        # Dense (m, n, n, r): the projection mixes the factored form's rank-one terms.
-        jac = fmap.jacobian_design(points)
-        sym = 0.5 * (jac + jac.transpose(0, 2, 1, 3))
-        P = transverse_projectors(data, points)
-        sym_q = np.einsum('mab,mbcp,mcd,pr->madr', P, sym, P, basis, optimize=True)
-    elif len(points) and kernel == 'curl_free' and n > 2:
+    if len(points) and kernel == 'curl_free' and n > 2 and not transverse:
         # J(x_i) = sum_j c cos(w_j . x_i + b_j) theta_j w_j w_j^T (features.jacobian_design):
         # (m, D) weights instead of an (m, n, n, D) tensor; solvers build only what they need.
         factors = LowRankJacobians(fmap.scale * np.cos(points @ omega.T + phase), omega, basis)
         sym_q = None
     elif len(points):
         jac = fmap.jacobian_design(points)                               # (m, n, n, p)
-        sym = 0.5 * (jac + jac.transpose(0, 2, 1, 3))
-        sym_q = sym @ basis                                              # (m, n, n, r)
+        sym_q = 0.5 * (jac + jac.transpose(0, 2, 1, 3)) @ basis          # (m, n, n, r)
+        if transverse:      # dense: the projection mixes the factored form's rank-one terms
+            P = transverse_projectors(data, points)
+            sym_q = np.einsum('mab,mbcr,mcd->madr', P, sym_q, P, optimize=True)
     else:
         sym_q = np.zeros((0, n, n, basis.shape[1]))
     problem = ContractionProblem(quadratic, linear, sym_q, float(tau) - float(pull),

@@ -46,6 +46,7 @@ import time
 from cvf_ros.learning.cone_program import is_solved
 from cvf_ros.learning.displaced_copies import OFFSET, start_normals
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
+from cvf_ros.learning.fixed_step import rk4_step
 from cvf_ros.learning.workers import shutdown_workers, usable_cpus, worker_pool
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -249,11 +250,7 @@ def perturbed_errors(fit: dict, kernel: str, scored) -> np.ndarray:
     path = [x]
     with np.errstate(over='ignore', invalid='ignore'):
         for _ in range(PERTURBED_STEPS):
-            k1 = g(x)
-            k2 = g(x + 0.5 * h * k1)
-            k3 = g(x + 0.5 * h * k2)
-            k4 = g(x + h * k3)
-            x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = rk4_step(g, x, h)
             path.append(x)
     path = np.stack(path, axis=1)                                        # (K, S + 1, n)
     for k, piece in enumerate(scored.demo_slices):
