@@ -31,8 +31,8 @@ from cvf_ros.learning.fitting import fit_normalised, goal_ball_radius, Normalise
 from cvf_ros.learning.selection import (cancel_selection, CandidateFit, clearly_lower,
                                         finish_selection, normalised_field, perturbed_starts,
                                         rollout_errors, start_selection)
-from cvf_ros.learning.speed_profile import (path_tangents, retime, SpeedProfile,
-                                            without_rest)
+from cvf_ros.learning.speed_profile import (path_tangents, retime, servable_timing,
+                                            SpeedProfile, without_rest)
 import numpy as np
 
 SOLVERS = SOLVER_NAMES
@@ -267,6 +267,11 @@ class ContractingVectorField:
                 else int(self.seed))
         self.seed_ = seed
         demos = validate_demonstrations(demonstrations)
+        # No field can pause on its way: a pause or hesitation sped up to the slowest speed
+        # the served field has there, so that neither the fit, its time scale nor its scores
+        # ask for a stop (an initial rest is left, and trimmed where it is scored).
+        decay = float(self.tau) / float(np.mean([d.duration for d in demos]))
+        demos = [servable_timing(d, decay) for d in demos]
         n = demos[0].n_dims
         goal = self._check_point(np.mean([d.positions[-1] for d in demos], axis=0)
                                  if goal is None else goal, n, 'goal')

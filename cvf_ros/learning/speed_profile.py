@@ -81,6 +81,77 @@ def without_rest(demo: Demonstration) -> Demonstration:
     return Demonstration(demo.positions[start:], demo.times[start:], velocities, demo.name)
 
 
+def _segment_speeds(demo: Demonstration, decay_rate: float) -> tuple:
+    """
+    Return the thinned path's segments, their demonstrated speeds and the envelope.
+
+    The envelope is the speed never increasing along the path that ``retime`` gives.
+
+    Returns ``(points (K, n), indices (K,) of the kept samples, arcs (K-1,), speed (K-1,),
+    envelope (K-1,))``, K >= 2, speeds in length units per second.
+    """
+    positions = demo.positions
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    index = thin(positions, np.arange(len(positions), dtype=float),
+                 THINNING * max(float(steps.sum()), 1e-300))[1].astype(int)
+    points, stamps = positions[index], demo.times[index]
+    arcs = np.linalg.norm(np.diff(points, axis=0), axis=1)               # (K-1,)
+    speed = arcs / np.maximum(np.diff(stamps), 1e-9)                     # per segment
+    envelope = speed.copy()
+    for k in range(len(speed) - 2, -1, -1):
+        # Backwards: at least the next segment's speed grown by exp(rate * its duration).
+        growth = np.exp(decay_rate * arcs[k + 1] / envelope[k + 1])
+        envelope[k] = max(speed[k], envelope[k + 1] * growth)
+    return points, index, arcs, speed, envelope
+
+
+def servable_timing(demo: Demonstration, decay_rate: float) -> Demonstration:
+    """
+    Return the demonstration with every stretch slower than the served field can go sped up.
+
+    The served speed is at least ``MIN_RATIO`` of the retimed one (``retime``, the same
+    ``decay_rate``). Where the demonstration is slower (a pause or a hesitation on the way) no
+    field follows its timing: that segment of the thinned path takes the time it takes at
+    ``MIN_RATIO`` of the retimed speed, the samples after it come that much earlier, and its
+    own samples are replaced by samples along its chord at the demonstration's sample period
+    (the raw samples of a pause sit at one point, with no velocity). Elsewhere
+    the samples and their timing are the demonstrated ones, and so is an initial rest (the
+    slow segments before the first that is not); a demonstration with no other slow segment
+    is returned as it is.
+    """
+    points, index, arcs, speed, envelope = _segment_speeds(demo, decay_rate)
+    if len(points) < 3:        # hardly moves
+        return demo
+    slow = speed < MIN_RATIO * envelope
+    slow[:int(np.argmax(~slow))] = False       # the initial rest: ``without_rest``'s
+    if not slow.any():
+        return demo
+    stamps = demo.times[index]
+    durations = np.diff(stamps)
+    durations[slow] = arcs[slow] / (MIN_RATIO * envelope[slow])
+    new_stamps = np.concatenate([[stamps[0]], stamps[0] + np.cumsum(durations)])
+    period = float(np.median(np.diff(demo.times)))
+    times, positions, velocities = [], [], []
+    raw_velocities = demo.velocity_estimate()
+    for k in range(len(arcs)):
+        if slow[k]:            # straight across the segment (a chord of THINNING's length)
+            t = np.arange(new_stamps[k], new_stamps[k + 1] - 0.5 * period, period)
+            velocity = (points[k + 1] - points[k]) / durations[k]
+            times.append(t)
+            positions.append(points[k] + (t - new_stamps[k])[:, None] * velocity)
+            velocities.append(np.broadcast_to(velocity, (len(t), len(velocity))))
+        else:
+            raw = slice(index[k], index[k + 1])
+            times.append(demo.times[raw] - stamps[k] + new_stamps[k])
+            positions.append(demo.positions[raw])
+            velocities.append(raw_velocities[raw])
+    times.append(new_stamps[-1:])
+    positions.append(demo.positions[-1:])
+    velocities.append(raw_velocities[-1:])
+    return Demonstration(np.vstack(positions), np.concatenate(times),
+                         None if demo.velocities is None else np.vstack(velocities), demo.name)
+
+
 def retime(demo: Demonstration, decay_rate: float) -> tuple:
     """
     Retime one demonstration so that its speed never increases along the path.
@@ -98,19 +169,9 @@ def retime(demo: Demonstration, decay_rate: float) -> tuple:
         centres (K, n) the thinned samples, ratios (K,) demonstrated / retimed speed there)``.
 
     """
-    positions, times = demo.positions, demo.times
-    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
-    length = float(steps.sum())
-    points, stamps = thin(positions, times, THINNING * max(length, 1e-300))
+    points, _, arcs, speed, envelope = _segment_speeds(demo, decay_rate)
     if len(points) < 3:        # hardly moves: keep it as it is
         return demo, points, np.ones(len(points))
-    arcs = np.linalg.norm(np.diff(points, axis=0), axis=1)               # (K-1,)
-    speed = arcs / np.maximum(np.diff(stamps), 1e-9)                     # per segment
-    envelope = speed.copy()
-    for k in range(len(speed) - 2, -1, -1):
-        # Backwards: at least the next segment's speed grown by exp(rate * its duration).
-        growth = np.exp(decay_rate * arcs[k + 1] / envelope[k + 1])
-        envelope[k] = max(speed[k], envelope[k + 1] * growth)
     ratio_segment = np.clip(speed / envelope, MIN_RATIO, 1.0)
     new_stamps = np.concatenate([[0.0], np.cumsum(arcs / envelope)])
     # Samples evenly spaced in the new time, as many as the demonstration had.

@@ -6,7 +6,8 @@ from cvf_ros.evaluation.pick_place import make_variant, minimum_jerk
 from cvf_ros.learning.fast_eval import FieldEvaluator
 from cvf_ros.learning.model_file import decode, encode
 from cvf_ros.learning.speed_profile import (ACROSS, BANDWIDTH, MIN_RATIO, path_tangents,
-                                            retime, SpeedProfile, thin, without_rest)
+                                            retime, servable_timing, SpeedProfile, thin,
+                                            without_rest)
 import numpy as np
 import pytest
 
@@ -57,6 +58,58 @@ def test_a_pause_collapses_and_is_trimmed_for_scoring():
     kept = without_rest(plain)
     assert np.linalg.norm(kept.positions[0] - plain.positions[0]) < 0.005 * np.pi
     assert kept.times[0] < 0.25
+
+
+def paused_on_the_way(pause: float, n_per_second: int = 200) -> Demonstration:
+    """Return the half circle of ``from_rest``, stopped ``pause`` s half-way (held there)."""
+    t = np.arange(0.0, 2.0 + pause + 1e-9, 1.0 / n_per_second)
+    u = np.where(t < 1.0, t, np.where(t < 1.0 + pause, 1.0, t - pause)) / 2.0
+    s = minimum_jerk(np.clip(u, 0.0, 1.0))
+    return Demonstration(np.stack([np.cos(np.pi * s), np.sin(np.pi * s)], axis=1), t)
+
+
+def test_a_pause_on_the_way_is_sped_up_and_the_rest_kept():
+    plain, paused = paused_on_the_way(0.0), paused_on_the_way(1.5)
+    served = servable_timing(paused, decay_rate=0.05)
+    # The stop takes at most what the slowest served speed takes over one thinned segment.
+    assert served.duration < plain.duration + 0.2
+    assert not np.any(served.times[:-1] >= served.times[1:])
+    # Same path; before the pause the very same samples.
+    np.testing.assert_allclose(np.linalg.norm(served.positions, axis=1), 1.0, atol=1e-3)
+    before = paused.times < 0.9
+    np.testing.assert_array_equal(served.positions[:before.sum()], paused.positions[before])
+    np.testing.assert_array_equal(served.times[:before.sum()], paused.times[before])
+    # No sample is left standing still at the pause: every speed is at least the slowest the
+    # served field has there (a tenth of the speed around it).
+    speed = segment_speeds(served)
+    around = segment_speeds(plain)[len(plain.times) // 2 - 20:len(plain.times) // 2 + 20]
+    middle = (served.times[1:] > 0.8) & (served.times[1:] < 1.4)
+    assert speed[middle].min() > 0.9 * MIN_RATIO * around.min()
+    assert segment_speeds(paused).min() < 1e-12
+    # However long the pause, the same timing follows from it.
+    longer = servable_timing(paused_on_the_way(3.0), decay_rate=0.05)
+    assert longer.duration == pytest.approx(served.duration, abs=0.02)
+    # A demonstration without a pause, or with one before it moves, is left as it is.
+    assert servable_timing(plain, decay_rate=0.05) is plain
+    resting = from_rest(pause=1.0)
+    assert servable_timing(resting, decay_rate=0.05) is resting
+
+
+def test_a_pause_on_the_way_does_not_change_the_fit():
+    # One fixed candidate, the speed learned apart: the paused demonstrations give the field
+    # the unpaused ones give (the pause only slows its speed near the stop a little).
+    kwargs = {'kernel': 'gaussian_separable', 'bandwidth': 0.3, 'regularization': 1e-3,
+              'speed_profile': True, 'n_contraction_points': 60, 'seed': 0}
+    demos = [paused_on_the_way(p) for p in (0.0, 0.0)]
+    demos[1] = Demonstration(demos[1].positions * 1.05, demos[1].times)
+    paused = [paused_on_the_way(p) for p in (1.0, 2.0)]
+    paused[1] = Demonstration(paused[1].positions * 1.05, paused[1].times)
+    plain = ContractingVectorField(**kwargs).fit(demos)
+    other = ContractingVectorField(**kwargs).fit(paused)
+    assert other.fit_report_['fit_error'] < 1.2 * plain.fit_report_['fit_error'] + 0.02
+    x = np.array([[0.9, 0.3], [0.0, 1.0], [-0.7, 0.6]])
+    np.testing.assert_allclose(other.path_field(x), plain.path_field(x),
+                               atol=0.1 * np.abs(plain.path_field(x)).max())
 
 
 def test_profile_is_bounded_smooth_and_one_far_away():
