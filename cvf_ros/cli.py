@@ -7,7 +7,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf train --bag BAG [--bag BAG ...] --topic TOPIC [--dims x,y,z] [--frame-id F] --out MODEL
     cvf benchmark [--shapes Angle,CShape,GShape,JShape_2] [--json OUT] [--speed]
     cvf benchmark --convergence [--shapes all] [--json OUT]
-    cvf benchmark --pick-place [--orientation [--seeds 0,1,2]] [--shapes lift,swerve,pause]
+    cvf benchmark --pick-place [--orientation [--seeds 0,1,2]] [--shapes lift,swerve,pause,stop]
         [--json OUT]
     cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
@@ -196,19 +196,18 @@ def cmd_benchmark(args) -> int:
         return speed_main(json_path=args.json)
     surveyed = None if args.shapes in ('all', None) else _csv(args.shapes)
     if args.pick_place:
-        from cvf_ros.evaluation import pick_place
-        variants = _csv(args.shapes) if args.shapes else list(pick_place.VARIANTS)
+        from cvf_ros.evaluation import pick_place, pick_place_pose
+        variants = (_csv(args.shapes) if args.shapes else list(
+            pick_place_pose.VARIANTS if args.orientation else pick_place.VARIANTS))
         unknown = [v for v in variants if v not in pick_place.VARIANTS]
         if unknown:
             raise ValueError(f'--shapes for --pick-place are variants out of '
                              f'{", ".join(pick_place.VARIANTS)}, got {", ".join(unknown)}')
         if args.orientation and args.seeds is not None:
-            from cvf_ros.evaluation import pick_place_pose
             rows = pick_place_pose.weight_survey(variants, _seeds(args.seeds),
                                                  progress=lambda m: _say('[cvf] ' + m))
             return _print_and_save(pick_place_pose.format_weight_survey(rows), rows, args.json)
         if args.orientation:
-            from cvf_ros.evaluation import pick_place_pose
             results = pick_place_pose.run_benchmark(variants,
                                                     progress=lambda m: _say('[cvf] ' + m))
             table = (pick_place_pose.format_table(results) + '\n\nOrientation weight (CVF '

@@ -6,7 +6,9 @@ The motions are generated (fixed seed), so the benchmark needs no data files:
 - ``lift``: from rest at a pick point, up by 0.25 m, over ~0.45 m and down onto the place point,
   along a minimum-jerk timing (starts and ends at rest), about 0.74 m of path;
 - ``swerve``: a flatter path that swings sideways around an obstacle (a different curve);
-- ``pause``: ``lift`` where every demonstration rests for 0.5-1 s at its start before moving.
+- ``pause``: ``lift`` where every demonstration rests for 0.5-1 s at its start before moving;
+- ``stop``: ``lift`` where every demonstration stops for 0.5-1.5 s half-way, at the top of the
+  lift (the hand held still, the sensor's noise recorded).
 
 Each variant has four training demonstrations from starts within +-1.5 cm of the pick point and
 a fifth, held out, from a start 3.8 cm away; durations 2.6-3.9 s; 100 Hz with 1 ms stamp jitter
@@ -25,7 +27,7 @@ from cvf_ros.learning.demonstrations import Demonstration
 import numpy as np
 from scipy.spatial import cKDTree
 
-VARIANTS = ('lift', 'swerve', 'pause')
+VARIANTS = ('lift', 'swerve', 'pause', 'stop')
 PICK = np.array([0.40, -0.28, 0.12])
 PLACE = np.array([0.55, 0.20, 0.12])
 RATE_HZ = 100.0
@@ -48,7 +50,7 @@ def _path(variant: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
           bulge: float) -> np.ndarray:
     """(T, 3) positions at path phases ``s`` (T,) from ``start`` to ``goal``."""
     line = start + s[:, None] * (goal - start)
-    if variant in ('lift', 'pause'):
+    if variant in ('lift', 'pause', 'stop'):
         # Up first, then across, then down: the lift leads the horizontal motion.
         lift = 0.25 * (1.0 + bulge) * np.sin(np.pi * s)
         horizontal = minimum_jerk(s)[:, None] * (goal - start)
@@ -75,11 +77,16 @@ def _record(variant: str, start: np.ndarray, duration: float, rng, name: str = '
     if variant not in VARIANTS:
         raise ValueError(f'variant must be one of {VARIANTS}, got {variant!r}')
     pause = rng.uniform(0.5, 1.0) if variant == 'pause' else 0.0
-    count = int(round((duration + pause) * RATE_HZ)) + 1
+    stop = rng.uniform(0.5, 1.5) if variant == 'stop' else 0.0
+    count = int(round((duration + pause + stop) * RATE_HZ)) + 1
     times = np.arange(count) / RATE_HZ + rng.uniform(-JITTER, JITTER, count)
     times[0] = 0.0
     times = np.maximum.accumulate(times + np.arange(count) * 1e-6)
-    tau = np.clip((times - pause) / duration, 0.0, 1.0)
+    moving = times - pause
+    if stop:        # the phase held half-way for ``stop`` s
+        half = 0.5 * duration
+        moving = np.where(moving < half, moving, np.maximum(moving - stop, half))
+    tau = np.clip(moving / duration, 0.0, 1.0)
     positions = _path(variant, start, PLACE, minimum_jerk(tau), rng.uniform(-0.05, 0.05))
     positions = positions + rng.normal(0.0, NOISE, positions.shape)
     return Demonstration(positions, times, name=name), tau

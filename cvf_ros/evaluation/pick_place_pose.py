@@ -44,6 +44,8 @@ FINAL_ANGLE = math.radians(1.0)                          # rad: target at the en
 ANGLE_DEVIATION = math.radians(5.0)                      # rad: target all along the path
 WEIGHTS = (0.25, 0.5, 1.0, 2.0)                          # orientation weights of the ablation
 HORIZON = 15.0                                           # s
+# The 6-D benchmark's variants: the 3-D ones but the stop on the way (measured in 3-D).
+VARIANTS = ('lift', 'swerve', 'pause')
 
 
 def _turned(tau: np.ndarray, offset: np.ndarray, rng) -> np.ndarray:
@@ -248,7 +250,7 @@ def run_variant(variant: str, seed: int = 0, weights: Sequence[float] = WEIGHTS,
     return {'methods': results, 'fit_seconds': timings, 'weights': ablation}
 
 
-def weight_survey(variants=pick_place.VARIANTS, seeds: Sequence[int] = (0, 1, 2),
+def weight_survey(variants=VARIANTS, seeds: Sequence[int] = (0, 1, 2),
                   estimator_seeds: Sequence[int] = (0, 1), weights: Sequence[float] = WEIGHTS,
                   progress=print) -> List[dict]:
     """
@@ -307,7 +309,7 @@ def format_weight_survey(rows: Sequence[dict]) -> str:
     return '\n'.join(lines)
 
 
-def run_benchmark(variants=pick_place.VARIANTS, seed: int = 0, progress=print,
+def run_benchmark(variants=VARIANTS, seed: int = 0, progress=print,
                   weights: Sequence[float] = WEIGHTS, **settings) -> dict:
     """Every variant with :func:`default_methods` and the weight ablation: {variant: ...}."""
     results = {}

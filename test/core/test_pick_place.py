@@ -8,7 +8,7 @@ import pytest
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('variant', ['lift', 'swerve', 'pause'])
+@pytest.mark.parametrize('variant', ['lift', 'swerve', 'pause', 'stop'])
 def test_default_field_reproduces_the_held_out_motion(variant):
     train, held_out = make_variant(variant, seed=0)
     goal = np.mean([d.positions[-1] for d in train], axis=0)
