@@ -89,6 +89,13 @@ def test_a_pause_on_the_way_is_sped_up_and_the_rest_kept():
     # However long the pause, the same timing follows from it.
     longer = servable_timing(paused_on_the_way(3.0), decay_rate=0.05)
     assert longer.duration == pytest.approx(served.duration, abs=0.02)
+    # Measured velocities are kept where the samples are, and sped up where they are not.
+    measured = Demonstration(paused.positions, paused.times, paused.velocity_estimate())
+    kept = servable_timing(measured, decay_rate=0.05)
+    assert kept.velocities.shape == kept.positions.shape
+    np.testing.assert_array_equal(kept.velocities[:before.sum()], measured.velocities[before])
+    assert np.linalg.norm(kept.velocities, axis=1)[(kept.times > 0.8) & (kept.times < 1.4)].min() \
+        > 0.9 * MIN_RATIO * around.min()
     # A demonstration without a pause, or with one before it moves, is left as it is.
     assert servable_timing(plain, decay_rate=0.05) is plain
     resting = from_rest(pause=1.0)
