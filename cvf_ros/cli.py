@@ -74,7 +74,7 @@ def _load_demos(args) -> list:
     if getattr(args, 'bag', None):
         from cvf_ros.data.axes import AXES
         from cvf_ros.data.bags import off_axis_rejection, read_bag_demonstrations
-        from cvf_ros.learning.demonstrations import Demonstration
+        from cvf_ros.learning.demonstrations import Demonstration, rest_note
         from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
         if not args.topic:
             raise ValueError('--bag needs --topic')
@@ -92,6 +92,9 @@ def _load_demos(args) -> list:
                 reason = off_axis_rejection(demo.positions, [AXES[i] for i in index])
                 if reason is not None:
                     raise ValueError(f'{bag}: {demo.name}: {reason}')
+                note = rest_note(demo, f'{bag}: {demo.name}')
+                if note is not None:
+                    _say(f'[cvf] warning: {note}')
                 demos.append(Demonstration(
                     demo.positions[:, index], demo.times, name=demo.name,
                     orientations=demo.orientations if orientation else None))

@@ -31,7 +31,8 @@ from cvf_ros.control.stream_checks import stream_rejection
 from cvf_ros.data.axes import AXES
 from cvf_ros.data.bags import bag_frames, BagError, off_axis_rejection, read_bag_demonstrations
 from cvf_ros.learning.averaging import phase_aligned
-from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.learning.demonstrations import (Demonstration, rest_note,
+                                             validate_demonstration)
 from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
 import numpy as np
 
@@ -274,6 +275,9 @@ class DemonstrationBuffer:
             self.version += 1
         self._info(f'kept {name}: {demo.n_samples} samples over {demo.duration:.3g} s '
                    f'({count} held)')
+        note = rest_note(demo, name)
+        if note is not None:
+            self._warn(note)
         return count, None
 
     def load_bag(self, path: str, topic: str) -> Optional[str]:

@@ -8,7 +8,7 @@ measurement noise, unlike finite differences).
 """
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -16,6 +16,8 @@ MIN_SAMPLES = 3
 # Larger magnitudes are no physical position, time or velocity in any unit, and squaring their
 # differences (the normalisation, the least squares) overflows to inf.
 MAX_MAGNITUDE = 1e100
+REST_RADIUS = 0.01     # of a path's extent: samples this close to a first one stand still
+LONG_REST = 1.0        # s: a rest on the way this long is reported (``rest_note``)
 
 
 @dataclass(frozen=True)
@@ -206,3 +208,44 @@ def estimate_velocities(positions: np.ndarray, times: np.ndarray,
     rhs = np.einsum('twi,twn->tin', basis, positions[idx])        # (T, 3, n)
     coef = np.linalg.solve(normal + 1e-12 * np.eye(3), rhs)
     return coef[:, 1, :] / scale
+
+
+def rests_on_the_way(demo: Demonstration, min_duration: float = LONG_REST
+                     ) -> List[Tuple[float, float]]:
+    """
+    Return ``(start, end)`` (s from the first sample) of every long rest between start and end.
+
+    A rest is a run of samples within ``REST_RADIUS`` of the path's extent (the diagonal of
+    its bounding box) of the run's first sample, lasting ``min_duration`` or more; the rest a
+    demonstration starts with and the one it ends with are not on its way.
+    """
+    positions, times = demo.positions, demo.times - demo.times[0]
+    radius = REST_RADIUS * float(np.linalg.norm(np.ptp(positions, axis=0)))
+    rests, first, count = [], 0, len(positions)
+    while first < count - 1:
+        last = first
+        while (last + 1 < count
+               and np.linalg.norm(positions[last + 1] - positions[first]) <= radius):
+            last += 1
+        if first > 0 and last < count - 1 and times[last] - times[first] >= min_duration:
+            rests.append((float(times[first]), float(times[last])))
+        first = last + 1
+    return rests
+
+
+def rest_note(demo: Demonstration, name: str = '') -> Optional[str]:
+    """
+    Say that a demonstration stands still on its way for ``LONG_REST`` s or more; else None.
+
+    A recording of several demonstrations in one go (the arm moved back between them) looks
+    like that, and is learned as one motion: worth telling the user, who may split it.
+    """
+    rests = rests_on_the_way(demo)
+    if not rests:
+        return None
+    at = ', '.join(f'{start:.1f}' for start, _ in rests[:5]) + (', ...' if len(rests) > 5 else '')
+    return (f'{name or demo.name or "a demonstration"} stands still on its way '
+            f'{len(rests)} time{"s" if len(rests) > 1 else ""} for {LONG_REST:g} s or more '
+            f'(from {at} s): if it holds several demonstrations, with the arm moved back between '
+            'them, it is learned as one motion; record them apart or cut it (a stop on the way '
+            'is learned as a slowdown)')

@@ -22,7 +22,7 @@ from cvf_ros.control.status import RateMeter, Status, WARN
 from cvf_ros.control.stream_checks import stream_rejection
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.bags import DemonstrationStore, write_pose_bag
-from cvf_ros.learning.demonstrations import Demonstration
+from cvf_ros.learning.demonstrations import Demonstration, rests_on_the_way
 import numpy as np
 import pytest
 
@@ -311,3 +311,34 @@ def test_cvf_train_refuses_dims_that_drop_motion_and_records_the_bags_frame(tmp_
     from PIL import Image
     width, height = Image.open(figure).size
     assert width > 3 * height     # the 3-D view and three projections side by side
+
+
+def still(point: np.ndarray, seconds: float, rate: float = 100.0) -> np.ndarray:
+    return np.repeat(point[None], int(seconds * rate), axis=0)
+
+
+def test_a_recording_that_stands_still_on_its_way_is_pointed_out(tmp_path, capsys):
+    # Two demonstrations recorded in one go: the arm rests, is moved back to the next start
+    # (in 1 s), rests again, and shows the second one. Nothing in the stamps separates them.
+    first, second = curved_demos(n_dims=3, n_demos=2, scale=0.2, n_samples=200)
+    back = np.linspace(first.positions[-1], second.positions[0], 100)
+    positions = np.vstack([first.positions, still(first.positions[-1], 1.5), back,
+                           still(second.positions[0], 1.5), second.positions])
+    stream = Demonstration(positions, np.arange(len(positions)) / 100.0, name='stream')
+    assert len(rests_on_the_way(stream)) == 2
+    # Resting before and after the motion is not on its way.
+    alone = np.vstack([still(first.positions[0], 2.0), first.positions,
+                       still(first.positions[-1], 2.0)])
+    assert rests_on_the_way(Demonstration(alone, np.arange(len(alone)) / 100.0)) == []
+    bag = write_pose_bag(tmp_path / 'session', '/ee_pose', [stream], dims=('x', 'y', 'z'))
+    out = str(tmp_path / 'model.npz')
+    options = [f'--{k.replace("_", "-")}={v}' for k, v in QUICK.items()]
+    assert cvf_main(['train', '--bag', str(bag), '--topic', '/ee_pose', '--out', out]
+                    + options) == 0
+    assert 'stands still on its way 2 times for 1 s or more' in capsys.readouterr().err
+    warnings = []
+    buffer = DemonstrationBuffer(['x', 'y', 'z'], warn=warnings.append)
+    buffer.accept(stream.positions, stream.times, '', 'recording 1', persist=False)
+    assert len(buffer) == 1 and any('recording 1 stands still' in w for w in warnings)
+    buffer.accept(first.positions, first.times, '', 'recording 2', persist=False)
+    assert not any('recording 2' in w for w in warnings)
