@@ -99,8 +99,9 @@ PARAMETERS = (
     Spec('bag_paths', [], 'rosbag2 bags (directories or .mcap/.db3 files) whose demonstrations '
          'are loaded at start-up.', item_type=str, read_only=True),
     Spec('bag_topic', '/demonstrations', 'Topic read from the bags: nav_msgs/msg/Path (one '
-         'demonstration per message) or geometry_msgs/msg/PoseStamped (split at time gaps).',
-         read_only=True),
+         'demonstration per message) or geometry_msgs/msg/PoseStamped (split at time gaps; a '
+         'demonstration that stands still on its way for 1 s or more is logged as a warning: '
+         'a stream recorded in one go is one motion).', read_only=True),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the poses the field is learned on (names out of x, '
          'y, z, and optionally rx, ry, rz last: the orientation); saved in the model so the '
          'policy can check it.', item_type=str,
