@@ -18,6 +18,8 @@ MIN_SAMPLES = 3
 MAX_MAGNITUDE = 1e100
 REST_RADIUS = 0.01     # of a path's extent: samples this close to a first one stand still
 LONG_REST = 1.0        # s: a rest on the way this long is reported (``rest_note``)
+REST_SMOOTHING = 0.1   # s: positions averaged over this long before rests are looked for
+REST_GOES_ON = 5.0     # a rest is on the way when the path moves this many radii beyond it
 
 
 @dataclass(frozen=True)
@@ -215,21 +217,38 @@ def rests_on_the_way(demo: Demonstration, min_duration: float = LONG_REST
     """
     Return ``(start, end)`` (s from the first sample) of every long rest between start and end.
 
-    A rest is a run of samples within ``REST_RADIUS`` of the path's extent (the diagonal of
-    its bounding box) of the run's first sample, lasting ``min_duration`` or more; the rest a
-    demonstration starts with and the one it ends with are not on its way.
+    A rest is a stretch in which every ``min_duration`` window of the positions, averaged over
+    ``REST_SMOOTHING`` s against the sensor's noise, stays in a box of ``REST_RADIUS`` of the
+    path's extent (the diagonal of its bounding box). It is on the way when the path moves
+    on after it, and had moved before it, by more than ``REST_GOES_ON`` such radii: the rest
+    a demonstration starts or ends with is not, however it drifts. Windows count samples at
+    the mean sample period.
     """
-    positions, times = demo.positions, demo.times - demo.times[0]
+    from scipy.ndimage import (maximum_filter1d, minimum_filter1d,   # here: every node
+                               uniform_filter1d)                       # imports this module
+
+    positions, count = demo.positions, demo.n_samples
     radius = REST_RADIUS * float(np.linalg.norm(np.ptp(positions, axis=0)))
-    rests, first, count = [], 0, len(positions)
-    while first < count - 1:
-        last = first
-        while (last + 1 < count
-               and np.linalg.norm(positions[last + 1] - positions[first]) <= radius):
-            last += 1
-        if first > 0 and last < count - 1 and times[last] - times[first] >= min_duration:
-            rests.append((float(times[first]), float(times[last])))
-        first = last + 1
+    period = demo.duration / max(count - 1, 1)
+    half = int(round(0.5 * min_duration / max(period, 1e-300)))     # window: 2 half + 1
+    if radius == 0.0 or 2 * half + 1 >= count:
+        return []
+    smooth = uniform_filter1d(positions, max(int(round(REST_SMOOTHING / period)), 1), axis=0,
+                              mode='nearest')
+    size = 2 * half + 1
+    box = (maximum_filter1d(smooth, size, axis=0, mode='nearest')
+           - minimum_filter1d(smooth, size, axis=0, mode='nearest'))
+    still = np.linalg.norm(box, axis=1) <= radius
+    still[:half] = still[count - half:] = False            # windows that leave the recording
+    edges = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
+    times = demo.times - demo.times[0]
+    rests = []
+    for first, stop in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+        begin, end = first - half, stop - 1 + half           # the samples the windows cover
+        moves = REST_GOES_ON * radius
+        if (np.linalg.norm(smooth[:begin + 1] - smooth[begin], axis=1).max() > moves
+                and np.linalg.norm(smooth[end:] - smooth[end], axis=1).max() > moves):
+            rests.append((float(times[begin]), float(times[end])))
     return rests
 
 

@@ -109,47 +109,55 @@ def servable_timing(demo: Demonstration, decay_rate: float) -> Demonstration:
     """
     Return the demonstration with every stretch slower than the served field can go sped up.
 
-    The served speed is at least ``MIN_RATIO`` of the retimed one (``retime``, the same
+    The served speed is at least ``MIN_RATIO`` of the retimed one (``retime``'s envelope at
     ``decay_rate``). Where the demonstration is slower (a pause or a hesitation on the way) no
     field follows its timing: that segment of the thinned path takes the time it takes at
     ``MIN_RATIO`` of the retimed speed, the samples after it come that much earlier, and its
-    own samples are replaced by samples along its chord at the demonstration's sample period
-    (the raw samples of a pause sit at one point, with no velocity). Elsewhere
-    the samples and their timing are the demonstrated ones, and so is an initial rest (the
-    slow segments before the first that is not); a demonstration with no other slow segment
-    is returned as it is.
+    own samples are replaced by samples along its chord at the demonstration's mean sample
+    period, no more than it had (the raw samples of a pause sit at one point, with no
+    velocity; orientations are held at the segment's first). Elsewhere the samples and their
+    timing are the demonstrated ones, and so are the slow segments before the first at the
+    served speed (an initial rest and the start out of it, which the scores trim with
+    ``without_rest``); a demonstration with no other slow segment is returned as it is.
     """
     points, index, arcs, speed, envelope = _segment_speeds(demo, decay_rate)
     if len(points) < 3:        # hardly moves
         return demo
     slow = speed < MIN_RATIO * envelope
-    slow[:int(np.argmax(~slow))] = False       # the initial rest: ``without_rest``'s
+    slow[:int(np.argmax(~slow))] = False       # the start: ``without_rest``'s
     if not slow.any():
         return demo
     stamps = demo.times[index]
     durations = np.diff(stamps)
     durations[slow] = arcs[slow] / (MIN_RATIO * envelope[slow])
     new_stamps = np.concatenate([[stamps[0]], stamps[0] + np.cumsum(durations)])
-    period = float(np.median(np.diff(demo.times)))
-    times, positions, velocities = [], [], []
-    raw_velocities = demo.velocity_estimate()
+    # The mean period: stamps that come in bursts have a median period near zero.
+    period = demo.duration / (demo.n_samples - 1)
+    pieces = []                # (times, the sample each piece's rows copy or None, positions)
     for k in range(len(arcs)):
         if slow[k]:            # straight across the segment (a chord of THINNING's length)
             t = np.arange(new_stamps[k], new_stamps[k + 1] - 0.5 * period, period)
+            count = index[k + 1] - index[k]
+            if len(t) > count or len(t) == 0:
+                t = new_stamps[k] + durations[k] * np.arange(count) / count
             velocity = (points[k + 1] - points[k]) / durations[k]
-            times.append(t)
-            positions.append(points[k] + (t - new_stamps[k])[:, None] * velocity)
-            velocities.append(np.broadcast_to(velocity, (len(t), len(velocity))))
+            pieces.append((t, np.full(len(t), index[k]),
+                           points[k] + (t - new_stamps[k])[:, None] * velocity, velocity))
         else:
-            raw = slice(index[k], index[k + 1])
-            times.append(demo.times[raw] - stamps[k] + new_stamps[k])
-            positions.append(demo.positions[raw])
-            velocities.append(raw_velocities[raw])
-    times.append(new_stamps[-1:])
-    positions.append(demo.positions[-1:])
-    velocities.append(raw_velocities[-1:])
-    return Demonstration(np.vstack(positions), np.concatenate(times),
-                         None if demo.velocities is None else np.vstack(velocities), demo.name)
+            raw = np.arange(index[k], index[k + 1])
+            pieces.append((demo.times[raw] - stamps[k] + new_stamps[k], raw,
+                           demo.positions[raw], None))
+    last = np.array([demo.n_samples - 1])
+    pieces.append((new_stamps[-1:], last, demo.positions[last], None))
+    source = np.concatenate([p[1] for p in pieces])
+    velocities = None
+    if demo.velocities is not None:
+        velocities = np.vstack([demo.velocities[rows] if velocity is None
+                                else np.broadcast_to(velocity, (len(rows), len(velocity)))
+                                for _, rows, _, velocity in pieces])
+    return Demonstration(np.vstack([p[2] for p in pieces]),
+                         np.concatenate([p[0] for p in pieces]), velocities, demo.name,
+                         None if demo.orientations is None else demo.orientations[source])
 
 
 def retime(demo: Demonstration, decay_rate: float) -> tuple:

@@ -55,6 +55,7 @@ from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.axes import AXES, dims_rejection
 from cvf_ros.data.bags import DemonstrationStore
+from cvf_ros.learning.demonstrations import LONG_REST
 from cvf_ros.learning.settings import estimator_settings, SETTINGS
 from cvf_ros.nodes.conversions import (path_to_arrays, pose_to_position,
                                        pose_to_position_and_orientation, stamp_to_seconds)
@@ -100,8 +101,8 @@ PARAMETERS = (
          'are loaded at start-up.', item_type=str, read_only=True),
     Spec('bag_topic', '/demonstrations', 'Topic read from the bags: nav_msgs/msg/Path (one '
          'demonstration per message) or geometry_msgs/msg/PoseStamped (split at time gaps; a '
-         'demonstration that stands still on its way for 1 s or more is logged as a warning: '
-         'a stream recorded in one go is one motion).', read_only=True),
+         f'demonstration that stands still on its way for {LONG_REST:g} s or more is logged '
+         'as a warning: a stream recorded in one go is one motion).', read_only=True),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the poses the field is learned on (names out of x, '
          'y, z, and optionally rx, ry, rz last: the orientation); saved in the model so the '
          'policy can check it.', item_type=str,

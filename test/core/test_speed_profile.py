@@ -96,6 +96,12 @@ def test_a_pause_on_the_way_is_sped_up_and_the_rest_kept():
     np.testing.assert_array_equal(kept.velocities[:before.sum()], measured.velocities[before])
     assert np.linalg.norm(kept.velocities, axis=1)[(kept.times > 0.8) & (kept.times < 1.4)].min() \
         > 0.9 * MIN_RATIO * around.min()
+    # Stamps that come in bursts (a median period near zero) add no samples.
+    bursts = paused.times + np.tile([0.0, -0.004, -0.008], len(paused.times))[:len(paused.times)]
+    bursts[0] = 0.0
+    burst = Demonstration(paused.positions, np.maximum.accumulate(bursts + 1e-6 * np.arange(
+        len(bursts))))
+    assert servable_timing(burst, decay_rate=0.05).n_samples <= burst.n_samples
     # A demonstration without a pause, or with one before it moves, is left as it is.
     assert servable_timing(plain, decay_rate=0.05) is plain
     resting = from_rest(pause=1.0)

@@ -342,3 +342,11 @@ def test_a_recording_that_stands_still_on_its_way_is_pointed_out(tmp_path, capsy
     assert len(buffer) == 1 and any('recording 1 stands still' in w for w in warnings)
     buffer.accept(first.positions, first.times, '', 'recording 2', persist=False)
     assert not any('recording 2' in w for w in warnings)
+    # With the sensor's noise (0.5 mm) the stops are still found; a final rest that drifts
+    # 1.5 % of the motion's extent over 6 s is not on its way.
+    noisy = positions + np.random.default_rng(0).normal(0.0, 5e-4, positions.shape)
+    assert len(rests_on_the_way(Demonstration(noisy, stream.times))) == 2
+    drift = first.positions[-1] + np.linspace(0.0, 0.015 * np.ptp(first.positions, axis=0)[0],
+                                              600)[:, None] * np.eye(3)[0]
+    drifting = np.vstack([first.positions, drift])
+    assert rests_on_the_way(Demonstration(drifting, np.arange(len(drifting)) / 100.0)) == []
