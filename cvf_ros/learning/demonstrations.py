@@ -230,22 +230,21 @@ def rests_on_the_way(demo: Demonstration, min_duration: float = LONG_REST
     positions, count = demo.positions, demo.n_samples
     radius = REST_RADIUS * float(np.linalg.norm(np.ptp(positions, axis=0)))
     period = demo.duration / max(count - 1, 1)
-    half = int(round(0.5 * min_duration / max(period, 1e-300)))     # window: 2 half + 1
-    if radius == 0.0 or 2 * half + 1 >= count:
+    half = int(round(0.5 * min_duration / max(period, 1e-300)))
+    size = 2 * half + 1                                             # samples per window
+    if radius == 0.0 or size >= count:
         return []
     smooth = uniform_filter1d(positions, max(int(round(REST_SMOOTHING / period)), 1), axis=0,
                               mode='nearest')
-    size = 2 * half + 1
     box = (maximum_filter1d(smooth, size, axis=0, mode='nearest')
            - minimum_filter1d(smooth, size, axis=0, mode='nearest'))
     still = np.linalg.norm(box, axis=1) <= radius
     still[:half] = still[count - half:] = False            # windows that leave the recording
     edges = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
     times = demo.times - demo.times[0]
-    rests = []
+    rests, moves = [], REST_GOES_ON * radius
     for first, stop in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
         begin, end = first - half, stop - 1 + half           # the samples the windows cover
-        moves = REST_GOES_ON * radius
         if (np.linalg.norm(smooth[:begin + 1] - smooth[begin], axis=1).max() > moves
                 and np.linalg.norm(smooth[end:] - smooth[end], axis=1).max() > moves):
             rests.append((float(times[begin]), float(times[end])))

@@ -389,17 +389,19 @@ class ContractingVectorField:
             data.copies = displaced_copies(data.positions, data.velocities, data.demo_slices,
                                            float(self.displaced_copies))
         if self.contraction == 'transverse':
-            data.ball_radius = goal_ball_radius([data.positions[s] for s in data.demo_slices])
+            data.ball_radius = goal_ball_radius(data.paths())
         data.away = self._away_pull(data, timed) if away else AwayPull.identity(n)
-        points = data.contraction_points(int(self.n_contraction_points),
-                                         np.random.default_rng(seed), float(self.tube_radius))
-        return data, profile, points, demo_starts
+        return data, profile, self._contraction_points(data, seed), demo_starts
+
+    def _contraction_points(self, data, seed: int) -> np.ndarray:
+        """Return the LMIs' points of ``data`` (``NormalisedData.contraction_points``)."""
+        return data.contraction_points(int(self.n_contraction_points),
+                                       np.random.default_rng(seed), float(self.tube_radius))
 
     def _away_pull(self, data, timed) -> AwayPull:
         """Return the pull away from the demonstrations, anchored on fitted and timed samples."""
         return AwayPull.from_paths(
-            [data.positions[s] for s in data.demo_slices]
-            + [timed.positions[s] for s in timed.demo_slices],
+            data.paths() + timed.paths(),
             tube_radius=float(self.tube_radius), goal_radius=data.ball_radius)
 
     def _cleared_variant(self, variant: tuple, timed, seed: int) -> tuple:
@@ -412,12 +414,10 @@ class ContractingVectorField:
         """
         data, profile, _, demo_starts = variant
         data = copy.copy(data)
-        data.ball_radius = goal_ball_radius([data.positions[s] for s in data.demo_slices])
+        data.ball_radius = goal_ball_radius(data.paths())
         if not data.away.is_identity:
             data.away = self._away_pull(data, timed)
-        points = data.contraction_points(int(self.n_contraction_points),
-                                         np.random.default_rng(seed), float(self.tube_radius))
-        return data, profile, points, demo_starts
+        return data, profile, self._contraction_points(data, seed), demo_starts
 
     def _choose_contraction(self, best: dict, eq, settings: dict, timed) -> tuple:
         """

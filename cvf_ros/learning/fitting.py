@@ -62,6 +62,10 @@ class NormalisedData:
     def n_samples(self) -> int:
         return int(self.positions.shape[0])
 
+    def paths(self) -> list:
+        """Return each demonstration's (T_i, n) normalised positions, in order."""
+        return [self.positions[piece] for piece in self.demo_slices]
+
     @property
     def n_demos(self) -> int:
         return len(self.demo_slices)

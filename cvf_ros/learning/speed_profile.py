@@ -133,7 +133,7 @@ def servable_timing(demo: Demonstration, decay_rate: float) -> Demonstration:
     new_stamps = np.concatenate([[stamps[0]], stamps[0] + np.cumsum(durations)])
     # The mean period: stamps that come in bursts have a median period near zero.
     period = demo.duration / (demo.n_samples - 1)
-    pieces = []                # (times, the sample each piece's rows copy or None, positions)
+    pieces = []                # (times, the raw sample each row stands for, positions, velocity)
     for k in range(len(arcs)):
         if slow[k]:            # straight across the segment (a chord of THINNING's length)
             t = np.arange(new_stamps[k], new_stamps[k + 1] - 0.5 * period, period)
@@ -146,7 +146,7 @@ def servable_timing(demo: Demonstration, decay_rate: float) -> Demonstration:
         else:
             raw = np.arange(index[k], index[k + 1])
             pieces.append((demo.times[raw] - stamps[k] + new_stamps[k], raw,
-                           demo.positions[raw], None))
+                           demo.positions[raw], None))           # None: the raw velocities
     last = np.array([demo.n_samples - 1])
     pieces.append((new_stamps[-1:], last, demo.positions[last], None))
     source = np.concatenate([p[1] for p in pieces])
