@@ -65,4 +65,4 @@ cvf_policy:
     model_key_file: ''
     # Model messages larger than this (bytes, serialized) are refused before they are
     # decoded; the default fits the largest model the trainer is sized for (n = 32, D = 300).
-    max_model_bytes: 6368948
+    max_model_bytes: 6368956

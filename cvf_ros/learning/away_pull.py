@@ -4,9 +4,11 @@ A pull towards the goal that only acts away from the demonstrations.
 Random Fourier features do not decay away from the data, and where no demonstration goes the
 fitted features and the goal pull can cancel: a spurious equilibrium that stops a start off the
 demonstrations short of the goal. The path field therefore has a second pull that is zero near
-the demonstrations and grows away from them (normalised units, goal at the origin)::
+the demonstrations and grows away from them, and the features fade out where it acts
+(normalised units, goal at the origin)::
 
-    g(x) = Phi(x)^T theta - (goal_pull + rate a(x)) x,    a(x) = h((d(x) - near) / (far - near))
+    g(x) = (1 - a(x)) Phi(x)^T theta - (goal_pull + rate a(x)) x,
+    a(x) = h((d(x) - near) / (far - near))
 
 with ``h(t) = 3 t^2 - 2 t^3`` on [0, 1] (0 below, 1 above: a C^1 step) and ``d(x)`` (Lipschitz,
 with kinks where two anchors are equally near) the distance to
@@ -17,7 +19,9 @@ contraction points plus the anchors' spacing, so a = 0 (and its gradient too) at
 and at every point where the LMIs are imposed: the fit, its LMIs and the region's certificate
 (which only certifies balls where a = 0, ``room``) are those of the field without it.
 The term is fixed, not fitted, and ``-a x`` points to the goal, so far away the field heads
-home at least at ``goal_pull + rate``.
+home at least at ``goal_pull + rate``. Where a = 1 the features are faded out altogether, so the
+field there is the two pulls alone and has no equilibrium but the goal; a pull without the fade
+(``fade=False``, model files written before it) adds the term to the features as they are.
 
 The rate is the first of ``RATES`` at which the path field takes every start of a check (quasi-
 random starts over the anchors' box, ``check_starts`` and ``unreached``) to the goal, else the
@@ -27,7 +31,6 @@ demonstrations towards the goal more than they help (docs/learning.md).
 """
 
 import math
-from typing import Optional
 
 from cvf_ros.learning.fixed_step import rk4_step
 from cvf_ros.learning.speed_profile import thin
@@ -63,15 +66,17 @@ class AwayPull:
     ----------
         anchors: (A, n) samples that ``a`` is zero near; rate: in 1 / time_scale; near, far:
         the distances (normalised) where ``a`` leaves 0 and reaches 1; goal_radius: the ball
-        around the goal that counts as near too.
+        around the goal that counts as near too; fade: whether the features are multiplied by
+        ``1 - a`` (``modulate``).
 
     """
 
     def __init__(self, anchors: np.ndarray, rate: float, near: float = NEAR, far: float = FAR,
-                 goal_radius: float = 0.0):
+                 goal_radius: float = 0.0, fade: bool = False):
         self.anchors = np.ascontiguousarray(anchors, dtype=float)
         self.rate, self.near, self.far = float(rate), float(near), float(far)
         self.goal_radius = float(goal_radius)
+        self.fade = bool(fade)
         if self.anchors.ndim != 2:
             raise ValueError(f'anchors must be (A, n), got shape {self.anchors.shape}')
         if not (np.all(np.isfinite(self.anchors)) and np.isfinite(self.rate)
@@ -97,7 +102,7 @@ class AwayPull:
 
     @classmethod
     def from_paths(cls, paths, rate: float = RATE, tube_radius: float = 0.0,
-                   goal_radius: float = 0.0) -> 'AwayPull':
+                   goal_radius: float = 0.0, fade: bool = True) -> 'AwayPull':
         """
         Anchor the pull on ``paths`` (each (K, n), normalised): zero near all of them.
 
@@ -112,11 +117,11 @@ class AwayPull:
                 break
             spacing *= 1.5
         near = max(NEAR, float(tube_radius) + 2.0 * spacing)
-        return cls(anchors, rate, near, max(FAR, 2.0 * near), goal_radius)
+        return cls(anchors, rate, near, max(FAR, 2.0 * near), goal_radius, fade)
 
     def with_rate(self, rate: float) -> 'AwayPull':
-        """Return the same pull (anchors, distances) at another rate."""
-        return AwayPull(self.anchors, rate, self.near, self.far, self.goal_radius)
+        """Return the same pull (anchors, distances, fade) at another rate."""
+        return AwayPull(self.anchors, rate, self.near, self.far, self.goal_radius, self.fade)
 
     @property
     def is_identity(self) -> bool:
@@ -194,9 +199,10 @@ class AwayPull:
         if float(step @ step) <= self.near * self.near:
             return 0.0
         squared = self._norms - 2.0 * (self.anchors @ x)
-        self._last = int(np.argmin(squared))
+        nearest = int(np.argmin(squared))      # read once: another thread may replace _last
+        self._last = nearest
         xx = float(x @ x)
-        d = math.sqrt(max(float(squared[self._last]) + xx, 0.0))
+        d = math.sqrt(max(float(squared[nearest]) + xx, 0.0))
         if self.goal_radius > 0.0:
             d = min(d, self.near + max(math.sqrt(xx) - self.goal_radius, 0.0))
         t = (d - self.near) / (self.far - self.near)
@@ -226,14 +232,49 @@ class AwayPull:
             return (-self.rate * self._one(x[0])) * x
         return (-self.rate * self._step(x)[0])[:, None] * x
 
+    def modulate(self, x: np.ndarray, features: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """
+        Return ``(1 - a(x)) features + scale * term(x)`` at states (N, n): (N, n).
+
+        ``features`` (N, n) are the features' velocities at ``x`` in any unit, ``scale`` takes
+        the term (normalised) to that unit. Without the fade the features are kept as they are.
+        """
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        features = np.asarray(features, dtype=float)
+        if self.is_identity:
+            return features.copy()
+        a = self._step(x)[0]
+        out = features * (1.0 - a)[:, None] if self.fade else features.copy()
+        return out - (scale * self.rate * a)[:, None] * x
+
+    def modulated_jacobian(self, x: np.ndarray, features: np.ndarray,
+                           feature_jacobians: np.ndarray) -> np.ndarray:
+        """
+        Return the Jacobian of ``modulate`` at (N, n) states, scale 1: (N, n, n).
+
+        ``(1 - a) J_F - F (grad a)^T + jacobian(x)`` (without the fade ``J_F + jacobian(x)``),
+        from the features' velocities F (N, n) and Jacobians J_F (N, n, n) there.
+        """
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        J = np.array(feature_jacobians, dtype=float)
+        if self.is_identity:
+            return J
+        a, grad = self._step(x, gradient=True)          # one search for both terms
+        if self.fade:
+            J = (1.0 - a)[:, None, None] * J - features[:, :, None] * grad[:, None, :]
+        return J + self._term_jacobian(x, a, grad)
+
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """Return ``d(-rate a x)/dx = -rate (a I + x (grad a)^T)`` at (N, n): (N, n, n)."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
-        n = x.shape[1]
         if self.is_identity:
-            return np.zeros((len(x), n, n))
-        a, grad = self._step(x, gradient=True)
-        return -self.rate * (a[:, None, None] * np.eye(n) + x[:, :, None] * grad[:, None, :])
+            return np.zeros((len(x), x.shape[1], x.shape[1]))
+        return self._term_jacobian(x, *self._step(x, gradient=True))
+
+    def _term_jacobian(self, x: np.ndarray, a: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """``jacobian`` from ``a`` (N,) and its gradient (N, n) at the states (N, n)."""
+        return -self.rate * (a[:, None, None] * np.eye(x.shape[1])
+                             + x[:, :, None] * grad[:, None, :])
 
     def room(self, x: np.ndarray) -> np.ndarray:
         """Return (N,) how far a ball around x may reach keeping a = 0 (<= 0: a may not be)."""
@@ -248,26 +289,27 @@ class AwayPull:
         if self.is_identity:
             return {}
         return {'away_anchors': self.anchors,
-                'away_scalars': np.array([self.rate, self.near, self.far, self.goal_radius])}
+                'away_scalars': np.array([self.rate, self.near, self.far, self.goal_radius,
+                                          float(self.fade)])}
 
     @classmethod
     def from_arrays(cls, arrays: dict, n: int) -> 'AwayPull':
-        """Rebuild from ``to_arrays``; a file without them (older) has none. ValueError if bad."""
+        """
+        Rebuild from ``to_arrays``. ValueError if bad.
+
+        A file without the arrays (older) has no pull; one whose scalars lack the fade flag
+        (four of them, older) has the pull without the fade.
+        """
         if 'away_anchors' not in arrays:
             return cls.identity(n)
         anchors = np.asarray(arrays['away_anchors'], dtype=float)
         scalars = np.asarray(arrays.get('away_scalars', []), dtype=float).reshape(-1)
-        if anchors.ndim != 2 or anchors.shape[1] != n or scalars.shape != (4,):
+        if anchors.ndim != 2 or anchors.shape[1] != n or scalars.shape not in ((4,), (5,)):
             raise ValueError(f'away pull arrays of shapes {anchors.shape}, {scalars.shape} '
                              f'for n = {n}')
-        return cls(anchors, *scalars)
-
-
-def away_term(away: Optional[AwayPull], x: np.ndarray) -> np.ndarray:
-    """Return ``away.term(x)``, or zeros without one (None or the identity)."""
-    if away is None or away.is_identity:
-        return np.zeros_like(np.asarray(x, dtype=float))
-    return away.term(x)
+        if len(scalars) == 5 and scalars[4] not in (0.0, 1.0):
+            raise ValueError(f'away pull fade flag {scalars[4]!r}: must be 0 or 1')
+        return cls(anchors, *scalars[:4], fade=len(scalars) == 5 and bool(scalars[4]))
 
 
 def check_starts(anchors: np.ndarray, rng: np.random.Generator,

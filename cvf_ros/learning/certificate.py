@@ -76,8 +76,10 @@ class FieldDerivatives:
         """(N, n) normalised velocities at (N, n) normalised states."""
         sine, cosine = sin_and_cos(x @ self.omega.T + self.phase, sin=self.curl_free,
                                    cos=not self.curl_free)
-        v = (sine if self.curl_free else cosine) @ self.weights - self.pull * x
-        return v if self.away is None else v + self.away.term(x)
+        v = (sine if self.curl_free else cosine) @ self.weights
+        if self.away is not None:
+            v = self.away.modulate(x, v)
+        return v - self.pull * x
 
     def _feature_symmetric(self, a1: np.ndarray, n: int) -> np.ndarray:
         """(N, n, n) Sym J of the features alone, from a'(z) (N, D)."""
@@ -86,12 +88,15 @@ class FieldDerivatives:
     def field_max_eigenvalue(self, x: np.ndarray) -> np.ndarray:
         """(N,) lambda_max of the path field's own Sym J at (N, n) states, away pull included."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
-        a1, _ = self._derivative_weights(x @ self.omega.T + self.phase)
-        S = self._feature_symmetric(a1, x.shape[1]) - self.pull * np.eye(x.shape[1])
-        if self.away is not None:
-            J = self.away.jacobian(x)
-            S = S + 0.5 * (J + J.transpose(0, 2, 1))
-        return np.linalg.eigvalsh(S)[:, -1]
+        a1, a2 = self._derivative_weights(x @ self.omega.T + self.phase)
+        if self.away is None:
+            S = self._feature_symmetric(a1, x.shape[1])
+        else:       # the features faded and the pull's term added: the whole Jacobian
+            J = self.away.modulated_jacobian(x, -a2 @ self.weights,       # act = -act''
+                                             np.einsum('nd,da,db->nab', a1, self.weights,
+                                                       self.omega))
+            S = 0.5 * (J + J.transpose(0, 2, 1))
+        return np.linalg.eigvalsh(S - self.pull * np.eye(x.shape[1]))[:, -1]
 
     def room(self, x: np.ndarray) -> np.ndarray:
         """(N,) how far a ball around each state may reach where the bounds hold (inf: all)."""

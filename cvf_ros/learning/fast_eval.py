@@ -103,7 +103,8 @@ class FieldEvaluator:
         # The goal pull -k (x - goal), k in 1/s (0 for fields without one).
         self._pull = getattr(field, 'goal_pull_', 0.0) / field.time_scale_
         self._goal = np.ascontiguousarray(field.goal_, dtype=float)
-        # The pull away from the demonstrations, -(rate / T) a(x~) (x - goal) in user units.
+        # The pull away from the demonstrations, -(rate / T) a(x~) (x - goal) in user units,
+        # the features faded by 1 - a where it acts (``AwayPull.fade``).
         away = getattr(field, 'away_pull_', None)
         self._away = None if away is None or away.is_identity else away
         if self._away is not None:
@@ -174,13 +175,15 @@ class FieldEvaluator:
             out = z @ self._out
         else:
             np.dot(z, self._out, out=out)
-        if self._pull:
-            out -= self._pull * (x - self._goal)
         if self._away is not None:
             offset = x - self._goal
             a = float(self._away.coefficient(offset * self._inverse_length))
             if a > 0.0:
+                if self._away.fade:         # the features fade out where the pull acts
+                    out *= 1.0 - a
                 out -= (self._away_rate * a) * offset
+        if self._pull:
+            out -= self._pull * (x - self._goal)
         if self._speed is not None:
             out *= self._speed_ratio_one(x)
         return out
@@ -232,12 +235,14 @@ class FieldEvaluator:
         return out
 
     def _modulate(self, x, out, start, stop) -> None:
-        if self._pull:
-            out[start:stop] -= self._pull * (x[start:stop] - self._goal)
         if self._away is not None:
             offset = x[start:stop] - self._goal
             a = self._away.coefficient(offset * self._inverse_length)
+            if self._away.fade:
+                out[start:stop] *= (1.0 - a)[:, None]
             out[start:stop] -= (self._away_rate * a)[:, None] * offset
+        if self._pull:
+            out[start:stop] -= self._pull * (x[start:stop] - self._goal)
         if self._speed is not None:
             out[start:stop] *= self._speed_ratio(x[start:stop])[:, None]
 

@@ -122,8 +122,9 @@ class ContractingVectorField:
         fades to noise) the field still heads home and never escapes to infinity. The LMIs
         keep ``Sym J_g <= -tau I``. Fits with further ``equilibria`` have none (a linear pull
         cannot vanish at two points). With it, g also has a pull that is zero near the
-        demonstrations and grows away from them (``away_pull.py``; attribute ``away_pull_``),
-        so that no spurious equilibrium stops a start far from them.
+        demonstrations and grows away from them, where the features fade out with it
+        (``away_pull.py``; attribute ``away_pull_``), so that no spurious equilibrium stops a
+        start far from them.
     displaced_copies
         total least-squares weight (a fraction of the fitted samples') of copies of the
         fitted demonstrations displaced at their start, the displacement fading along the
@@ -486,8 +487,10 @@ class ContractingVectorField:
         """How many of the demonstrated and displaced starts the path field leaves unreached."""
         starts = np.vstack([[scored.positions[piece.start] for piece in scored.demo_slices],
                             perturbed_starts(scored)[0]])
-        g = normalised_field(fit, kernel)
-        return int(np.sum(unreached(lambda z: g(z) + away.term(z), starts)))
+        g, pull = normalised_field(fit, kernel), fit.get('pull', 0.0)
+        # The features are g + pull z; the away pull fades them and adds its term.
+        return int(np.sum(unreached(lambda z: away.modulate(z, g(z) + pull * z) - pull * z,
+                                    starts)))
 
     def _choose_away_rate(self, rng: np.random.Generator) -> Optional[dict]:
         """
@@ -643,11 +646,11 @@ class ContractingVectorField:
     def _path_velocity(self, x2: np.ndarray) -> np.ndarray:
         z = x2 @ self._in.T + self._bias
         v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        if self._away is not None:      # the features faded where the away pull acts, plus it
+            v = self._away.modulate((x2 - self.goal_) / self.length_scale_, v,
+                                    self.length_scale_ / self.time_scale_)
         if self._pull:
             v -= self._pull * (x2 - self.goal_)
-        if self._away is not None:
-            v += (self.length_scale_ / self.time_scale_) * self._away.term(
-                (x2 - self.goal_) / self.length_scale_)
         return v
 
     def path_field(self, x) -> np.ndarray:
@@ -693,10 +696,13 @@ class ContractingVectorField:
         z = x2 @ self._in.T + self._bias
         d = np.cos(z) if self._curl_free else -np.sin(z)                   # act'(z), (N, D)
         J = np.einsum('nd,da,db->nab', d, self._out, self._in)
+        if self._away is not None:      # in normalised units: velocities x T / L, J x T
+            features = ((np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+                        * (self.time_scale_ / self.length_scale_))
+            J = self._away.modulated_jacobian((x2 - self.goal_) / self.length_scale_, features,
+                                              J * self.time_scale_) / self.time_scale_
         if self._pull:
             J -= self._pull * np.eye(self.n_dims_)
-        if self._away is not None:
-            J += self._away.jacobian((x2 - self.goal_) / self.length_scale_) / self.time_scale_
         return J
 
     def potential(self, x) -> np.ndarray:
@@ -705,7 +711,8 @@ class ContractingVectorField:
 
         With a speed profile ``f = -s grad V``: V still decreases along the flow. Where the
         pull away from the demonstrations acts (``away_pull``: beyond its ``near`` distance of
-        them) g is ``-grad V`` plus that pull's ``-a(x) x``, which V does not include.
+        them) g is not ``-grad V``: the features' part is faded by ``1 - a(x)`` and the pull's
+        ``-a(x) x`` added, which V does not include.
 
         Shape () or (N,), units^2 per second.
         """

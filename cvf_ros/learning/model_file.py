@@ -55,7 +55,7 @@ OPTIONAL_ARRAYS = {
     'speed_tangents': 2,       # (M, n) unit path tangents at the centres (without: isotropic)
     'speed_across': 1,         # (1,) the kernel's width across the path, normalised
     'away_anchors': 2,         # (A, n) samples the away pull is zero near, normalised
-    'away_scalars': 1,         # (4,) its rate, near and far distances, goal ball radius
+    'away_scalars': 1,         # (5,) rate, near, far, goal ball radius, fade (older: (4,))
 }
 
 
@@ -156,7 +156,7 @@ def largest_model_bytes(n_dims: int, n_features: int, region_balls: int = 20000,
     floats = (D * n + D + D * n + n + equilibria * n              # omega, phase, theta, goal, eq.
               + region_balls * (n + 2) + 2                        # region
               + speed_centres * (2 * n + 1) + 3                   # speed profile
-              + away_anchors * n + 4)                             # away pull
+              + away_anchors * n + 5)                             # away pull
     members = len(ARRAYS) + len(OPTIONAL_ARRAYS) + 4
     per_member = 128 + 2 * (46 + 32)     # .npy header, zip local and central entries
     signature = 1024

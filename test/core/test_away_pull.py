@@ -129,6 +129,44 @@ def test_far_from_the_demonstrations_the_field_heads_home(fitted):
     assert np.abs(fitted.path_jacobian(x) - numeric).max() < 1e-5 * np.abs(numeric).max()
 
 
+def test_where_the_pull_is_full_the_features_are_faded_out(fitted):
+    # a = 1: the path field is the two pulls alone, so it has no equilibrium there.
+    away = fitted.away_pull_
+    assert away.fade
+    rng = np.random.default_rng(6)
+    z = rng.uniform(-4.0, 4.0, (400, 2))
+    z = z[away.coefficient(z) == 1.0]
+    assert len(z) > 100
+    x = fitted.goal_ + z * fitted.length_scale_
+    pulls = -(fitted.goal_pull_ + away.rate) * (x - fitted.goal_) / fitted.time_scale_
+    assert np.allclose(fitted.path_field(x), pulls, rtol=1e-12, atol=0.0)
+
+
+def test_the_fade_and_its_jacobian_match_finite_differences():
+    pull, plain = line_pull(goal_radius=0.1), line_pull(goal_radius=0.1, fade=False)
+    rng = np.random.default_rng(7)
+    x = rng.uniform(-1.5, 1.0, (300, 2))
+    x = x[(pull.coefficient(x) > 0.0) & (pull.coefficient(x) < 1.0)]
+    W = rng.standard_normal((2, 2))
+
+    def features(y):                        # any smooth field stands for the features
+        return np.sin(y @ W) + y ** 2
+
+    def jac(y):
+        c = np.cos(y @ W)
+        return np.einsum('nb,ab->nba', c, W) + 2.0 * y[:, :, None] * np.eye(2)[None]
+
+    a = pull.coefficient(x)[:, None]
+    assert np.allclose(pull.modulate(x, features(x)), (1 - a) * features(x) + pull.term(x))
+    assert np.allclose(plain.modulate(x, features(x)), features(x) + plain.term(x))
+    h = 1e-6
+    for p in (pull, plain):
+        numeric = np.stack([(p.modulate(x + h * e, features(x + h * e))
+                             - p.modulate(x - h * e, features(x - h * e))) / (2 * h)
+                            for e in np.eye(2)], axis=-1)
+        assert np.abs(p.modulated_jacobian(x, features(x), jac(x)) - numeric).max() < 1e-5
+
+
 def test_model_file_keeps_it_and_older_files_have_none(fitted):
     again = ContractingVectorField.from_bytes(fitted.to_bytes())
     x = fitted.goal_ + np.random.default_rng(5).uniform(-3, 3, (300, 2)) * fitted.length_scale_
@@ -138,9 +176,19 @@ def test_model_file_keeps_it_and_older_files_have_none(fitted):
     old = ContractingVectorField.from_bytes(model_file.encode(older, meta))
     assert old.away_pull_.is_identity
     assert np.array_equal(old(fitted.goal_ + 0.01), fitted(fitted.goal_ + 0.01))   # near: same
-    broken = dict(arrays, away_scalars=np.array([4.0, 0.6, 0.1, 0.0]))              # near > far
+    broken = dict(arrays, away_scalars=np.array([4.0, 0.6, 0.1, 0.0, 1.0]))         # near > far
     with pytest.raises(model_file.ModelFileError, match='away pull'):
         ContractingVectorField.from_bytes(model_file.encode(broken, meta))
+    with pytest.raises(model_file.ModelFileError, match='away pull'):
+        ContractingVectorField.from_bytes(model_file.encode(
+            dict(arrays, away_scalars=np.append(arrays['away_scalars'][:4], 0.5)), meta))
+    # Files written before the fade have four scalars: the pull is kept, without the fade.
+    unfaded = ContractingVectorField.from_bytes(model_file.encode(
+        dict(arrays, away_scalars=arrays['away_scalars'][:4]), meta))
+    assert again.away_pull_.fade and not unfaded.away_pull_.fade
+    z = x[fitted.away_pull_.coefficient((x - fitted.goal_) / fitted.length_scale_) > 0]
+    difference = fitted.path_field(z) - unfaded.path_field(z)
+    assert len(z) and np.abs(difference).max() > 0        # the fade changes the field there
 
 
 def test_no_goal_pull_no_away_pull():
@@ -205,11 +253,11 @@ def test_fitted_rate_is_the_one_the_check_picks(fitted):
 
 
 @pytest.mark.slow
-def test_gshape_gets_a_stronger_pull_and_every_grid_start_reaches_the_goal():
-    # GShape's fit cancels the weakest pull near one corner of the paper's 4x4 grid (a spurious
-    # equilibrium off the samples, where the pull is partial); the check finds it and the next
-    # rate removes it.
-    demos = load_lasa('GShape')
+def test_snake_gets_a_stronger_pull_and_every_grid_start_reaches_the_goal():
+    # Snake's fit cancels the weakest pull somewhere in the check's box (a spurious equilibrium
+    # off the samples, where the pull is partial); the check finds it and the next rate removes
+    # it.
+    demos = load_lasa('Snake')
     field = ContractingVectorField().fit(demos[:4])
     report = field.fit_report_['away_pull']
     assert report['stalled_by_rate'][f'{RATES[0]:g}'] > 0 and report['stalled'] == 0
@@ -219,3 +267,17 @@ def test_gshape_gets_a_stronger_pull_and_every_grid_start_reaches_the_goal():
     reached = [system.simulate(s, horizon, goal=field.goal_, goal_radius=1.0).reached
                for s in grid_starts(demos, 4)]
     assert reached == [True] * 16
+
+
+@pytest.mark.slow
+def test_no_spurious_equilibrium_where_the_pull_is_full_stops_an_unseen_start():
+    # Multi_Models_3's test demonstrations start where no training demonstration goes. At this
+    # seed the unfaded features balanced both pulls where the pull is nearly full, outside the
+    # box the rate check covers, and stopped the test starts there (docs/learning.md).
+    demos = load_lasa('Multi_Models_3')
+    field = ContractingVectorField(seed=2).fit(demos[:4])
+    horizon = HORIZON_FACTOR * float(np.mean([d.duration for d in demos[:4]]))
+    system = FieldSystem(field)
+    reached = [system.simulate(d.positions[0], horizon, goal=field.goal_,
+                               goal_radius=1.0).reached for d in demos]
+    assert reached == [True] * 7

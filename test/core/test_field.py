@@ -74,12 +74,15 @@ def test_curl_free_field_is_minus_gradient_of_its_potential():
     eps = 1e-6
     grad = np.stack([(field.potential(X + eps * e) - field.potential(X - eps * e)) / (2 * eps)
                      for e in np.eye(3)], axis=1)
-    # The path field is the gradient flow, plus the away pull where it acts; the served field
-    # f = s g moves along it.
-    away = field.away_pull_.term((X - field.goal_) / field.length_scale_) * (
-        field.length_scale_ / field.time_scale_)
-    assert np.any(away != 0) and np.all(away[10:] == 0)
-    np.testing.assert_allclose(field.path_field(X), -grad + away, atol=1e-6)
+    # The path field is the gradient flow where the away pull does not act; where it does, the
+    # features' part of the flow (-grad V less the goal pull's) is faded by 1 - a and the pull
+    # added. The served field f = s g moves along it.
+    z = (X - field.goal_) / field.length_scale_
+    a = field.away_pull_.coefficient(z)[:, None]
+    away = field.away_pull_.term(z) * (field.length_scale_ / field.time_scale_)
+    assert np.any(away != 0) and np.all(away[10:] == 0) and np.all(a[10:] == 0)
+    features = -grad + (field.goal_pull_ / field.time_scale_) * (X - field.goal_)
+    np.testing.assert_allclose(field.path_field(X), -grad - a * features + away, atol=1e-6)
     np.testing.assert_allclose(field(X), field.speed_ratio(X)[:, None] * field.path_field(X),
                                atol=1e-12)
     assert abs(field.potential(field.goal_)) < 1e-12
