@@ -25,8 +25,8 @@ grids are the same for every shape and unit:
    decides (each kernel's best, whichever bandwidth). Taking the lower rollout error regardless
    chose curl-free on LASA CShape at every seed on a difference within the demonstrations'
    scatter (seed 0: 8.4 vs 8.8 mm, test error 10.5 vs 7.9). On the 26 LASA shapes outside the
-   benchmark (seeds 0-7), choosing by the rollout error alone gives a 3.0% higher test error in
-   geometric mean (95% interval over resampled shapes 0.5-5.7%; README, docs/protocols.md).
+   benchmark (seeds 0-7), choosing by the rollout error alone gives a higher test error in
+   geometric mean, the interval over resampled shapes above 1 (docs/protocols.md).
 
 Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
 will see, constrained rollouts. Stage 2 scores rollouts from each demonstration's start against
