@@ -330,16 +330,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from cvf_ros.blas_threads import limit_blas_threads
 
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # Before numpy is imported: then the variables alone limit it, and the workers inherit them.
     limit_blas_threads()
     starting = None
-    if args.func is cmd_train:
-        # The selection's candidates are fitted on worker processes: they start while this
-        # one imports and reads the demonstrations.
+    if argv[:1] == ['train']:
+        # The selection's candidates are fitted on worker processes: their fork server imports
+        # the fitting modules while this process builds its parser (which imports them too)
+        # and reads the demonstrations.
         from cvf_ros.learning.workers import start_workers
         starting = start_workers()
     try:
-        return _run(args)
+        return _run(build_parser().parse_args(argv))
     finally:
         if starting is not None:
             starting.join(timeout=30.0)
