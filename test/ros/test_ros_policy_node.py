@@ -174,13 +174,20 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
 
     # The publisher can see the node's subscription before the node has matched this new
     # writer, so a first sample may not arrive: resend until the (throttled) warning shows.
-    def nan_pose_reported():
-        for msg in (nan_pose, no_orientation, pose_msg([0.3, 0.3], frame='map')):
+    # One bad pose at a time: the node keeps only the newest pose (depth 1), so of a burst a
+    # busy node may only ever see the last.
+    def reported(msg, warning):
+        def check():
             bad_pub.publish(msg)
-        time.sleep(0.05)
-        return 'ignoring pose: pose has a non-finite position' in bed.processes[0].output()
+            time.sleep(0.05)
+            return warning in bed.processes[0].output()
+        return check
 
-    bed.wait_for(nan_pose_reported, 10.0, 'the warning about the NaN pose')
+    in_map = pose_msg([0.3, 0.3], frame='map')
+    for msg, warning in ((nan_pose, 'ignoring pose: pose has a non-finite position'),
+                         (no_orientation, 'ignoring pose: pose has a zero-norm orientation'),
+                         (in_map, "ignoring every pose in frame 'map'")):
+        bed.wait_for(reported(msg, warning), 10.0, f'the warning {warning!r}')
     assert bed.processes[0].alive()
     np.testing.assert_allclose(linear(commands[-1][1])[:2], field(START), rtol=1e-6, atol=1e-9)
 
