@@ -643,9 +643,13 @@ class ContractingVectorField:
             v *= self.speed_profile_((x2 - self.goal_) / self.length_scale_)[:, None]
         return v[0] if single else v
 
+    def _feature_velocity(self, z: np.ndarray) -> np.ndarray:
+        """Return the features' part of g (N, n), units per second, from their angles z (N, D)."""
+        return (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+
     def _path_velocity(self, x2: np.ndarray) -> np.ndarray:
         z = x2 @ self._in.T + self._bias
-        v = (np.sin(z) if self._curl_free else np.cos(z)) @ self._out
+        v = self._feature_velocity(z)
         if self._away is not None:      # the features faded where the away pull acts, plus it
             v = self._away.modulate((x2 - self.goal_) / self.length_scale_, v,
                                     self.length_scale_ / self.time_scale_)
@@ -697,8 +701,7 @@ class ContractingVectorField:
         d = np.cos(z) if self._curl_free else -np.sin(z)                   # act'(z), (N, D)
         J = np.einsum('nd,da,db->nab', d, self._out, self._in)
         if self._away is not None:      # in normalised units: velocities x T / L, J x T
-            features = ((np.sin(z) if self._curl_free else np.cos(z)) @ self._out
-                        * (self.time_scale_ / self.length_scale_))
+            features = self._feature_velocity(z) * (self.time_scale_ / self.length_scale_)
             J = self._away.modulated_jacobian((x2 - self.goal_) / self.length_scale_, features,
                                               J * self.time_scale_) / self.time_scale_
         if self._pull:
