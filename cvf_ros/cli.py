@@ -9,6 +9,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf benchmark --convergence [--shapes all] [--json OUT]
     cvf benchmark --pick-place [--orientation [--seeds 0,1,2]] [--shapes lift,swerve,pause,stop]
         [--json OUT]
+    cvf benchmark --motions [--shapes NAME1,NAME2] [--json OUT]
     cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
@@ -184,10 +185,11 @@ def _seeds(text: str) -> list:
 def cmd_benchmark(args) -> int:
     modes = [flag for flag, on in (('--speed', args.speed), ('--pick-place', args.pick_place),
                                    ('--convergence', args.convergence),
-                                   ('--protocols', args.protocols)) if on]
+                                   ('--protocols', args.protocols),
+                                   ('--motions', args.motions)) if on]
     if len(modes) > 1:
-        raise ValueError(f'choose one of --speed, --pick-place, --convergence and --protocols, '
-                         f'got {" ".join(modes)}')
+        raise ValueError(f'choose one of --speed, --pick-place, --motions, --convergence and '
+                         f'--protocols, got {" ".join(modes)}')
     if not args.protocols and (args.set != 'defaults' or args.jobs != 1):
         raise ValueError('--set and --jobs apply to --protocols only')
     if args.orientation and not args.pick_place:
@@ -218,6 +220,11 @@ def cmd_benchmark(args) -> int:
             return _print_and_save(table, results, args.json)
         results = pick_place.run_benchmark(variants, progress=lambda m: _say('[cvf] ' + m))
         return _print_and_save(pick_place.format_table(results), results, args.json)
+    if args.motions:
+        from cvf_ros.evaluation.motion_families import format_results, run_motions
+        results = run_motions(_csv(args.shapes) if args.shapes else None,
+                              progress=lambda m: _say('[cvf] ' + m))
+        return _print_and_save(format_results(results), results, args.json)
     if args.convergence:
         from cvf_ros.evaluation.convergence_survey import format_survey, run_survey
         rows = run_survey(surveyed, progress=lambda m: _say('[cvf] ' + m))
@@ -289,6 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
     bench.add_argument('--pick-place', action='store_true',
                        help='the generated 3-D pick-to-place benchmark (--shapes: its variants)')
+    bench.add_argument('--motions', action='store_true',
+                       help='generated 3-D motions of other curves and recording conditions '
+                            'than the pick-to-place, each from a held-out start (--shapes: '
+                            'their names)')
     bench.add_argument('--orientation', action='store_true',
                        help='with --pick-place: the 6-D pick-to-place (position and the '
                             "wrist's orientation) and the orientation weight ablation")

@@ -1,0 +1,119 @@
+"""Generated 3-D motions besides the pick-to-place: the generator, and the default field on two."""
+
+import functools
+import subprocess
+import sys
+
+from cvf_ros import ContractingVectorField
+from cvf_ros.evaluation import motion_families as mf
+from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
+from cvf_ros.evaluation.pick_place import passes, RATE_HZ, score
+import numpy as np
+import pytest
+
+
+@pytest.mark.parametrize('family', mf.FAMILIES)
+@pytest.mark.parametrize('size', [0.06, 0.6])
+def test_motions_go_from_rest_to_rest_and_the_held_out_start_is_further_out(family, size):
+    train, held_out = mf.make_motion(family, seed=1, size=size)
+    goal = mf.START + size * mf.DIRECTION
+    noise = mf.NOISE * size
+    for demo in train + [held_out]:
+        assert np.linalg.norm(demo.positions[-1] - goal) < 6 * noise
+        assert np.all(np.diff(demo.times) > 0)
+        # At rest at both ends: the first and last 5 samples within the noise of each other.
+        for end in (demo.positions[:5], demo.positions[-5:]):
+            assert np.ptp(end, axis=0).max() < 8 * noise
+        path = np.sum(np.linalg.norm(np.diff(demo.positions, axis=0), axis=1))
+        assert path > 0.9 * size
+    starts = np.array([d.positions[0] for d in train])
+    assert np.abs(starts - mf.START).max() <= mf.START_SPREAD * size + 6 * noise
+    offset = np.linalg.norm(held_out.positions[0] - mf.START)
+    assert abs(offset - mf.HELD_OUT_OFFSET * size) < 6 * noise
+    again, _ = mf.make_motion(family, seed=1, size=size)
+    assert np.array_equal(again[0].positions, train[0].positions)
+
+
+def test_recording_conditions_and_bad_requests():
+    train, held_out = mf.make_motion('arc', seed=0, n_train=2, rest=1.0, durations=(8.0, 10.0))
+    assert len(train) == 2
+    for demo in train + [held_out]:
+        resting = demo.times < 0.99
+        assert np.ptp(demo.positions[resting], axis=0).max() < 8 * mf.NOISE * mf.SIZE
+        assert 9.0 <= demo.duration <= 11.0
+    with pytest.raises(ValueError, match='family must be one of'):
+        mf.make_motion('circle')
+    with pytest.raises(ValueError, match='n_train must be'):
+        mf.make_motion('arc', n_train=0)
+    with pytest.raises(ValueError, match='unknown motions'):
+        mf.run_motions(['arc[9]'], progress=lambda m: None)
+
+
+def test_summary_counts_the_motions_that_meet_every_target():
+    good = {'mean_deviation': 0.004, 'reached': True,
+            'passes': {'deviation': True, 'table': True, 'reached': True, 'duration': True}}
+    bad = {'mean_deviation': 0.020, 'reached': True,
+           'passes': {'deviation': False, 'table': True, 'reached': True, 'duration': True}}
+    rows = mf.summary({'a': {'CVF': good, 'DMP': bad}, 'b': {'CVF': bad, 'DMP': bad}})
+    assert rows == [
+        {'method': 'CVF', 'motions': 2, 'all_targets': 1, 'reached': 2,
+         'median_deviation': pytest.approx(0.012), 'max_deviation': 0.020},
+        {'method': 'DMP', 'motions': 2, 'all_targets': 0, 'reached': 2,
+         'median_deviation': pytest.approx(0.020), 'max_deviation': 0.020}]
+
+
+@functools.lru_cache(maxsize=None)
+def _held_out_results(name: str) -> tuple:
+    """Return the pick-to-place scores of the default field and its closed loop on ``name``."""
+    family, seed, settings = mf.CASES[name]
+    train, held_out = mf.make_motion(family, seed, **settings)
+    goal = np.mean([d.positions[-1] for d in train], axis=0)
+    field = ContractingVectorField(seed=0).fit(train, goal=goal)
+    t_eval = np.arange(0.0, 30.0, 1.0 / RATE_HZ)
+    results = []
+    for system in (FieldSystem(field), GlobalFieldSystem(field.global_field())):
+        rollout = system.simulate(held_out.positions[0], 30.0, t_eval=t_eval)
+        result = score(rollout.positions, rollout.times, train, held_out, goal)
+        print(name, type(system).__name__, {k: round(v, 4) if isinstance(v, float) else v
+                                            for k, v in result.items()})
+        results.append(passes(result))
+    return tuple(results)
+
+
+# Two motions the default was not developed on, chosen before their figures were known.
+UNSEEN = ['approach[0]', 'arc rest']
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('name', UNSEEN)
+def test_default_field_reaches_an_unseen_motions_goal_in_its_time_above_the_table(name):
+    # No more than 2 mm below the lowest demonstrated height near the goal (the approach
+    # comes straight down onto it), at the goal, in 0.8-1.2x the demonstrated durations.
+    for met in _held_out_results(name):
+        assert (met['table'], met['reached'], met['duration']) == (True, True, True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('name', [
+    pytest.param('approach[0]', marks=pytest.mark.xfail(
+        strict=True, reason='a known miss (docs/motions.md): the held-out approach, which starts '
+        'above the training ones, stays 12 mm from them on average; the field joins them '
+        'sooner and runs 16 mm from it')),
+    'arc rest'])
+def test_default_field_follows_an_unseen_motion_within_10_mm_on_average(name):
+    for met in _held_out_results(name):
+        assert met['deviation']
+
+
+def test_cli_runs_one_motion_and_refuses_a_second_mode(tmp_path):
+    out = tmp_path / 'motions.json'
+    run = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--motions',
+                          '--shapes', 'arc 6 cm', '--json', str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert '| arc 6 cm | CVF |' in run.stdout and '| DMP |' in run.stdout
+    assert out.exists()
+    refused = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--motions',
+                              '--pick-place'], capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2
+    assert 'choose one of' in refused.stderr
