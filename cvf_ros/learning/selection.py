@@ -47,7 +47,7 @@ from cvf_ros.learning.cone_program import is_solved
 from cvf_ros.learning.displaced_copies import OFFSET, start_normals
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.fixed_step import rk4_step
-from cvf_ros.learning.workers import shutdown_workers, usable_cpus, worker_pool
+from cvf_ros.learning.workers import pool_size, shutdown_workers, usable_cpus, worker_pool
 import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.spatial import cKDTree
@@ -530,7 +530,10 @@ def submit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
     results are gathered queues its own behind them, which keeps the workers busy.
     """
     if workers is None:
-        workers = MAX_WORKERS if MAX_WORKERS is not None else usable_cpus()
+        # The pool's own processes, busy with earlier candidates, are no load that leaves
+        # fewer CPUs: these queue behind them on the same processes. Counted as busy, they
+        # would have these fitted here one after another, and the pool idle once done.
+        workers = MAX_WORKERS if MAX_WORKERS is not None else max(usable_cpus(), pool_size())
     workers = min(int(workers), len(candidates))
     pending = PendingCandidates(fit_fn, candidates, scored, speed, None, say)
     if workers > 1 and n_dims >= PARALLEL_MIN_DIMS and _picklable((fit_fn, scored, speed)):

@@ -121,6 +121,12 @@ def _started_pool(workers: int) -> ProcessPoolExecutor:
     return _POOL['executor']
 
 
+def pool_size() -> int:
+    """Return how many processes the running pool has (0: none is running)."""
+    with _POOL_LOCK:
+        return _POOL['workers'] if _POOL['executor'] is not None else 0
+
+
 def start_workers(workers=None) -> Optional[threading.Thread]:
     """
     Start the stage-2 worker processes in the background, for a fit soon after.

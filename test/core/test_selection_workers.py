@@ -146,3 +146,29 @@ def test_candidates_queued_on_a_pool_that_shuts_down_are_fitted_here(monkeypatch
     results = pending.results()
     here = selection.fit_candidates(fit_fn, candidates, data, 3, workers=1)
     assert [r[1].tolist() for r in results] == [r[1].tolist() for r in here]
+
+
+def test_candidates_queue_on_the_running_pool_when_its_own_workers_look_like_load(monkeypatch):
+    # A second selection submitted while the first one's candidates keep the pool's processes
+    # busy: those processes show as load, yet these candidates must queue on them, not be
+    # fitted here one after another while the pool goes idle.
+    from cvf_ros.learning import workers
+
+    demos = lifted_demos(count=2)
+    data, equilibria, points = _normalised(demos)
+    settings = {'n_features': 40, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
+                'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000, 'pull': 2.0}
+    fit_fn = selection.CandidateFit(fit_normalised, data, equilibria, points, settings)
+    candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
+                  for b in (0.2, 0.3)]
+    first = selection.submit_candidates(fit_fn, candidates, data, 3, workers=2)
+    assert first.futures and workers.pool_size() == 2
+    monkeypatch.setattr(selection, 'usable_cpus', lambda: 1)
+    second = selection.submit_candidates(fit_fn, candidates, data, 3)
+    assert second.futures is not None
+    assert [r[1].tolist() for r in second.results()] == [r[1].tolist() for r in first.results()]
+    selection.shutdown_workers()
+    assert workers.pool_size() == 0
+    # Without a pool, the CPUs others leave idle decide: one, so the candidates run here.
+    here = selection.submit_candidates(fit_fn, candidates, data, 3)
+    assert here.futures is None
