@@ -9,7 +9,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf benchmark --convergence [--shapes all] [--json OUT]
     cvf benchmark --pick-place [--orientation [--seeds 0,1,2]] [--shapes lift,swerve,pause,stop]
         [--json OUT]
-    cvf benchmark --motions [--shapes NAME1,NAME2] [--json OUT]
+    cvf benchmark --motions [--shapes arc-0,arc-rest] [--json OUT]
     cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
@@ -291,7 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser('benchmark', help="the paper's LASA metrics table")
     bench.add_argument('--shapes', default=None,
                        help="comma-separated LASA shapes (default: the paper's four; with "
-                            '--convergence: all 30; with --protocols: the other 26)')
+                            '--convergence: all 30; with --protocols: the other 26); with '
+                            "--pick-place its variants, with --motions the motions' names")
     bench.add_argument('--json', help='write the results as JSON here')
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
     bench.add_argument('--pick-place', action='store_true',

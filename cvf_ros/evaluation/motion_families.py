@@ -7,23 +7,25 @@ recording conditions, generated here with their own fixed seeds and scored the s
 (:func:`pick_place.score` and :func:`pick_place.passes`, the same methods side by side):
 
 - four curve families from a start to a goal 0.6 m away (metres, seconds), each drawn with
-  three seeds: ``arc`` (a half circle sideways, with a rise), ``scurve`` (an S in a tilted
-  plane), ``approach`` (over, then straight down onto the goal) and ``wave`` (a sideways double
-  wave with a rise);
-- the arc recorded otherwise: 6 cm and 1.5 m long, slow (8-10 s) and fast (0.8-1.2 s), from 1,
-  2 or 8 demonstrations, and with a 1 s rest at the start of every demonstration.
+  three seeds (``arc-0`` ...): ``arc`` (a half circle sideways, with a rise), ``scurve`` (an S
+  in a tilted plane), ``approach`` (over, then straight down onto the goal) and ``wave`` (three
+  sideways half-waves, with a rise);
+- the arc of seed 0 recorded otherwise, from the same random draws: 6 cm and 1.5 m long
+  (scaled), slow (8-10 s) and fast (0.8-1.2 s), from 1, 2 or 8 demonstrations, and with a 1 s
+  rest at the start of every demonstration.
 
-Every motion is four demonstrations (unless said) from rest to rest in minimum-jerk timing,
-2-3 s, from starts within 2.5 % of the motion's size of one point (per axis), 100 Hz with
-1 ms stamp jitter and noise of 0.08 % of the size (0.5 mm at 0.6 m); the held-out
+Every motion is four training demonstrations (unless said) from rest to rest in minimum-jerk
+timing, 2-3 s, from starts within 2.5 % of the motion's size of one point (per axis), 100 Hz
+with 1 ms stamp jitter and noise of 0.08 % of the size (0.5 mm at 0.6 m); the held-out
 demonstration starts 6.3 % of the size away (3.8 cm at 0.6 m) in a random direction and
-joins the same curve, its offset fading along the path.
+joins the same curve, its offset fading along the path. The pick-to-place's lengths (goal and
+place radii, noise level, targets) are taken times the size over 0.6 m.
 """
 
 from typing import Dict, List
 
 from cvf_ros.evaluation.pick_place import (default_methods, format_table, minimum_jerk,
-                                           passes, RATE_HZ, score)
+                                           recorded_stamps, score_methods)
 from cvf_ros.learning.demonstrations import Demonstration
 import numpy as np
 from scipy.spatial import cKDTree
@@ -32,26 +34,26 @@ FAMILIES = ('arc', 'scurve', 'approach', 'wave')
 START = np.array([0.30, -0.20, 0.15])               # m
 DIRECTION = np.array([0.4, 0.8, -0.1]) / np.linalg.norm([0.4, 0.8, -0.1])
 SIZE = 0.6                                          # m, start to goal
-START_SPREAD = 0.025                                # of the size, per axis
-HELD_OUT_OFFSET = 0.063                             # of the size
-NOISE = 0.0005 / 0.6                                # of the size, per axis
+START_SPREAD_FRACTION = 0.025                       # of the size, per axis
+HELD_OUT_OFFSET_FRACTION = 0.063                    # of the size
+NOISE_FRACTION = 0.0005 / SIZE                      # of the size, per axis
 DURATIONS = (2.0, 3.0)                              # s
 # name: (family, generator seed, settings of make_motion)
 CASES = dict(
-    [(f'{family}[{seed}]', (family, seed, {})) for family in FAMILIES for seed in (0, 1, 2)]
-    + [('arc 6 cm', ('arc', 0, {'size': 0.06})),
-       ('arc 1.5 m', ('arc', 0, {'size': 1.5})),
-       ('arc slow', ('arc', 0, {'durations': (8.0, 10.0)})),
-       ('arc fast', ('arc', 0, {'durations': (0.8, 1.2)})),
-       ('arc 1 demo', ('arc', 0, {'n_train': 1})),
-       ('arc 2 demos', ('arc', 0, {'n_train': 2})),
-       ('arc 8 demos', ('arc', 0, {'n_train': 8})),
-       ('arc rest', ('arc', 0, {'rest': 1.0}))])
+    [(f'{family}-{seed}', (family, seed, {})) for family in FAMILIES for seed in (0, 1, 2)]
+    + [('arc-6cm', ('arc', 0, {'size': 0.06})),
+       ('arc-1.5m', ('arc', 0, {'size': 1.5})),
+       ('arc-slow', ('arc', 0, {'durations': (8.0, 10.0)})),
+       ('arc-fast', ('arc', 0, {'durations': (0.8, 1.2)})),
+       ('arc-1-demo', ('arc', 0, {'n_train': 1})),
+       ('arc-2-demos', ('arc', 0, {'n_train': 2})),
+       ('arc-8-demos', ('arc', 0, {'n_train': 8})),
+       ('arc-rest', ('arc', 0, {'rest': 1.0}))])
 
 
 def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
           bulge: float) -> np.ndarray:
-    """(T, 3) positions at path phases ``s`` (T,) in [0, 1] from ``start`` to ``goal``."""
+    """Return the (T, 3) positions at path phases ``s`` (T,) in [0, 1], ``start`` to ``goal``."""
     if family not in FAMILIES:
         raise ValueError(f'family must be one of {FAMILIES}, got {family!r}')
     across = goal - start
@@ -81,11 +83,8 @@ def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
 
 def record(family: str, start: np.ndarray, goal: np.ndarray, duration: float, rng,
            noise: float, rest: float = 0.0, name: str = '') -> Demonstration:
-    """One recorded demonstration: ``rest`` s still at the start, then ``duration`` s moving."""
-    count = int(round((duration + rest) * RATE_HZ)) + 1
-    times = np.arange(count) / RATE_HZ + rng.uniform(-0.001, 0.001, count)
-    times[0] = 0.0
-    times = np.maximum.accumulate(times + np.arange(count) * 1e-6)
+    """Return one recorded demonstration: ``rest`` s still at the start, ``duration`` s moving."""
+    times = recorded_stamps(duration + rest, rng)
     phase = minimum_jerk(np.clip((times - rest) / duration, 0.0, 1.0))
     positions = curve(family, start, goal, phase, rng.uniform(-0.05, 0.05))
     return Demonstration(positions + rng.normal(0.0, noise, positions.shape), times, name=name)
@@ -100,19 +99,19 @@ def make_motion(family: str, seed: int = 0, size: float = SIZE, durations=DURATI
         raise ValueError(f'n_train must be >= 1, got {n_train}')
     rng = np.random.default_rng([seed, FAMILIES.index(family)])
     goal = START + size * DIRECTION
-    noise = NOISE * size
-    train = [record(family, START + rng.uniform(-1.0, 1.0, 3) * START_SPREAD * size, goal,
+    noise, spread = NOISE_FRACTION * size, START_SPREAD_FRACTION * size
+    train = [record(family, START + rng.uniform(-1.0, 1.0, 3) * spread, goal,
                     rng.uniform(*durations), rng, noise, rest, name=f'{family}[{k}]')
              for k in range(n_train)]
     offset = rng.normal(size=3)
-    start = START + HELD_OUT_OFFSET * size * offset / np.linalg.norm(offset)
+    start = START + HELD_OUT_OFFSET_FRACTION * size * offset / np.linalg.norm(offset)
     held_out = record(family, start, goal, float(np.mean(durations)), rng, noise, rest,
                       name=f'{family}[held out]')
     return train, held_out
 
 
 def run_motions(cases=None, progress=print, horizon: float = 30.0, **settings) -> dict:
-    """Every case (default all of CASES) with the pick-to-place's methods: {case: {method: r}}."""
+    """Run every case (default all of CASES) with the pick-to-place's methods: {case: {m: r}}."""
     names = list(CASES) if cases is None else list(cases)
     unknown = [name for name in names if name not in CASES]
     if unknown:
@@ -122,25 +121,19 @@ def run_motions(cases=None, progress=print, horizon: float = 30.0, **settings) -
         family, seed, kwargs = CASES[name]
         progress(f'[{name}] fitting and rolling out')
         train, held_out = make_motion(family, seed, **kwargs)
-        goal = np.mean([d.positions[-1] for d in train], axis=0)
-        t_eval = np.arange(0.0, horizon, 1.0 / RATE_HZ)
+        results[name] = score_methods(default_methods(**settings), train, held_out, horizon,
+                                      kwargs.get('size', SIZE) / SIZE)
         # How far the held-out motion itself runs from the training ones: a rollout that joins
         # them at once is that far from it.
-        spread = float(np.mean(cKDTree(np.vstack([d.positions for d in train])).query(
-            held_out.positions)[0]))
-        results[name] = {}
-        for method in default_methods(**settings):
-            rollout = method.make(train, goal).simulate(held_out.positions[0], horizon,
-                                                        t_eval=t_eval)
-            result = score(rollout.positions, rollout.times, train, held_out, goal)
-            result['passes'] = passes(result)
-            result['held_out_to_train'] = spread
-            results[name][method.name] = result
+        trained = cKDTree(np.vstack([d.positions for d in train]))
+        held_out_to_train = float(np.mean(trained.query(held_out.positions)[0]))
+        for result in results[name].values():
+            result['held_out_to_train'] = held_out_to_train
     return results
 
 
 def summary(results: Dict[str, Dict[str, dict]]) -> List[dict]:
-    """Per method: motions with all four targets met, and the mean deviations' median and max."""
+    """Return per method the motions with all four targets met, and the deviations' spread."""
     methods = list(next(iter(results.values()))) if results else []
     rows = []
     for method in methods:
@@ -176,5 +169,4 @@ def format_results(results: Dict[str, Dict[str, dict]]) -> str:
                  for r in by_method.values()]
         lines.append(f'| {name} | {1e3 * next(iter(by_method.values()))["held_out_to_train"]:.1f}'
                      f' mm | ' + ' | '.join(cells) + ' |')
-    return '\n'.join(lines) + '\n\n' + format_table(results).replace('| variant |',
-                                                                     '| motion |', 1)
+    return '\n'.join(lines) + '\n\n' + format_table(results, label='motion')

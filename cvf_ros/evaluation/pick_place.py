@@ -38,7 +38,9 @@ HELD_OUT_OFFSET = 0.038     # m, the held-out start's distance from the pick poi
 GOAL_RADIUS = 0.005         # m: reached, and the end of a motion's duration
 PLACE_RADIUS = 0.05         # m, horizontal: 'near the place' for the height check
 TABLE_MARGIN = 0.002        # m a rollout may go below the lowest demonstrated height there
+DEVIATION_TARGET = 0.010    # m, the mean nearest-point deviation asked for
 DURATIONS = (2.6, 3.9)      # s
+MOVE_RUN = 10               # samples in a row away from the start: the motion has started
 
 
 def minimum_jerk(tau: np.ndarray) -> np.ndarray:
@@ -72,16 +74,21 @@ def make_demonstration(variant: str, start: np.ndarray, duration: float, rng,
     return _record(variant, start, duration, rng, name)[0]
 
 
+def recorded_stamps(seconds: float, rng) -> np.ndarray:
+    """Return the (T,) stamps (s) of a recording ``seconds`` long at RATE_HZ, with jitter."""
+    count = int(round(seconds * RATE_HZ)) + 1
+    times = np.arange(count) / RATE_HZ + rng.uniform(-JITTER, JITTER, count)
+    times[0] = 0.0
+    return np.maximum.accumulate(times + np.arange(count) * 1e-6)
+
+
 def _record(variant: str, start: np.ndarray, duration: float, rng, name: str = '') -> tuple:
     """Return ``(demonstration, tau (T,))``: its time phase, 0 at rest at the start, 1 at rest."""
     if variant not in VARIANTS:
         raise ValueError(f'variant must be one of {VARIANTS}, got {variant!r}')
     pause = rng.uniform(0.5, 1.0) if variant == 'pause' else 0.0
     stop = rng.uniform(0.5, 1.5) if variant == 'stop' else 0.0
-    count = int(round((duration + pause + stop) * RATE_HZ)) + 1
-    times = np.arange(count) / RATE_HZ + rng.uniform(-JITTER, JITTER, count)
-    times[0] = 0.0
-    times = np.maximum.accumulate(times + np.arange(count) * 1e-6)
+    times = recorded_stamps(duration + pause + stop, rng)
     moving = times - pause
     if stop:        # the phase held half-way for ``stop`` s
         half = 0.5 * duration
@@ -120,23 +127,33 @@ def make_variant_phases(variant: str, seed: int = 0) -> tuple:
     return train, held_out, phases + [tau]
 
 
-def _arrival(positions: np.ndarray, times: np.ndarray, goal: np.ndarray) -> float:
-    """First time after which the motion stays within GOAL_RADIUS of ``goal``; nan if never."""
-    outside = np.linalg.norm(positions - goal, axis=1) > GOAL_RADIUS
+def _arrival(positions: np.ndarray, times: np.ndarray, goal: np.ndarray,
+             radius: float = GOAL_RADIUS) -> float:
+    """Return the time after which the motion stays within ``radius`` of ``goal``; nan if never."""
+    outside = np.linalg.norm(positions - goal, axis=1) > radius
     if outside[-1]:
         return float('nan')
     last_out = np.flatnonzero(outside)
     return float(times[last_out[-1] + 1] - times[0]) if last_out.size else 0.0
 
 
-def _motion_start(demo: Demonstration) -> float:
-    """Time the demonstration leaves its start (past 5 noise levels), s from its first stamp."""
-    moved = np.linalg.norm(demo.positions - demo.positions[0], axis=1) > 5 * NOISE
-    return float(demo.times[np.argmax(moved)] - demo.times[0])
+def _motion_start(demo: Demonstration, noise: float = NOISE) -> float:
+    """
+    Return the time the demonstration leaves its start, s from its first stamp.
+
+    Left: further than 5 noise levels from its start (the median of its first 5 samples, not
+    the first sample alone) for MOVE_RUN samples in a row. A single noisy sample, which in a
+    rest of a second or more crosses that bound from time to time, does not count as leaving.
+    """
+    start = np.median(demo.positions[:5], axis=0)
+    moved = np.linalg.norm(demo.positions - start, axis=1) > 5 * noise
+    run = np.convolve(moved, np.ones(MOVE_RUN), mode='valid') >= MOVE_RUN
+    first = int(np.argmax(run)) if run.any() else int(np.argmax(moved))
+    return float(demo.times[first] - demo.times[0])
 
 
 def score(positions: np.ndarray, times: np.ndarray, train: List[Demonstration],
-          held_out: Demonstration, goal: np.ndarray) -> Dict[str, float]:
+          held_out: Demonstration, goal: np.ndarray, scale: float = 1.0) -> Dict[str, float]:
     """
     Score one rollout (K, 3) at ``times`` (K,) s from the held-out start.
 
@@ -144,29 +161,37 @@ def score(positions: np.ndarray, times: np.ndarray, train: List[Demonstration],
     lowest height within PLACE_RADIUS of the place minus the lowest demonstrated height there
     (m, negative = below), whether and when it reached the goal (s), and the demonstrated
     duration range (s, from leaving the start to staying within GOAL_RADIUS of the goal).
+    ``scale``: the motion's size against this benchmark's; the radii and the noise level
+    (which tells when a motion starts) are taken times it, and so are :func:`passes`' bounds.
     """
     goal = np.asarray(goal, dtype=float)
-    arrival = _arrival(positions, times, goal)
+    arrival = _arrival(positions, times, goal, scale * GOAL_RADIUS)
     upto = positions if np.isnan(arrival) else positions[times - times[0] <= arrival]
     distance, _ = cKDTree(held_out.positions).query(upto)
-    near = np.linalg.norm(upto[:, :2] - goal[:2], axis=1) < PLACE_RADIUS
+    near = np.linalg.norm(upto[:, :2] - goal[:2], axis=1) < scale * PLACE_RADIUS
     demo_points = np.vstack([d.positions for d in train + [held_out]])
-    demo_near = np.linalg.norm(demo_points[:, :2] - goal[:2], axis=1) < PLACE_RADIUS
+    demo_near = np.linalg.norm(demo_points[:, :2] - goal[:2], axis=1) < scale * PLACE_RADIUS
     lowest = float(demo_points[demo_near, 2].min())
-    durations = [_arrival(d.positions, d.times, goal) - _motion_start(d)
-                 for d in train + [held_out]]
+    durations = [_arrival(d.positions, d.times, goal, scale * GOAL_RADIUS)
+                 - _motion_start(d, scale * NOISE) for d in train + [held_out]]
     return {'mean_deviation': float(distance.mean()), 'max_deviation': float(distance.max()),
             'below_place': float(upto[near, 2].min() - lowest) if np.any(near) else 0.0,
             'reached': bool(np.isfinite(arrival)), 'duration': arrival,
             'demo_duration_min': float(np.nanmin(durations)),
-            'demo_duration_max': float(np.nanmax(durations))}
+            'demo_duration_max': float(np.nanmax(durations)), 'scale': float(scale)}
 
 
 def passes(result: Dict[str, float]) -> Dict[str, bool]:
-    """Each target of the benchmark: deviation <= 10 mm, <= 2 mm below, reached, duration."""
+    """
+    Return whether each target is met: deviation, table, reached, duration.
+
+    Mean deviation <= 10 mm, never more than 2 mm below, the goal reached, the duration within
+    0.8-1.2x the demonstrated range; the lengths times the result's ``scale`` (:func:`score`).
+    """
+    scale = result.get('scale', 1.0)
     low, high = 0.8 * result['demo_duration_min'], 1.2 * result['demo_duration_max']
-    return {'deviation': bool(result['mean_deviation'] <= 0.010),
-            'table': bool(result['below_place'] >= -TABLE_MARGIN),
+    return {'deviation': bool(result['mean_deviation'] <= scale * DEVIATION_TARGET),
+            'table': bool(result['below_place'] >= -scale * TABLE_MARGIN),
             'reached': bool(result['reached']),
             'duration': bool(result['reached'] and low <= result['duration'] <= high)}
 
@@ -183,13 +208,24 @@ def run_variant(variant: str, methods: List[Method], seed: int = 0,
                 horizon: float = 15.0) -> Dict[str, dict]:
     """Train every method on one variant and score it from the held-out start."""
     train, held_out = make_variant(variant, seed)
+    return score_methods(methods, train, held_out, horizon)
+
+
+def score_methods(methods: List[Method], train: List[Demonstration], held_out: Demonstration,
+                  horizon: float, scale: float = 1.0) -> Dict[str, dict]:
+    """
+    Return {method name: :func:`score` with its ``passes``} of each method's rollout.
+
+    Each method is trained on ``train`` (the goal: the mean of their ends) and rolled out for
+    ``horizon`` s from the held-out start; ``scale`` as in :func:`score`.
+    """
     goal = np.mean([d.positions[-1] for d in train], axis=0)
+    t_eval = np.arange(0.0, horizon, 1.0 / RATE_HZ)
     results = {}
     for method in methods:
-        system = method.make(train, goal)
-        t_eval = np.arange(0.0, horizon, 1.0 / RATE_HZ)
-        rollout = system.simulate(held_out.positions[0], horizon, t_eval=t_eval)
-        result = score(rollout.positions, rollout.times, train, held_out, goal)
+        rollout = method.make(train, goal).simulate(held_out.positions[0], horizon,
+                                                    t_eval=t_eval)
+        result = score(rollout.positions, rollout.times, train, held_out, goal, scale)
         result['passes'] = passes(result)
         results[method.name] = result
     return results
@@ -231,9 +267,9 @@ def run_benchmark(variants=VARIANTS, seed: int = 0, progress=print, **settings) 
     return results
 
 
-def format_table(results: dict) -> str:
-    """Return a markdown table of :func:`run_benchmark`'s results (mm, s)."""
-    lines = ['| variant | method | mean deviation | max deviation | below place | reached '
+def format_table(results: dict, label: str = 'variant') -> str:
+    """Return a markdown table of :func:`run_benchmark`'s results (mm, s), rows by ``label``."""
+    lines = [f'| {label} | method | mean deviation | max deviation | below place | reached '
              '| duration (demonstrated) | targets met |',
              '|---|---|---|---|---|---|---|---|']
     for variant, methods in results.items():

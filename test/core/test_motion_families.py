@@ -17,19 +17,23 @@ import pytest
 def test_motions_go_from_rest_to_rest_and_the_held_out_start_is_further_out(family, size):
     train, held_out = mf.make_motion(family, seed=1, size=size)
     goal = mf.START + size * mf.DIRECTION
-    noise = mf.NOISE * size
+    noise = mf.NOISE_FRACTION * size
     for demo in train + [held_out]:
         assert np.linalg.norm(demo.positions[-1] - goal) < 6 * noise
         assert np.all(np.diff(demo.times) > 0)
         # At rest at both ends: the first and last 5 samples within the noise of each other.
         for end in (demo.positions[:5], demo.positions[-5:]):
             assert np.ptp(end, axis=0).max() < 8 * noise
-        path = np.sum(np.linalg.norm(np.diff(demo.positions, axis=0), axis=1))
-        assert path > 0.9 * size
+        # A curve, not the straight line: it swings a tenth of the size or more off the chord.
+        chord = (goal - demo.positions[0]) / np.linalg.norm(goal - demo.positions[0])
+        rel = demo.positions - demo.positions[0]
+        off_chord = np.linalg.norm(rel - (rel @ chord)[:, None] * chord, axis=1)
+        assert off_chord.max() > 0.1 * size
     starts = np.array([d.positions[0] for d in train])
-    assert np.abs(starts - mf.START).max() <= mf.START_SPREAD * size + 6 * noise
+    assert np.abs(starts - mf.START).max() <= mf.START_SPREAD_FRACTION * size + 6 * noise
     offset = np.linalg.norm(held_out.positions[0] - mf.START)
-    assert abs(offset - mf.HELD_OUT_OFFSET * size) < 6 * noise
+    assert abs(offset - mf.HELD_OUT_OFFSET_FRACTION * size) < 6 * noise
+    assert offset > np.linalg.norm(starts - mf.START, axis=1).max()
     again, _ = mf.make_motion(family, seed=1, size=size)
     assert np.array_equal(again[0].positions, train[0].positions)
 
@@ -39,14 +43,14 @@ def test_recording_conditions_and_bad_requests():
     assert len(train) == 2
     for demo in train + [held_out]:
         resting = demo.times < 0.99
-        assert np.ptp(demo.positions[resting], axis=0).max() < 8 * mf.NOISE * mf.SIZE
+        assert np.ptp(demo.positions[resting], axis=0).max() < 8 * mf.NOISE_FRACTION * mf.SIZE
         assert 9.0 <= demo.duration <= 11.0
     with pytest.raises(ValueError, match='family must be one of'):
         mf.make_motion('circle')
     with pytest.raises(ValueError, match='n_train must be'):
         mf.make_motion('arc', n_train=0)
     with pytest.raises(ValueError, match='unknown motions'):
-        mf.run_motions(['arc[9]'], progress=lambda m: None)
+        mf.run_motions(['arc-9'], progress=lambda m: None)
 
 
 def test_summary_counts_the_motions_that_meet_every_target():
@@ -64,7 +68,7 @@ def test_summary_counts_the_motions_that_meet_every_target():
 
 @functools.lru_cache(maxsize=None)
 def _held_out_results(name: str) -> tuple:
-    """Return the pick-to-place scores of the default field and its closed loop on ``name``."""
+    """Return the targets met by the default field and its closed loop on ``name``."""
     family, seed, settings = mf.CASES[name]
     train, held_out = mf.make_motion(family, seed, **settings)
     goal = np.mean([d.positions[-1] for d in train], axis=0)
@@ -73,7 +77,8 @@ def _held_out_results(name: str) -> tuple:
     results = []
     for system in (FieldSystem(field), GlobalFieldSystem(field.global_field())):
         rollout = system.simulate(held_out.positions[0], 30.0, t_eval=t_eval)
-        result = score(rollout.positions, rollout.times, train, held_out, goal)
+        result = score(rollout.positions, rollout.times, train, held_out, goal,
+                       settings.get('size', mf.SIZE) / mf.SIZE)
         print(name, type(system).__name__, {k: round(v, 4) if isinstance(v, float) else v
                                             for k, v in result.items()})
         results.append(passes(result))
@@ -81,7 +86,7 @@ def _held_out_results(name: str) -> tuple:
 
 
 # Two motions the default was not developed on, chosen before their figures were known.
-UNSEEN = ['approach[0]', 'arc rest']
+UNSEEN = ['approach-0', 'arc-rest']
 
 
 @pytest.mark.slow
@@ -95,23 +100,23 @@ def test_default_field_reaches_an_unseen_motions_goal_in_its_time_above_the_tabl
 
 @pytest.mark.slow
 @pytest.mark.parametrize('name', [
-    pytest.param('approach[0]', marks=pytest.mark.xfail(
-        strict=True, reason='a known miss (docs/motions.md): the held-out approach, which starts '
-        'above the training ones, stays 12 mm from them on average; the field joins them '
-        'sooner and runs 16 mm from it')),
-    'arc rest'])
+    pytest.param('approach-0', marks=pytest.mark.xfail(
+        strict=True, reason='a known miss (docs/motions.md): the held-out approach starts '
+        'above the training ones and stays off them, and the field joins them sooner')),
+    'arc-rest'])
 def test_default_field_follows_an_unseen_motion_within_10_mm_on_average(name):
     for met in _held_out_results(name):
         assert met['deviation']
 
 
+@pytest.mark.slow
 def test_cli_runs_one_motion_and_refuses_a_second_mode(tmp_path):
     out = tmp_path / 'motions.json'
     run = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--motions',
-                          '--shapes', 'arc 6 cm', '--json', str(out)],
+                          '--shapes', 'arc-6cm', '--json', str(out)],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
-    assert '| arc 6 cm | CVF |' in run.stdout and '| DMP |' in run.stdout
+    assert '| arc-6cm | CVF |' in run.stdout and '| DMP |' in run.stdout
     assert out.exists()
     refused = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', 'benchmark', '--motions',
                               '--pick-place'], capture_output=True, text=True, timeout=60)

@@ -23,3 +23,17 @@ def test_default_field_reproduces_the_held_out_motion(variant):
         # height, at the goal, in 0.8-1.2x the demonstrated durations.
         assert passes(result) == {'deviation': True, 'table': True, 'reached': True,
                                   'duration': True}
+
+
+def test_a_motion_starts_when_it_leaves_its_start_not_at_a_noisy_sample():
+    from cvf_ros.evaluation.pick_place import _motion_start, minimum_jerk, NOISE
+    from cvf_ros.learning.demonstrations import Demonstration
+
+    rng = np.random.default_rng(0)
+    times = np.arange(0.0, 3.0, 1.0 / RATE_HZ)
+    phase = minimum_jerk(np.clip((times - 1.0) / 2.0, 0.0, 1.0))
+    noise = rng.normal(0.0, NOISE, (len(times), 3))
+    positions = phase[:, None] * np.array([0.5, 0.2, 0.0]) + noise
+    positions[30] += 6 * NOISE          # one sample of the rest far out: noise, not a start
+    start = _motion_start(Demonstration(positions, times))
+    assert 1.0 < start < 1.2            # 5 noise levels (2.5 mm) into the motion: ~1.1 s

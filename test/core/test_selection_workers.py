@@ -65,6 +65,13 @@ def test_a_candidate_fit_that_does_not_pickle_runs_here():
     assert len(results) == 2 and calls == ['curl_free', 'curl_free']
 
 
+def _candidate_fit(demos, n_features):
+    """Return the CandidateFit of ``demos`` (fit_normalised, 20 contraction points)."""
+    settings = {'n_features': n_features, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
+                'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000, 'pull': 2.0}
+    return selection.CandidateFit(fit_normalised, *_normalised(demos), settings)
+
+
 def _normalised(demos):
     from cvf_ros.learning.fitting import NormalisedData
 
@@ -133,11 +140,8 @@ def test_a_cancelled_selection_leaves_the_workers_to_the_next_fit(monkeypatch):
 
 def test_candidates_queued_on_a_pool_that_shuts_down_are_fitted_here(monkeypatch):
     monkeypatch.setattr(selection, 'MAX_WORKERS', 2)
-    demos = lifted_demos(count=2)
-    data, equilibria, points = _normalised(demos)
-    settings = {'n_features': 40, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
-                'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000, 'pull': 2.0}
-    fit_fn = selection.CandidateFit(fit_normalised, data, equilibria, points, settings)
+    fit_fn = _candidate_fit(lifted_demos(count=2), n_features=40)
+    data = fit_fn.data
     candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
                   for b in (0.2, 0.3, 0.4, 0.5)]
     pending = selection.submit_candidates(fit_fn, candidates, data, 3, workers=2)
@@ -154,21 +158,22 @@ def test_candidates_queue_on_the_running_pool_when_its_own_workers_look_like_loa
     # fitted here one after another while the pool goes idle.
     from cvf_ros.learning import workers
 
-    demos = lifted_demos(count=2)
-    data, equilibria, points = _normalised(demos)
-    settings = {'n_features': 40, 'tau': 0.1, 'seed': 0, 'slack_penalty': 10.0,
-                'solver': 'auto', 'eps': 1e-4, 'max_iters': 2000, 'pull': 2.0}
-    fit_fn = selection.CandidateFit(fit_normalised, data, equilibria, points, settings)
+    selection.shutdown_workers()        # a pool of another size left by an earlier test
+    fit_fn = _candidate_fit(lifted_demos(count=2), n_features=40)
+    data = fit_fn.data
     candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
                   for b in (0.2, 0.3)]
-    first = selection.submit_candidates(fit_fn, candidates, data, 3, workers=2)
-    assert first.futures and workers.pool_size() == 2
-    monkeypatch.setattr(selection, 'usable_cpus', lambda: 1)
-    second = selection.submit_candidates(fit_fn, candidates, data, 3)
-    assert second.futures is not None
-    assert [r[1].tolist() for r in second.results()] == [r[1].tolist() for r in first.results()]
-    selection.shutdown_workers()
-    assert workers.pool_size() == 0
-    # Without a pool, the CPUs others leave idle decide: one, so the candidates run here.
-    here = selection.submit_candidates(fit_fn, candidates, data, 3)
-    assert here.futures is None
+    try:
+        first = selection.submit_candidates(fit_fn, candidates, data, 3, workers=2)
+        assert first.futures and workers.pool_size() == 2
+        monkeypatch.setattr(selection, 'usable_cpus', lambda: 1)
+        second = selection.submit_candidates(fit_fn, candidates, data, 3)
+        assert second.futures is not None
+        assert ([r[1].tolist() for r in second.results()]
+                == [r[1].tolist() for r in first.results()])
+        # The pool idle (nothing of this process queued on it): the load alone decides, as
+        # a niced trainer beside a running policy keeps to it; one CPU, so they run here.
+        assert workers.pool_size() == 2 and not selection._QUEUED
+        assert selection.submit_candidates(fit_fn, candidates, data, 3).futures is None
+    finally:
+        selection.shutdown_workers()
