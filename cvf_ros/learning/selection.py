@@ -47,7 +47,7 @@ from cvf_ros.learning.cone_program import is_solved
 from cvf_ros.learning.displaced_copies import OFFSET, start_normals
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap, sample_frequencies
 from cvf_ros.learning.fixed_step import rk4_step
-from cvf_ros.learning.workers import pool_size, shutdown_workers, usable_cpus, worker_pool
+from cvf_ros.learning.workers import shutdown_workers, submit, usable_cpus, worker_pool
 import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.spatial import cKDTree
@@ -65,7 +65,6 @@ MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
 PERTURBATIONS = (OFFSET,)   # the displaced copies' offset: the starts they teach the fit
 PERTURBED_HORIZON = 2.0    # the displaced rollouts run for this many demonstration durations
 PERTURBED_STEPS = 100      # fixed RK4 steps over that horizon, all displaced starts at once
-_QUEUED = set()            # this process's stage-2 futures on the pool not yet done
 
 
 def normalised_field(fit: dict, kernel: str, speed=None):
@@ -531,12 +530,7 @@ def submit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
     results are gathered queues its own behind them, which keeps the workers busy.
     """
     if workers is None:
-        # The pool's processes busy with this process's earlier candidates are no load that
-        # leaves fewer CPUs: these queue behind them on the same processes. Counted as busy,
-        # they would have these fitted here one after another, and the pool idle once done.
-        # An idle pool is not counted: then the load alone decides (a niced trainer's).
-        own = min(pool_size(), len(_QUEUED))
-        workers = MAX_WORKERS if MAX_WORKERS is not None else max(usable_cpus(), own)
+        workers = MAX_WORKERS if MAX_WORKERS is not None else usable_cpus()
     workers = min(int(workers), len(candidates))
     pending = PendingCandidates(fit_fn, candidates, scored, speed, None, say)
     if workers > 1 and n_dims >= PARALLEL_MIN_DIMS and _picklable((fit_fn, scored, speed)):
@@ -544,11 +538,8 @@ def submit_candidates(fit_fn, candidates: list, scored, n_dims: int, say=None,
             say(f'fitting {len(candidates)} candidates on {workers} worker processes')
         try:
             pool = worker_pool(workers)
-            pending.futures = [pool.submit(_fit_and_score, fit_fn, c, scored, speed)
+            pending.futures = [submit(pool, _fit_and_score, fit_fn, c, scored, speed)
                                for c in candidates]
-            for future in pending.futures:
-                _QUEUED.add(future)
-                future.add_done_callback(_QUEUED.discard)
         except (BrokenProcessPool, OSError, pickle.PicklingError) as error:
             pending._unavailable(error)
     return pending

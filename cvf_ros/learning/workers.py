@@ -22,9 +22,10 @@ def usable_cpus() -> int:
     """
     Return how many CPUs this process may run on (affinity mask) that others leave idle.
 
-    Busy CPUs are the 1-minute load average less this process: on a machine already running
-    as many processes as it has CPUs, more workers only share the same CPUs (slower than one
-    after the other, with the pickling on top). Right after a heavy command has ended that
+    Busy CPUs are the 1-minute load average less this process and the pool's processes that
+    its own queued work keeps busy (:func:`submit`): on a machine already running as many
+    processes as it has CPUs, more workers only share the same CPUs (slower than one after the
+    other, with the pickling on top). Right after a heavy command has ended that
     average still counts it for a minute, so where the number of processes running now is
     known (``/proc/stat``) and is lower, that is taken instead, unless this process is niced:
     a background job (the trainer's fits beside a running policy) keeps to the average, which
@@ -41,7 +42,10 @@ def usable_cpus() -> int:
     running = None if _niced() else _running_now()
     if running is not None:
         busy = min(busy, running)
-    return max(1, cpus - busy)
+    # The pool's processes busy with this process's own queued work are not others' load:
+    # work submitted meanwhile queues behind it on the same processes. An idle pool frees
+    # nothing, so a niced process (the trainer beside a policy) still keeps to the load.
+    return max(1, cpus - max(0, busy - _own_busy_workers()))
 
 
 def _niced() -> bool:
@@ -79,6 +83,7 @@ PRELOAD = ['cvf_ros.learning.fitting', 'cvf_ros.learning.selection', 'clarabel',
 
 _POOL = {'executor': None, 'workers': 0}
 _POOL_LOCK = threading.Lock()     # one thread at a time starts or replaces the pool
+_QUEUED = set()                   # this process's futures on the pool not yet done (submit)
 
 
 def _limit_worker_blas() -> None:
@@ -121,10 +126,19 @@ def _started_pool(workers: int) -> ProcessPoolExecutor:
     return _POOL['executor']
 
 
-def pool_size() -> int:
-    """Return how many processes the running pool has (0: none is running)."""
+def submit(pool: ProcessPoolExecutor, fn, *args):
+    """Return the pool's future of ``fn(*args)``, counted as this process's work until done."""
+    future = pool.submit(fn, *args)
+    _QUEUED.add(future)
+    future.add_done_callback(_QUEUED.discard)
+    return future
+
+
+def _own_busy_workers() -> int:
+    """Return how many of the pool's processes this process's queued work keeps busy."""
     with _POOL_LOCK:
-        return _POOL['workers'] if _POOL['executor'] is not None else 0
+        size = _POOL['workers'] if _POOL['executor'] is not None else 0
+    return min(size, len(_QUEUED))
 
 
 def start_workers(workers=None) -> Optional[threading.Thread]:
@@ -190,6 +204,7 @@ def _forget_pool_in_child() -> None:
     # to it would wait forever. The child starts a pool of its own when it needs one.
     global _POOL_LOCK
     _POOL['executor'], _POOL['workers'] = None, 0
+    _QUEUED.clear()
     _POOL_LOCK = threading.Lock()
 
 

@@ -153,27 +153,33 @@ def test_candidates_queued_on_a_pool_that_shuts_down_are_fitted_here(monkeypatch
 
 
 def test_candidates_queue_on_the_running_pool_when_its_own_workers_look_like_load(monkeypatch):
-    # A second selection submitted while the first one's candidates keep the pool's processes
+    # A second selection submitted while the first one's work keeps the pool's processes
     # busy: those processes show as load, yet these candidates must queue on them, not be
     # fitted here one after another while the pool goes idle.
     from cvf_ros.learning import workers
 
     selection.shutdown_workers()        # a pool of another size left by an earlier test
     fit_fn = _candidate_fit(lifted_demos(count=2), n_features=40)
-    data = fit_fn.data
     candidates = [{'kernel': 'curl_free', 'bandwidth': b, 'regularization': 1e-4}
                   for b in (0.2, 0.3)]
+    # Two CPUs, both running: the load is this process's own two workers.
+    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1})
+    monkeypatch.setattr(os, 'getloadavg', lambda: (3.0, 3.0, 3.0))
+    monkeypatch.setattr(workers, '_running_now', lambda: 2)
+    monkeypatch.setattr(workers, '_niced', lambda: False)
     try:
-        first = selection.submit_candidates(fit_fn, candidates, data, 3, workers=2)
-        assert first.futures and workers.pool_size() == 2
-        monkeypatch.setattr(selection, 'usable_cpus', lambda: 1)
-        second = selection.submit_candidates(fit_fn, candidates, data, 3)
-        assert second.futures is not None
-        assert ([r[1].tolist() for r in second.results()]
-                == [r[1].tolist() for r in first.results()])
-        # The pool idle (nothing of this process queued on it): the load alone decides, as
-        # a niced trainer beside a running policy keeps to it; one CPU, so they run here.
-        assert workers.pool_size() == 2 and not selection._QUEUED
-        assert selection.submit_candidates(fit_fn, candidates, data, 3).futures is None
+        pool = workers.worker_pool(2)
+        busy = [workers.submit(pool, time.sleep, 1.5) for _ in range(2)]
+        assert workers.usable_cpus() == 2
+        pending = selection.submit_candidates(fit_fn, candidates, fit_fn.data, 3)
+        assert pending.futures is not None
+        here = selection.fit_candidates(fit_fn, candidates, fit_fn.data, 3, workers=1)
+        assert [r[1].tolist() for r in pending.results()] == [r[1].tolist() for r in here]
+        for future in busy:
+            future.result()
+        # The pool idle (nothing of this process queued on it): the load alone decides, as a
+        # niced trainer beside a running policy keeps to it; no CPU left, so they run here.
+        assert workers.usable_cpus() == 1
+        assert selection.submit_candidates(fit_fn, candidates, fit_fn.data, 3).futures is None
     finally:
         selection.shutdown_workers()
