@@ -487,9 +487,9 @@ class ContractingVectorField:
         """How many of the demonstrated and displaced starts the path field leaves unreached."""
         starts = np.vstack([[scored.positions[piece.start] for piece in scored.demo_slices],
                             perturbed_starts(scored)[0]])
-        g, pull = normalised_field(fit, kernel), fit.get('pull', 0.0)
-        # The features are g + pull z; the away pull fades them and adds its term.
-        return int(np.sum(unreached(lambda z: away.modulate(z, g(z) + pull * z) - pull * z,
+        # The features alone (no goal pull), faded by the away pull with its term added.
+        features, pull = normalised_field(dict(fit, pull=0.0), kernel), fit.get('pull', 0.0)
+        return int(np.sum(unreached(lambda z: away.modulate(z, features(z)) - pull * z,
                                     starts)))
 
     def _choose_away_rate(self, rng: np.random.Generator) -> Optional[dict]:
