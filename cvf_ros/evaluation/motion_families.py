@@ -6,13 +6,17 @@ learning change judged on it alone can be tuned to it. These are other curves an
 recording conditions, generated here with their own fixed seeds and scored the same way
 (:func:`pick_place.score` and :func:`pick_place.passes`, the same methods side by side):
 
-- four curve families from a start to a goal 0.6 m away (metres, seconds), each drawn with
+- eight curve families from a start to a goal 0.6 m away (metres, seconds), each drawn with
   three seeds (``arc-0`` ...): ``arc`` (a half circle sideways, with a rise), ``scurve`` (an S
-  in a tilted plane), ``approach`` (over, then straight down onto the goal) and ``wave`` (three
-  sideways half-waves, with a rise);
+  in a tilted plane), ``approach`` (over, then straight down onto the goal), ``wave`` (three
+  sideways half-waves, with a rise), and four added after the estimator's defaults were
+  fixed: ``helix`` (a turn and a quarter around the line), ``corner`` (sideways, then to the
+  goal, the two legs blended), ``bob`` (up and down twice on the way) and ``overshoot`` (past
+  the goal and back into it, beside the line);
 - the arc of seed 0 recorded otherwise, from the same random draws: 6 cm and 1.5 m long
   (scaled), slow (8-10 s) and fast (0.8-1.2 s), from 1, 2 or 8 demonstrations, and with a 1 s
-  rest at the start of every demonstration.
+  rest at the start of every demonstration; and demonstrations of unequal durations (1.5-4.5
+  s, ``arc-unequal``, seed 3).
 
 Every motion is four training demonstrations (unless said) from rest to rest in minimum-jerk
 timing, 2-3 s, from starts within 2.5 % of the motion's size of one point (per axis), 100 Hz
@@ -30,7 +34,8 @@ from cvf_ros.learning.demonstrations import Demonstration
 import numpy as np
 from scipy.spatial import cKDTree
 
-FAMILIES = ('arc', 'scurve', 'approach', 'wave')
+# Appended families keep the earlier ones' index, so their random draws stay the same.
+FAMILIES = ('arc', 'scurve', 'approach', 'wave', 'helix', 'corner', 'bob', 'overshoot')
 START = np.array([0.30, -0.20, 0.15])               # m
 DIRECTION = np.array([0.4, 0.8, -0.1]) / np.linalg.norm([0.4, 0.8, -0.1])
 SIZE = 0.6                                          # m, start to goal
@@ -48,7 +53,8 @@ CASES = dict(
        ('arc-1-demo', ('arc', 0, {'n_train': 1})),
        ('arc-2-demos', ('arc', 0, {'n_train': 2})),
        ('arc-8-demos', ('arc', 0, {'n_train': 8})),
-       ('arc-rest', ('arc', 0, {'rest': 1.0}))])
+       ('arc-rest', ('arc', 0, {'rest': 1.0})),
+       ('arc-unequal', ('arc', 3, {'durations': (1.5, 4.5)}))])
 
 
 def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
@@ -72,6 +78,24 @@ def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
     if family == 'wave':
         return (line + 0.15 * length * (1.0 + bulge) * np.sin(3.0 * np.pi * s)[:, None] * side
                 + 0.2 * length * hump * normal)
+    if family == 'helix':
+        turn = 2.5 * np.pi * s
+        radius = 0.2 * length * (1.0 + bulge) * hump
+        return line + radius * (np.sin(turn)[:, None] * side
+                                + 0.5 * (1.0 - np.cos(turn))[:, None] * normal)
+    if family == 'corner':
+        corner = start + 0.6 * length * (1.0 + bulge) * side
+        first = minimum_jerk(np.clip(s / 0.6, 0.0, 1.0))[:, None]
+        second = minimum_jerk(np.clip((s - 0.4) / 0.6, 0.0, 1.0))[:, None]
+        return start + first * (corner - start) + second * (goal - corner)
+    if family == 'bob':
+        bobs = np.sin(2.0 * np.pi * s)[:, None] ** 2
+        return line + 0.15 * length * (1.0 + bulge) * bobs * normal
+    if family == 'overshoot':
+        # Progress s + 0.6 sin(pi s) along the line passes 1 at s = 0.42, peaks at 1.19 and
+        # comes back to 1: the goal is passed beside the line and approached from beyond.
+        ahead = 0.6 * (1.0 + bulge) * np.sin(np.pi * s)[:, None] * across
+        return line + ahead + 0.15 * length * hump * side
     # approach: across and up for the first 70 % of the phase, then straight down.
     height = 0.3 * length * (1.0 + bulge)
     out = start + minimum_jerk(np.clip(s / 0.7, 0.0, 1.0))[:, None] * across

@@ -53,6 +53,18 @@ def test_recording_conditions_and_bad_requests():
         mf.run_motions(['arc-9'], progress=lambda m: None)
 
 
+def test_the_overshoot_passes_the_goal_and_comes_back_and_the_durations_can_differ():
+    train, _ = mf.make_motion('overshoot', seed=0)
+    goal = mf.START + mf.SIZE * mf.DIRECTION
+    for demo in train:
+        beyond = (demo.positions - goal) @ mf.DIRECTION       # > 0: past the goal
+        assert beyond.max() > 0.1 * mf.SIZE
+        assert abs(beyond[-1]) < 6 * mf.NOISE_FRACTION * mf.SIZE
+    train, _ = mf.make_motion(*mf.CASES['arc-unequal'][:2], **mf.CASES['arc-unequal'][2])
+    durations = [demo.duration for demo in train]
+    assert max(durations) > 1.5 * min(durations)
+    assert 1.5 <= min(durations) and max(durations) <= 4.5 + 0.05
+
 def test_summary_counts_the_motions_that_meet_every_target():
     good = {'mean_deviation': 0.004, 'reached': True,
             'passes': {'deviation': True, 'table': True, 'reached': True, 'duration': True}}
