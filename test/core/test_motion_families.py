@@ -65,6 +65,7 @@ def test_the_overshoot_passes_the_goal_and_comes_back_and_the_durations_can_diff
     assert max(durations) > 1.5 * min(durations)
     assert 1.5 <= min(durations) and max(durations) <= 4.5 + 0.05
 
+
 def test_summary_counts_the_motions_that_meet_every_target():
     good = {'mean_deviation': 0.004, 'reached': True,
             'passes': {'deviation': True, 'table': True, 'reached': True, 'duration': True}}
