@@ -9,7 +9,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf benchmark --convergence [--shapes all] [--json OUT]
     cvf benchmark --pick-place [--orientation [--seeds 0,1,2]] [--shapes lift,swerve,pause,stop]
         [--json OUT]
-    cvf benchmark --motions [--shapes arc-0,arc-rest] [--json OUT]
+    cvf benchmark --motions [--orientation] [--shapes arc-0,arc-rest] [--json OUT]
     cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
@@ -192,9 +192,9 @@ def cmd_benchmark(args) -> int:
                          f'--protocols, got {" ".join(modes)}')
     if not args.protocols and (args.set != 'defaults' or args.jobs != 1):
         raise ValueError('--set and --jobs apply to --protocols only')
-    if args.orientation and not args.pick_place:
-        raise ValueError('--orientation applies to --pick-place only')
-    if args.seeds is not None and not (args.protocols or args.orientation):
+    if args.orientation and not (args.pick_place or args.motions):
+        raise ValueError('--orientation applies to --pick-place and --motions only')
+    if args.seeds is not None and not (args.protocols or (args.orientation and args.pick_place)):
         raise ValueError('--seeds applies to --protocols and --pick-place --orientation only')
     if args.speed:
         from cvf_ros.evaluation.speed import main as speed_main
@@ -220,6 +220,11 @@ def cmd_benchmark(args) -> int:
             return _print_and_save(table, results, args.json)
         results = pick_place.run_benchmark(variants, progress=lambda m: _say('[cvf] ' + m))
         return _print_and_save(pick_place.format_table(results), results, args.json)
+    if args.motions and args.orientation:
+        from cvf_ros.evaluation import motion_families_pose
+        results = motion_families_pose.run_pose_motions(
+            _csv(args.shapes) if args.shapes else None, progress=lambda m: _say('[cvf] ' + m))
+        return _print_and_save(motion_families_pose.format_results(results), results, args.json)
     if args.motions:
         from cvf_ros.evaluation.motion_families import format_results, run_motions
         results = run_motions(_csv(args.shapes) if args.shapes else None,
@@ -303,7 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
                             'their names)')
     bench.add_argument('--orientation', action='store_true',
                        help='with --pick-place: the 6-D pick-to-place (position and the '
-                            "wrist's orientation) and the orientation weight ablation")
+                            "wrist's orientation) and the orientation weight ablation; with "
+                            '--motions: the motions with three wrist turns (--shapes: arc-pour '
+                            '...)')
     bench.add_argument('--convergence', action='store_true',
                        help='count the starts that reach the goal on every LASA shape')
     bench.add_argument('--protocols', action='store_true',

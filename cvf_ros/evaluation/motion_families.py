@@ -106,17 +106,34 @@ def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
 
 
 def record(family: str, start: np.ndarray, goal: np.ndarray, duration: float, rng,
-           noise: float, rest: float = 0.0, name: str = '') -> Demonstration:
-    """Return one recorded demonstration: ``rest`` s still at the start, ``duration`` s moving."""
+           noise: float, rest: float = 0.0, name: str = '') -> tuple:
+    """
+    Return one recorded demonstration: ``rest`` s still at the start, ``duration`` s moving.
+
+    :returns: ``(demonstration, tau (T,))``, tau its time phase in [0, 1] (0 until it moves).
+    """
     times = recorded_stamps(duration + rest, rng)
-    phase = minimum_jerk(np.clip((times - rest) / duration, 0.0, 1.0))
-    positions = curve(family, start, goal, phase, rng.uniform(-0.05, 0.05))
-    return Demonstration(positions + rng.normal(0.0, noise, positions.shape), times, name=name)
+    tau = np.clip((times - rest) / duration, 0.0, 1.0)
+    positions = curve(family, start, goal, minimum_jerk(tau), rng.uniform(-0.05, 0.05))
+    noisy = positions + rng.normal(0.0, noise, positions.shape)
+    return Demonstration(noisy, times, name=name), tau
 
 
-def make_motion(family: str, seed: int = 0, size: float = SIZE, durations=DURATIONS,
-                n_train: int = 4, rest: float = 0.0) -> tuple:
+def make_motion(family: str, seed: int = 0, **settings) -> tuple:
     """Return ``(train (n_train Demonstrations), held_out Demonstration)`` of one motion."""
+    train, held_out, _ = make_motion_phases(family, seed, **settings)
+    return train, held_out
+
+
+def make_motion_phases(family: str, seed: int = 0, size: float = SIZE, durations=DURATIONS,
+                       n_train: int = 4, rest: float = 0.0) -> tuple:
+    """
+    Return :func:`make_motion`'s demonstrations with their time phases.
+
+    :returns: ``(train, held_out, phases)``; ``phases``: the (T,) time phase of each training
+        demonstration, then the held-out one's, for motions that keep time with the position
+        (a wrist turn: :mod:`cvf_ros.evaluation.motion_families_pose`).
+    """
     if family not in FAMILIES:
         raise ValueError(f'family must be one of {FAMILIES}, got {family!r}')
     if n_train < 1:
@@ -124,22 +141,29 @@ def make_motion(family: str, seed: int = 0, size: float = SIZE, durations=DURATI
     rng = np.random.default_rng([seed, FAMILIES.index(family)])
     goal = START + size * DIRECTION
     noise, spread = NOISE_FRACTION * size, START_SPREAD_FRACTION * size
-    train = [record(family, START + rng.uniform(-1.0, 1.0, 3) * spread, goal,
-                    rng.uniform(*durations), rng, noise, rest, name=f'{family}[{k}]')
-             for k in range(n_train)]
+    recorded = [record(family, START + rng.uniform(-1.0, 1.0, 3) * spread, goal,
+                       rng.uniform(*durations), rng, noise, rest, name=f'{family}[{k}]')
+                for k in range(n_train)]
     offset = rng.normal(size=3)
     start = START + HELD_OUT_OFFSET_FRACTION * size * offset / np.linalg.norm(offset)
-    held_out = record(family, start, goal, float(np.mean(durations)), rng, noise, rest,
-                      name=f'{family}[held out]')
-    return train, held_out
+    recorded.append(record(family, start, goal, float(np.mean(durations)), rng, noise, rest,
+                           name=f'{family}[held out]'))
+    demos, phases = zip(*recorded)
+    return list(demos[:-1]), demos[-1], list(phases)
+
+
+def case_names(cases, known, what: str = 'motions') -> list:
+    """Return the names ``cases`` asks for (None: all of ``known``), refusing unknown ones."""
+    names = list(known) if cases is None else list(cases)
+    unknown = [name for name in names if name not in known]
+    if unknown:
+        raise ValueError(f'unknown {what} {", ".join(unknown)}; known: {", ".join(known)}')
+    return names
 
 
 def run_motions(cases=None, progress=print, horizon: float = 30.0, **settings) -> dict:
     """Run every case (default all of CASES) with the pick-to-place's methods: {case: {m: r}}."""
-    names = list(CASES) if cases is None else list(cases)
-    unknown = [name for name in names if name not in CASES]
-    if unknown:
-        raise ValueError(f'unknown motions {", ".join(unknown)}; known: {", ".join(CASES)}')
+    names = case_names(cases, CASES)
     results = {}
     for name in names:
         family, seed, kwargs = CASES[name]

@@ -48,9 +48,9 @@ HORIZON = 15.0                                           # s
 VARIANTS = ('lift', 'swerve', 'pause')
 
 
-def _turned(tau: np.ndarray, offset: np.ndarray, rng) -> np.ndarray:
-    """(T, 4) orientations at time phases ``tau`` (T,): from TURN + ``offset`` to DOWN."""
-    remaining = (1.0 - pick_place.minimum_jerk(tau))[:, None] * (TURN + offset)
+def turned(tau: np.ndarray, offset: np.ndarray, rng, turn: np.ndarray = TURN) -> np.ndarray:
+    """(T, 4) orientations at time phases ``tau`` (T,): from ``turn`` + ``offset`` to DOWN."""
+    remaining = (1.0 - pick_place.minimum_jerk(tau))[:, None] * (turn + offset)
     noise = rotations.exp(rng.normal(0.0, ANGLE_NOISE, remaining.shape))
     return rotations.multiply(noise, rotations.multiply(rotations.exp(remaining), DOWN))
 
@@ -67,7 +67,7 @@ def make_pose_variant(variant: str, seed: int = 0) -> tuple:
     offsets = [rng.uniform(-START_ANGLE_SPREAD, START_ANGLE_SPREAD, 3) for _ in train]
     offsets.append(HELD_OUT_ANGLE * HELD_OUT_AXIS / np.linalg.norm(HELD_OUT_AXIS))
     demos = [validate_demonstration(Demonstration(d.positions, d.times, name=d.name,
-                                                  orientations=_turned(tau, offset, rng)))
+                                                  orientations=turned(tau, offset, rng)))
              for d, tau, offset in zip(train + [held_out], phases, offsets)]
     return demos[:-1], demos[-1]
 
@@ -235,19 +235,30 @@ def run_variant(variant: str, seed: int = 0, weights: Sequence[float] = WEIGHTS,
     from cvf_ros.learning.field import ContractingVectorField
 
     train, held_out = make_pose_variant(variant, seed)
-    task = make_task(train, **settings)
-    timings, results = {}, {}
-    for method in default_methods(timings):
-        results[method.name] = _rollout(method.make(task), task, held_out, train)
+    out = score_pose_methods(train, held_out, **settings)
     ablation = {}
     for weight in weights:
         if weight == ORIENTATION_WEIGHT:
-            ablation[str(weight)] = results['CVF 6-D']
+            ablation[str(weight)] = out['methods']['CVF 6-D']
             continue
         other = make_task(train, weight, **settings)
         field = ContractingVectorField(**settings).fit(other.states, goal=other.goal)
         ablation[str(weight)] = _rollout(FieldSystem(field), other, held_out, train)
-    return {'methods': results, 'fit_seconds': timings, 'weights': ablation}
+    return dict(out, weights=ablation)
+
+
+def score_pose_methods(train: List[Demonstration], held_out: Demonstration,
+                       **settings) -> dict:
+    """
+    Train :func:`default_methods` on ``train`` and score each from the held-out start.
+
+    :returns: ``{'methods': {method: result}, 'fit_seconds': {method: s}}``.
+    """
+    task = make_task(train, **settings)
+    timings, results = {}, {}
+    for method in default_methods(timings):
+        results[method.name] = _rollout(method.make(task), task, held_out, train)
+    return {'methods': results, 'fit_seconds': timings}
 
 
 def weight_survey(variants=VARIANTS, seeds: Sequence[int] = (0, 1, 2),
@@ -331,13 +342,13 @@ def _row(variant: str, name: str, r: dict, seconds) -> str:
             f'| {len(met)}/{len(r["passes"])} {",".join(met)} |')
 
 
-_HEADER = ('| variant | {} | mean deviation | below place | reached | duration (demonstrated) '
+_HEADER = ('| {} | {} | mean deviation | below place | reached | duration (demonstrated) '
            '| final angle | max angle deviation | mean angle deviation | fit | targets met |')
 
 
-def format_table(results: dict) -> str:
-    """Return a markdown table of :func:`run_benchmark`'s methods (mm, s, deg)."""
-    lines = [_HEADER.format('method'), '|---' * 11 + '|']
+def format_table(results: dict, label: str = 'variant') -> str:
+    """Return a markdown table of :func:`run_benchmark`'s methods (mm, s, deg), by ``label``."""
+    lines = [_HEADER.format(label, 'method'), '|---' * 11 + '|']
     for variant, out in results.items():
         for name, r in out['methods'].items():
             lines.append(_row(variant, name, r, out['fit_seconds'].get(name)))
@@ -346,7 +357,7 @@ def format_table(results: dict) -> str:
 
 def format_weights(results: dict) -> str:
     """Return a markdown table of the orientation weight ablation (coupled field alone)."""
-    lines = [_HEADER.format('orientation weight'), '|---' * 11 + '|']
+    lines = [_HEADER.format('variant', 'orientation weight'), '|---' * 11 + '|']
     for variant, out in results.items():
         for weight, r in out['weights'].items():
             lines.append(_row(variant, weight, r, None))

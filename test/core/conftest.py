@@ -36,3 +36,26 @@ def normalised_curves(n_dims: int) -> NormalisedData:
 @pytest.fixture
 def demos2d():
     return curved_demos()
+
+
+def turned_on_the_3d_motion(demos, flat_demos, down) -> np.ndarray:
+    """
+    Assert pose demonstrations keep their 3-D ones' positions and stamps and end at ``down``.
+
+    Returns each one's angle (deg) from ``down`` at its start; asserts that the last one (the
+    held-out) starts further from the training starts' mean orientation than any of them.
+    """
+    from cvf_ros.learning import rotations
+
+    turned = []
+    for demo, flat in zip(demos, flat_demos):
+        assert np.array_equal(demo.positions, flat.positions)
+        assert np.array_equal(demo.times, flat.times)
+        # Ends at the tool pointing down, within the noise.
+        assert np.degrees(rotations.angle_between(demo.orientations[-1], down)) < 1.0
+        turned.append(np.degrees(rotations.angle_between(demo.orientations[0], down)))
+    train, held_out = demos[:-1], demos[-1]
+    mean_start = rotations.mean_orientation(np.array([d.orientations[0] for d in train]))
+    spread = [rotations.angle_between(d.orientations[0], mean_start) for d in train]
+    assert rotations.angle_between(held_out.orientations[0], mean_start) > max(spread)
+    return np.array(turned)

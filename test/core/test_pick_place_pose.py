@@ -5,6 +5,7 @@ import subprocess
 import sys
 import time
 
+from conftest import turned_on_the_3d_motion
 from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation import pick_place, pick_place_pose
 from cvf_ros.evaluation.baselines import CartesianDMPSystem, fit_cartesian_dmp
@@ -18,23 +19,15 @@ import pytest
 def test_generated_poses_keep_the_3d_positions_and_turn_a_quarter():
     train, held_out = pick_place_pose.make_pose_variant('pause', seed=0)
     flat_train, flat_held_out = pick_place.make_variant('pause', seed=0)
-    for demo, flat in zip(train + [held_out], flat_train + [flat_held_out]):
-        assert np.array_equal(demo.positions, flat.positions)
-        assert np.array_equal(demo.times, flat.times)
-        # Ends at the tool pointing down, within the noise; starts about a quarter turn away.
-        assert math.degrees(rotations.angle_between(demo.orientations[-1],
-                                                    pick_place_pose.DOWN)) < 1.0
-        turned = math.degrees(rotations.angle_between(demo.orientations[0],
-                                                      pick_place_pose.DOWN))
-        assert 80.0 < turned < 100.0
+    turned = turned_on_the_3d_motion(train + [held_out], flat_train + [flat_held_out],
+                                     pick_place_pose.DOWN)
+    # Starts about a quarter turn away.
+    assert np.all((80.0 < turned) & (turned < 100.0))
+    for demo in train + [held_out]:
         # At rest with the position during the pause: no turn beyond the noise.
         moving = np.linalg.norm(demo.positions - demo.positions[0], axis=1) > 0.003
         still = demo.orientations[:max(int(np.argmax(moving)) - 20, 1)]
         assert math.degrees(rotations.angle_between(still, still[0]).max()) < 1.5
-    # The held-out start is further out than the training starts, from their mean.
-    mean_start = rotations.mean_orientation(np.array([d.orientations[0] for d in train]))
-    spread = [rotations.angle_between(d.orientations[0], mean_start) for d in train]
-    assert rotations.angle_between(held_out.orientations[0], mean_start) > max(spread)
 
 
 def test_the_held_out_demonstration_scores_itself_perfectly():
