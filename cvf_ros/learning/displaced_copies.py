@@ -6,7 +6,7 @@ the kernel extends, and the contraction LMIs (imposed only in a thin tube around
 curve) pull a start off it straight onto it. A motion shown from another start usually keeps
 its offset at first and lets it fade as the motion goes on, arriving at the same goal (a
 DMP's transformation system does the same). So copies of each fitted demonstration, displaced
-at its start across its initial direction by ``OFFSET`` (both ways, along up to two normals),
+at its start across its initial direction by ``OFFSET`` (both ways, along every normal),
 the displacement fading with the progress along the path as ``1 - m(u)`` (``m`` the
 minimum-jerk polynomial, ``u`` the fraction of the path's length), join the least squares
 at a small total weight (``displaced_copies`` of the estimator, 0.1 of the fitted samples'
@@ -29,7 +29,10 @@ STRIDE = 4             # every STRIDE-th sample is copied: the copies are smooth
 
 def start_normals(positions: np.ndarray) -> Optional[np.ndarray]:
     """
-    Return (n, k) unit normals to a path's initial heading, k = min(n, 3) - 1; None if none.
+    Return (n, n - 1) unit normals to a path's initial heading; None if none.
+
+    Every direction across the heading, so in a pose state the height and the orientation are
+    displaced too, not only the first two axes.
 
     The heading is from the first sample to the first one 2 % of the path's extent away from
     it (noise and an initial rest do not set it). None in 1-D or for a path that never moves.
@@ -40,7 +43,7 @@ def start_normals(positions: np.ndarray) -> Optional[np.ndarray]:
     if len(moved) == 0 or n < 2:
         return None
     heading = (positions[moved[0]] - positions[0]) / steps[moved[0]]
-    return np.linalg.qr(np.column_stack([heading, np.eye(n)]))[0][:, 1:min(n, 3)]
+    return np.linalg.qr(np.column_stack([heading, np.eye(n)]))[0][:, 1:n]
 
 
 def fading(u: np.ndarray) -> tuple:

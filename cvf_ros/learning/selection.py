@@ -209,9 +209,8 @@ def perturbed_starts(scored, distances=PERTURBATIONS) -> tuple:
     """
     Return starts displaced across each demonstration's first direction: (K, n), (K,) owner.
 
-    Per demonstration and distance, both ways along each of up to two directions normal to the
-    heading (``displaced_copies.start_normals``; one direction in 2-D):
-    deterministic, no random draw.
+    Per demonstration and distance, both ways along each of the n - 1 directions normal to the
+    heading (``displaced_copies.start_normals``): deterministic, no random draw.
     """
     starts, owner = [], []
     n = scored.positions.shape[1]

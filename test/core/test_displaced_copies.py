@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 
-@pytest.mark.parametrize('n_dims, per_demo', [(2, 2), (3, 4), (6, 4)])
+@pytest.mark.parametrize('n_dims, per_demo', [(2, 2), (3, 4), (6, 10)])
 def test_copies_start_displaced_across_the_heading_and_end_on_the_path(n_dims, per_demo):
     data = normalised_curves(n_dims)
     x, v, w = copies.displaced_copies(data.positions, data.velocities, data.demo_slices, 0.1,

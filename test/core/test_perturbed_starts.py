@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 
-@pytest.mark.parametrize('n_dims, per_demo', [(2, 2), (3, 4), (5, 4)])
+@pytest.mark.parametrize('n_dims, per_demo', [(2, 2), (3, 4), (5, 8)])
 def test_displaced_starts_lie_across_the_initial_direction(n_dims, per_demo):
     data = normalised_curves(n_dims)
     starts, owner = selection.perturbed_starts(data)

@@ -53,9 +53,10 @@ def test_cartesian_dmp_runs_from_the_held_out_start_to_the_goal_pose():
     assert result['reached'] and math.degrees(result['final_angle']) < 1.0
 
 
-# Targets this draw (lift, generator and estimator seed 0) misses with the defaults: the
-# orientation, by a fraction of a degree (docs/orientation.md: the weight survey over draws).
-KNOWN_MISSES = {'orientation'}
+# Targets this draw (lift, generator and estimator seed 0) misses with the defaults: none
+# since the displaced copies take every direction across the heading (the orientation missed
+# by a fraction of a degree before; docs/orientation.md).
+KNOWN_MISSES = set()
 
 
 @pytest.mark.slow
@@ -81,7 +82,7 @@ def test_coupled_pose_field_keeps_the_orientation_on_the_held_out_lift():
         # the test fails until it is taken off KNOWN_MISSES.
         for target in KNOWN_MISSES:
             assert not passes[target], f'{target} is now met: take it off KNOWN_MISSES'
-        # The miss stays within a degree of the target: a worse orientation fails here.
+        # Any miss stays within a degree of the target: a worse orientation fails here.
         assert math.degrees(result['max_angle_deviation']) <= 6.0
     if KNOWN_MISSES:
         pytest.xfail(f'known misses {sorted(KNOWN_MISSES)}: max angle deviation '
