@@ -53,9 +53,8 @@ def test_cartesian_dmp_runs_from_the_held_out_start_to_the_goal_pose():
     assert result['reached'] and math.degrees(result['final_angle']) < 1.0
 
 
-# Targets this draw (lift, generator and estimator seed 0) misses with the defaults: none
-# since the displaced copies take every direction across the heading (the orientation missed
-# by a fraction of a degree before; docs/orientation.md).
+# Targets this draw (lift, generator and estimator seed 0) misses with the defaults
+# (docs/orientation.md): none. A miss found later is listed here and stays visible.
 KNOWN_MISSES = set()
 
 
