@@ -20,7 +20,6 @@ import math
 from typing import Dict, List
 
 from cvf_ros.evaluation import motion_families, pick_place_pose
-from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
 import numpy as np
 
 # name: rotation vector (rad) from the goal orientation to the start's, before the offsets.
@@ -41,15 +40,7 @@ def make_pose_motion(name: str) -> tuple:
     # A generator of its own, so the positions stay those of the 3-D motion.
     rng = np.random.default_rng([SEED, motion_families.FAMILIES.index(family), 6,
                                  list(TURNS).index(turn_name)])
-    spread = pick_place_pose.START_ANGLE_SPREAD
-    offsets = [rng.uniform(-spread, spread, 3) for _ in train]
-    axis = pick_place_pose.HELD_OUT_AXIS
-    offsets.append(pick_place_pose.HELD_OUT_ANGLE * axis / np.linalg.norm(axis))
-    demos = [validate_demonstration(Demonstration(
-        d.positions, d.times, name=d.name,
-        orientations=pick_place_pose.turned(tau, offset, rng, TURNS[turn_name])))
-        for d, tau, offset in zip(train + [held_out], phases, offsets)]
-    return demos[:-1], demos[-1]
+    return pick_place_pose.with_turn(train, held_out, phases, rng, TURNS[turn_name])
 
 
 def run_pose_motions(cases=None, progress=print, **settings) -> dict:

@@ -64,10 +64,22 @@ def make_pose_variant(variant: str, seed: int = 0) -> tuple:
     train, held_out, phases = pick_place.make_variant_phases(variant, seed)
     # A generator of its own, so the positions stay those of the 3-D benchmark.
     rng = np.random.default_rng([seed, pick_place.VARIANTS.index(variant), 6])
+    return with_turn(train, held_out, phases, rng)
+
+
+def with_turn(train: List[Demonstration], held_out: Demonstration, phases, rng,
+              turn: np.ndarray = TURN) -> tuple:
+    """
+    Return ``(train, held_out)`` with orientations (T, 4) turning ``turn`` on their phases.
+
+    ``phases``: each demonstration's (T,) time phase, the training ones' then the held-out
+    one's. The training starts are off by up to START_ANGLE_SPREAD per axis (drawn from
+    ``rng``), the held-out start by HELD_OUT_ANGLE about HELD_OUT_AXIS.
+    """
     offsets = [rng.uniform(-START_ANGLE_SPREAD, START_ANGLE_SPREAD, 3) for _ in train]
     offsets.append(HELD_OUT_ANGLE * HELD_OUT_AXIS / np.linalg.norm(HELD_OUT_AXIS))
     demos = [validate_demonstration(Demonstration(d.positions, d.times, name=d.name,
-                                                  orientations=turned(tau, offset, rng)))
+                                                  orientations=turned(tau, offset, rng, turn)))
              for d, tau, offset in zip(train + [held_out], phases, offsets)]
     return demos[:-1], demos[-1]
 

@@ -4,10 +4,8 @@ import functools
 import subprocess
 import sys
 
-from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation import motion_families as mf
-from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
-from cvf_ros.evaluation.pick_place import passes, RATE_HZ, score
+from cvf_ros.evaluation.pick_place import default_methods, score_methods
 import numpy as np
 import pytest
 
@@ -84,18 +82,13 @@ def _held_out_results(name: str) -> tuple:
     """Return the targets met by the default field and its closed loop on ``name``."""
     family, seed, settings = mf.CASES[name]
     train, held_out = mf.make_motion(family, seed, **settings)
-    goal = np.mean([d.positions[-1] for d in train], axis=0)
-    field = ContractingVectorField(seed=0).fit(train, goal=goal)
-    t_eval = np.arange(0.0, 30.0, 1.0 / RATE_HZ)
-    results = []
-    for system in (FieldSystem(field), GlobalFieldSystem(field.global_field())):
-        rollout = system.simulate(held_out.positions[0], 30.0, t_eval=t_eval)
-        result = score(rollout.positions, rollout.times, train, held_out, goal,
-                       settings.get('size', mf.SIZE) / mf.SIZE)
-        print(name, type(system).__name__, {k: round(v, 4) if isinstance(v, float) else v
-                                            for k, v in result.items()})
-        results.append(passes(result))
-    return tuple(results)
+    field_and_loop = [m for m in default_methods(seed=0) if m.name.startswith('CVF')]
+    results = score_methods(field_and_loop, train, held_out, 30.0,
+                            settings.get('size', mf.SIZE) / mf.SIZE)
+    for method, result in results.items():
+        print(name, method, {k: round(v, 4) if isinstance(v, float) else v
+                             for k, v in result.items()})
+    return tuple(result['passes'] for result in results.values())
 
 
 # Two motions the default was not developed on, chosen before their figures were known.
