@@ -30,6 +30,7 @@ Lengths here are normalised (``field.py``): ``(x - goal) / length_scale``.
 
 from dataclasses import dataclass
 from functools import cached_property
+import math
 from typing import Optional
 
 from cvf_ros.learning.demonstrations import Demonstration
@@ -51,12 +52,15 @@ def thin(positions: np.ndarray, times: np.ndarray, spacing: float) -> tuple:
     Rests (a pause before the motion) collapse into one sample and the noise of a slow start no
     longer sets the direction. Returns ``(positions (K, n), times (K,))``, K >= 2.
     """
+    # math.dist on rows as lists: a per-sample np.linalg.norm call costs microseconds each,
+    # and this runs on every demonstration before a fit.
+    rows = np.asarray(positions, dtype=float).tolist()
+    last = len(rows) - 1
     keep = [0]
-    for i in range(1, len(positions) - 1):
-        if np.linalg.norm(positions[i] - positions[keep[-1]]) >= spacing:
+    for i in range(1, last):
+        if math.dist(rows[i], rows[keep[-1]]) >= spacing:
             keep.append(i)
-    last = len(positions) - 1
-    if np.linalg.norm(positions[last] - positions[keep[-1]]) < 0.5 * spacing and len(keep) > 1:
+    if math.dist(rows[last], rows[keep[-1]]) < 0.5 * spacing and len(keep) > 1:
         keep[-1] = last        # the end is the goal's neighbourhood: keep it, not a neighbour
     else:
         keep.append(last)
