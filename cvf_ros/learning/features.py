@@ -113,6 +113,11 @@ class RandomFeatureMap:
 
     # -- evaluation with learned parameters -------------------------------------------------
 
+    def activations(self, x: np.ndarray) -> np.ndarray:
+        """(N, D) ``act(omega x_i + phase)`` (act = sin or cos), ``output_weights``' partner."""
+        angles = self._angles(np.atleast_2d(x))
+        return np.sin(angles) if self.kernel == 'curl_free' else np.cos(angles)
+
     def output_weights(self, theta: np.ndarray) -> np.ndarray:
         """(D, n) matrix ``U`` with ``f(x) = act(omega x + phase) @ U`` (act = sin or cos)."""
         theta = np.asarray(theta, dtype=float)

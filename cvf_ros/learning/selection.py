@@ -155,15 +155,19 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
             return basis.T @ G @ basis, basis.T @ h, yy
 
         if data.validation is not None:
+            # The one split: the average against the demonstrations, scored on its predictions
+            # there (cheaper than their normal equations, several times the average's samples).
             v = data.validation
-            # (train, test) normal equations of the one split: the average against the demos.
+            x_t = v.positions[::STAGE1_STRIDE]
             splits = [(projected(data.positions, data.velocities),
-                       projected(v.positions[::STAGE1_STRIDE], v.velocities[::STAGE1_STRIDE]))]
+                       _PredictedError(fmap, basis, x_t, v.velocities[::STAGE1_STRIDE]
+                                       + pull * x_t))]
         else:
             parts = [projected(data.positions[g], data.velocities[g]) for g in groups]
             total = tuple(sum(p[k] for p in parts) for k in range(3))
-            splits = [(tuple(a - b for a, b in zip(total, part)), part) for part in parts]
-        tested = sum(test[2] for _, test in splits)
+            splits = [(tuple(a - b for a, b in zip(total, part)), _QuadraticError(*part))
+                      for part in parts]
+        tested = sum(test.yy for _, test in splits)
         for reg in regs:
             error = sum(_held_out_error(train, test, reg) for train, test in splits)
             scores.append({'kernel': kernel, 'bandwidth': float(bandwidth),
@@ -172,22 +176,54 @@ def velocity_cv_scores(data, equilibria, kernel, n_features, bandwidths, regs, s
     return scores
 
 
-def _held_out_error(train: tuple, test: tuple, reg: float) -> float:
+class _QuadraticError:
+    """
+    A held-out part's squared velocity error at projected parameters q, from its normal form.
+
+    ``(G, h, yy)`` as ``RandomFeatureMap.normal_equations`` (projected): the error is
+    ``q^T G q - 2 h^T q + yy``.
+    """
+
+    def __init__(self, G, h, yy):
+        self.G, self.h, self.yy = G, h, yy
+
+    def __call__(self, q: np.ndarray) -> float:
+        return max(q @ self.G @ q - 2 * self.h @ q + self.yy, 0.0)
+
+
+class _PredictedError:
+    """
+    A held-out part's squared velocity error at projected parameters q, from predictions.
+
+    The features' predictions at its (N, n) states ``x`` against the (N, n) targets ``y``.
+    """
+
+    def __init__(self, fmap, basis, x, y):
+        self.activations = fmap.activations(x)                       # (N, D)
+        self.fmap, self.basis, self.y = fmap, basis, y
+        self.yy = float(np.sum(y * y))
+
+    def __call__(self, q: np.ndarray) -> float:
+        residual = self.activations @ self.fmap.output_weights(self.basis @ q) - self.y
+        return float(np.sum(residual * residual))
+
+
+def _held_out_error(train: tuple, test, reg: float) -> float:
     """
     Squared velocity error on ``test`` of the ridge fit to ``train``; inf if that is degenerate.
 
-    Both are projected normal equations ``(G, h, yy)``; lambda is relative to ``train``'s
-    mean squared velocity, as in ``fit_normalised``.
+    ``train``: projected normal equations ``(G, h, yy)``; ``test``: a ``_QuadraticError`` or
+    ``_PredictedError``. lambda is relative to ``train``'s mean squared velocity, as in
+    ``fit_normalised``.
     """
     G, h, yy = train
-    G_t, h_t, yy_t = test
     if not yy > 0:      # the training part does not move: nothing to predict from
         return np.inf
     try:
         q = np.linalg.solve(G / yy + reg * np.eye(len(h)), h / yy)
     except np.linalg.LinAlgError:      # degenerate folds: this setting loses
         return np.inf
-    return max(q @ G_t @ q - 2 * h_t @ q + yy_t, 0.0)
+    return test(q)
 
 
 def rollout_errors(fit: dict, kernel: str, scored, speed=None) -> np.ndarray:

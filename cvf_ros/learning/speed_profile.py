@@ -52,15 +52,20 @@ def thin(positions: np.ndarray, times: np.ndarray, spacing: float) -> tuple:
     Rests (a pause before the motion) collapse into one sample and the noise of a slow start no
     longer sets the direction. Returns ``(positions (K, n), times (K,))``, K >= 2.
     """
-    # math.dist on rows as lists: a per-sample np.linalg.norm call costs microseconds each,
-    # and this runs on every demonstration before a fit.
+    # Plain floats, not a np.linalg.norm call per sample (microseconds each, on every
+    # demonstration before a fit); the square root of the sum of squares, as numpy's norms
+    # that set ``spacing``, so both underflow alike at tiny scales (math.dist does not).
     rows = np.asarray(positions, dtype=float).tolist()
+
+    def distance(a: list, b: list) -> float:
+        return math.sqrt(sum((p - q) * (p - q) for p, q in zip(a, b)))
+
     last = len(rows) - 1
     keep = [0]
     for i in range(1, last):
-        if math.dist(rows[i], rows[keep[-1]]) >= spacing:
+        if distance(rows[i], rows[keep[-1]]) >= spacing:
             keep.append(i)
-    if math.dist(rows[last], rows[keep[-1]]) < 0.5 * spacing and len(keep) > 1:
+    if distance(rows[last], rows[keep[-1]]) < 0.5 * spacing and len(keep) > 1:
         keep[-1] = last        # the end is the goal's neighbourhood: keep it, not a neighbour
     else:
         keep.append(last)

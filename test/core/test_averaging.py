@@ -1,11 +1,11 @@
 """Fitting the phase-aligned average of demonstrations (the paper's protocol)."""
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.learning.averaging import average_demonstration, worst_spread
 from cvf_ros.learning.demonstrations import Demonstration
 from cvf_ros.learning.features import RandomFeatureMap, sample_frequencies
-from cvf_ros.learning.fitting import NormalisedData
+from cvf_ros.learning.fitting import NormalisedData, scalar_features
 from cvf_ros.learning.selection import normalised_field, STAGE1_STRIDE, velocity_cv_scores
 import numpy as np
 import pytest
@@ -42,7 +42,8 @@ def test_auto_averages_repetitions_but_not_different_motions():
     assert ContractingVectorField(average=True, **QUICK).fit(similar).fit_report_['averaged']
 
 
-def test_lambda_of_an_averaged_fit_is_scored_on_the_individual_demonstrations():
+@pytest.mark.parametrize('kernel', ['curl_free', 'gaussian_separable'])
+def test_lambda_of_an_averaged_fit_is_scored_on_the_individual_demonstrations(kernel):
     rng = np.random.default_rng(3)
     demos = [Demonstration(d.positions + 0.01 * rng.standard_normal(d.positions.shape), d.times)
              for d in curved_demos(n_demos=3)]
@@ -54,9 +55,9 @@ def test_lambda_of_an_averaged_fit_is_scored_on_the_individual_demonstrations():
     data.validation = every
     equilibria = np.zeros((1, 2))
     regs = (1e-6, 1e-3)
-    scores = velocity_cv_scores(data, equilibria, 'curl_free', 40, (0.3,), regs, seed=0)
-    omega, phase = sample_frequencies(2, 40, 0.3, 0)
-    fmap = RandomFeatureMap('curl_free', omega, phase)
+    scores = velocity_cv_scores(data, equilibria, kernel, 40, (0.3,), regs, seed=0)
+    omega, phase = sample_frequencies(2, scalar_features(kernel, 40, 2), 0.3, 0)
+    fmap = RandomFeatureMap(kernel, omega, phase)
     basis = fmap.equilibrium_basis(equilibria)
     G, h, yy = fmap.normal_equations(data.positions, data.velocities)
     x, v = every.positions[::STAGE1_STRIDE], every.velocities[::STAGE1_STRIDE]
@@ -64,7 +65,7 @@ def test_lambda_of_an_averaged_fit_is_scored_on_the_individual_demonstrations():
         q = np.linalg.solve(basis.T @ G @ basis / yy + reg * np.eye(basis.shape[1]),
                             basis.T @ h / yy)
         field = normalised_field({'omega': omega, 'phase': phase, 'theta': basis @ q},
-                                 'curl_free')
+                                 kernel)
         predicted = np.array([field(p) for p in x])
         expected = np.sqrt(np.sum((predicted - v) ** 2) / np.sum(v ** 2))
         assert score['velocity_error'] == pytest.approx(expected, rel=1e-6)

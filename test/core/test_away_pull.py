@@ -1,6 +1,6 @@
 """The pull away from the demonstrations: zero near them, a C^1 step, kept in the model file."""
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation.metrics import FieldSystem, grid_starts, HORIZON_FACTOR

@@ -1,6 +1,6 @@
 """The contraction certificate: sound bounds, proven boxes, refused boxes."""
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.learning.certificate import certify, FieldDerivatives
 import numpy as np

@@ -4,7 +4,7 @@ import math
 import sys
 import threading
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.control.admission import admit, ModelSlot
 from cvf_ros.control.closed_loop import HybridLoop, Mode

@@ -6,7 +6,7 @@ import os
 import threading
 import time
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.control.admission import AdmissionError, admit, field_from_bytes, ModelSlot
 from cvf_ros.control.closed_loop import Mode

@@ -1,6 +1,6 @@
 """Global convergence: the certified region, the corrected closed loop, its persistence."""
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
 from cvf_ros.evaluation.rollout import rollout

@@ -1,6 +1,6 @@
 """Displaced copies of the fitted demonstrations: a prior on how a start off them joins them."""
 
-from conftest import curved_demos, normalised_curves
+from core_helpers import curved_demos, normalised_curves
 from cvf_ros.learning import displaced_copies as copies
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.selection import perturbed_starts

@@ -3,7 +3,7 @@
 import dataclasses
 import io
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.learning.cone_program import SolverError
 from cvf_ros.learning.model_file import largest_model_bytes, MAX_EXPANDED_BYTES, ModelFileError

@@ -5,7 +5,7 @@ import math
 import subprocess
 import sys
 
-from conftest import turned_on_the_3d_motion
+from core_helpers import turned_on_the_3d_motion
 from cvf_ros.evaluation import motion_families, motion_families_pose as mfp, pick_place_pose
 from cvf_ros.learning import rotations
 import numpy as np

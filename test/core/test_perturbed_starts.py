@@ -1,6 +1,6 @@
 """Stage 2 also scores rollouts from starts displaced off the demonstrations."""
 
-from conftest import normalised_curves
+from core_helpers import normalised_curves
 from cvf_ros.learning import selection
 from cvf_ros.learning.fitting import fit_normalised
 import numpy as np

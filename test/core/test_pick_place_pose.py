@@ -5,7 +5,7 @@ import subprocess
 import sys
 import time
 
-from conftest import turned_on_the_3d_motion
+from core_helpers import turned_on_the_3d_motion
 from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation import pick_place, pick_place_pose
 from cvf_ros.evaluation.baselines import CartesianDMPSystem, fit_cartesian_dmp

@@ -1,6 +1,6 @@
 """The speed along the path learned apart from it: retiming, the profile s(x), f = s g."""
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
 from cvf_ros.evaluation.pick_place import make_variant, minimum_jerk
 from cvf_ros.learning.fast_eval import FieldEvaluator

@@ -1,6 +1,6 @@
 """Contraction across the path only, and a goal's ball clear of the paths that leave the goal."""
 
-from conftest import curved_demos, normalised_curves
+from core_helpers import curved_demos, normalised_curves
 from cvf_ros import ContractingVectorField
 from cvf_ros.evaluation.metrics import FieldSystem
 from cvf_ros.learning import model_file

@@ -4,7 +4,7 @@ import io
 import os
 import subprocess
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.control.admission import ModelSlot, UntrustedModel
 from cvf_ros.control.demonstration_buffer import DemonstrationBuffer

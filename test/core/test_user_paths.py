@@ -8,7 +8,7 @@ demonstrations, diagnostics values, and the CLI's train and plot paths.
 import math
 import os
 
-from conftest import curved_demos
+from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
 from cvf_ros.cli import main as cvf_main
 from cvf_ros.control.admission import ModelSlot
