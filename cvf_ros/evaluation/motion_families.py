@@ -6,13 +6,17 @@ learning change judged on it alone can be tuned to it. These are other curves an
 recording conditions, generated here with their own fixed seeds and scored the same way
 (:func:`pick_place.score` and :func:`pick_place.passes`, the same methods side by side):
 
-- eight curve families from a start to a goal 0.6 m away (metres, seconds), each drawn with
+- fourteen curve families from a start to a goal 0.6 m away (metres, seconds), each drawn with
   three seeds (``arc-0`` ...): ``arc`` (a half circle sideways, with a rise), ``scurve`` (an S
   in a tilted plane), ``approach`` (over, then straight down onto the goal), ``wave`` (three
   sideways half-waves, with a rise), and four added after the estimator's defaults were
   fixed: ``helix`` (a turn and a quarter around the line), ``corner`` (sideways, then to the
   goal, the two legs blended), ``bob`` (up and down twice on the way) and ``overshoot`` (past
-  the goal and back into it, beside the line);
+  the goal and back into it, beside the line); and six added after every default was
+  final, not tuned on: ``loop`` (a loop over the top half-way, running backwards at
+  its top), ``zigzag`` (three legs), ``spiral`` (turns growing, then shrinking onto the goal),
+  ``dip`` (below the line on the way), ``sidestep`` (out sideways, along, back in) and
+  ``backswing`` (away from the goal first);
 - the arc of seed 0 recorded otherwise, from the same random draws: 6 cm and 1.5 m long
   (scaled), slow (8-10 s) and fast (0.8-1.2 s), from 1, 2 or 8 demonstrations, and with a 1 s
   rest at the start of every demonstration; and demonstrations of unequal durations (1.5-4.5
@@ -35,7 +39,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 # Appended families keep the earlier ones' index, so their random draws stay the same.
-FAMILIES = ('arc', 'scurve', 'approach', 'wave', 'helix', 'corner', 'bob', 'overshoot')
+FAMILIES = ('arc', 'scurve', 'approach', 'wave', 'helix', 'corner', 'bob', 'overshoot',
+            'loop', 'zigzag', 'spiral', 'dip', 'sidestep', 'backswing')
 START = np.array([0.30, -0.20, 0.15])               # m
 DIRECTION = np.array([0.4, 0.8, -0.1]) / np.linalg.norm([0.4, 0.8, -0.1])
 SIZE = 0.6                                          # m, start to goal
@@ -91,6 +96,46 @@ def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
     if family == 'bob':
         bobs = np.sin(2.0 * np.pi * s)[:, None] ** 2
         return line + 0.15 * length * (1.0 + bulge) * bobs * normal
+    if family == 'loop':
+        # A loop over the top half-way: the forward swing exceeds the line's progress at the
+        # top, so the path runs backwards there; the drift sideways keeps it from crossing.
+        turn = 2.0 * np.pi * minimum_jerk(np.clip((s - 0.3) / 0.4, 0.0, 1.0))[:, None]
+        radius = 0.15 * length * (1.0 + bulge)
+        return line + radius * (np.sin(turn) * along + (1.0 - np.cos(turn)) * normal
+                                + 0.5 * np.sin(0.5 * turn) * side)
+    if family == 'zigzag':
+        # Three legs over phases 0-0.4, 0.3-0.7 and 0.6-1: the corners blended where they
+        # overlap.
+        corners = [start, start + across / 3.0 + 0.25 * length * (1.0 + bulge) * side,
+                   start + 2.0 * across / 3.0 - 0.25 * length * (1.0 + bulge) * side, goal]
+        out = np.repeat(start[None, :], len(s), axis=0)
+        for k in range(3):
+            leg = minimum_jerk(np.clip((s - 0.3 * k) / 0.4, 0.0, 1.0))
+            out = out + leg[:, None] * (corners[k + 1] - corners[k])
+        return out
+    if family == 'spiral':
+        # Turns whose radius grows, then shrinks onto the goal, over a rise.
+        turn = 3.0 * np.pi * s[:, None]
+        radius = (0.25 * length * (1.0 + bulge) * (1.0 - s)
+                  * np.sin(np.pi * np.minimum(s, 0.5)))[:, None]
+        return (line + radius * (np.sin(turn) * side + (1.0 - np.cos(turn)) * normal)
+                + 0.2 * length * hump * np.array([0.0, 0.0, 1.0]))
+    if family == 'dip':
+        # Below the line and sideways in an S: the lowest point is on the way, not at the goal.
+        return (line - 0.2 * length * (1.0 + bulge) * hump * normal
+                + 0.1 * length * np.sin(2.0 * np.pi * s)[:, None] * side)
+    if family == 'sidestep':
+        # Out sideways, along, and back in: three legs at right angles, blended.
+        out = minimum_jerk(np.clip(s / 0.3, 0.0, 1.0))
+        ahead = minimum_jerk(np.clip((s - 0.2) / 0.6, 0.0, 1.0))
+        back = minimum_jerk(np.clip((s - 0.7) / 0.3, 0.0, 1.0))
+        return (start + 0.3 * length * (1.0 + bulge) * (out - back)[:, None] * side
+                + ahead[:, None] * across)
+    if family == 'backswing':
+        # Progress s - 0.6 sin(pi s) along the line first falls to -0.19 (at s = 0.32): the
+        # motion leaves the goal before it heads for it, beside its own way back.
+        progress = s - 0.6 * (1.0 + bulge) * np.sin(np.pi * s)
+        return start + progress[:, None] * across + 0.15 * length * hump * side
     if family == 'overshoot':
         # Progress s + 0.6 sin(pi s) along the line passes 1 at s = 0.42, peaks at 1.19 and
         # comes back to 1: the goal is passed beside the line and approached from beyond.

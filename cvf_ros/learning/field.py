@@ -29,8 +29,8 @@ from cvf_ros.learning.displaced_copies import displaced_copies
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, goal_ball_radius, NormalisedData
 from cvf_ros.learning.selection import (cancel_selection, CandidateFit, clearly_lower,
-                                        finish_selection, normalised_field, perturbed_starts,
-                                        rollout_errors, start_selection)
+                                        finish_selection, normalised_field, path_errors,
+                                        perturbed_starts, rollout_errors, start_selection)
 from cvf_ros.learning.speed_profile import (path_tangents, retime, servable_timing,
                                             SpeedProfile, without_rest)
 import numpy as np
@@ -429,19 +429,19 @@ class ContractingVectorField:
         goal's ball clear of the paths that still leave the goal (``_cleared_variant``) and
         the LMIs outside it only across the demonstrated direction
         (``fitting.transverse_projectors``). That fit is kept only when its fit error is at
-        most ``TRANSVERSE_GAIN`` of the first's, stage 2's rollouts on ``timed`` have
-        per-demonstration errors lower beyond one standard error of the paired difference
-        (``clearly_lower``), and its path field leaves no more of the demonstrated and
-        displaced starts short of the goal (``away_pull.unreached``; counted only when the
-        first two hold). Returns ``(best, the report's figures)``, None for the figures when
-        nothing was tried.
+        most ``TRANSVERSE_GAIN`` of the first's, its path rollouts from the starts of
+        ``timed`` have per-demonstration errors (``selection.path_errors``: the shape, not the
+        timing, which the speed profile sets for both) lower beyond one standard error of the
+        paired difference (``clearly_lower``), and its path field leaves no more of the
+        demonstrated and displaced starts short of the goal (``away_pull.unreached``; counted
+        only when the first two hold). Returns ``(best, the report's figures)``, None for the
+        figures when nothing was tried.
         """
-        data, profile, points, _ = best['variant']
+        data, _, points, _ = best['variant']
         error = best['fit']['report']['fit_error']
         if not len(points) or error <= TRANSVERSE_SEARCH:
             return best, None
-        speed = None if profile.is_identity else profile
-        full = rollout_errors(best['fit'], best['settings'][0], timed, speed)
+        full = path_errors(best['fit'], best['settings'][0], timed)
         variant = self._cleared_variant(best['variant'], timed, settings['seed'])
         self._say(f'fit error {error:.2f}: fitting with the contraction constraints across the '
                   f"path only, the goal's ball {variant[0].ball_radius:.3g}")
@@ -455,7 +455,7 @@ class ContractingVectorField:
                 cancel_selection(started['selection'])
             raise
         across = (np.full(len(full), np.inf) if other is None
-                  else rollout_errors(other['fit'], other['settings'][0], timed, speed))
+                  else path_errors(other['fit'], other['settings'][0], timed))
         error_across = np.inf if other is None else other['fit']['report']['fit_error']
         # Noisy velocities miss by about as much whatever the LMIs: only a fit that the
         # transverse LMIs let follow the motion is a different one (learning.md).
@@ -473,13 +473,13 @@ class ContractingVectorField:
                   'fit_error_full': float(error), 'fit_error_transverse': float(error_across),
                   'goal_ball_radius': float(variant[0].ball_radius),
                   'stalled_starts': stalls,
-                  'rollout_error_full': float(np.mean(full)),
-                  'rollout_error_transverse': float(np.mean(across))}
-        self._say(f'contraction {choice["used"]}: rollout error {choice["rollout_error_full"]:.4f}'
-                  f' with the full constraints, {choice["rollout_error_transverse"]:.4f} across '
+                  'path_error_full': float(np.mean(full)),
+                  'path_error_transverse': float(np.mean(across))}
+        self._say(f'contraction {choice["used"]}: path error {choice["path_error_full"]:.4f}'
+                  f' with the full constraints, {choice["path_error_transverse"]:.4f} across '
                   f'the path only')
         if used:
-            best = dict(other, per_demo=across, score=float(np.mean(across)))
+            best = other
         return best, choice
 
     @staticmethod

@@ -65,6 +65,8 @@ MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
 PERTURBATIONS = (OFFSET,)   # the displaced copies' offset: the starts they teach the fit
 PERTURBED_HORIZON = 2.0    # the displaced rollouts run for this many demonstration durations
 PERTURBED_STEPS = 100      # fixed RK4 steps over that horizon, all displaced starts at once
+PATH_STEPS = 400           # path_errors' steps: its rollouts must be dense beside the samples
+ARRIVED = 0.01             # normalised distance from the goal: a path rollout has arrived
 
 
 def normalised_field(fit: dict, kernel: str, speed=None):
@@ -278,16 +280,7 @@ def perturbed_errors(fit: dict, kernel: str, scored) -> np.ndarray:
     scores = np.zeros(scored.n_demos)
     if len(starts) == 0:
         return scores
-    g = normalised_field(fit, kernel)
-    horizon = PERTURBED_HORIZON * max(float(times[-1]) for times in scored.times)
-    h = horizon / PERTURBED_STEPS
-    x = starts.copy()
-    path = [x]
-    with np.errstate(over='ignore', invalid='ignore'):
-        for _ in range(PERTURBED_STEPS):
-            x = rk4_step(g, x, h)
-            path.append(x)
-    path = np.stack(path, axis=1)                                        # (K, S + 1, n)
+    path = _path_rollouts(normalised_field(fit, kernel), starts, scored, PERTURBED_STEPS)
     for k, piece in enumerate(scored.demo_slices):
         mine = owner == k
         if not np.any(mine):
@@ -300,6 +293,54 @@ def perturbed_errors(fit: dict, kernel: str, scored) -> np.ndarray:
         final = np.linalg.norm(path[mine, -1], axis=1)
         scores[k] = float(np.mean(nearest) + np.mean(final))
     return scores
+
+
+def _path_rollouts(g, starts: np.ndarray, scored, steps: int) -> np.ndarray:
+    """
+    Return (K, steps + 1, n): fixed-step RK4 rollouts of ``g`` from ``starts`` (K, n) at once.
+
+    Over ``PERTURBED_HORIZON`` times the longest demonstration of ``scored``; non-finite where
+    a rollout ran away.
+    """
+    h = PERTURBED_HORIZON * max(float(times[-1]) for times in scored.times) / steps
+    x = np.array(starts, dtype=float)
+    path = [x]
+    with np.errstate(over='ignore', invalid='ignore'):
+        for _ in range(steps):
+            x = rk4_step(g, x, h)
+            path.append(x)
+    return np.stack(path, axis=1)
+
+
+def path_errors(fit: dict, kernel: str, scored) -> np.ndarray:
+    """
+    (n_demos,) how far each demonstration's path is from the path field's, whatever the timing.
+
+    Per demonstration, the rollout of the path field ``g`` from its start (``_path_rollouts``)
+    up to reaching the goal: the mean distance from the demonstration's samples to it (a cut
+    corner counts), plus the mean distance from its states to the samples (a detour counts),
+    plus its final distance to the goal (a stall counts); then ``perturbed_errors`` added, as
+    in ``rollout_errors``. Positions are not compared at equal times: demonstrations of
+    different durations along one path leave every field a time-aligned error that can hide
+    whether it follows the path (the contraction choice of ``field.py`` asks that alone).
+    """
+    if not is_solved(fit['result'].status):
+        return np.full(scored.n_demos, np.inf)
+    starts = np.array([scored.positions[piece.start] for piece in scored.demo_slices])
+    path = _path_rollouts(normalised_field(fit, kernel), starts, scored, PATH_STEPS)
+    errors = np.full(scored.n_demos, np.inf)
+    for k, piece in enumerate(scored.demo_slices):
+        states = path[k]
+        if not np.all(np.isfinite(states)):
+            continue
+        home = np.linalg.norm(states, axis=1) < ARRIVED
+        shown = states[:int(np.argmax(home)) + 1] if home.any() else states
+        samples = scored.positions[piece]
+        errors[k] = (np.mean(cKDTree(shown).query(samples)[0])
+                     + np.mean(cKDTree(samples).query(shown)[0])
+                     + np.linalg.norm(states[-1]))
+    errors = errors + perturbed_errors(fit, kernel, scored)
+    return np.where(np.isfinite(errors), errors, np.inf)
 
 
 def clearly_lower(lower: np.ndarray, higher: np.ndarray) -> bool:

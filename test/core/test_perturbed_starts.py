@@ -77,3 +77,27 @@ def test_a_rollout_that_fails_scores_inf_only_where_it_had_not_ended():
             lambda x: np.linalg.norm(x, axis=-1, keepdims=True) * x, data)
     assert np.isfinite(errors[0]) and errors[0] > 0
     assert np.all(np.isinf(errors[1:]))
+
+
+def test_the_path_error_sees_the_path_whatever_the_timing():
+    data = normalised_curves(2)
+    eq = np.zeros((1, 2))
+    points = data.contraction_points(60, np.random.default_rng(0))
+    fit = fit_normalised(data, eq, points, 'gaussian_separable', 80, 0.3, 1e-4, 0.5, 0,
+                         pull=2.0)
+    path = selection.path_errors(fit, 'gaussian_separable', data)
+    timed = selection.rollout_errors(fit, 'gaussian_separable', data)
+    # The same samples at other times, each demonstration's end kept (and so the rollouts'
+    # horizon): slow at first, fast at the end. The equal-time error changes, the path's not.
+    data.times = [t[-1] * (t / t[-1]) ** 1.5 for t in data.times]
+    retimed = selection.rollout_errors(fit, 'gaussian_separable', data)
+    np.testing.assert_array_equal(selection.path_errors(fit, 'gaussian_separable', data), path)
+    assert np.abs(retimed - timed).max() > 0.02
+    assert np.all(np.isfinite(path)) and np.all(path < 0.5)
+    # A field that stays at its starts covers none of the path; one that leaves, none either.
+    still = dict(fit, theta=np.zeros_like(fit['theta']), pull=0.0)
+    away = dict(still, pull=-1.0)
+    with np.errstate(over='ignore', invalid='ignore'):
+        idle = selection.path_errors(still, 'gaussian_separable', data)
+        gone = selection.path_errors(away, 'gaussian_separable', data)
+    assert np.all(idle > path + 1.0) and np.all(gone > idle)
