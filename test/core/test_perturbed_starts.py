@@ -22,12 +22,17 @@ def test_displaced_starts_lie_across_the_initial_direction(n_dims, per_demo):
     np.testing.assert_array_equal(selection.perturbed_starts(data)[0], starts)
 
 
-def test_a_field_that_leaves_the_path_scores_worse_than_one_that_rejoins_it():
+def _fitted_curves() -> tuple:
+    """Return the 2-D curves' normalised data and a small contracting fit of them."""
     data = normalised_curves(2)
-    eq = np.zeros((1, 2))
     points = data.contraction_points(60, np.random.default_rng(0))
-    fit = fit_normalised(data, eq, points, 'gaussian_separable', 80, 0.3, 1e-4, 0.5, 0,
-                         pull=2.0)
+    fit = fit_normalised(data, np.zeros((1, 2)), points, 'gaussian_separable', 80, 0.3, 1e-4,
+                         0.5, 0, pull=2.0)
+    return data, fit
+
+
+def test_a_field_that_leaves_the_path_scores_worse_than_one_that_rejoins_it():
+    data, fit = _fitted_curves()
     good = selection.perturbed_errors(fit, 'gaussian_separable', data)
     still = dict(fit, theta=np.zeros_like(fit['theta']), pull=0.0)        # g = 0: stays put
     away = dict(still, pull=-1.0)                                           # g = x: diverges
@@ -80,11 +85,7 @@ def test_a_rollout_that_fails_scores_inf_only_where_it_had_not_ended():
 
 
 def test_the_path_error_sees_the_path_whatever_the_timing():
-    data = normalised_curves(2)
-    eq = np.zeros((1, 2))
-    points = data.contraction_points(60, np.random.default_rng(0))
-    fit = fit_normalised(data, eq, points, 'gaussian_separable', 80, 0.3, 1e-4, 0.5, 0,
-                         pull=2.0)
+    data, fit = _fitted_curves()
     path = selection.path_errors(fit, 'gaussian_separable', data)
     timed = selection.rollout_errors(fit, 'gaussian_separable', data)
     # The same samples at other times, each demonstration's end kept (and so the rollouts'
