@@ -96,6 +96,11 @@ def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
     if family == 'bob':
         bobs = np.sin(2.0 * np.pi * s)[:, None] ** 2
         return line + 0.15 * length * (1.0 + bulge) * bobs * normal
+    if family == 'overshoot':
+        # Progress s + 0.6 sin(pi s) along the line passes 1 at s = 0.42, peaks at 1.19 and
+        # comes back to 1: the goal is passed beside the line and approached from beyond.
+        ahead = 0.6 * (1.0 + bulge) * np.sin(np.pi * s)[:, None] * across
+        return line + ahead + 0.15 * length * hump * side
     if family == 'loop':
         # A loop over the top half-way: the forward swing exceeds the line's progress at the
         # top, so the path runs backwards there; the drift sideways keeps it from crossing.
@@ -136,11 +141,6 @@ def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
         # motion leaves the goal before it heads for it, beside its own way back.
         progress = s - 0.6 * (1.0 + bulge) * np.sin(np.pi * s)
         return start + progress[:, None] * across + 0.15 * length * hump * side
-    if family == 'overshoot':
-        # Progress s + 0.6 sin(pi s) along the line passes 1 at s = 0.42, peaks at 1.19 and
-        # comes back to 1: the goal is passed beside the line and approached from beyond.
-        ahead = 0.6 * (1.0 + bulge) * np.sin(np.pi * s)[:, None] * across
-        return line + ahead + 0.15 * length * hump * side
     # approach: across and up for the first 70 % of the phase, then straight down.
     height = 0.3 * length * (1.0 + bulge)
     out = start + minimum_jerk(np.clip(s / 0.7, 0.0, 1.0))[:, None] * across

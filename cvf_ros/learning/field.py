@@ -137,7 +137,8 @@ class ContractingVectorField:
         returns must; the goal's ball kept clear of the paths that still leave the goal) or
         'auto' (default): full, unless the full fit misses more than half the demonstrated
         velocity (its fit error) and a transverse fit, settings chosen again, halves that miss,
-        follows the demonstrations closer beyond the noise (the rule of ``speed_profile``) and
+        follows the demonstrations' paths closer beyond the noise (``selection.path_errors``,
+        the rule of ``speed_profile``) and
         leaves no more starts short of the goal (``fit_report_['contraction']``, None when not
         tried).
     progress
@@ -429,13 +430,13 @@ class ContractingVectorField:
         goal's ball clear of the paths that still leave the goal (``_cleared_variant``) and
         the LMIs outside it only across the demonstrated direction
         (``fitting.transverse_projectors``). That fit is kept only when its fit error is at
-        most ``TRANSVERSE_GAIN`` of the first's, its path rollouts from the starts of
-        ``timed`` have per-demonstration errors (``selection.path_errors``: the shape, not the
-        timing, which the speed profile sets for both) lower beyond one standard error of the
-        paired difference (``clearly_lower``), and its path field leaves no more of the
-        demonstrated and displaced starts short of the goal (``away_pull.unreached``; counted
-        only when the first two hold). Returns ``(best, the report's figures)``, None for the
-        figures when nothing was tried.
+        most ``TRANSVERSE_GAIN`` of the first's, its path rollouts from the demonstrated and
+        displaced starts of ``timed`` have per-demonstration errors (``selection.path_errors``:
+        the shape, not the timing, which the speed profile sets for both) lower beyond one
+        standard error of the paired difference (``clearly_lower``), and its path field
+        leaves no more of the demonstrated and displaced starts short of the goal
+        (``away_pull.unreached``; counted only when the first two hold). Returns ``(best, the
+        report's figures)``, None for the figures when nothing was tried.
         """
         data, _, points, _ = best['variant']
         error = best['fit']['report']['fit_error']

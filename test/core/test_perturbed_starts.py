@@ -102,3 +102,25 @@ def test_the_path_error_sees_the_path_whatever_the_timing():
         idle = selection.path_errors(still, 'gaussian_separable', data)
         gone = selection.path_errors(away, 'gaussian_separable', data)
     assert np.all(idle > path + 1.0) and np.all(gone > idle)
+
+
+def test_a_path_error_counts_the_whole_way_and_the_cut_corner():
+    # An L from (1, 1) through the corner (1, 0) to the goal at the origin.
+    samples = np.vstack([np.linspace([1.0, 1.0], [1.0, 0.0], 101),
+                         np.linspace([1.0, 0.0], [0.0, 0.0], 101)[1:]])
+    assert selection.path_error(samples, samples) == 0.0
+    cut = np.linspace([1.0, 1.0], [0.0, 0.0], 201)          # the diagonal: the corner cut
+    assert selection.path_error(cut, samples) > 0.1
+    # Resting at the goal after arriving adds nothing; stopping short adds the gap.
+    rested = np.vstack([samples, np.zeros((50, 2))])
+    assert selection.path_error(rested, samples) == 0.0
+    short = samples[:150]
+    assert selection.path_error(short, samples) > np.linalg.norm(short[-1])
+    # A path that passes the goal's ball on its way elsewhere is scored on all of it: through
+    # the goal, out to (0, -1) and back.
+    out_and_back = np.vstack([samples, np.linspace([0.0, 0.0], [0.0, -1.0], 101)[1:],
+                              np.linspace([0.0, -1.0], [0.0, 0.0], 101)[1:]])
+    assert selection.path_error(out_and_back, out_and_back) == 0.0
+    assert selection.path_error(samples, out_and_back) > 0.2
+    assert selection.path_error(out_and_back, samples) > 0.2
+    assert selection.path_error(np.full((3, 2), np.nan), samples) == np.inf
