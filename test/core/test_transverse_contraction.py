@@ -2,6 +2,7 @@
 
 from core_helpers import curved_demos, normalised_curves
 from cvf_ros import ContractingVectorField
+from cvf_ros.evaluation import motion_families
 from cvf_ros.evaluation.metrics import FieldSystem
 from cvf_ros.learning import model_file
 from cvf_ros.learning.demonstrations import Demonstration
@@ -139,3 +140,17 @@ def test_a_fit_that_follows_its_motion_is_left_as_the_full_constraints_give_it()
     assert auto.fit_report_['fit_error'] <= 0.5 and auto.fit_report_['contraction'] is None
     np.testing.assert_array_equal(auto.theta_, full.theta_)
     assert auto.away_pull_.goal_radius == full.away_pull_.goal_radius == GOAL_BALL_RADIUS
+
+
+@pytest.mark.slow
+def test_a_back_swing_keeps_the_fit_that_follows_its_path():
+    # Away from the goal first, then to it beside the way out: the full LMIs cut the swing.
+    # The transverse fit follows it, and it is told by the path, not by equal-time positions
+    # (the demonstrations last 2-3 s along one path).
+    demos, _ = motion_families.make_motion('backswing', 0)
+    goal = np.mean([demo.positions[-1] for demo in demos], axis=0)
+    field = ContractingVectorField(seed=0).fit(demos, goal=goal)
+    choice = field.fit_report_['contraction']
+    assert choice['used'] == 'transverse'
+    assert choice['path_error_transverse'] < choice['path_error_full']
+    assert _rollouts(field, demos)[:, 0].max() < 0.015            # m; the full fit's 33-43 mm
