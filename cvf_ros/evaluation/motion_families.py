@@ -9,14 +9,13 @@ recording conditions, generated here with their own fixed seeds and scored the s
 - fourteen curve families from a start to a goal 0.6 m away (metres, seconds), each drawn with
   three seeds (``arc-0`` ...): ``arc`` (a half circle sideways, with a rise), ``scurve`` (an S
   in a tilted plane), ``approach`` (over, then straight down onto the goal), ``wave`` (three
-  sideways half-waves, with a rise), and four added after the estimator's defaults were
-  fixed: ``helix`` (a turn and a quarter around the line), ``corner`` (sideways, then to the
-  goal, the two legs blended), ``bob`` (up and down twice on the way) and ``overshoot`` (past
-  the goal and back into it, beside the line); and six added after every default was
-  final, not tuned on: ``loop`` (a loop over the top half-way, running backwards at
-  its top), ``zigzag`` (three legs), ``spiral`` (turns growing, then shrinking onto the goal),
-  ``dip`` (below the line on the way), ``sidestep`` (out sideways, along, back in) and
-  ``backswing`` (away from the goal first);
+  sideways half-waves, with a rise), ``helix`` (a turn and a quarter around the line),
+  ``corner`` (sideways, then to the goal, the two legs blended), ``bob`` (up and down twice
+  on the way), ``overshoot`` (past the goal and back into it, beside the line), ``loop`` (a
+  loop over the top half-way, running backwards at its top), ``zigzag`` (three legs),
+  ``spiral`` (turns growing, then shrinking onto the goal), ``dip`` (below the line on the
+  way), ``sidestep`` (out sideways, along, back in) and ``backswing`` (away from the goal
+  first); which were added when, and not tuned on, is in docs/motions.md;
 - the arc of seed 0 recorded otherwise, from the same random draws: 6 cm and 1.5 m long
   (scaled), slow (8-10 s) and fast (0.8-1.2 s), from 1, 2 or 8 demonstrations, and with a 1 s
   rest at the start of every demonstration; and demonstrations of unequal durations (1.5-4.5

@@ -138,9 +138,8 @@ class ContractingVectorField:
         'auto' (default): full, unless the full fit misses more than half the demonstrated
         velocity (its fit error) and a transverse fit, settings chosen again, halves that miss,
         follows the demonstrations' paths closer beyond the noise (``selection.path_errors``,
-        the rule of ``speed_profile``) and
-        leaves no more starts short of the goal (``fit_report_['contraction']``, None when not
-        tried).
+        the rule of ``speed_profile``) and leaves no more starts short of the goal
+        (``fit_report_['contraction']``, None when not tried).
     progress
         optional callable(str) told about long steps (selection, solve).
 

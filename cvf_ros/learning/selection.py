@@ -334,8 +334,7 @@ def path_errors(fit: dict, kernel: str, scored) -> np.ndarray:
     path = _path_rollouts(normalised_field(fit, kernel), starts, scored, PATH_STEPS)
     errors = np.array([path_error(path[k], scored.positions[piece])
                        for k, piece in enumerate(scored.demo_slices)])
-    errors = errors + perturbed_errors(fit, kernel, scored)
-    return np.where(np.isfinite(errors), errors, np.inf)
+    return errors + perturbed_errors(fit, kernel, scored)
 
 
 def path_error(states: np.ndarray, samples: np.ndarray) -> float:

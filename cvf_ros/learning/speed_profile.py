@@ -52,9 +52,9 @@ def thin(positions: np.ndarray, times: np.ndarray, spacing: float) -> tuple:
     Rests (a pause before the motion) collapse into one sample and the noise of a slow start no
     longer sets the direction. Returns ``(positions (K, n), times (K,))``, K >= 2.
     """
-    # Plain floats, not a np.linalg.norm call per sample (microseconds each, on every
-    # demonstration before a fit); the square root of the sum of squares, as numpy's norms
-    # that set ``spacing``, so both underflow alike at tiny scales (math.dist does not).
+    # Plain floats, not a np.linalg.norm call per sample: this runs on every demonstration
+    # before a fit. The square root of the sum of squares, as numpy's norms that set
+    # ``spacing``, so both underflow alike at tiny scales (math.dist guards against it).
     rows = np.asarray(positions, dtype=float).tolist()
 
     def distance(a: list, b: list) -> float:
