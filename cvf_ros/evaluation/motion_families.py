@@ -19,7 +19,10 @@ recording conditions, generated here with their own fixed seeds and scored the s
 - the arc of seed 0 recorded otherwise, from the same random draws: 6 cm and 1.5 m long
   (scaled), slow (8-10 s) and fast (0.8-1.2 s), from 1, 2 or 8 demonstrations, and with a 1 s
   rest at the start of every demonstration; and demonstrations of unequal durations (1.5-4.5
-  s, ``arc-unequal``, seed 3).
+  s, ``arc-unequal``, seed 3);
+- the arc, helix and corner of seed 0 streamed otherwise: a 1 s rest at the goal after every
+  demonstration (``-end-rest``: a live recording stopped late), at 30 Hz (``-30hz``), and
+  with a fifth of the messages lost at random (``-dropped``).
 
 Every motion is four training demonstrations (unless said) from rest to rest in minimum-jerk
 timing, 2-3 s, from starts within 2.5 % of the motion's size of one point (per axis), 100 Hz
@@ -32,7 +35,7 @@ place radii, noise level, targets) are taken times the size over 0.6 m.
 from typing import Dict, List
 
 from cvf_ros.evaluation.pick_place import (default_methods, format_table, minimum_jerk,
-                                           recorded_stamps, score_methods)
+                                           RATE_HZ, recorded_stamps, score_methods)
 from cvf_ros.learning.demonstrations import Demonstration
 import numpy as np
 from scipy.spatial import cKDTree
@@ -58,7 +61,12 @@ CASES = dict(
        ('arc-2-demos', ('arc', 0, {'n_train': 2})),
        ('arc-8-demos', ('arc', 0, {'n_train': 8})),
        ('arc-rest', ('arc', 0, {'rest': 1.0})),
-       ('arc-unequal', ('arc', 3, {'durations': (1.5, 4.5)}))])
+       ('arc-unequal', ('arc', 3, {'durations': (1.5, 4.5)}))]
+    # Recording conditions of a real stream, on three families each.
+    + [(f'{family}-{condition}', (family, 0, settings))
+       for condition, settings in (('end-rest', {'end_rest': 1.0}), ('30hz', {'rate_hz': 30.0}),
+                                   ('dropped', {'dropped': 0.2}))
+       for family in ('arc', 'helix', 'corner')])
 
 
 def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
@@ -150,16 +158,24 @@ def curve(family: str, start: np.ndarray, goal: np.ndarray, s: np.ndarray,
 
 
 def record(family: str, start: np.ndarray, goal: np.ndarray, duration: float, rng,
-           noise: float, rest: float = 0.0, name: str = '') -> tuple:
+           noise: float, rest: float = 0.0, name: str = '', end_rest: float = 0.0,
+           rate_hz: float = RATE_HZ, dropped: float = 0.0) -> tuple:
     """
     Return one recorded demonstration: ``rest`` s still at the start, ``duration`` s moving.
 
+    ``end_rest`` s still at the goal after it (a recording stopped late), ``rate_hz`` the
+    stream's rate, ``dropped`` the fraction of its messages lost (the first and last kept).
+
     :returns: ``(demonstration, tau (T,))``, tau its time phase in [0, 1] (0 until it moves).
     """
-    times = recorded_stamps(duration + rest, rng)
+    times = recorded_stamps(duration + rest + end_rest, rng, rate_hz)
     tau = np.clip((times - rest) / duration, 0.0, 1.0)
     positions = curve(family, start, goal, minimum_jerk(tau), rng.uniform(-0.05, 0.05))
     noisy = positions + rng.normal(0.0, noise, positions.shape)
+    if dropped > 0.0:
+        kept = rng.random(len(times)) >= dropped
+        kept[0] = kept[-1] = True
+        times, tau, noisy = times[kept], tau[kept], noisy[kept]
     return Demonstration(noisy, times, name=name), tau
 
 
@@ -170,9 +186,12 @@ def make_motion(family: str, seed: int = 0, **settings) -> tuple:
 
 
 def make_motion_phases(family: str, seed: int = 0, size: float = SIZE, durations=DURATIONS,
-                       n_train: int = 4, rest: float = 0.0) -> tuple:
+                       n_train: int = 4, rest: float = 0.0, **recording) -> tuple:
     """
     Return :func:`make_motion`'s demonstrations with their time phases.
+
+    ``recording``: :func:`record`'s ``end_rest``, ``rate_hz`` and ``dropped``, the same for
+    every demonstration.
 
     :returns: ``(train, held_out, phases)``; ``phases``: the (T,) time phase of each training
         demonstration, then the held-out one's, for motions that keep time with the position
@@ -186,12 +205,12 @@ def make_motion_phases(family: str, seed: int = 0, size: float = SIZE, durations
     goal = START + size * DIRECTION
     noise, spread = NOISE_FRACTION * size, START_SPREAD_FRACTION * size
     recorded = [record(family, START + rng.uniform(-1.0, 1.0, 3) * spread, goal,
-                       rng.uniform(*durations), rng, noise, rest, name=f'{family}[{k}]')
+                       rng.uniform(*durations), rng, noise, rest, f'{family}[{k}]', **recording)
                 for k in range(n_train)]
     offset = rng.normal(size=3)
     start = START + HELD_OUT_OFFSET_FRACTION * size * offset / np.linalg.norm(offset)
     recorded.append(record(family, start, goal, float(np.mean(durations)), rng, noise, rest,
-                           name=f'{family}[held out]'))
+                           f'{family}[held out]', **recording))
     demos, phases = zip(*recorded)
     return list(demos[:-1]), demos[-1], list(phases)
 

@@ -74,10 +74,10 @@ def make_demonstration(variant: str, start: np.ndarray, duration: float, rng,
     return _record(variant, start, duration, rng, name)[0]
 
 
-def recorded_stamps(seconds: float, rng) -> np.ndarray:
-    """Return the (T,) stamps (s) of a recording ``seconds`` long at RATE_HZ, with jitter."""
-    count = int(round(seconds * RATE_HZ)) + 1
-    times = np.arange(count) / RATE_HZ + rng.uniform(-JITTER, JITTER, count)
+def recorded_stamps(seconds: float, rng, rate_hz: float = RATE_HZ) -> np.ndarray:
+    """Return the (T,) stamps (s) of a recording ``seconds`` long at ``rate_hz``, with jitter."""
+    count = int(round(seconds * rate_hz)) + 1
+    times = np.arange(count) / rate_hz + rng.uniform(-JITTER, JITTER, count)
     times[0] = 0.0
     return np.maximum.accumulate(times + np.arange(count) * 1e-6)
 

@@ -51,6 +51,30 @@ def test_recording_conditions_and_bad_requests():
         mf.run_motions(['arc-9'], progress=lambda m: None)
 
 
+def test_streamed_otherwise_a_rest_at_the_goal_another_rate_and_lost_messages():
+    goal = mf.START + mf.SIZE * mf.DIRECTION
+    noise = mf.NOISE_FRACTION * mf.SIZE
+    plain, _ = mf.make_motion('helix', seed=0)
+    resting, _ = mf.make_motion(*mf.CASES['helix-end-rest'][:2], **mf.CASES['helix-end-rest'][2])
+    # The first demonstration is drawn the same, then held a second at the goal.
+    assert resting[0].duration == pytest.approx(plain[0].duration + 1.0, abs=0.02)
+    for demo in resting:
+        still = demo.times > demo.duration - 1.0
+        assert np.linalg.norm(demo.positions[still] - goal, axis=1).max() < 6 * noise
+        moving = demo.times < demo.duration - 1.5
+        assert np.linalg.norm(demo.positions[moving] - goal, axis=1).min() > 20 * noise
+    slow, _ = mf.make_motion(*mf.CASES['helix-30hz'][:2], **mf.CASES['helix-30hz'][2])
+    for demo in slow:
+        assert np.median(np.diff(demo.times)) == pytest.approx(1.0 / 30.0, abs=0.002)
+    lossy, _ = mf.make_motion(*mf.CASES['helix-dropped'][:2], **mf.CASES['helix-dropped'][2])
+    kept = sum(d.n_samples for d in lossy) / sum(d.n_samples for d in plain)
+    assert 0.75 < kept < 0.85
+    for before, demo in zip(plain, lossy):
+        assert np.linalg.norm(demo.positions[-1] - goal) < 6 * noise
+        assert demo.times[0] == 0.0
+        assert np.diff(demo.times).max() > 2.5 / mf.RATE_HZ      # runs of lost messages
+
+
 def test_the_overshoot_passes_the_goal_and_comes_back_and_the_durations_can_differ():
     train, _ = mf.make_motion('overshoot', seed=0)
     goal = mf.START + mf.SIZE * mf.DIRECTION
