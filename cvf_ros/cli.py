@@ -10,6 +10,7 @@ The ``cvf`` command line: train, benchmark and plot contracting vector fields.
     cvf benchmark --pick-place [--orientation [--seeds 0,1,2]] [--shapes lift,swerve,pause,stop]
         [--json OUT]
     cvf benchmark --motions [--orientation] [--shapes arc-0,arc-rest] [--json OUT]
+    cvf benchmark --pushes [--shapes arc-0,pick-place-lift] [--json OUT]
     cvf benchmark --protocols [--set defaults|tube|learning|dmp] [--shapes S1,S2] [--seeds 0,1]
                   [--jobs N] [--json OUT]
     cvf plot MODEL [--lasa SHAPE | --bag BAG --topic TOPIC] --out FIGURE.png
@@ -186,10 +187,10 @@ def cmd_benchmark(args) -> int:
     modes = [flag for flag, on in (('--speed', args.speed), ('--pick-place', args.pick_place),
                                    ('--convergence', args.convergence),
                                    ('--protocols', args.protocols),
-                                   ('--motions', args.motions)) if on]
+                                   ('--motions', args.motions), ('--pushes', args.pushes)) if on]
     if len(modes) > 1:
-        raise ValueError(f'choose one of --speed, --pick-place, --motions, --convergence and '
-                         f'--protocols, got {" ".join(modes)}')
+        raise ValueError(f'choose one of --speed, --pick-place, --motions, --pushes, '
+                         f'--convergence and --protocols, got {" ".join(modes)}')
     if not args.protocols and (args.set != 'defaults' or args.jobs != 1):
         raise ValueError('--set and --jobs apply to --protocols only')
     if args.orientation and not (args.pick_place or args.motions):
@@ -230,6 +231,11 @@ def cmd_benchmark(args) -> int:
         results = run_motions(_csv(args.shapes) if args.shapes else None,
                               progress=lambda m: _say('[cvf] ' + m))
         return _print_and_save(format_results(results), results, args.json)
+    if args.pushes:
+        from cvf_ros.evaluation import pushes
+        results = pushes.run_pushes(_csv(args.shapes) if args.shapes else None,
+                                    progress=lambda m: _say('[cvf] ' + m))
+        return _print_and_save(pushes.format_results(results), results, args.json)
     if args.convergence:
         from cvf_ros.evaluation.convergence_survey import format_survey, run_survey
         rows = run_survey(surveyed, progress=lambda m: _say('[cvf] ' + m))
@@ -297,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument('--shapes', default=None,
                        help="comma-separated LASA shapes (default: the paper's four; with "
                             '--convergence: all 30; with --protocols: the other 26); with '
-                            "--pick-place its variants, with --motions the motions' names")
+                            "--pick-place its variants, with --motions and --pushes the motions' "
+                            'names')
     bench.add_argument('--json', help='write the results as JSON here')
     bench.add_argument('--speed', action='store_true', help='the speed benchmark instead')
     bench.add_argument('--pick-place', action='store_true',
@@ -311,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "wrist's orientation) and the orientation weight ablation; with "
                             '--motions: the motions with three wrist turns (--shapes: arc-pour '
                             '...)')
+    bench.add_argument('--pushes', action='store_true',
+                       help='push the rollout across the motion on its way and score its return '
+                            'onto the demonstrated motion (--shapes: the motions)')
     bench.add_argument('--convergence', action='store_true',
                        help='count the starts that reach the goal on every LASA shape')
     bench.add_argument('--protocols', action='store_true',

@@ -102,7 +102,8 @@ class DMPSystem:
         if not np.isfinite(self.dt) or self.dt <= 0:
             raise ValueError(f'dt must be a positive number of seconds, got {dt}')
 
-    def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None) -> Rollout:
+    def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None,
+                 push=None) -> Rollout:
         """
         Run the DMP open loop from ``start`` (n,) for ``duration`` s.
 
@@ -118,6 +119,9 @@ class DMPSystem:
         goal, goal_radius
             when given, stop when ``|y - goal| < goal_radius``; the entry
             time and point are interpolated linearly between the two steps around it.
+        push
+            optional ``(time s, displacement (n,))``: the position is moved by it at the first
+            step at or after that time, its velocity and the DMP's phase run on (a push).
 
         Returns
         -------
@@ -142,9 +146,13 @@ class DMPSystem:
             reached, time_to_goal = True, 0.0
             n_steps = 0
         y, yd = start.copy(), np.zeros(n)
+        push_time, push_by = (np.inf, None) if push is None else (float(push[0]), push[1])
         for k in range(1, n_steps + 1):
             y, yd = dmp.step(y, yd)
             t = min(k * self.dt, duration)
+            if t >= push_time - 1e-12:      # the executor's own state is what moves on
+                dmp.current_y = dmp.current_y + np.asarray(push_by, dtype=float)
+                y, push_time = np.copy(dmp.current_y), np.inf
             if goal_radius is not None:
                 dist = np.linalg.norm(y - goal)
                 if dist < goal_radius:
