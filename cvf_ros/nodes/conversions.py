@@ -25,7 +25,7 @@ from cvf_ros.learning.demonstrations import Demonstration, validate_demonstratio
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import quaternion_rejection
-from geometry_msgs.msg import PoseStamped, TwistStamped
+from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Path
 import numpy as np
 from std_msgs.msg import UInt8MultiArray
@@ -227,6 +227,20 @@ def twist_to_velocities(msg: TwistStamped,
         raise ValueError(f'twist is not finite (linear {linear.tolist()}, '
                          f'angular {angular.tolist()})')
     return linear, angular
+
+
+def vector_to_displacement(msg: Vector3Stamped, expected_frame: str = '') -> np.ndarray:
+    """
+    Convert a Vector3Stamped to a (3,) displacement (m), validated as twist_to_velocities.
+
+    It must be finite, and in ``expected_frame`` (if given) when the message names a frame.
+    """
+    if msg.header.frame_id:
+        _check_frame(msg.header.frame_id, expected_frame, 'displacement')
+    vector = point_to_array(msg.vector)
+    if not np.isfinite(vector).all():
+        raise ValueError(f'displacement is not finite ({vector.tolist()})')
+    return vector
 
 
 def twist_to_velocity(msg: TwistStamped, expected_frame: str = '') -> np.ndarray:

@@ -8,16 +8,17 @@ rad/s about the frame's axes) into a position and an orientation, and publishes 
 older than ``cmd_timeout`` counts as zero, like the watchdog of a real velocity controller.
 
 Services: ``~/reset`` (std_srvs/Trigger) puts the end effector back at ``initial_position`` and
-``initial_orientation``.
+``initial_orientation``. Topic ``push`` (geometry_msgs/Vector3Stamped, m in ``frame_id``) moves
+it by that displacement at once, as a shove would: a disturbance to recover from.
 """
 
 import time
 
 from cvf_ros.learning import rotations
-from cvf_ros.nodes.conversions import twist_to_velocities
+from cvf_ros.nodes.conversions import twist_to_velocities, vector_to_displacement
 from cvf_ros.nodes.params import declare_or_exit, Spec
 from cvf_ros.nodes.runtime import guarded, run
-from geometry_msgs.msg import PoseStamped, TwistStamped
+from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 import numpy as np
 from rclpy.node import Node
 from std_srvs.srv import Trigger
@@ -68,6 +69,7 @@ class SimNode(Node):
         self._last_step = time.monotonic()
         self._pose_pub = self.create_publisher(PoseStamped, 'pose', 10)
         self.create_subscription(TwistStamped, 'cmd_vel', guarded(self._on_command), 10)
+        self.create_subscription(Vector3Stamped, 'push', guarded(self._on_push), 10)
         self.create_service(Trigger, '~/reset', guarded(self._on_reset))
         self._timer = self.create_timer(1.0 / self.params['rate_hz'], self._step)
         self.params.on_change(self._on_parameters)
@@ -97,6 +99,15 @@ class SimNode(Node):
             return
         self._velocity, self._angular = velocity, angular
         self._command_time = time.monotonic()
+
+    def _on_push(self, msg: Vector3Stamped) -> None:
+        try:
+            displacement = vector_to_displacement(msg, self.params['frame_id'])
+        except ValueError as error:
+            self.get_logger().warn(f'ignoring push: {error}', throttle_duration_sec=2.0)
+            return
+        self._position = self._position + displacement
+        self.get_logger().info(f'pushed by {displacement.tolist()} m')
 
     def _on_reset(self, _request, response):
         self._position = self._initial_position()

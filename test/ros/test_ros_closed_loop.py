@@ -4,7 +4,7 @@ import time
 
 from cvf_ros.data.lasa import load_lasa
 from cvf_ros.nodes.conversions import demonstration_to_path
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
@@ -103,3 +103,63 @@ def test_start_where_the_learned_field_stalls_still_reaches_the_goal(bed, tmp_pa
     print(f'from {start} (where the field alone stalls at '
           f'{np.linalg.norm(alone.final_position - field.goal_) * 1e3:.0f} mm): within '
           f'{REACH * 1e3:g} mm of the goal after {time.monotonic() - tic:.1f} s')
+
+
+def test_a_push_on_the_way_is_recovered_and_the_goal_reached(bed, tmp_path):
+    # The pushes benchmark's setting over DDS: the default field of the pick-to-place, the sim
+    # pushed 3.8 cm sideways once it is under way. The acceleration limit is
+    # one an arm allows; at the node's default 1 m/s^2 the return takes about three times as
+    # long (docs/pushes.md).
+    from cvf_ros.evaluation import pick_place, pushes
+    from cvf_ros.learning.averaging import average_demonstration
+    from cvf_ros.learning.field import ContractingVectorField
+
+    train = pushes.make_case('pick-place-lift')
+    goal = np.mean([d.positions[-1] for d in train], axis=0)
+    start = np.mean([d.positions[0] for d in train], axis=0)
+    field = ContractingVectorField(seed=0).fit(train, goal=goal)
+    field.annotations.update(dims=['x', 'y', 'z'], frame_id='world')
+    path = str(tmp_path / 'model.npz')
+    field.save(path)
+    _, average = average_demonstration(train)
+    poses = bed.collect(PoseStamped, 'pose')
+    bed.start('policy_node', dims=['x', 'y', 'z'], model_path=path, max_linear_accel=10.0)
+    bed.start('sim_node', initial_position=[float(v) for v in start], rate_hz=200.0,
+              frame_id='world')
+    pusher = bed.publisher(Vector3Stamped, 'push')
+    bed.wait_for_subscribers(pusher)
+
+    def position(entry):
+        p = entry[1].pose.position
+        return np.array([p.x, p.y, p.z])
+
+    bed.wait_for(lambda: poses and np.linalg.norm(position(poses[-1]) - start)
+                 > 0.3 * np.linalg.norm(goal - start), 30.0, 'the motion under way')
+    before = len(poses)
+    # Sideways to the pick-to-place: across the lift, the traverse and the descent alike.
+    side = pushes.push_directions(goal - start)[0]
+    msg = Vector3Stamped()
+    msg.header.frame_id = 'world'
+    msg.vector.x, msg.vector.y, msg.vector.z = (
+        float(v) for v in pushes.PUSH_FRACTION * 0.6 * side)
+
+    def pushed():
+        track = np.array([position(p) for p in poses[before - 1:]])
+        return len(track) > 1 and np.linalg.norm(np.diff(track, axis=0), axis=1).max() > 0.03
+
+    pusher.publish(msg)
+    bed.wait_for(pushed, 10.0, 'the pushed pose')
+    bed.wait_for(lambda: np.linalg.norm(position(poses[-1]) - goal) < pick_place.GOAL_RADIUS,
+                 60.0, 'the end effector at the goal after the push')
+    track = np.array([position(p) for p in poses[before - 1:]])   # the pose before the push on
+    jump = int(np.argmax(np.linalg.norm(np.diff(track, axis=0), axis=1))) + 1
+    # The rest of the motion from where the push found the end effector.
+    rest = average[int(np.argmin(np.linalg.norm(average - track[jump - 1], axis=1))):]
+    to_rest = np.linalg.norm(track[:, None, :] - rest[None, :, :], axis=2).min(axis=1)
+    rejoined = np.flatnonzero(to_rest[jump:] <= pushes.REJOIN_RADIUS)
+    print(f'pushed {to_rest[jump] * 1e3:.1f} mm off the rest of the motion, back within '
+          f'{pushes.REJOIN_RADIUS * 1e3:g} mm after {len(track[jump:][:rejoined[0]])} poses '
+          f'(200 Hz), final distance {np.linalg.norm(track[-1] - goal) * 1e3:.2f} mm'
+          if rejoined.size else 'never back on the motion')
+    assert to_rest[jump] > 0.03                # the push moved it off the motion
+    assert rejoined.size and np.linalg.norm(track[jump + rejoined[0]] - goal) > 0.05

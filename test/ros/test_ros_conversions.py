@@ -5,8 +5,9 @@ import math
 from cvf_ros.nodes.conversions import (check_dims, demonstration_to_path, path_to_arrays,
                                        path_to_demonstration, pose_to_position, pose_to_vector,
                                        rollout_to_path, seconds_to_stamp, stamp_to_seconds,
-                                       twist_to_velocity, velocity_to_twist)
-from geometry_msgs.msg import PoseStamped, TwistStamped
+                                       twist_to_velocity, vector_to_displacement,
+                                       velocity_to_twist)
+from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 import numpy as np
 import pytest
 
@@ -116,6 +117,19 @@ def test_twist_round_trip_and_rejections():
         twist_to_velocity(bad)
     with pytest.raises(ValueError, match="frame 'world', expected 'map'"):
         twist_to_velocity(msg, 'map')
+
+
+def test_displacement_is_a_finite_vector_in_the_expected_frame():
+    msg = Vector3Stamped()
+    msg.vector.x, msg.vector.z = 0.02, -0.01
+    assert vector_to_displacement(msg, 'world').tolist() == [0.02, 0.0, -0.01]   # no frame
+    msg.header.frame_id = 'world'
+    assert vector_to_displacement(msg, 'world').tolist() == [0.02, 0.0, -0.01]
+    with pytest.raises(ValueError, match="frame 'world', expected 'map'"):
+        vector_to_displacement(msg, 'map')
+    msg.vector.y = math.nan
+    with pytest.raises(ValueError, match='displacement is not finite'):
+        vector_to_displacement(msg)
 
 
 def test_rollout_to_path_fills_other_axes_and_stamps():

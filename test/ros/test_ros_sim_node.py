@@ -3,7 +3,7 @@
 import math
 import time
 
-from geometry_msgs.msg import PoseStamped, TwistStamped
+from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 import pytest
 from std_srvs.srv import Trigger
 
@@ -75,6 +75,30 @@ def test_sim_integrates_commands_and_resets(bed):
     assert answer.success, answer.message
     reset = wait_for_pose_after(bed, poses, time.time(), 'a pose after the reset')
     assert position(reset) == pytest.approx((0.1, 0.2, 0.0))
+
+
+def push(dx=0.0, dy=0.0, frame='world'):
+    msg = Vector3Stamped()
+    msg.header.frame_id = frame
+    msg.vector.x, msg.vector.y = dx, dy
+    return msg
+
+
+def test_sim_is_pushed_by_a_displacement_and_ignores_bad_ones(bed):
+    poses = bed.collect(PoseStamped, 'pose')
+    bed.start('sim_node', initial_position=[0.1, 0.2], rate_hz=100.0, frame_id='world')
+    bed.wait_for(lambda: poses, 30.0, 'poses from cvf_sim')
+    pusher = bed.publisher(Vector3Stamped, 'push')
+    bed.wait_for_subscribers(pusher)
+    pusher.publish(push(dx=math.nan))
+    pusher.publish(push(dx=0.5, frame='map'))
+    time.sleep(0.3)
+    assert position(poses[-1][1]) == pytest.approx((0.1, 0.2, 0.0))
+    pusher.publish(push(dx=0.02, dy=-0.01))
+    bed.wait_for(lambda: position(poses[-1][1])[0] > 0.11, 10.0, 'the pushed pose')
+    assert position(poses[-1][1]) == pytest.approx((0.12, 0.19, 0.0))
+    time.sleep(0.3)       # no command: it stays where the push left it
+    assert position(poses[-1][1]) == pytest.approx((0.12, 0.19, 0.0))
 
 
 def test_sim_turns_on_the_unit_quaternion(bed):
