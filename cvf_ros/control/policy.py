@@ -23,6 +23,12 @@ from cvf_ros.learning.pose_space import split_dims
 import numpy as np
 
 
+# The policy node's defaults of these parameters (its declarations read them here), so that a
+# benchmark runs the controller as the node does without ROS.
+NODE_DEFAULTS = {'rate_hz': 500.0, 'max_linear_speed': 1.0, 'speed_margin': 1.25,
+                 'max_linear_accel': 1.0, 'goal_tolerance': 0.001}
+
+
 @dataclass(frozen=True)
 class Limits:
     """

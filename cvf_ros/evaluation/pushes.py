@@ -7,8 +7,9 @@ duration, its state is moved by ``PUSH_FRACTION`` of the motion's size (3.8 cm a
 held-out start's offset elsewhere) in four directions across the motion: either way along two
 unit vectors normal to the unpushed velocity, one horizontal and one in the vertical plane
 through the velocity. The rollout goes on from there (the DMP's phase runs on, as a DMP
-executor does). The rest of the motion is the training demonstrations' phase-aligned average
-from its sample nearest the unpushed state on; each pushed rollout is scored against it:
+executor's does, and so does the served policy's clock). The rest of the motion is the training
+demonstrations' phase-aligned average from its sample nearest the unpushed state on; each
+pushed rollout is scored against it:
 
 - ``reached``: the goal (``pick_place.GOAL_RADIUS``) within the horizon;
 - ``rejoin``: s after the push until the rollout is within ``REJOIN_RADIUS`` of the rest;
@@ -17,9 +18,13 @@ from its sample nearest the unpushed state on; each pushed rollout is scored aga
 - ``deviation``: the mean distance from the rest of the rollout's samples after it rejoined.
 
 Lengths are taken times the motion's size over 0.6 m. Motions: the fourteen curve families of
-:mod:`motion_families` at generator seed 0 and the pick-to-place's ``lift``.
+:mod:`motion_families` at generator seed 0 and the pick-to-place's ``lift``. Methods: the
+default field alone, the same model as the policy node serves it with its default limits
+(:class:`ServedSystem`: its controller on a kinematic end effector, the speed and acceleration
+limits included), plain regression and the DMP.
 """
 
+import copy
 from typing import Dict, List
 
 from cvf_ros.evaluation import motion_families, pick_place
@@ -31,8 +36,66 @@ PUSH_PHASE = 0.4            # of the mean demonstrated duration
 PUSH_FRACTION = 0.063       # of the motion's size: 3.8 cm at 0.6 m
 REJOIN_RADIUS = 0.010       # m at 0.6 m
 HORIZON = 15.0              # s after the push
-METHODS = ('CVF', 'Regression', 'DMP')
+METHODS = ('CVF', 'CVF served', 'Regression', 'DMP')
 CASES = tuple(f'{family}-0' for family in motion_families.FAMILIES) + ('pick-place-lift',)
+
+
+class ServedSystem:
+    """
+    A model as the policy node serves it, with the node's default limits, on a kinematic robot.
+
+    Each tick of :class:`~cvf_ros.control.policy.PolicyController` at the node's ``rate_hz``
+    sees the exact position, and its command is held for one period, as in
+    :func:`cvf_ros.control.policy.simulate`; the speed limit is fitted to the model's
+    demonstrated peak speed (``speed_margin``), the acceleration limit is ``max_linear_accel``.
+    """
+
+    def __init__(self, field, train: list):
+        from cvf_ros.control.policy import NODE_DEFAULTS
+        from cvf_ros.control.speed_limits import demonstrated_peaks, fit_limits
+        from cvf_ros.learning.demonstrations import validate_demonstrations
+
+        self.field, self.defaults = field, NODE_DEFAULTS
+        p = self.defaults
+        self.fitted = fit_limits(demonstrated_peaks(validate_demonstrations(train)),
+                                 p['max_linear_speed'], p['max_linear_accel'], p['speed_margin'])
+
+    def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None, push=None):
+        """Run from ``start`` (3,) for ``duration`` s; ``push`` as ``DMPSystem.simulate``'s."""
+        from cvf_ros.control.admission import ModelSlot
+        from cvf_ros.control.policy import Limits, PolicyController
+        from cvf_ros.evaluation.rollout import Rollout
+
+        p, dims = self.defaults, ['x', 'y', 'z']
+        field = copy.copy(self.field)
+        field.annotations = dict(field.annotations, dims=dims)
+        models = ModelSlot(dims)
+        models.install(field, 'the benchmark')
+        controller = PolicyController(models, Limits(
+            rate_hz=p['rate_hz'], max_speed=self.fitted.max_speed,
+            max_accel=self.fitted.max_accel, goal_tolerance=p['goal_tolerance']))
+        period = 1.0 / p['rate_hz']
+        push_time, push_by = (np.inf, None) if push is None else (float(push[0]), push[1])
+        x = np.array(start, dtype=float)
+        times, states, reached = [0.0], [x], False
+        for tick in range(1, int(np.ceil(duration / period)) + 1):
+            now = (tick - 1) * period
+            x = x + period * controller.command(x, now, now)
+            if tick * period >= push_time - 1e-12:
+                x, push_time = x + np.asarray(push_by, dtype=float), np.inf
+            times.append(tick * period)
+            states.append(x)
+            if goal_radius is not None and np.linalg.norm(x - goal) < goal_radius:
+                reached = True
+                break
+        times, states = np.array(times), np.array(states)
+        if t_eval is not None:
+            keep = np.asarray(t_eval, dtype=float)
+            keep = keep[keep <= times[-1] + 1e-12]
+            states = np.stack([np.interp(keep, times, states[:, k]) for k in range(3)], axis=1)
+            times = keep
+        return Rollout(times, states, reached, times[-1] if reached else float('nan'), True,
+                       'goal reached' if reached else 'horizon reached', None)
 
 
 def push_directions(velocity: np.ndarray) -> np.ndarray:
@@ -70,7 +133,7 @@ def _pushed_rollout(system, start: np.ndarray, push_time: float, push: np.ndarra
     from cvf_ros.evaluation.baselines import DMPSystem
 
     t_eval = np.arange(0.0, push_time + HORIZON, 1.0 / pick_place.RATE_HZ)
-    if isinstance(system, DMPSystem):
+    if isinstance(system, (DMPSystem, ServedSystem)):       # systems with a clock of their own
         run = system.simulate(start, push_time + HORIZON, t_eval=t_eval, goal=goal,
                               goal_radius=radius, push=(push_time, push))
         after = run.times > push_time + 1e-9        # from the first sample after the push
@@ -89,6 +152,8 @@ def run_motion(train: list, scale: float = 1.0, **settings) -> Dict[str, List[di
     _, average = average_demonstration(train)
     radius = scale * pick_place.GOAL_RADIUS
     methods = [m for m in pick_place.default_methods(**settings) if m.name in METHODS]
+    fitted = methods[0].make(train, goal).field          # the default field (cached)
+    methods.insert(1, pick_place.Method('CVF served', lambda *_: ServedSystem(fitted, train)))
     results = {}
     for method in methods:
         system = method.make(train, goal)

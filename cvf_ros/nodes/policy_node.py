@@ -63,7 +63,7 @@ from cvf_ros.control.admission import ModelSlot, summary, UntrustedModel
 from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.pacing import TickSlices
-from cvf_ros.control.policy import Limits, PolicyController
+from cvf_ros.control.policy import Limits, NODE_DEFAULTS, PolicyController
 from cvf_ros.control.speed_limits import fit_limits
 from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.data.axes import dims_rejection
@@ -90,18 +90,20 @@ from visualization_msgs.msg import MarkerArray
 PARAMETERS = (
     Spec('model_path', '', 'Model file loaded at start-up and by ~/reload; empty: wait for a '
          'model on the model topic.'),
-    Spec('rate_hz', 500.0, 'cmd_vel publishing rate, Hz.', positive=True, maximum=2000.0),
+    Spec('rate_hz', NODE_DEFAULTS['rate_hz'], 'cmd_vel publishing rate, Hz.', positive=True,
+         maximum=2000.0),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the pose the field lives on: names out of x, y, z, '
          'then optionally rx, ry, rz (the orientation, as the rotation vector from the goal '
          'orientation); must match the model.', item_type=str, read_only=True,
          check=dims_rejection),
-    Spec('max_linear_speed', 1.0, 'Cap on the speed of cmd_vel, m/s (direction kept); the limit '
-         'in use is min(this, speed_margin x the demonstrated peak speed of the model).',
-         positive=True),
-    Spec('speed_margin', 1.25, "The speed limit in units of the model's demonstrated peak "
-         'speed (capped by max_linear_speed); 0 = max_linear_speed alone.', minimum=0.0),
-    Spec('max_linear_accel', 1.0, 'Limit on the change of cmd_vel, m/s^2 (applied per tick).',
-         positive=True),
+    Spec('max_linear_speed', NODE_DEFAULTS['max_linear_speed'], 'Cap on the speed of cmd_vel, '
+         'm/s (direction kept); the limit in use is min(this, speed_margin x the demonstrated '
+         'peak speed of the model).', positive=True),
+    Spec('speed_margin', NODE_DEFAULTS['speed_margin'], 'The speed limit in units of the '
+         "model's demonstrated peak speed (capped by max_linear_speed); 0 = max_linear_speed "
+         'alone.', minimum=0.0),
+    Spec('max_linear_accel', NODE_DEFAULTS['max_linear_accel'], 'Limit on the change of '
+         'cmd_vel, m/s^2 (applied per tick).', positive=True),
     Spec('max_angular_speed', 2.0, 'Cap on the angular speed of cmd_vel, rad/s (axis kept), '
          'with orientation in dims; the limit in use is min(this, speed_margin x the '
          "model's demonstrated peak angular speed).", positive=True),
@@ -109,8 +111,8 @@ PARAMETERS = (
          '(applied per tick).', positive=True),
     Spec('pose_timeout', 0.2, 'A pose older than this (s) is stale: cmd_vel ramps to zero.',
          positive=True),
-    Spec('goal_tolerance', 0.001, 'Within this distance (m) of the attractor cmd_vel ramps to '
-         'zero.', minimum=0.0),
+    Spec('goal_tolerance', NODE_DEFAULTS['goal_tolerance'], 'Within this distance (m) of the '
+         'attractor cmd_vel ramps to zero.', minimum=0.0),
     Spec('goal_angle_tolerance', 0.005, 'With orientation in dims: cmd_vel ramps to zero only '
          'once also within this angle (rad) of the goal orientation.', minimum=0.0),
     Spec('global_convergence', True, 'Command the closed loop that reaches the goal from any '

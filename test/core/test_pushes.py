@@ -62,6 +62,28 @@ def test_the_dmp_is_pushed_at_the_given_time_and_runs_on_to_the_goal():
     assert np.linalg.norm(pushed.positions[-1] - goal) < 0.005
 
 
+def test_the_served_model_follows_the_field_when_its_limits_allow_and_is_pushed_on_time():
+    from dataclasses import replace
+    from cvf_ros.evaluation.metrics import FieldSystem
+    from cvf_ros.learning.field import ContractingVectorField
+
+    train = pushes.make_case('arc-0')
+    field = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-3, n_features=100, seed=0).fit(train)
+    start = np.mean([d.positions[0] for d in train], axis=0)
+    served = pushes.ServedSystem(field, train)
+    served.fitted = replace(served.fitted, max_speed=1e3, max_accel=1e6)   # no limit acts
+    t_eval = np.arange(0.0, 2.0, 0.01)
+    free = FieldSystem(field).simulate(start, 2.0, t_eval=t_eval)
+    run = served.simulate(start, 2.0, t_eval=t_eval)
+    assert np.abs(run.positions - free.positions).max() < 2e-3    # Euler at 500 Hz
+    push = np.array([0.0, 0.0, 0.04])
+    pushed = served.simulate(start, 2.0, t_eval=t_eval, push=(1.0, push))
+    before, after = t_eval < 0.99, np.flatnonzero(t_eval >= 1.01)[0]
+    assert np.array_equal(pushed.positions[before], run.positions[before])
+    assert np.linalg.norm(pushed.positions[after] - run.positions[after] - push) < 0.01
+
+
 @pytest.mark.slow
 def test_the_default_field_rejoins_the_motion_after_every_push_and_reaches_the_goal(tmp_path):
     out = tmp_path / 'pushes.json'
