@@ -212,7 +212,8 @@ class PolicyController:
 
 
 def simulate(controller: PolicyController, x0: np.ndarray, duration: float,
-             stop_within: Optional[float] = None, orientation0: Optional[np.ndarray] = None):
+             stop_within: Optional[float] = None, orientation0: Optional[np.ndarray] = None,
+             push: Optional[tuple] = None):
     """
     Drive a kinematic end effector with ``controller`` at its rate, no ROS.
 
@@ -227,6 +228,8 @@ def simulate(controller: PolicyController, x0: np.ndarray, duration: float,
     :param stop_within: stop once this close to the goal position (None: run the whole
         duration).
     :param orientation0: (4,) start orientation (needed with orientation).
+    :param push: optional ``(time s, displacement (k,))``: the position is moved by it at the
+        end of the first tick that reaches that time (a shove; the controller's clock runs on).
     :returns: (K, k) positions, one per tick, starting with ``x0``; with orientation
         ``(positions, orientations (K, 4))``.
     """
@@ -235,10 +238,13 @@ def simulate(controller: PolicyController, x0: np.ndarray, duration: float,
     points, turns = [x], [q]
     period = 1.0 / controller.limits.rate_hz
     k = x.shape[0]
+    push_time = math.inf if push is None else float(push[0])
     for tick in range(int(math.ceil(duration / period))):
         now = tick * period
         command = controller.command(x, now, now, q)
         x = x + period * command[:k]
+        if (tick + 1) * period >= push_time - 1e-12:
+            x, push_time = x + np.asarray(push[1], dtype=float), math.inf
         if controller.orientation:
             q = rotations.integrate(q, command[k:], period)
         points.append(x)

@@ -44,51 +44,37 @@ class ServedSystem:
     """
     A model as the policy node serves it, with the node's default limits, on a kinematic robot.
 
-    Each tick of :class:`~cvf_ros.control.policy.PolicyController` at the node's ``rate_hz``
-    sees the exact position, and its command is held for one period, as in
-    :func:`cvf_ros.control.policy.simulate`; the speed limit is fitted to the model's
-    demonstrated peak speed (``speed_margin``), the acceleration limit is ``max_linear_accel``.
+    :func:`cvf_ros.control.policy.simulate` runs the node's controller at its ``rate_hz``; the
+    speed limit is fitted to the model's demonstrated peak speed (``speed_margin``), the
+    acceleration limit is ``max_linear_accel``.
     """
 
     def __init__(self, field, train: list):
-        from cvf_ros.control.policy import NODE_DEFAULTS
+        from cvf_ros.control.policy import Limits, NODE_DEFAULTS
         from cvf_ros.control.speed_limits import demonstrated_peaks, fit_limits
         from cvf_ros.learning.demonstrations import validate_demonstrations
 
-        self.field, self.defaults = field, NODE_DEFAULTS
-        p = self.defaults
-        self.fitted = fit_limits(demonstrated_peaks(validate_demonstrations(train)),
-                                 p['max_linear_speed'], p['max_linear_accel'], p['speed_margin'])
+        p = NODE_DEFAULTS
+        fitted = fit_limits(demonstrated_peaks(validate_demonstrations(train)),
+                            p['max_linear_speed'], p['max_linear_accel'], p['speed_margin'])
+        self.limits = Limits(rate_hz=p['rate_hz'], max_speed=fitted.max_speed,
+                             max_accel=fitted.max_accel, goal_tolerance=p['goal_tolerance'])
+        self.field = copy.copy(field)
+        self.field.annotations = dict(field.annotations, dims=['x', 'y', 'z'])
 
     def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None, push=None):
         """Run from ``start`` (3,) for ``duration`` s; ``push`` as ``DMPSystem.simulate``'s."""
         from cvf_ros.control.admission import ModelSlot
-        from cvf_ros.control.policy import Limits, PolicyController
+        from cvf_ros.control.policy import PolicyController, simulate
         from cvf_ros.evaluation.rollout import Rollout
 
-        p, dims = self.defaults, ['x', 'y', 'z']
-        field = copy.copy(self.field)
-        field.annotations = dict(field.annotations, dims=dims)
-        models = ModelSlot(dims)
-        models.install(field, 'the benchmark')
-        controller = PolicyController(models, Limits(
-            rate_hz=p['rate_hz'], max_speed=self.fitted.max_speed,
-            max_accel=self.fitted.max_accel, goal_tolerance=p['goal_tolerance']))
-        period = 1.0 / p['rate_hz']
-        push_time, push_by = (np.inf, None) if push is None else (float(push[0]), push[1])
-        x = np.array(start, dtype=float)
-        times, states, reached = [0.0], [x], False
-        for tick in range(1, int(np.ceil(duration / period)) + 1):
-            now = (tick - 1) * period
-            x = x + period * controller.command(x, now, now)
-            if tick * period >= push_time - 1e-12:
-                x, push_time = x + np.asarray(push_by, dtype=float), np.inf
-            times.append(tick * period)
-            states.append(x)
-            if goal_radius is not None and np.linalg.norm(x - goal) < goal_radius:
-                reached = True
-                break
-        times, states = np.array(times), np.array(states)
+        models = ModelSlot(self.field.annotations['dims'])
+        models.install(self.field, 'the benchmark')
+        controller = PolicyController(models, self.limits)
+        states = simulate(controller, start, duration, stop_within=goal_radius, push=push)
+        times = np.arange(len(states)) / self.limits.rate_hz
+        reached = goal_radius is not None and bool(
+            np.linalg.norm(states[-1] - goal) <= goal_radius)
         if t_eval is not None:
             keep = np.asarray(t_eval, dtype=float)
             keep = keep[keep <= times[-1] + 1e-12]

@@ -72,7 +72,7 @@ def test_the_served_model_follows_the_field_when_its_limits_allow_and_is_pushed_
                                    regularization=1e-3, n_features=100, seed=0).fit(train)
     start = np.mean([d.positions[0] for d in train], axis=0)
     served = pushes.ServedSystem(field, train)
-    served.fitted = replace(served.fitted, max_speed=1e3, max_accel=1e6)   # no limit acts
+    served.limits = replace(served.limits, max_speed=1e3, max_accel=1e6)   # no limit acts
     t_eval = np.arange(0.0, 2.0, 0.01)
     free = FieldSystem(field).simulate(start, 2.0, t_eval=t_eval)
     run = served.simulate(start, 2.0, t_eval=t_eval)

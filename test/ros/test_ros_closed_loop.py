@@ -110,7 +110,7 @@ def test_a_push_on_the_way_is_recovered_and_the_goal_reached(bed, tmp_path):
     # pushed 3.8 cm sideways once it is under way. The acceleration limit is
     # one an arm allows; at the node's default 1 m/s^2 the return takes about three times as
     # long (docs/pushes.md).
-    from cvf_ros.evaluation import pick_place, pushes
+    from cvf_ros.evaluation import motion_families, pick_place, pushes
     from cvf_ros.learning.averaging import average_demonstration
     from cvf_ros.learning.field import ContractingVectorField
 
@@ -141,7 +141,7 @@ def test_a_push_on_the_way_is_recovered_and_the_goal_reached(bed, tmp_path):
     msg = Vector3Stamped()
     msg.header.frame_id = 'world'
     msg.vector.x, msg.vector.y, msg.vector.z = (
-        float(v) for v in pushes.PUSH_FRACTION * 0.6 * side)
+        float(v) for v in pushes.PUSH_FRACTION * motion_families.SIZE * side)
 
     def pushed():
         track = np.array([position(p) for p in poses[before - 1:]])
