@@ -20,7 +20,9 @@ cvf_policy:
     # max_linear_speed; 0.0 = max_linear_speed alone (also for models without a peak).
     speed_margin: 1.25
     # Limit on the change of cmd_vel, m/s^2 (> 0), applied per tick (max_linear_accel / rate_hz).
-    # At each model load the node warns if it is below the demonstrations' peak acceleration.
+    # Below the model's demonstrated peak acceleration the field is served slower, at
+    # sqrt(max_linear_accel / peak) of its speed: the robot keeps the demonstrated path and
+    # takes longer (the node warns at model load and says the factor on /diagnostics).
     max_linear_accel: 1.0
     # With orientation in dims: cap on the angular speed of cmd_vel, rad/s (axis kept); the
     # limit in use is min(this, speed_margin x the model's demonstrated peak angular speed).

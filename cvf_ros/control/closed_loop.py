@@ -17,6 +17,13 @@ switches with :meth:`HybridLoop.across` or :meth:`HybridLoop.next_mode`.
 States and velocities are (n,) arrays in the field's user units (m and m/s for a robot); times
 are seconds on any monotonic clock the caller chooses.
 
+**Served slower.** :meth:`~HybridLoop.velocity` and :meth:`~HybridLoop.rollout` take a
+``scale`` in (0, 1]: the loop then runs every field times ``scale`` and its clock (the trust
+time) as slowly. The paths are those of the loop at full speed, the accelerations are
+``scale**2`` of theirs, and the proof of convergence holds as it is (a positive factor keeps
+every decrease of its Lyapunov function a decrease). The policy uses it when the robot's
+acceleration limit is below the demonstrated one.
+
 **Threads.** The command thread calls :meth:`~HybridLoop.velocity` while another thread may
 call :meth:`~HybridLoop.reset`. The state is an immutable :class:`LoopState` swapped by one
 reference assignment, and a reset is the assignment of a new token object: the tick reads the
@@ -87,17 +94,18 @@ class HybridLoop:
         learned = self.global_field.update_mode(x, mode is Mode.LEARNED)
         return Mode.LEARNED if learned else Mode.CORRECTED
 
-    def advance(self, state: Optional[LoopState], x: np.ndarray, t: float) -> LoopState:
+    def advance(self, state: Optional[LoopState], x: np.ndarray, t: float,
+                scale: float = 1.0) -> LoopState:
         """
         Return the state after the state ``x`` (n,) at time ``t`` (s); ``state`` is not changed.
 
         None (no start yet) starts at ``t``. The mode stays ``TRUSTED`` while
-        ``t - start <= trust_seconds``; then :meth:`next_mode` decides.
+        ``scale * (t - start) <= trust_seconds``; then :meth:`next_mode` decides.
         """
         if state is None:
             first = Mode.TRUSTED if self.global_field is not None else Mode.LEARNED
             state = LoopState(t, first, self._token)
-        if state.mode is Mode.TRUSTED and t - state.start <= self.trust_seconds:
+        if state.mode is Mode.TRUSTED and scale * (t - state.start) <= self.trust_seconds:
             return state
         mode = self.next_mode(state.mode, x)
         return state if mode is state.mode else replace(state, mode=mode)
@@ -142,21 +150,26 @@ class HybridLoop:
         token, state = self._token, self._state
         return state if state is not None and state.token is token else None
 
-    def mode(self, x: np.ndarray, t: float) -> Mode:
+    def mode(self, x: np.ndarray, t: float, scale: float = 1.0) -> Mode:
         """Update the state machine with the state ``x`` (n,) at ``t`` s; return the mode."""
-        state = self.advance(self.state, x, t)
+        state = self.advance(self.state, x, t, scale)
         self._state = state
         return state.mode
 
-    def velocity(self, x: np.ndarray, t: float) -> np.ndarray:
-        """Update the mode at the state ``x`` (n,) at ``t`` s; return what to command (n,)."""
-        mode = self.mode(x, t)
+    def velocity(self, x: np.ndarray, t: float, scale: float = 1.0) -> np.ndarray:
+        """
+        Update the mode at the state ``x`` (n,) at ``t`` s; return what to command (n,).
+
+        :param scale: the loop served at this fraction of its speed (module docstring).
+        """
+        mode = self.mode(x, t, scale)
         field = self._fast if mode is not Mode.CORRECTED else self.global_field.corrected
-        return field(x)
+        return scale * np.asarray(field(x), dtype=float)
 
     def rollout(self, x0: np.ndarray, t: float, horizon: float, steps: int,
                 goal: np.ndarray, tolerance: float,
-                between: Optional[Callable[[], None]] = None) -> np.ndarray:
+                between: Optional[Callable[[], None]] = None,
+                scale: float = 1.0) -> np.ndarray:
         """
         Integrate the loop from ``x0`` with the midpoint rule, from its current state.
 
@@ -171,17 +184,19 @@ class HybridLoop:
         :param tolerance: distance to the goal at which to stop.
         :param between: called after each step (a thread's chance to pause; the points do not
             depend on it).
+        :param scale: the loop served at this fraction of its speed (module docstring).
         :returns: (K, n) points, K <= steps + 1, starting with ``x0``.
         """
         dt = horizon / steps
+        step = scale * dt                 # of the loop at full speed
         state = self.state
         x = np.asarray(x0, dtype=float).copy()
         points = [x]
         for k in range(int(steps)):
-            state = self.advance(state, x, t + k * dt)
+            state = self.advance(state, x, t + k * dt, scale)
             field = self.field_in(state.mode)
-            mid = x + 0.5 * dt * np.asarray(field(x), dtype=float)
-            x = x + dt * np.asarray(field(mid), dtype=float)
+            mid = x + 0.5 * step * np.asarray(field(x), dtype=float)
+            x = x + step * np.asarray(field(mid), dtype=float)
             if not np.isfinite(x).all():
                 break
             points.append(x)

@@ -3,30 +3,33 @@ One tick of the velocity policy: from the latest pose to the limited velocity co
 
 :class:`PolicyController` is everything the policy node's command thread computes, with no
 ROS: whether to command at all (a model, enabled, a fresh pose, not yet at the goal), the
-closed loop's velocity (:mod:`~cvf_ros.control.closed_loop`), and the limiter
-(:mod:`~cvf_ros.control.limiter`). With orientation axes in the dims the pose's quaternion is
-turned into the field's state (:mod:`~cvf_ros.learning.pose_space`), the command's orientation
-part is the world-frame angular velocity (rad/s), and the linear and angular parts are limited
-each by their own speed and acceleration limits. Whatever happens (a model swap, a goal
-change, stopping, a stale pose, a field that fails) the command goes through the same ramp, to
-zero when there is nothing to command.
+closed loop's velocity (:mod:`~cvf_ros.control.closed_loop`, served slower when the
+acceleration limit is below the demonstrated one, :mod:`~cvf_ros.control.speed_limits`), and
+the limiter (:mod:`~cvf_ros.control.limiter`). With orientation axes in the dims the pose's
+quaternion is turned into the field's state (:mod:`~cvf_ros.learning.pose_space`), the
+command's orientation part is the world-frame angular velocity (rad/s), and the linear and
+angular parts are limited each by their own speed and acceleration limits. Whatever happens
+(a model swap, a goal change, stopping, a stale pose, a field that fails) the command goes
+through the same ramp, to zero when there is nothing to command.
 """
 
 from dataclasses import dataclass
 import math
-from typing import Callable, Optional
+from typing import Callable, Mapping, Optional
 
 from cvf_ros.control.admission import ModelSlot
 from cvf_ros.control.limiter import VelocityLimiter
+from cvf_ros.control.speed_limits import fit_limits
 from cvf_ros.learning import rotations
 from cvf_ros.learning.pose_space import split_dims
 import numpy as np
 
 
-# The policy node's defaults of these parameters (its declarations read them here), so that a
-# benchmark runs the controller as the node does without ROS.
+# The policy node's defaults of the parameters of its limits (its declarations read them here),
+# so that a benchmark runs the controller as the node does without ROS.
 NODE_DEFAULTS = {'rate_hz': 500.0, 'max_linear_speed': 1.0, 'speed_margin': 1.25,
-                 'max_linear_accel': 1.0, 'goal_tolerance': 0.001}
+                 'max_linear_accel': 1.0, 'max_angular_speed': 2.0, 'max_angular_accel': 4.0,
+                 'pose_timeout': 0.2, 'goal_tolerance': 0.001, 'goal_angle_tolerance': 0.005}
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,8 @@ class Limits:
     :param max_angular_speed: limit on the angular velocity's norm, rad/s (axis kept).
     :param max_angular_accel: limit on its change, rad/s^2 (applied per tick).
     :param goal_angle_tolerance: rad, see ``goal_tolerance``.
+    :param time_scale: the closed loop is served at this fraction of its speed, its clock as
+        slowly (``cvf_ros.control.closed_loop``), in (0, 1].
     """
 
     rate_hz: float
@@ -53,6 +58,7 @@ class Limits:
     max_angular_speed: float = math.inf
     max_angular_accel: float = math.inf
     goal_angle_tolerance: float = 0.0
+    time_scale: float = 1.0
 
     @property
     def max_change(self) -> float:
@@ -63,6 +69,33 @@ class Limits:
     def max_angular_change(self) -> float:
         """Return the largest change of the angular command in one tick, rad/s."""
         return self.max_angular_accel / self.rate_hz
+
+
+def served_limits(annotations: Optional[Mapping], params: Mapping = NODE_DEFAULTS,
+                  orientation: bool = False) -> tuple:
+    """
+    Return the limits the policy node serves a model with, from its parameters.
+
+    :param annotations: the model's annotations (its demonstrated peaks), or None.
+    :param params: the node's parameters, at least the keys of ``NODE_DEFAULTS``.
+    :param orientation: whether the commands include orientation (its limits are fitted too,
+        and the field is served at the smaller time scale of the two parts).
+    :returns: ``(Limits, linear FittedLimits, angular FittedLimits or None)``.
+    """
+    p = params
+    linear = fit_limits(annotations, p['max_linear_speed'], p['max_linear_accel'],
+                        p['speed_margin'])
+    angular = (fit_limits(annotations, p['max_angular_speed'], p['max_angular_accel'],
+                          p['speed_margin'], part='angular') if orientation else None)
+    limits = Limits(rate_hz=p['rate_hz'], max_speed=linear.max_speed,
+                    max_accel=linear.max_accel, pose_timeout=p['pose_timeout'],
+                    goal_tolerance=p['goal_tolerance'],
+                    max_angular_speed=angular.max_speed if angular else p['max_angular_speed'],
+                    max_angular_accel=angular.max_accel if angular else p['max_angular_accel'],
+                    goal_angle_tolerance=p['goal_angle_tolerance'],
+                    time_scale=min(linear.time_scale,
+                                   angular.time_scale if angular else 1.0))
+    return limits, linear, angular
 
 
 class PolicyController:
@@ -139,7 +172,7 @@ class PolicyController:
             if state is None:
                 self.state = 'no orientation'
             elif not self._at_goal(x, state, model, limits):
-                target = self._velocity(model, state, now)
+                target = self._velocity(model, state, now, limits.time_scale)
                 self.state = 'commanding' if target is not None else 'field failed'
             else:
                 self.state = 'at the goal'
@@ -174,9 +207,10 @@ class PolicyController:
                                   limits.max_angular_speed, limits.max_angular_change)
         return np.concatenate([linear, angular])
 
-    def _velocity(self, model, x: np.ndarray, now: float) -> Optional[np.ndarray]:
+    def _velocity(self, model, x: np.ndarray, now: float,
+                  scale: float) -> Optional[np.ndarray]:
         try:
-            velocity = np.asarray(model.loop.velocity(x, now), dtype=float).reshape(-1)
+            velocity = np.asarray(model.loop.velocity(x, now, scale), dtype=float).reshape(-1)
             if self._turn is not None and velocity.shape == x.shape:
                 velocity = model.space.command(x, velocity)
         except Exception as error:  # a broken model must not stop the command loop
@@ -204,8 +238,9 @@ class PolicyController:
             return None
         space = model.space
         start = x if self._turn is None else space.states(x, orientation)
+        limits = self.limits
         points = model.loop.rollout(start, now, horizon, steps, model.goal,
-                                    self.limits.goal_tolerance, between)
+                                    limits.goal_tolerance, between, limits.time_scale)
         if self._turn is None:
             return points, None
         return points[:, :self._k], space.orientations(points)

@@ -5,16 +5,21 @@ A model carries the peak speed and acceleration of the demonstrations it was tra
 (annotations ``peak_speed``, unit/s, and ``peak_accel``, unit/s^2, written by the trainer and
 ``cvf train``). The policy then limits the speed to ``min(max_linear_speed, margin x peak
 speed)``: a model never drives faster than ``margin`` times what it was shown. The acceleration
-limit stays ``max_linear_accel`` (what the robot can do; a lower derived one would make the
-robot lag a field that starts moving at once). Either cap below what the demonstrations needed
-is reported with what it costs. A model without the annotations (trained before they existed)
-runs at the caps. A model that commands orientation also carries the peak angular speed and
-acceleration of its demonstrations (``peak_angular_speed``, rad/s, and ``peak_angular_accel``,
-rad/s^2, world frame); its ``peak_speed`` and ``peak_accel`` are then those of the position
-part alone.
+limit stays ``max_linear_accel`` (what the robot can do). Below the demonstrated peak
+acceleration the field is served slower, at ``time_scale = sqrt(max_linear_accel / peak
+accel)`` of its speed (its clock as slowly, ``cvf_ros.control.closed_loop``): scaling an
+autonomous field keeps its paths and scales its accelerations by ``time_scale**2``, so the robot
+keeps the demonstrated path at a slower pace instead of lagging the field off it. Either cap
+below what the demonstrations needed is reported with what it costs. A model without the
+annotations (trained before they existed) runs at the caps. A model that commands orientation
+also carries the peak angular speed and acceleration of its demonstrations
+(``peak_angular_speed``, rad/s, and ``peak_angular_accel``, rad/s^2, world frame); its
+``peak_speed`` and ``peak_accel`` are then those of the position part alone, and the field,
+which couples the two, is served at the smaller of the two time scales.
 """
 
 from dataclasses import dataclass
+import math
 from typing import List, Mapping, Optional, Sequence
 
 import numpy as np
@@ -80,6 +85,8 @@ class FittedLimits:
     :param peak_accel: their peak acceleration (None: the model does not say).
     :param warnings: one line per cap below what the demonstrations needed.
     :param text: one line describing the limits and where they come from.
+    :param time_scale: the fraction of its speed the field is served at so that its
+        acceleration keeps within ``max_accel``, in (0, 1] (module docstring).
     """
 
     max_speed: float
@@ -88,6 +95,7 @@ class FittedLimits:
     peak_accel: Optional[float]
     warnings: List[str]
     text: str
+    time_scale: float = 1.0
 
 
 def _peak(annotations: Mapping, key: str) -> Optional[float]:
@@ -121,6 +129,7 @@ def fit_limits(annotations: Optional[Mapping], speed_cap: float, accel_cap: floa
     (speed_key, speed_name, speed_unit), (accel_key, accel_name, accel_unit) = _PARTS[part]
     peak_speed, peak_accel = _peak(annotations, speed_key), _peak(annotations, accel_key)
     speed, accel, warnings, parts = float(speed_cap), float(accel_cap), [], []
+    scale = 1.0 if peak_accel is None else min(1.0, math.sqrt(accel / peak_accel))
     for name, unit, cap, peak in ((speed_name, speed_unit, speed_cap, peak_speed),
                                   (accel_name, accel_unit, accel_cap, peak_accel)):
         if peak is None:
@@ -134,11 +143,13 @@ def fit_limits(annotations: Optional[Mapping], speed_cap: float, accel_cap: floa
         if cap < peak:
             effect = (f'motions take about {peak / cap:.2g} times as long as demonstrated'
                       if name == speed_name else
-                      'the robot lags the field where the demonstrations sped up or turned, '
-                      'and may leave their path')
+                      f'the field is served at {scale:.2g} of its speed, so motions keep their '
+                      f'path and take about {1.0 / scale:.2g} times as long as demonstrated')
             warnings.append(f'{name} {cap:g} {unit} is below the {peak:.3g} {unit} the '
                             f'demonstrations needed ({100 * cap / peak:.0f} % of it): {effect}; '
                             f'raise it to at least {peak:.3g}')
+    if scale < 1.0:
+        parts.append(f'field served at {scale:.3g} of its speed')
     return FittedLimits(speed, accel, peak_speed, peak_accel, warnings,
                         ('limits ' if part == 'linear' else 'angular limits ')
-                        + ', '.join(parts))
+                        + ', '.join(parts), scale)

@@ -26,7 +26,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import List, Optional
+from typing import List
 
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
@@ -53,14 +53,12 @@ class Scenario:
     :param train: the Demonstrations sent to the trainer (positions on the position axes, m;
         orientations with orientation axes).
     :param held_out: the demonstration whose start the end effector starts from.
-    :param max_linear_accel: the policy's acceleration limit, m/s^2 (None: its default).
     """
 
     name: str
     dims: List[str]
     train: list
     held_out: object
-    max_linear_accel: Optional[float] = None
 
     @property
     def orientation(self) -> bool:
@@ -81,13 +79,12 @@ def pose_scenario() -> Scenario:
     """
     Return the 6-D pick-to-place (lift, seed 0): four demonstrations and the held-out one.
 
-    Its motion accelerates faster than the policy's default limit allows (docs/orientation.md):
-    the policy runs with 2 m/s^2 so that it follows the motion instead of lagging it.
+    Its motion accelerates faster than the policy's default limit (docs/orientation.md): the
+    policy serves it slower, on the demonstrated path.
     """
     from cvf_ros.evaluation.pick_place_pose import make_pose_variant
     train, held_out = make_pose_variant('lift', 0)
-    return Scenario('6-D pick-to-place with a wrist turn', POSE_DIMS, train, held_out,
-                    max_linear_accel=2.0)
+    return Scenario('6-D pick-to-place with a wrist turn', POSE_DIMS, train, held_out)
 
 
 def start_node(module: str, params: dict, log_dir: str) -> subprocess.Popen:
@@ -109,17 +106,12 @@ def run_controller_offline(field, scenario: Scenario, timeout: float):
         with orientation ``(positions, orientations (K, 4))``.
     """
     from cvf_ros.control.admission import ModelSlot
-    from cvf_ros.control.policy import Limits, PolicyController, simulate
-    from cvf_ros.nodes.policy_node import PARAMETERS
-    p = {spec.name: spec.default for spec in PARAMETERS}
+    from cvf_ros.control.policy import NODE_DEFAULTS, PolicyController, served_limits, simulate
+    params = dict(NODE_DEFAULTS, rate_hz=POLICY_RATE_HZ)
     models = ModelSlot(scenario.dims)
     models.install(field, 'the trained model')
-    controller = PolicyController(models, Limits(
-        rate_hz=POLICY_RATE_HZ, max_speed=p['max_linear_speed'],
-        max_accel=scenario.max_linear_accel or p['max_linear_accel'],
-        goal_tolerance=p['goal_tolerance'],
-        max_angular_speed=p['max_angular_speed'], max_angular_accel=p['max_angular_accel'],
-        goal_angle_tolerance=p['goal_angle_tolerance']))
+    limits = served_limits(field.annotations, params, scenario.orientation)[0]
+    controller = PolicyController(models, limits)
     held_out = scenario.held_out
     return simulate(controller, held_out.positions[0], timeout,
                     stop_within=REACH_TOLERANCE * 0.5,
@@ -137,8 +129,6 @@ def start_nodes(scenario: Scenario, model_path: str, out: str) -> list:
         sim['initial_orientation'] = ('[' + ', '.join(
             repr(float(v)) for v in scenario.held_out.orientations[0]) + ']')
     policy = {'dims': dims, 'rate_hz': POLICY_RATE_HZ}
-    if scenario.max_linear_accel is not None:
-        policy['max_linear_accel'] = scenario.max_linear_accel
     return [start_node('trainer_node', {'dims': dims, 'model_path': model_path}, out),
             start_node('policy_node', policy, out),
             start_node('sim_node', sim, out)]

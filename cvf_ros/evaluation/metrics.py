@@ -54,11 +54,15 @@ Speed:
   ``TrainingTime`` is not computed here: the caller times the fit.
 """
 
+import copy
 from dataclasses import dataclass
 import time
 from typing import Callable, List, Optional, Sequence
 
+from cvf_ros.control import policy
+from cvf_ros.control.admission import ModelSlot
 from cvf_ros.control.closed_loop import HybridLoop, Mode
+from cvf_ros.control.speed_limits import demonstrated_peaks
 from cvf_ros.evaluation.rollout import check_goal, Rollout, rollout
 from cvf_ros.learning.demonstrations import Demonstration, validate_demonstrations
 from dtaidistance import dtw_ndim
@@ -103,6 +107,42 @@ class FieldSystem:
         if result.velocities is not None:
             return result.velocities
         return np.array([np.asarray(self.field(x), dtype=float) for x in result.positions])
+
+
+class ServedSystem:
+    """
+    A model as the policy node serves it, with the node's default limits, on a kinematic robot.
+
+    :func:`cvf_ros.control.policy.simulate` runs the node's controller at its ``rate_hz``, with
+    the limits the node fits to the model's demonstrated peaks
+    (:func:`cvf_ros.control.policy.served_limits`).
+
+    :param field: the fitted 3-D field.
+    :param train: the demonstrations it was fitted on (their peaks fit the limits).
+    """
+
+    def __init__(self, field, train: list):
+        self.limits = policy.served_limits(demonstrated_peaks(validate_demonstrations(train)))[0]
+        self.field = copy.copy(field)
+        self.field.annotations = dict(field.annotations, dims=['x', 'y', 'z'])
+
+    def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None, push=None):
+        """Run from ``start`` (3,) for ``duration`` s; ``push`` as ``DMPSystem.simulate``'s."""
+        models = ModelSlot(self.field.annotations['dims'])
+        models.install(self.field, 'the benchmark')
+        controller = policy.PolicyController(models, self.limits)
+        states = policy.simulate(controller, start, duration, stop_within=goal_radius,
+                                 push=push)
+        times = np.arange(len(states)) / self.limits.rate_hz
+        reached = goal_radius is not None and bool(
+            np.linalg.norm(states[-1] - goal) <= goal_radius)
+        if t_eval is not None:
+            keep = np.asarray(t_eval, dtype=float)
+            keep = keep[keep <= times[-1] + 1e-12]
+            states = np.stack([np.interp(keep, times, states[:, k]) for k in range(3)], axis=1)
+            times = keep
+        return Rollout(times, states, reached, times[-1] if reached else float('nan'), True,
+                       'goal reached' if reached else 'horizon reached', None)
 
 
 class GlobalFieldSystem:

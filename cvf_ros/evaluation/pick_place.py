@@ -232,9 +232,14 @@ def score_methods(methods: List[Method], train: List[Demonstration], held_out: D
 
 
 def default_methods(**settings) -> List[Method]:
-    """Return the default CVF (field alone and closed loop), plain regression and the DMP."""
+    """
+    Return the default CVF (alone, closed loop, served), plain regression and the DMP.
+
+    ``CVF served`` is the field as the policy node serves it with its default limits
+    (:class:`~cvf_ros.evaluation.metrics.ServedSystem`).
+    """
     from cvf_ros.evaluation.baselines import DMPSystem, fit_dmp
-    from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem
+    from cvf_ros.evaluation.metrics import FieldSystem, GlobalFieldSystem, ServedSystem
     from cvf_ros.learning.field import ContractingVectorField
 
     fitted = {}
@@ -254,6 +259,7 @@ def default_methods(**settings) -> List[Method]:
     return [Method('CVF', lambda train, goal: FieldSystem(cvf(train, goal))),
             Method('CVF closed loop',
                    lambda train, goal: GlobalFieldSystem(cvf(train, goal).global_field())),
+            Method('CVF served', lambda train, goal: ServedSystem(cvf(train, goal), train)),
             Method('Regression', regression),
             Method('DMP', lambda train, goal: DMPSystem(fit_dmp(train, goal).dmp))]
 

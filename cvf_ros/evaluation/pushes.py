@@ -20,11 +20,10 @@ pushed rollout is scored against it:
 Lengths are taken times the motion's size over 0.6 m. Motions: the fourteen curve families of
 :mod:`motion_families` at generator seed 0 and the pick-to-place's ``lift``. Methods: the
 default field alone, the same model as the policy node serves it with its default limits
-(:class:`ServedSystem`: its controller on a kinematic end effector, the speed and acceleration
-limits included), plain regression and the DMP.
+(:class:`~cvf_ros.evaluation.metrics.ServedSystem`: its controller on a kinematic end effector,
+the speed and acceleration limits included), plain regression and the DMP.
 """
 
-import copy
 from typing import Dict, List
 
 from cvf_ros.evaluation import motion_families, pick_place
@@ -38,50 +37,6 @@ REJOIN_RADIUS = 0.010       # m at 0.6 m
 HORIZON = 15.0              # s after the push
 METHODS = ('CVF', 'CVF served', 'Regression', 'DMP')
 CASES = tuple(f'{family}-0' for family in motion_families.FAMILIES) + ('pick-place-lift',)
-
-
-class ServedSystem:
-    """
-    A model as the policy node serves it, with the node's default limits, on a kinematic robot.
-
-    :func:`cvf_ros.control.policy.simulate` runs the node's controller at its ``rate_hz``; the
-    speed limit is fitted to the model's demonstrated peak speed (``speed_margin``), the
-    acceleration limit is ``max_linear_accel``.
-    """
-
-    def __init__(self, field, train: list):
-        from cvf_ros.control.policy import Limits, NODE_DEFAULTS
-        from cvf_ros.control.speed_limits import demonstrated_peaks, fit_limits
-        from cvf_ros.learning.demonstrations import validate_demonstrations
-
-        p = NODE_DEFAULTS
-        fitted = fit_limits(demonstrated_peaks(validate_demonstrations(train)),
-                            p['max_linear_speed'], p['max_linear_accel'], p['speed_margin'])
-        self.limits = Limits(rate_hz=p['rate_hz'], max_speed=fitted.max_speed,
-                             max_accel=fitted.max_accel, goal_tolerance=p['goal_tolerance'])
-        self.field = copy.copy(field)
-        self.field.annotations = dict(field.annotations, dims=['x', 'y', 'z'])
-
-    def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None, push=None):
-        """Run from ``start`` (3,) for ``duration`` s; ``push`` as ``DMPSystem.simulate``'s."""
-        from cvf_ros.control.admission import ModelSlot
-        from cvf_ros.control.policy import PolicyController, simulate
-        from cvf_ros.evaluation.rollout import Rollout
-
-        models = ModelSlot(self.field.annotations['dims'])
-        models.install(self.field, 'the benchmark')
-        controller = PolicyController(models, self.limits)
-        states = simulate(controller, start, duration, stop_within=goal_radius, push=push)
-        times = np.arange(len(states)) / self.limits.rate_hz
-        reached = goal_radius is not None and bool(
-            np.linalg.norm(states[-1] - goal) <= goal_radius)
-        if t_eval is not None:
-            keep = np.asarray(t_eval, dtype=float)
-            keep = keep[keep <= times[-1] + 1e-12]
-            states = np.stack([np.interp(keep, times, states[:, k]) for k in range(3)], axis=1)
-            times = keep
-        return Rollout(times, states, reached, times[-1] if reached else float('nan'), True,
-                       'goal reached' if reached else 'horizon reached', None)
 
 
 def push_directions(velocity: np.ndarray) -> np.ndarray:
@@ -117,6 +72,7 @@ def _pushed_rollout(system, start: np.ndarray, push_time: float, push: np.ndarra
                     goal: np.ndarray, radius: float) -> tuple:
     """Return ``(times (K,) s from the push, positions (K, 3), reached)``, pushed once."""
     from cvf_ros.evaluation.baselines import DMPSystem
+    from cvf_ros.evaluation.metrics import ServedSystem
 
     t_eval = np.arange(0.0, push_time + HORIZON, 1.0 / pick_place.RATE_HZ)
     if isinstance(system, (DMPSystem, ServedSystem)):       # systems with a clock of their own
@@ -138,8 +94,6 @@ def run_motion(train: list, scale: float = 1.0, **settings) -> Dict[str, List[di
     _, average = average_demonstration(train)
     radius = scale * pick_place.GOAL_RADIUS
     methods = [m for m in pick_place.default_methods(**settings) if m.name in METHODS]
-    fitted = methods[0].make(train, goal).field          # the default field (cached)
-    methods.insert(1, pick_place.Method('CVF served', lambda *_: ServedSystem(fitted, train)))
     results = {}
     for method in methods:
         system = method.make(train, goal)

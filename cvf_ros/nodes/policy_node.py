@@ -37,8 +37,11 @@ goal changed or the robot moved half a grid spacing.
 Frames (no tf2 here): poses and goals must be in ``frame_id``, or when it is empty in the frame
 the model was trained in; others are ignored, said once per frame and counted on
 ``/diagnostics``. Limits: the speed limit is ``min(max_linear_speed, speed_margin x`` the
-model's demonstrated peak speed ``)``; at each model load the node warns when
-``max_linear_speed`` or ``max_linear_accel`` is below what the demonstrations needed.
+model's demonstrated peak speed ``)``; below the demonstrated peak acceleration the field is
+served slower, at ``sqrt(max_linear_accel / peak)`` of its speed, so that the robot keeps the
+demonstrated path instead of lagging the field off it (``cvf_ros.control.speed_limits``); at
+each model load the node warns when ``max_linear_speed`` or ``max_linear_accel`` is below what
+the demonstrations needed.
 ``start_enabled`` false starts with zero twists until ``~/enable``. ``/diagnostics`` reports
 the command rate, pose age, model, state and mode once a second.
 
@@ -63,8 +66,7 @@ from cvf_ros.control.admission import ModelSlot, summary, UntrustedModel
 from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.pacing import TickSlices
-from cvf_ros.control.policy import Limits, NODE_DEFAULTS, PolicyController
-from cvf_ros.control.speed_limits import fit_limits
+from cvf_ros.control.policy import NODE_DEFAULTS, PolicyController, served_limits
 from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.data.axes import dims_rejection
 from cvf_ros.learning.pose_space import split_dims
@@ -103,18 +105,23 @@ PARAMETERS = (
          "model's demonstrated peak speed (capped by max_linear_speed); 0 = max_linear_speed "
          'alone.', minimum=0.0),
     Spec('max_linear_accel', NODE_DEFAULTS['max_linear_accel'], 'Limit on the change of '
-         'cmd_vel, m/s^2 (applied per tick).', positive=True),
-    Spec('max_angular_speed', 2.0, 'Cap on the angular speed of cmd_vel, rad/s (axis kept), '
-         'with orientation in dims; the limit in use is min(this, speed_margin x the '
-         "model's demonstrated peak angular speed).", positive=True),
-    Spec('max_angular_accel', 4.0, 'Limit on the change of the angular command, rad/s^2 '
-         '(applied per tick).', positive=True),
-    Spec('pose_timeout', 0.2, 'A pose older than this (s) is stale: cmd_vel ramps to zero.',
+         "cmd_vel, m/s^2 (applied per tick); below the model's demonstrated peak "
+         'acceleration the field is served slower, at sqrt(this / that peak) of its speed, so '
+         'that the robot keeps the demonstrated path and takes longer.', positive=True),
+    Spec('max_angular_speed', NODE_DEFAULTS['max_angular_speed'], 'Cap on the angular speed '
+         'of cmd_vel, rad/s (axis kept), with orientation in dims; the limit in use is '
+         "min(this, speed_margin x the model's demonstrated peak angular speed).",
          positive=True),
+    Spec('max_angular_accel', NODE_DEFAULTS['max_angular_accel'], 'Limit on the change of the '
+         'angular command, rad/s^2 (applied per tick); served slower below the demonstrated '
+         'peak as max_linear_accel is (the slower of the two applies).', positive=True),
+    Spec('pose_timeout', NODE_DEFAULTS['pose_timeout'], 'A pose older than this (s) is stale: '
+         'cmd_vel ramps to zero.', positive=True),
     Spec('goal_tolerance', NODE_DEFAULTS['goal_tolerance'], 'Within this distance (m) of the '
          'attractor cmd_vel ramps to zero.', minimum=0.0),
-    Spec('goal_angle_tolerance', 0.005, 'With orientation in dims: cmd_vel ramps to zero only '
-         'once also within this angle (rad) of the goal orientation.', minimum=0.0),
+    Spec('goal_angle_tolerance', NODE_DEFAULTS['goal_angle_tolerance'], 'With orientation in '
+         'dims: cmd_vel ramps to zero only once also within this angle (rad) of the goal '
+         'orientation.', minimum=0.0),
     Spec('global_convergence', True, 'Command the closed loop that reaches the goal from any '
          'pose (the learned field for the trust time after each start, then the Lyapunov-'
          'corrected field until the pose is in the certified region, then the learned field); '
@@ -182,11 +189,10 @@ class PolicyNode(Node):
                                  keep_goal=self.params['goal_on_new_model'] == 'keep')
         self._refusals = RefusalLog(self.get_logger().warn)
         self._frames = FrameGate(self.params['frame_id'])
-        self._fitted = fit_limits(None, self.params['max_linear_speed'],
-                                  self.params['max_linear_accel'], self.params['speed_margin'])
-        self._turning = self._fit_angular(None)
+        limits, self._fitted, self._turning = served_limits(None, self.params,
+                                                            self._orientation)
         self._controller = PolicyController(
-            self._models, self._make_limits(),
+            self._models, limits,
             report=lambda message: self.get_logger().error(message, throttle_duration_sec=2.0),
             enabled=self.params['start_enabled'])
         self._warned = {}                    # kind of bad input -> when last warned
@@ -240,28 +246,14 @@ class PolicyNode(Node):
 
     # -- settings ------------------------------------------------------------------------------
 
-    def _make_limits(self) -> Limits:
-        p, fitted, turning = self.params, self._fitted, self._turning
-        return Limits(rate_hz=p['rate_hz'], max_speed=fitted.max_speed,
-                      max_accel=fitted.max_accel, pose_timeout=p['pose_timeout'],
-                      goal_tolerance=p['goal_tolerance'],
-                      max_angular_speed=turning.max_speed, max_angular_accel=turning.max_accel,
-                      goal_angle_tolerance=p['goal_angle_tolerance'])
-
-    def _fit_angular(self, annotations):
-        p = self.params
-        return fit_limits(annotations, p['max_angular_speed'], p['max_angular_accel'],
-                          p['speed_margin'], part='angular')
-
     def _fit_limits(self, warn: bool) -> None:
         """Derive the limits from the parameters and the model in use; log them (warnings)."""
-        p, model = self.params, self._models.current
+        model = self._models.current
         annotations = getattr(model.base, 'annotations', None) if model else None
-        self._fitted = fit_limits(annotations, p['max_linear_speed'], p['max_linear_accel'],
-                                  p['speed_margin'])
-        self._turning = self._fit_angular(annotations)
+        limits, self._fitted, self._turning = served_limits(annotations, self.params,
+                                                            self._orientation)
         # One reference: the command loop picks the new limits up on its next tick.
-        self._controller.limits = self._make_limits()
+        self._controller.limits = limits
         if warn:
             for fitted in (self._fitted, self._turning) if self._orientation else (
                     self._fitted,):
@@ -527,6 +519,7 @@ class PolicyNode(Node):
         expected = self._frames.expected(model)
         status.add('frame', repr(expected) if expected else 'any')
         status.add('limits', self._fitted.text)
+        status.add('served at', f"{controller.limits.time_scale:.3g} of the field's speed")
         refused = self._frames.summary()
         status.add('refused frames', refused or 'none')
         if model is None:
@@ -537,7 +530,8 @@ class PolicyNode(Node):
             status.problem(WARN, f'cmd_vel at {rate:.4g} Hz of {controller.limits.rate_hz:g}')
         if refused:
             status.problem(WARN, f'refused: {refused}')
-        for warning in self._fitted.warnings:
+        for warning in self._fitted.warnings + (self._turning.warnings if self._turning
+                                                else []):
             status.problem(WARN, warning)
         return status.finish(controller.state)
 

@@ -159,6 +159,23 @@ def test_rollout_calls_between_after_each_step_and_its_points_do_not_depend_on_i
     assert len(paced) - 2 <= len(calls) <= len(paced) - 1
 
 
+def test_a_slower_served_loop_scales_its_fields_and_its_clock_alike(field):
+    loop = HybridLoop(field, field.global_field())
+    x, c = far_point(field), 0.4
+    np.testing.assert_allclose(loop.velocity(x, 0.0, c), c * field(x), rtol=1e-15)
+    # The trust time lasts 1 / c as long on the caller's clock.
+    assert loop.mode(x, 0.99 * loop.trust_seconds / c, c) is Mode.TRUSTED
+    assert loop.mode(x, 1.01 * loop.trust_seconds / c, c) is Mode.CORRECTED
+    np.testing.assert_allclose(loop.velocity(x, 2.0 * loop.trust_seconds / c, c),
+                               c * loop.global_field.corrected(x), rtol=1e-15)
+    # The rollout 1 / c as long at c is the rollout at full speed: the same points.
+    loop.reset()
+    horizon, tolerance = 30 * field.time_scale_, 1e-3 * field.length_scale_
+    full = loop.rollout(x, 5.0, horizon, 300, field.goal_, tolerance)
+    slow = loop.rollout(x, 5.0, horizon / c, 300, field.goal_, tolerance, scale=c)
+    np.testing.assert_allclose(slow, full, rtol=0.0, atol=1e-12 * field.length_scale_)
+
+
 def test_tick_slices_run_within_a_slice_then_wait_for_the_next_tick():
     now = [0.0]
     slices = TickSlices(slice_s=1.0, timeout=30.0, clock=lambda: now[0])

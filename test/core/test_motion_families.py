@@ -106,7 +106,8 @@ def _held_out_results(name: str) -> tuple:
     """Return the targets met by the default field and its closed loop on ``name``."""
     family, seed, settings = mf.CASES[name]
     train, held_out = mf.make_motion(family, seed, **settings)
-    field_and_loop = [m for m in default_methods(seed=0) if m.name.startswith('CVF')]
+    field_and_loop = [m for m in default_methods(seed=0)
+                      if m.name in ('CVF', 'CVF closed loop')]
     results = score_methods(field_and_loop, train, held_out, 30.0,
                             settings.get('size', mf.SIZE) / mf.SIZE)
     for method, result in results.items():

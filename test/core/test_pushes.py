@@ -64,15 +64,16 @@ def test_the_dmp_is_pushed_at_the_given_time_and_runs_on_to_the_goal():
 
 def test_the_served_model_follows_the_field_when_its_limits_allow_and_is_pushed_on_time():
     from dataclasses import replace
-    from cvf_ros.evaluation.metrics import FieldSystem
+    from cvf_ros.evaluation.metrics import FieldSystem, ServedSystem
     from cvf_ros.learning.field import ContractingVectorField
 
     train = pushes.make_case('arc-0')
     field = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
                                    regularization=1e-3, n_features=100, seed=0).fit(train)
     start = np.mean([d.positions[0] for d in train], axis=0)
-    served = pushes.ServedSystem(field, train)
-    served.limits = replace(served.limits, max_speed=1e3, max_accel=1e6)   # no limit acts
+    served = ServedSystem(field, train)
+    served.limits = replace(served.limits, max_speed=1e3, max_accel=1e6,   # no limit acts
+                            time_scale=1.0)
     t_eval = np.arange(0.0, 2.0, 0.01)
     free = FieldSystem(field).simulate(start, 2.0, t_eval=t_eval)
     run = served.simulate(start, 2.0, t_eval=t_eval)
@@ -82,6 +83,28 @@ def test_the_served_model_follows_the_field_when_its_limits_allow_and_is_pushed_
     before, after = t_eval < 0.99, np.flatnonzero(t_eval >= 1.01)[0]
     assert np.array_equal(pushed.positions[before], run.positions[before])
     assert np.linalg.norm(pushed.positions[after] - run.positions[after] - push) < 0.01
+
+
+def test_below_the_demonstrated_acceleration_the_served_model_keeps_the_fields_path():
+    from dataclasses import replace
+    from cvf_ros.evaluation.metrics import FieldSystem, ServedSystem
+    from cvf_ros.learning.field import ContractingVectorField
+    from scipy.spatial import cKDTree
+
+    train = pushes.make_case('corner-0')     # needs several times the default 1 m/s^2
+    field = ContractingVectorField(kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-3, n_features=100, seed=0).fit(train)
+    start = np.mean([d.positions[0] for d in train], axis=0)
+    path = cKDTree(FieldSystem(field).simulate(start, 10.0,
+                                               t_eval=np.arange(0.0, 10.0, 0.002)).positions)
+    served = ServedSystem(field, train)
+    assert 0.0 < served.limits.time_scale < 0.5
+    run = served.simulate(start, 20.0, goal=field.goal_, goal_radius=0.003)
+    assert run.reached and path.query(run.positions)[0].max() < 0.002
+    # At full speed the acceleration limit makes the command lag the field, off its path.
+    lagging = ServedSystem(field, train)
+    lagging.limits = replace(lagging.limits, time_scale=1.0)
+    assert path.query(lagging.simulate(start, 20.0).positions)[0].max() > 0.03
 
 
 @pytest.mark.slow

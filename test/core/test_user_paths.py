@@ -16,7 +16,7 @@ from cvf_ros.control.demonstration_buffer import DemonstrationBuffer
 from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.gate import judge, velocity_error
-from cvf_ros.control.policy import Limits, PolicyController
+from cvf_ros.control.policy import Limits, NODE_DEFAULTS, PolicyController, served_limits
 from cvf_ros.control.speed_limits import demonstrated_peaks, fit_limits
 from cvf_ros.control.status import RateMeter, Status, WARN
 from cvf_ros.control.stream_checks import stream_rejection
@@ -211,9 +211,28 @@ def test_the_speed_limit_follows_the_demonstrated_peak_and_low_caps_are_reported
                                       'demonstrations needed (64 % of it): motions take about '
                                       '1.6 times as long')
     assert low.warnings[1].startswith('max_linear_accel 0.2 m/s^2 is below the 0.6')
+    # Below the demonstrated acceleration the field is served slower, by the square root.
+    assert fitted.time_scale == 1.0
+    assert low.time_scale == pytest.approx(math.sqrt(0.2 / peaks['peak_accel']), rel=1e-12)
+    assert f'served at {low.time_scale:.2g} of its speed' in low.warnings[1]
+    assert f'served at {low.time_scale:.3g}' in low.text
     old = fit_limits({}, speed_cap=0.3, accel_cap=1.0, margin=1.25)
     assert old.max_speed == 0.3 and 'gives no demonstrated peak' in old.text
+    assert old.time_scale == 1.0
     assert fit_limits(peaks, 1.0, 1.0, margin=0.0).max_speed == 1.0
+
+
+def test_the_coupled_pose_field_is_served_at_the_slower_of_its_two_time_scales():
+    peaks = {'peak_speed': 0.5, 'peak_accel': 4.0, 'peak_angular_speed': 1.0,
+             'peak_angular_accel': 16.0}
+    params = dict(NODE_DEFAULTS, max_linear_accel=1.0, max_angular_accel=4.0)
+    limits, linear, angular = served_limits(peaks, params, orientation=True)
+    assert (linear.time_scale, angular.time_scale, limits.time_scale) == (0.5, 0.5, 0.5)
+    limits, linear, angular = served_limits(peaks, dict(params, max_angular_accel=1.0), True)
+    assert (linear.time_scale, angular.time_scale, limits.time_scale) == (0.5, 0.25, 0.25)
+    limits, linear, angular = served_limits(peaks, params)
+    assert angular is None and limits.time_scale == 0.5
+    assert limits.max_speed == 1.25 * 0.5 and limits.rate_hz == NODE_DEFAULTS['rate_hz']
 
 
 def test_inputs_must_be_in_the_models_frame_and_a_refusal_is_said_once(field):
