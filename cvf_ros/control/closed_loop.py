@@ -100,7 +100,9 @@ class HybridLoop:
         Return the state after the state ``x`` (n,) at time ``t`` (s); ``state`` is not changed.
 
         None (no start yet) starts at ``t``. The mode stays ``TRUSTED`` while
-        ``scale * (t - start) <= trust_seconds``; then :meth:`next_mode` decides.
+        ``scale * (t - start) <= trust_seconds``; then :meth:`next_mode` decides. (A scale
+        changed during the trust time rescales the time already spent: the trust time ends
+        sooner or later, and the loop still reaches the goal.)
         """
         if state is None:
             first = Mode.TRUSTED if self.global_field is not None else Mode.LEARNED
