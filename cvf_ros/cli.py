@@ -123,6 +123,20 @@ def _frame_of(args) -> str:
     return frame or (frames[0] if frames else '')
 
 
+def _served_line(annotations, orientation: bool) -> str:
+    """Return how the policy node, at its default limits, serves a model with ``annotations``."""
+    from cvf_ros.control.policy import NODE_DEFAULTS, served_limits
+    scale = served_limits(annotations, orientation=orientation)[0].time_scale
+    peaks = (f'demonstrated peaks {annotations["peak_speed"]:.3g} m/s, '
+             f'{annotations["peak_accel"]:.3g} m/s^2')
+    if scale == 1.0:
+        return f'{peaks}: the policy serves the field at full speed at its default limits'
+    return (f'{peaks}: at its default max_linear_accel ({NODE_DEFAULTS["max_linear_accel"]:g} '
+            f'm/s^2) the policy serves the field at {scale:.2g} of its speed (the same path, '
+            f'about {1.0 / scale:.2g} times as long); set max_linear_accel to what the robot '
+            'can do')
+
+
 def cmd_train(args) -> int:
     from cvf_ros.control.speed_limits import demonstrated_peaks
     from cvf_ros.learning.field import ContractingVectorField
@@ -146,6 +160,8 @@ def cmd_train(args) -> int:
     field.progress = None
     field.annotations['frame_id'] = frame
     field.annotations.update(demonstrated_peaks(states, space))
+    if dims is not None:          # poses from a bag, in metres: say what the policy will do
+        _say('[cvf] ' + _served_line(field.annotations, space.has_orientation))
     if not frame:
         _say('[cvf] the model names no frame (give --frame-id): a policy takes poses in any '
              'frame with it')

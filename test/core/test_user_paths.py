@@ -323,6 +323,11 @@ def test_cvf_train_refuses_dims_that_drop_motion_and_records_the_bags_frame(tmp_
     model = ContractingVectorField.load(out)
     assert model.annotations['frame_id'] == 'base' and model.n_dims_ == 3
     assert model.annotations['peak_speed'] > 0.0
+    # It says how the policy will serve the model at its default limits.
+    scale = served_limits(model.annotations)[0].time_scale
+    said = capsys.readouterr().err
+    assert (f'the policy serves the field at {scale:.2g} of its speed' in said if scale < 1.0
+            else 'the policy serves the field at full speed' in said), said
 
     figure = str(tmp_path / 'field.png')
     assert cvf_main(['plot', out, '--bag', str(bag), '--topic', '/ee_pose',
