@@ -81,20 +81,27 @@ def served_limits(annotations: Optional[Mapping], params: Mapping = NODE_DEFAULT
     :param orientation: whether the commands include orientation (its limits are fitted too,
         and the field is served at the smaller time scale of the two parts).
     :returns: ``(Limits, linear FittedLimits, angular FittedLimits or None)``.
+
+    The two parts of a pose command are clamped each to its own speed limit, which would
+    bend the coupled field's path where one is clamped and the other not; so with
+    orientation the field is also served slow enough that neither speed cap acts on the
+    demonstrated motion (a position-only command keeps its path when clamped).
     """
     p = params
     linear = fit_limits(annotations, p['max_linear_speed'], p['max_linear_accel'],
                         p['speed_margin'])
     angular = (fit_limits(annotations, p['max_angular_speed'], p['max_angular_accel'],
                           p['speed_margin'], part='angular') if orientation else None)
+    scale = linear.time_scale
+    if angular is not None:
+        for part, cap in ((linear, p['max_linear_speed']), (angular, p['max_angular_speed'])):
+            scale = min(scale, part.time_scale, cap / (part.peak_speed or cap))
     limits = Limits(rate_hz=p['rate_hz'], max_speed=linear.max_speed,
                     max_accel=linear.max_accel, pose_timeout=p['pose_timeout'],
                     goal_tolerance=p['goal_tolerance'],
                     max_angular_speed=angular.max_speed if angular else p['max_angular_speed'],
                     max_angular_accel=angular.max_accel if angular else p['max_angular_accel'],
-                    goal_angle_tolerance=p['goal_angle_tolerance'],
-                    time_scale=min(linear.time_scale,
-                                   angular.time_scale if angular else 1.0))
+                    goal_angle_tolerance=p['goal_angle_tolerance'], time_scale=scale)
     return limits, linear, angular
 
 

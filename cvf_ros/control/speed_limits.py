@@ -15,7 +15,9 @@ annotations (trained before they existed) runs at the caps. A model that command
 also carries the peak angular speed and acceleration of its demonstrations
 (``peak_angular_speed``, rad/s, and ``peak_angular_accel``, rad/s^2, world frame); its
 ``peak_speed`` and ``peak_accel`` are then those of the position part alone, and the field,
-which couples the two, is served at the smaller of the two time scales.
+which couples the two, is served at the smaller of the two time scales, and slow enough that
+neither speed cap acts on the demonstrated motion
+(:func:`cvf_ros.control.policy.served_limits`).
 """
 
 from dataclasses import dataclass

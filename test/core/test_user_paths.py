@@ -230,6 +230,13 @@ def test_the_coupled_pose_field_is_served_at_the_slower_of_its_two_time_scales()
     assert (linear.time_scale, angular.time_scale, limits.time_scale) == (0.5, 0.5, 0.5)
     limits, linear, angular = served_limits(peaks, dict(params, max_angular_accel=1.0), True)
     assert (linear.time_scale, angular.time_scale, limits.time_scale) == (0.5, 0.25, 0.25)
+    # A speed cap below a demonstrated peak slows the whole pose command (position alone
+    # keeps its path when clamped, and is not slowed by it).
+    limits = served_limits(peaks, dict(params, max_linear_speed=0.1), True)[0]
+    assert limits.time_scale == pytest.approx(0.2) and limits.max_speed == 0.1
+    limits = served_limits(peaks, dict(params, max_angular_speed=0.3), True)[0]
+    assert limits.time_scale == pytest.approx(0.3)
+    assert served_limits(peaks, dict(params, max_linear_speed=0.1))[0].time_scale == 0.5
     limits, linear, angular = served_limits(peaks, params)
     assert angular is None and limits.time_scale == 0.5
     assert limits.max_speed == 1.25 * 0.5 and limits.rate_hz == NODE_DEFAULTS['rate_hz']
