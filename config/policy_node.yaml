@@ -14,7 +14,9 @@ cvf_policy:
     dims: ['x', 'y', 'z']
     # Cap on the speed of cmd_vel, m/s (> 0); a faster field velocity is scaled down, keeping
     # its direction. The limit in use is min(this, speed_margin x the model's demonstrated peak
-    # speed); at each model load the node warns if this is below that peak.
+    # speed); at each model load the node warns if this is below that peak. With orientation
+    # in dims, a cap below the peak serves the whole pose command slower instead, so that the
+    # linear and angular parts keep in step.
     max_linear_speed: 1.0
     # The speed limit in units of the model's demonstrated peak speed (>= 0), capped by
     # max_linear_speed; 0.0 = max_linear_speed alone (also for models without a peak).
@@ -25,9 +27,12 @@ cvf_policy:
     # takes longer (the node warns at model load and says the factor on /diagnostics).
     max_linear_accel: 1.0
     # With orientation in dims: cap on the angular speed of cmd_vel, rad/s (axis kept); the
-    # limit in use is min(this, speed_margin x the model's demonstrated peak angular speed).
+    # limit in use is min(this, speed_margin x the model's demonstrated peak angular speed);
+    # below that peak the whole pose command is served slower, as for max_linear_speed.
     max_angular_speed: 2.0
-    # Limit on the change of the angular command, rad/s^2 (applied per tick).
+    # Limit on the change of the angular command, rad/s^2 (applied per tick); below the
+    # demonstrated peak the field is served slower, as for max_linear_accel (the slower of the
+    # two applies).
     max_angular_accel: 4.0
     # A pose older than this is stale and cmd_vel ramps to zero, s (> 0).
     pose_timeout: 0.2

@@ -60,6 +60,10 @@ class Limits:
     goal_angle_tolerance: float = 0.0
     time_scale: float = 1.0
 
+    def __post_init__(self):
+        if not 0.0 < self.time_scale <= 1.0:
+            raise ValueError(f'time_scale must be in (0, 1], got {self.time_scale}')
+
     @property
     def max_change(self) -> float:
         """Return the largest change of the command in one tick, unit per s."""
@@ -84,8 +88,8 @@ def served_limits(annotations: Optional[Mapping], params: Mapping = NODE_DEFAULT
 
     The two parts of a pose command are clamped each to its own speed limit, which would
     bend the coupled field's path where one is clamped and the other not; so with
-    orientation the field is also served slow enough that neither speed cap acts on the
-    demonstrated motion (a position-only command keeps its path when clamped).
+    orientation the field is also served slow enough that neither speed limit in use acts on
+    the demonstrated motion (a position-only command keeps its path when clamped).
     """
     p = params
     linear = fit_limits(annotations, p['max_linear_speed'], p['max_linear_accel'],
@@ -94,8 +98,9 @@ def served_limits(annotations: Optional[Mapping], params: Mapping = NODE_DEFAULT
                           p['speed_margin'], part='angular') if orientation else None)
     scale = linear.time_scale
     if angular is not None:
-        for part, cap in ((linear, p['max_linear_speed']), (angular, p['max_angular_speed'])):
-            scale = min(scale, part.time_scale, cap / (part.peak_speed or cap))
+        for part in (linear, angular):
+            speed_room = part.max_speed / part.peak_speed if part.peak_speed else 1.0
+            scale = min(scale, part.time_scale, speed_room)
     limits = Limits(rate_hz=p['rate_hz'], max_speed=linear.max_speed,
                     max_accel=linear.max_accel, pose_timeout=p['pose_timeout'],
                     goal_tolerance=p['goal_tolerance'],

@@ -145,13 +145,14 @@ def fit_limits(annotations: Optional[Mapping], speed_cap: float, accel_cap: floa
         if cap < peak:
             effect = (f'motions take about {peak / cap:.2g} times as long as demonstrated'
                       if name == speed_name else
-                      f'the field is served at {scale:.2g} of its speed, so motions keep their '
-                      f'path and take about {1.0 / scale:.2g} times as long as demonstrated')
+                      f'the field is served at most at {scale:.2g} of its speed: motions keep '
+                      f'their path and take {1.0 / scale:.2g} times as long as demonstrated or '
+                      'more')
             warnings.append(f'{name} {cap:g} {unit} is below the {peak:.3g} {unit} the '
                             f'demonstrations needed ({100 * cap / peak:.0f} % of it): {effect}; '
                             f'raise it to at least {peak:.3g}')
     if scale < 1.0:
-        parts.append(f'field served at {scale:.3g} of its speed')
+        parts.append(f'field served at most at {scale:.3g} of its speed')
     return FittedLimits(speed, accel, peak_speed, peak_accel, warnings,
                         ('limits ' if part == 'linear' else 'angular limits ')
                         + ', '.join(parts), scale)

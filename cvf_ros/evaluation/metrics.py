@@ -126,6 +126,11 @@ class ServedSystem:
         self.field = copy.copy(field)
         self.field.annotations = dict(field.annotations, dims=['x', 'y', 'z'])
 
+    @property
+    def time_scale(self) -> float:
+        """Return the fraction of the field's speed it is served at, (0, 1]."""
+        return self.limits.time_scale
+
     def simulate(self, start, duration, t_eval=None, goal=None, goal_radius=None, push=None):
         """Run from ``start`` (3,) for ``duration`` s; ``push`` as ``DMPSystem.simulate``'s."""
         models = ModelSlot(self.field.annotations['dims'])

@@ -3,10 +3,11 @@ Pushes during a motion, and the return onto the demonstrated motion.
 
 The other benchmarks start a rollout off the demonstrations and let it run. Here each method
 is rolled out from the training demonstrations' mean start and, at ``PUSH_PHASE`` of their mean
-duration, its state is moved by ``PUSH_FRACTION`` of the motion's size (3.8 cm at 0.6 m, the
-held-out start's offset elsewhere) in four directions across the motion: either way along two
-unit vectors normal to the unpushed velocity, one horizontal and one in the vertical plane
-through the velocity. The rollout goes on from there (the DMP's phase runs on, as a DMP
+duration (divided by the served model's time scale: as far along its slower motion), its state
+is moved by ``PUSH_FRACTION`` of the motion's size (3.8 cm at 0.6 m, the held-out start's
+offset elsewhere) in four directions across the motion: either way along two unit vectors
+normal to the unpushed velocity, one horizontal and one in the vertical plane through the
+velocity. The rollout goes on from there (the DMP's phase runs on, as a DMP
 executor's does, and so does the served policy's clock). The rest of the motion is the training
 demonstrations' phase-aligned average from its sample nearest the unpushed state on; each
 pushed rollout is scored against it:
@@ -97,15 +98,14 @@ def run_motion(train: list, scale: float = 1.0, **settings) -> Dict[str, List[di
     results = {}
     for method in methods:
         system = method.make(train, goal)
-        unpushed = system.simulate(start, push_time + 0.02,
-                                   t_eval=np.array([push_time, push_time + 0.02]))
+        at = push_time / getattr(system, 'time_scale', 1.0)   # as far along a slower motion
+        unpushed = system.simulate(start, at + 0.02, t_eval=np.array([at, at + 0.02]))
         state, ahead = unpushed.positions[0], unpushed.positions[-1]
         rest = average[int(np.argmin(np.linalg.norm(average - state, axis=1))):]
         results[method.name] = []
         for direction in push_directions(ahead - state):
             push = PUSH_FRACTION * scale * motion_families.SIZE * direction
-            times, positions, reached = _pushed_rollout(system, start, push_time, push, goal,
-                                                        radius)
+            times, positions, reached = _pushed_rollout(system, start, at, push, goal, radius)
             results[method.name].append(score_push(times, positions, rest, reached, scale))
     return results
 

@@ -39,7 +39,8 @@ the model was trained in; others are ignored, said once per frame and counted on
 ``/diagnostics``. Limits: the speed limit is ``min(max_linear_speed, speed_margin x`` the
 model's demonstrated peak speed ``)``; below the demonstrated peak acceleration the field is
 served slower, at ``sqrt(max_linear_accel / peak)`` of its speed, so that the robot keeps the
-demonstrated path instead of lagging the field off it (``cvf_ros.control.speed_limits``); at
+demonstrated path instead of lagging the field off it (``cvf_ros.control.speed_limits``; with
+orientation also below a demonstrated peak speed or angular acceleration); at
 each model load the node warns when ``max_linear_speed`` or ``max_linear_accel`` is below what
 the demonstrations needed.
 ``start_enabled`` false starts with zero twists until ``~/enable``. ``/diagnostics`` reports
@@ -100,7 +101,9 @@ PARAMETERS = (
          check=dims_rejection),
     Spec('max_linear_speed', NODE_DEFAULTS['max_linear_speed'], 'Cap on the speed of cmd_vel, '
          'm/s (direction kept); the limit in use is min(this, speed_margin x the demonstrated '
-         'peak speed of the model).', positive=True),
+         'peak speed of the model). With orientation in dims, below that peak the whole pose '
+         'command is served slower instead, its linear and angular parts in step.',
+         positive=True),
     Spec('speed_margin', NODE_DEFAULTS['speed_margin'], 'The speed limit in units of the '
          "model's demonstrated peak speed (capped by max_linear_speed); 0 = max_linear_speed "
          'alone.', minimum=0.0),
@@ -110,7 +113,8 @@ PARAMETERS = (
          'that the robot keeps the demonstrated path and takes longer.', positive=True),
     Spec('max_angular_speed', NODE_DEFAULTS['max_angular_speed'], 'Cap on the angular speed '
          'of cmd_vel, rad/s (axis kept), with orientation in dims; the limit in use is '
-         "min(this, speed_margin x the model's demonstrated peak angular speed).",
+         "min(this, speed_margin x the model's demonstrated peak angular speed); below that "
+         'peak the whole pose command is served slower, as for max_linear_speed.',
          positive=True),
     Spec('max_angular_accel', NODE_DEFAULTS['max_angular_accel'], 'Limit on the change of the '
          'angular command, rad/s^2 (applied per tick); served slower below the demonstrated '
@@ -260,6 +264,10 @@ class PolicyNode(Node):
                 self.get_logger().info(fitted.text)
                 for warning in fitted.warnings:
                     self.get_logger().warn(warning)
+            if limits.time_scale < 1.0:
+                self.get_logger().info(
+                    f'serving the field at {limits.time_scale:.3g} of its speed: the '
+                    f'demonstrated path, about {1.0 / limits.time_scale:.2g} times as long')
 
     def _on_parameters(self, names) -> None:
         old_rate = self._controller.limits.rate_hz

@@ -214,8 +214,8 @@ def test_the_speed_limit_follows_the_demonstrated_peak_and_low_caps_are_reported
     # Below the demonstrated acceleration the field is served slower, by the square root.
     assert fitted.time_scale == 1.0
     assert low.time_scale == pytest.approx(math.sqrt(0.2 / peaks['peak_accel']), rel=1e-12)
-    assert f'served at {low.time_scale:.2g} of its speed' in low.warnings[1]
-    assert f'served at {low.time_scale:.3g}' in low.text
+    assert f'served at most at {low.time_scale:.2g} of its speed' in low.warnings[1]
+    assert f'served at most at {low.time_scale:.3g}' in low.text
     old = fit_limits({}, speed_cap=0.3, accel_cap=1.0, margin=1.25)
     assert old.max_speed == 0.3 and 'gives no demonstrated peak' in old.text
     assert old.time_scale == 1.0
@@ -237,6 +237,16 @@ def test_the_coupled_pose_field_is_served_at_the_slower_of_its_two_time_scales()
     limits = served_limits(peaks, dict(params, max_angular_speed=0.3), True)[0]
     assert limits.time_scale == pytest.approx(0.3)
     assert served_limits(peaks, dict(params, max_linear_speed=0.1))[0].time_scale == 0.5
+    # The speed limit in use, not the cap: speed_margin 0.8 limits both parts to 0.8 x peak.
+    limits = served_limits(peaks, dict(params, speed_margin=0.8), True)[0]
+    assert limits.time_scale == pytest.approx(0.5) and limits.max_speed == 0.4
+    limits = served_limits(peaks, dict(params, speed_margin=0.8, max_linear_accel=4.0,
+                                       max_angular_accel=16.0), True)[0]
+    assert limits.time_scale == pytest.approx(0.8)
+    # A model that gives no peaks is served at full speed.
+    assert served_limits({}, params, True)[0].time_scale == 1.0
+    with pytest.raises(ValueError, match='time_scale'):
+        Limits(rate_hz=100.0, max_speed=1.0, max_accel=1.0, time_scale=0.0)
     limits, linear, angular = served_limits(peaks, params)
     assert angular is None and limits.time_scale == 0.5
     assert limits.max_speed == 1.25 * 0.5 and limits.rate_hz == NODE_DEFAULTS['rate_hz']

@@ -107,9 +107,8 @@ def test_start_where_the_learned_field_stalls_still_reaches_the_goal(bed, tmp_pa
 
 def test_a_push_on_the_way_is_recovered_and_the_goal_reached(bed, tmp_path):
     # The pushes benchmark's setting over DDS: the default field of the pick-to-place, the sim
-    # pushed 3.8 cm sideways once it is under way. The acceleration limit is
-    # one an arm allows; at the node's default 1 m/s^2 the return takes about three times as
-    # long (docs/pushes.md).
+    # pushed 3.8 cm sideways once it is under way. The acceleration limit is one an arm
+    # allows, above the demonstrated peak: the field is served at full speed.
     from cvf_ros.evaluation import motion_families, pick_place, pushes
     from cvf_ros.learning.averaging import average_demonstration
     from cvf_ros.learning.field import ContractingVectorField
