@@ -126,18 +126,17 @@ def _frame_of(args) -> str:
 def _served_line(annotations, orientation: bool) -> str:
     """Return how the policy node, at its default limits, serves a model with ``annotations``."""
     from cvf_ros.control.policy import served_limits
+    from cvf_ros.control.speed_limits import served_text
     scale = served_limits(annotations, orientation=orientation)[0].time_scale
     peaks = (f'demonstrated peaks {annotations["peak_speed"]:.3g} m/s, '
              f'{annotations["peak_accel"]:.3g} m/s^2')
     if orientation:
         peaks += (f', {annotations["peak_angular_speed"]:.3g} rad/s, '
                   f'{annotations["peak_angular_accel"]:.3g} rad/s^2')
-    if scale == 1.0:
-        return f'{peaks}: the policy serves the field at full speed at its default limits'
-    return (f'{peaks}: at its default limits the policy serves the field at {scale:.2g} of its '
-            f'speed (the same path, about {1.0 / scale:.2g} times as long); set its '
-            'max_linear_accel' + (' and max_angular_accel' if orientation else '')
-            + ' to what the robot can do')
+    advice = '' if scale >= 1.0 else (
+        '; set its max_linear_accel' + (' and max_angular_accel' if orientation else '')
+        + ' to what the robot can do')
+    return f"{peaks}: at the policy's default limits {served_text(scale)}{advice}"
 
 
 def cmd_train(args) -> int:

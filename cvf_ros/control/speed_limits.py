@@ -115,6 +115,14 @@ _PARTS = {'linear': (('peak_speed', 'max_linear_speed', 'm/s'),
                       ('peak_angular_accel', 'max_angular_accel', 'rad/s^2'))}
 
 
+def served_text(time_scale: float) -> str:
+    """Return what serving the field at ``time_scale`` (0, 1] of its speed does, for users."""
+    if time_scale >= 1.0:
+        return 'the field is served at full speed'
+    return (f'the field is served at {time_scale:.2g} of its speed: the same path, about '
+            f'{1.0 / time_scale:.2g} times as long')
+
+
 def fit_limits(annotations: Optional[Mapping], speed_cap: float, accel_cap: float,
                margin: float, part: str = 'linear') -> FittedLimits:
     """

@@ -144,7 +144,7 @@ class ServedSystem:
         if t_eval is not None:
             keep = np.asarray(t_eval, dtype=float)
             keep = keep[keep <= times[-1] + 1e-12]
-            states = np.stack([np.interp(keep, times, states[:, k]) for k in range(3)], axis=1)
+            states = np.stack([np.interp(keep, times, column) for column in states.T], axis=1)
             times = keep
         return Rollout(times, states, reached, times[-1] if reached else float('nan'), True,
                        'goal reached' if reached else 'horizon reached', None)

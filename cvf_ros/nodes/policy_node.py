@@ -68,6 +68,7 @@ from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.pacing import TickSlices
 from cvf_ros.control.policy import NODE_DEFAULTS, PolicyController, served_limits
+from cvf_ros.control.speed_limits import served_text
 from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.data.axes import dims_rejection
 from cvf_ros.learning.pose_space import split_dims
@@ -265,9 +266,7 @@ class PolicyNode(Node):
                 for warning in fitted.warnings:
                     self.get_logger().warn(warning)
             if limits.time_scale < 1.0:
-                self.get_logger().info(
-                    f'serving the field at {limits.time_scale:.3g} of its speed: the '
-                    f'demonstrated path, about {1.0 / limits.time_scale:.2g} times as long')
+                self.get_logger().info(served_text(limits.time_scale))
 
     def _on_parameters(self, names) -> None:
         old_rate = self._controller.limits.rate_hz

@@ -17,7 +17,7 @@ from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.gate import judge, velocity_error
 from cvf_ros.control.policy import Limits, NODE_DEFAULTS, PolicyController, served_limits
-from cvf_ros.control.speed_limits import demonstrated_peaks, fit_limits
+from cvf_ros.control.speed_limits import demonstrated_peaks, fit_limits, served_text
 from cvf_ros.control.status import RateMeter, Status, WARN
 from cvf_ros.control.stream_checks import stream_rejection
 from cvf_ros.control.training import ModelTrainer
@@ -343,8 +343,10 @@ def test_cvf_train_refuses_dims_that_drop_motion_and_records_the_bags_frame(tmp_
     # It says how the policy will serve the model at its default limits.
     scale = served_limits(model.annotations)[0].time_scale
     said = capsys.readouterr().err
-    assert (f'the policy serves the field at {scale:.2g} of its speed' in said if scale < 1.0
-            else 'the policy serves the field at full speed' in said), said
+    assert f"at the policy's default limits {served_text(scale)}" in said, said
+    assert served_text(1.0) == 'the field is served at full speed'
+    assert served_text(0.5) == ('the field is served at 0.5 of its speed: the same path, '
+                                'about 2 times as long')
 
     figure = str(tmp_path / 'field.png')
     assert cvf_main(['plot', out, '--bag', str(bag), '--topic', '/ee_pose',

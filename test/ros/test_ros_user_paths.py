@@ -239,7 +239,8 @@ def test_policy_start_enabled_frame_refusal_fitted_limit_diagnostics_and_markers
     assert values['limits'].startswith(f'limits {limit:.3g} m/s (1.25 x the demonstrated')
     # 20 m/s^2 against the demonstrated 50: the field is served at sqrt(0.4) of its speed.
     assert values['served at'] == f"{(20.0 / 50.0) ** 0.5:.3g} of the field's speed"
-    assert f'serving the field at {(20.0 / 50.0) ** 0.5:.3g} of its speed' in policy.output()
+    assert f'served at {(20.0 / 50.0) ** 0.5:.2g} of its speed: the same path' in (
+        policy.output())
     assert float(values['cmd_vel rate'].split()[0]) > 100.0
     assert values['frame'] == "'world'" and values['model'].startswith('from ')
     # The field near the robot, latched.
