@@ -5,7 +5,7 @@ cvf_policy:
   ros__parameters:
     # Model file loaded at start-up and by ~/reload; '' = wait for a model on the model topic.
     model_path: ''
-    # cmd_vel publishing rate, Hz (> 0, <= 2000).
+    # cmd_vel publishing rate, Hz (10-2000: robots time out velocity commands that come slower).
     rate_hz: 500.0
     # Axes of the pose the field lives on, out of 'x', 'y', 'z' (quote them: plain YAML reads
     # y as a boolean), then optionally 'rx', 'ry', 'rz' (the orientation, as the rotation

@@ -19,7 +19,7 @@ cvf_trainer:
     # Saved in the model. Read-only.
     frame_id: ''
     # Model file written atomically after each successful ~/retrain (directories are created);
-    # '' = the model is only published on the model topic.
+    # '' = the model is only published on the model topic. Read-only.
     model_path: ''
     # Directory where every demonstration received on the topic or recorded is kept, one
     # rosbag2 (mcap, nav_msgs/Path, x y z) per demonstration, and reloaded at start-up;

@@ -37,6 +37,8 @@ import os
 import sys
 import time
 
+DEFAULT_BAG_DIMS = 'x,y,z'
+
 
 def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
@@ -59,18 +61,30 @@ def _add_settings(parser: argparse.ArgumentParser) -> None:
                             help=f'{setting.text} (default: {shown})', **options)
 
 
+def _demo_indices(text: str, count: int) -> list:
+    """Return the distinct demonstration indices of ``--demos`` (e.g. '0,1,2'); ValueError."""
+    try:
+        index = [int(part) for part in text.split(',')]
+    except ValueError:
+        raise ValueError(f'--demos must be comma-separated integers, got {text!r}') from None
+    bad = [i for i in index if not 0 <= i < count]
+    if bad:
+        raise ValueError(f'--demos {bad} out of range 0..{count - 1}')
+    if len(set(index)) < len(index):
+        raise ValueError(f'--demos {text!r} names a demonstration twice')
+    return index
+
+
 def _load_demos(args) -> list:
     if getattr(args, 'lasa', None):
+        if getattr(args, 'bag', None):
+            raise ValueError('give --lasa SHAPE or --bag BAG, not both')
+        if getattr(args, 'dims', None) is not None:
+            raise ValueError('--dims picks axes from a bag; LASA shapes are 2-D (x, y)')
         from cvf_ros.data.lasa import load_lasa
         demos = load_lasa(args.lasa)
-        if getattr(args, 'demos', None):
-            try:
-                index = [int(i) for i in _csv(args.demos)]
-            except ValueError:
-                raise ValueError(f'--demos must be comma-separated integers, got {args.demos!r}')
-            bad = [i for i in index if not 0 <= i < len(demos)]
-            if bad:
-                raise ValueError(f'--demos {bad} out of range 0..{len(demos) - 1}')
+        if getattr(args, 'demos', None) is not None:
+            index = _demo_indices(args.demos, len(demos))
             demos = [demos[i] for i in index]
         return demos
     if getattr(args, 'bag', None):
@@ -80,7 +94,7 @@ def _load_demos(args) -> list:
         from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
         if not args.topic:
             raise ValueError('--bag needs --topic')
-        dims = _csv(args.dims)
+        dims = _csv(args.dims or DEFAULT_BAG_DIMS)
         index, orientation = split_dims(dims)
         index = list(index)
         demos = []
@@ -139,6 +153,12 @@ def _served_line(annotations, orientation: bool) -> str:
     return f"{peaks}: at the policy's default limits {served_text(scale)}{advice}"
 
 
+def _check_writable(path: str) -> None:
+    """Refuse an output path that cannot be a file, before minutes of work are spent."""
+    if os.path.isdir(path):
+        raise ValueError(f'--out {path} is a directory: give a file name')
+
+
 def cmd_train(args) -> int:
     from cvf_ros.control.speed_limits import demonstrated_peaks
     from cvf_ros.learning.field import ContractingVectorField
@@ -146,9 +166,10 @@ def cmd_train(args) -> int:
     from cvf_ros.learning.pose_space import fit_pose_field, PoseSpace
 
     start = time.perf_counter()
+    _check_writable(args.out)
     demos = _load_demos(args)
     frame = _frame_of(args)
-    dims = _csv(args.dims) if getattr(args, 'bag', None) else None
+    dims = _csv(args.dims or DEFAULT_BAG_DIMS) if getattr(args, 'bag', None) else None
     n_dims = demos[0].n_dims + (3 if demos[0].orientations is not None else 0)
     _say(f'[cvf] {len(demos)} demonstrations, {sum(d.n_samples for d in demos)} samples, '
          f'{n_dims}-D')
@@ -289,13 +310,19 @@ def cmd_plot(args) -> int:
     from cvf_ros.learning.signing import load_key, read_verified
 
     field = ContractingVectorField.from_bytes(read_verified(args.model, load_key(args.key)))
-    if args.dims is None:
+    # matplotlib adds .png to a name without a suffix: say the file it writes.
+    out = args.out if os.path.splitext(args.out)[1] else args.out + '.png'
+    _check_writable(out)
+    if args.bag and args.dims is None:
         args.dims = ','.join(field.annotations.get('dims') or ['x', 'y', 'z'][:field.n_dims_])
     demos = _load_demos(args) if (args.lasa or args.bag) else []
     if not demos:
         raise ValueError('cvf plot needs the demonstrations: --lasa SHAPE or --bag BAG --topic T')
-    plot_field(field, demos, args.out, title=f'{os.path.basename(args.model)}: {field.summary()}')
-    _say(f'[cvf] wrote {args.out}')
+    n_dims = demos[0].n_dims + (3 if demos[0].orientations is not None else 0)
+    if n_dims != field.n_dims_:
+        raise ValueError(f'the model is {field.n_dims_}-D, the demonstrations {n_dims}-D')
+    plot_field(field, demos, out, title=f'{os.path.basename(args.model)}: {field.summary()}')
+    _say(f'[cvf] wrote {out}')
     return 0
 
 
@@ -308,8 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument('--demos', help='LASA demonstrations to use, e.g. 0,1,2,3')
     train.add_argument('--bag', action='append', help='rosbag2 path (repeatable)')
     train.add_argument('--topic', help='bag topic: nav_msgs/Path or geometry_msgs/PoseStamped')
-    train.add_argument('--dims', default='x,y,z', help='position axes from the bag (x,y,z); '
-                       'an axis the demonstrations move along cannot be left out')
+    train.add_argument('--dims', default=None, help='axes from the bag (default: x,y,z; '
+                       'add rx,ry,rz for the orientation); an axis the demonstrations move '
+                       'along cannot be left out')
     train.add_argument('--frame-id', default='', help='frame of the demonstrations, saved in '
                        "the model (default: the bags' header.frame_id)")
     train.add_argument('--out', required=True, help='model file to write')
@@ -401,7 +429,7 @@ def main(argv=None) -> int:
 def _run(args) -> int:
     try:
         return args.func(args)
-    except ValueError as error:           # bad input: one clear line, no traceback
+    except (ValueError, OSError) as error:   # bad input or path: one clear line, no traceback
         _say(f'cvf: error: {error}')
         return 2
     except RuntimeError as error:         # e.g. the solver failed

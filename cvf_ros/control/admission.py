@@ -28,6 +28,11 @@ from cvf_ros.learning.signing import ModelKey, SignatureError, SignedModel, veri
 import numpy as np
 
 
+# A goal moved farther than this many length scales (the demonstrations' RMS distance from their
+# goal) from the model's own is warned about: the robot is then far from the moved motion.
+FAR_GOAL = 3.0
+
+
 class AdmissionError(ValueError):
     """A model that may not command; the message says why."""
 
@@ -68,6 +73,25 @@ class AdmittedModel:
     source: str
     loop: HybridLoop
     space: PoseSpace = PoseSpace(())
+
+
+def far_goal_note(model: AdmittedModel, unit: str = 'm') -> Optional[str]:
+    """
+    Say that ``model``'s attractor was moved far from its own goal; else None.
+
+    The field moved to a goal is the demonstrated motion moved with it, so a shift of several
+    times the motion's size leaves a robot where it was far from the motion: the field takes it
+    to the goal, along paths it was not shown. A typo in a goal is the usual cause.
+    """
+    base = model.base
+    scale = float(getattr(base, 'length_scale_', 0.0))
+    shift = float(np.linalg.norm(model.goal - np.asarray(base.goal_, dtype=float)))
+    if not scale > 0 or shift <= FAR_GOAL * scale:
+        return None
+    return (f"the attractor is {shift:.3g} {unit} from the model's own goal, "
+            f'{shift / scale:.3g} times the size of the demonstrated motion ({scale:.3g} {unit} '
+            'from its goal on average): the motion is moved with it, and from where the robot '
+            'is the field takes it to the goal along paths it was not shown')
 
 
 def summary(field) -> str:

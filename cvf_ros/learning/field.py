@@ -820,6 +820,11 @@ class ContractingVectorField:
             field.annotations = dict(meta.get('annotations') or {})
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise model_file.ModelFileError(f'model metadata is incomplete: {error}') from None
+        dims = field.annotations.get('dims')
+        if dims is not None and not (isinstance(dims, list)
+                                     and all(isinstance(name, str) for name in dims)):
+            raise model_file.ModelFileError(f'model annotations give dims {dims!r}, not a list '
+                                            'of axis names')
         field.omega_, field.phase_, field.theta_ = (arrays['omega'], arrays['phase'],
                                                     arrays['theta'])
         field.goal_ = arrays['goal']
@@ -828,7 +833,7 @@ class ContractingVectorField:
         if (field.kernel_ not in KERNELS or field.omega_.shape != (D, n)
                 or field.phase_.shape != (D,) or field.theta_.shape != (expected_params,)
                 or field.goal_.shape != (n,) or arrays['equilibria'].shape[1:] != (n,)
-                or not field.length_scale_ > 0 or not field.time_scale_ > 0):
+                or not 0 < field.length_scale_ < np.inf or not 0 < field.time_scale_ < np.inf):
             raise model_file.ModelFileError('model arrays are inconsistent with its metadata '
                                             f'(kernel {field.kernel_}, n={n}, D={D})')
         field.equilibria_ = field.goal_ + arrays['equilibria'] * field.length_scale_

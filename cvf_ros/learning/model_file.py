@@ -204,7 +204,10 @@ def decode(data: bytes) -> tuple:
             names = set(archive.files)
             if 'format_version' not in names or 'metadata' not in names:
                 raise ModelFileError('not a cvf_ros model file (no format_version/metadata)')
-            version = int(archive['format_version'])
+            stored = archive['format_version']
+            if stored.shape != () or stored.dtype.kind not in 'iu':
+                raise ModelFileError(f'model format_version is {stored!r}, not an integer')
+            version = int(stored)
             if version != FORMAT_VERSION:
                 raise ModelFileError(f'model file format version {version} is not supported '
                                      f'(this cvf_ros reads version {FORMAT_VERSION})')

@@ -78,22 +78,29 @@ class Spec:
                     step=1)]
         return descriptor
 
+    def _is_list(self) -> bool:
+        return isinstance(self.default, (list, tuple))
+
     def ros_type(self) -> Parameter.Type:
         """Return the ROS parameter type of this parameter."""
-        if isinstance(self.default, (list, tuple)):
+        if self._is_list():
             return _ARRAY_TYPES[self.item_type]
         return Parameter.Type.from_parameter_value(self.default)
 
     def initial_value(self):
         """Return the default with list items coerced to ``item_type``."""
-        if isinstance(self.default, (list, tuple)):
+        if self._is_list():
             return [self.item_type(v) for v in self.default]
         return self.default
 
     def validate(self, value, pending: Dict[str, Any]) -> Optional[str]:
         """Return why ``value`` is not acceptable for this parameter, or None."""
         if value is None:
-            return None   # declared by type only, not set: the default (empty list) applies
+            if not self._is_list():
+                return None
+            # An empty list given at start-up (``-p dims:=[]``) carries no element type and
+            # arrives unset: it is an empty list, checked as one.
+            value = []
         if isinstance(value, float) and not math.isfinite(value):
             return f'{self.name} must be finite, got {value}'
         if isinstance(value, (list, tuple)) and any(
@@ -167,6 +174,8 @@ class ParameterTable:
         for parameter in parameters:
             if parameter.name in self._specs:
                 value = parameter.value
+                if value is None and self._specs[parameter.name]._is_list():
+                    value = []
                 self.values[parameter.name] = list(value) if isinstance(
                     value, (list, tuple)) or type(value).__name__ == 'array' else value
                 names.append(parameter.name)

@@ -63,7 +63,7 @@ import sys
 import threading
 import time
 
-from cvf_ros.control.admission import ModelSlot, summary, UntrustedModel
+from cvf_ros.control.admission import far_goal_note, ModelSlot, summary, UntrustedModel
 from cvf_ros.control.field_view import field_grid, ViewChange
 from cvf_ros.control.frames import FrameGate
 from cvf_ros.control.pacing import TickSlices
@@ -90,11 +90,16 @@ from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
+# The command loop reads rate_hz once a period, so the floor also bounds how long a new rate
+# waits for the old period to end.
+MIN_RATE_HZ = 10.0
 
 PARAMETERS = (
     Spec('model_path', '', 'Model file loaded at start-up and by ~/reload; empty: wait for a '
          'model on the model topic.'),
-    Spec('rate_hz', NODE_DEFAULTS['rate_hz'], 'cmd_vel publishing rate, Hz.', positive=True,
+    Spec('rate_hz', NODE_DEFAULTS['rate_hz'], 'cmd_vel publishing rate, Hz; at least '
+         f'{MIN_RATE_HZ:g}, since robots time out velocity commands that come slower (and a '
+         'new rate is taken up after the current period).', minimum=MIN_RATE_HZ,
          maximum=2000.0),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the pose the field lives on: names out of x, y, z, '
          'then optionally rx, ry, rz (the orientation, as the rotation vector from the goal '
@@ -392,6 +397,7 @@ class PolicyNode(Node):
         if own != goal:
             self.get_logger().info(f'attractor kept at {goal} from the goal topic '
                                    f"(goal_on_new_model: keep); the model's own goal is {own}")
+            self._warn_far_goal(model)
         elif previous is not None and not self._models.keep_goal:
             self.get_logger().info(f"attractor at the new model's own goal {own} "
                                    '(goal_on_new_model: reset)')
@@ -418,8 +424,14 @@ class PolicyNode(Node):
             return
         if moved is None:
             self.get_logger().info(f'goal {named} stored until a model arrives')
-        else:
-            self.get_logger().info(f'attractor moved to {named}')
+            return
+        self.get_logger().info(f'attractor moved to {named}')
+        self._warn_far_goal(moved)
+
+    def _warn_far_goal(self, model) -> None:
+        note = far_goal_note(model)
+        if note is not None:
+            self.get_logger().warn(note)
 
     def _warn_throttled(self, message: str) -> None:
         """Warn at most every WARN_PERIOD_S per kind of problem (the message without values)."""

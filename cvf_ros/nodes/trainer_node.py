@@ -110,7 +110,7 @@ PARAMETERS = (
     Spec('frame_id', '', 'Frame demonstrations must be in; empty: the first demonstration '
          'received sets it. Saved in the model.', read_only=True),
     Spec('model_path', '', 'Where the model file is written (atomically) after each retrain; '
-         'empty: only published on the model topic.'),
+         'empty: only published on the model topic.', read_only=True),
     Spec('data_dir', '', 'Directory where every demonstration received or recorded is kept as '
          'a rosbag2 (one per demonstration), reloaded at start-up; empty: not persisted.',
          read_only=True),

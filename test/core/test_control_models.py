@@ -8,7 +8,8 @@ import time
 
 from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField
-from cvf_ros.control.admission import AdmissionError, admit, field_from_bytes, ModelSlot
+from cvf_ros.control.admission import (AdmissionError, admit, far_goal_note, field_from_bytes,
+                                       ModelSlot)
 from cvf_ros.control.closed_loop import Mode
 from cvf_ros.control.demonstration_buffer import DemonstrationBuffer, MAX_REASONS_HELD
 from cvf_ros.control.training import ModelTrainer
@@ -94,6 +95,18 @@ def test_goal_moves_the_model_now_and_later_ones(field):
     assert slot.current is moved and moved.loop.state is None   # a new goal is a new start
     np.testing.assert_allclose(moved.goal, field.goal_)
     assert moved.loop.mode(field.goal_ + 1.0, 0.0) is Mode.TRUSTED
+    assert far_goal_note(moved) is None and far_goal_note(model) is None   # nearby goals
+
+
+def test_a_goal_moved_far_from_the_motion_is_said(field):
+    slot = ModelSlot(['x', 'y'])
+    slot.install(field, 'test')
+    scale = field.length_scale_
+    near = slot.move_goal(field.goal_ + np.array([0.0, 2.9 * scale]))
+    assert far_goal_note(near) is None
+    far = slot.move_goal(field.goal_ + np.array([0.0, 3.1 * scale]))
+    note = far_goal_note(far)
+    assert note is not None and '3.1 times the size of the demonstrated motion' in note
 
 
 # -- the demonstration buffer -------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 import dataclasses
 import io
+import json
 
 from core_helpers import curved_demos
 from cvf_ros import ContractingVectorField, Demonstration
@@ -143,6 +144,30 @@ def test_corrupt_truncated_and_foreign_model_files_are_refused(fitted, tmp_path)
     np.savez(buffer, **arrays)
     with pytest.raises(ModelFileError, match='version 99'):
         ContractingVectorField.from_bytes(buffer.getvalue())
+    # int() would read 1.5 as version 1.
+    for version in (np.float64(1.5), np.array('1'), np.array([1])):
+        buffer = io.BytesIO()
+        np.savez(buffer, **{**arrays, 'format_version': version})
+        with pytest.raises(ModelFileError, match='not an integer'):
+            ContractingVectorField.from_bytes(buffer.getvalue())
+    # Scales that are finite numbers only in JSON's sense: an infinite time scale is a field
+    # that is zero everywhere.
+    for key in ('time_scale', 'length_scale'):
+        metadata = json.loads(str(arrays['metadata']))
+        metadata[key] = float('inf')
+        buffer = io.BytesIO()
+        np.savez(buffer, **{**arrays, 'format_version': np.int64(1),
+                            'metadata': np.array(json.dumps(metadata))})
+        with pytest.raises(ModelFileError, match='inconsistent'):
+            ContractingVectorField.from_bytes(buffer.getvalue())
+    for dims in (5, 'xyz', [1, 2]):
+        metadata = json.loads(str(arrays['metadata']))
+        metadata['annotations'] = {'dims': dims}
+        buffer = io.BytesIO()
+        np.savez(buffer, **{**arrays, 'format_version': np.int64(1),
+                            'metadata': np.array(json.dumps(metadata))})
+        with pytest.raises(ModelFileError, match='not a list of axis names'):
+            ContractingVectorField.from_bytes(buffer.getvalue())
     with pytest.raises(ModelFileError, match='no model file'):
         ContractingVectorField.load(str(tmp_path / 'missing.npz'))
 

@@ -74,6 +74,10 @@ def test_cli_train_then_plot(tmp_path):
     done = run_cvf('plot', str(model), '--lasa', 'Angle', '--out', str(figure))
     assert done.returncode == 0, done.stderr
     assert figure.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    # No suffix: matplotlib writes a .png, and the line says so.
+    done = run_cvf('plot', str(model), '--lasa', 'Angle', '--out', str(tmp_path / 'bare'))
+    assert done.returncode == 0 and f'wrote {tmp_path / "bare.png"}' in done.stderr, done.stderr
+    assert (tmp_path / 'bare.png').exists()
 
 
 @pytest.mark.parametrize('args,message', [
@@ -82,6 +86,12 @@ def test_cli_train_then_plot(tmp_path):
     (['train', '--lasa', 'Angle', '--bandwidth', '-1', '--out', 'x.npz'], 'bandwidth must be'),
     (['train', '--out', 'x.npz'], 'give --lasa'),
     (['plot', 'missing.npz', '--lasa', 'Angle', '--out', 'x.png'], 'no model file'),
+    (['train', '--lasa', 'Angle', '--bag', 'b', '--topic', '/t', '--out', 'x.npz'], 'not both'),
+    (['train', '--lasa', 'Angle', '--dims', 'x,y,z', '--out', 'x.npz'], '--dims picks'),
+    (['train', '--lasa', 'Angle', '--demos', '', '--out', 'x.npz'], 'comma-separated'),
+    (['train', '--lasa', 'Angle', '--demos', '0,,1', '--out', 'x.npz'], 'comma-separated'),
+    (['train', '--lasa', 'Angle', '--demos', '0,1,0', '--out', 'x.npz'], 'twice'),
+    (['train', '--lasa', 'Angle', '--out', '.'], 'is a directory'),
 ])
 def test_cli_bad_input_is_one_clear_line(args, message, tmp_path):
     done = subprocess.run([sys.executable, '-m', 'cvf_ros.cli', *args], capture_output=True,

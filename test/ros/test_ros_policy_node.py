@@ -240,9 +240,11 @@ def test_model_topic_goal_enable_and_reload(bed, model_file, tmp_path):
 def test_parameters_validated_at_start_and_run_time(bed):
     bad = bed.start('policy_node', rate_hz=-5.0)
     bad_dims = bed.start('policy_node', dims=['x', 'q'])
-    assert bad.proc.wait(30) == 2 and bad_dims.proc.wait(30) == 2
+    no_dims = bed.start('policy_node', dims=[])    # untyped on the command line
+    assert bad.proc.wait(30) == 2 and bad_dims.proc.wait(30) == 2 and no_dims.proc.wait(30) == 2
     assert 'rate_hz' in bad.output() and 'out of range' in bad.output()
     assert "unknown axis 'q'" in bad_dims.output()
+    assert 'dims is empty' in no_dims.output() and 'Traceback' not in no_dims.output()
     bed.processes.clear()
 
     commands = bed.collect(TwistStamped, 'cmd_vel')
@@ -259,7 +261,10 @@ def test_parameters_validated_at_start_and_run_time(bed):
     result = set_parameter(bed, 'goal_tolerance', -0.1, ParameterType.PARAMETER_DOUBLE)
     assert not result.successful
 
-    # rate_hz changes at run time.
+    # rate_hz changes at run time, within its range: a period of minutes would hold the
+    # command loop asleep through every later change.
+    result = set_parameter(bed, 'rate_hz', 0.01, ParameterType.PARAMETER_DOUBLE)
+    assert not result.successful and 'out of range' in result.reason
     result = set_parameter(bed, 'rate_hz', 100.0, ParameterType.PARAMETER_DOUBLE)
     assert result.successful, result.reason
     changed = time.time()   # the node took the new rate before answering

@@ -105,6 +105,12 @@ def test_bags_topic_retrain_and_late_policy(bed, tmp_path):
             type=ParameterType.PARAMETER_DOUBLE, double_value=0.0))])
     results = bed.call(SetParameters, '/cvf_trainer/set_parameters', request).results
     assert all(r.successful for r in results), results
+    # The path is the signing counter's too: read at start-up, a change is refused, not ignored.
+    moved = Parameter(name='model_path', value=ParameterValue(
+        type=ParameterType.PARAMETER_STRING, string_value=model_path + '.elsewhere'))
+    refused = bed.call(SetParameters, '/cvf_trainer/set_parameters',
+                       SetParameters.Request(parameters=[moved])).results
+    assert not refused[0].successful and 'read-only' in refused[0].reason, refused
     other_client = bed.client(Trigger, '/cvf_trainer/retrain')
     fits = bed.processes[0].output().count('fitting on ')
     first = retrain.call_async(Trigger.Request())
