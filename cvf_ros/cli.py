@@ -90,7 +90,8 @@ def _load_demos(args) -> list:
     if getattr(args, 'bag', None):
         from cvf_ros.data.axes import AXES
         from cvf_ros.data.bags import off_axis_rejection, read_bag_demonstrations
-        from cvf_ros.learning.demonstrations import Demonstration, rest_note
+        from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note, rest_note,
+                                                     without_still)
         from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
         if not args.topic:
             raise ValueError('--bag needs --topic')
@@ -111,11 +112,19 @@ def _load_demos(args) -> list:
                 note = rest_note(demo, f'{bag}: {demo.name}')
                 if note is not None:
                     _say(f'[cvf] warning: {note}')
+                # Named with the bag, so what is said of it below tells which bag it is in.
                 demos.append(Demonstration(
-                    demo.positions[:, index], demo.times, name=demo.name,
+                    demo.positions[:, index], demo.times, name=f'{bag}: {demo.name}',
                     orientations=demo.orientations if orientation else None))
         if not demos:
             raise ValueError(f'no usable demonstration on {args.topic} in {args.bag}')
+        # Judged against each other, on the axes learned: raises when none moves.
+        demos, notes = without_still(demos)
+        for note in notes:
+            _say(f'[cvf] {note}')
+        note = end_spread_note(demos)
+        if note is not None:
+            _say(f'[cvf] warning: {note}')
         return demos
     raise ValueError('give --lasa SHAPE or --bag BAG --topic TOPIC')
 

@@ -3,12 +3,15 @@ The demonstrations a trainer holds: each validated on arrival, kept or rejected 
 
 A demonstration arrives as (T, 3) positions on x, y, z and (T,) times in seconds, from a bag,
 a message or a recording. It is rejected, with the reason, for non-finite values, fewer than 3
-samples, times that do not strictly increase, zero duration, another frame, or motion along an
-axis outside ``dims`` (a demonstration of another dimension); otherwise its projection on
+samples, times that do not strictly increase, zero duration, another frame, motion along an
+axis outside ``dims`` (a demonstration of another dimension), or no motion at all on ``dims``
+(every position, and with orientation every pose, the same); otherwise its projection on
 ``dims`` is kept. When ``dims`` name the orientation axes ``rx, ry, rz`` every demonstration
 must also carry its poses' orientations, (T, 4) unit quaternions ``[x, y, z, w]``, and one
 without them or with a quaternion that is not a rotation (not finite, zero, not unit) is
 rejected with the reason; position-only dims ignore orientations, as before they existed.
+One that barely moves against the others held (the arm held still) is kept, with a warning,
+but left out of every fit while it does (:meth:`DemonstrationBuffer.snapshot`).
 With a :class:`~cvf_ros.data.bags.DemonstrationStore` every new one is
 written to disk (synced) before it counts as kept, and :meth:`DemonstrationBuffer.load_store`
 brings them back after a restart. Safe to use from several threads.
@@ -31,8 +34,9 @@ from cvf_ros.control.stream_checks import stream_rejection
 from cvf_ros.data.axes import AXES
 from cvf_ros.data.bags import bag_frames, BagError, off_axis_rejection, read_bag_demonstrations
 from cvf_ros.learning.averaging import phase_aligned
-from cvf_ros.learning.demonstrations import (Demonstration, rest_note,
-                                             validate_demonstration)
+from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note, rest_note,
+                                             still_reasons, validate_demonstration,
+                                             without_still)
 from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
 import numpy as np
 
@@ -50,6 +54,14 @@ _VALUES = re.compile(r"\[.*?\]|'.*?'|[-+]?\b\d[\d.e+-]*")
 def one_line(text) -> str:
     """Return ``text`` with every run of white space (newlines too) as one space."""
     return ' '.join(str(text).split())
+
+
+def _without_name(error, name: str) -> str:
+    """Return a validation error's text without the demonstration's name it starts with."""
+    text = str(error)
+    if name and text.startswith(name) and text[len(name):len(name) + 1] in (',', ':'):
+        text = text[len(name) + 1:].lstrip()
+    return text
 
 
 @dataclass(frozen=True)
@@ -257,8 +269,12 @@ class DemonstrationBuffer:
             demo = validate_demonstration(
                 Demonstration(full.positions[:, self._index], full.times, name=name,
                               orientations=full.orientations))
+            # Alone, only one that never moves is known to be no motion (still_reasons).
+            reason = still_reasons([demo])[0]
+            if reason is not None:
+                raise ValueError(reason)
         except ValueError as error:
-            return None, self.reject(name, error)
+            return None, self.reject(name, _without_name(error, name))
         stored = name if source == 'data_dir' else ''
         if persist and self.store is not None:
             try:
@@ -270,6 +286,7 @@ class DemonstrationBuffer:
         with self._lock:
             if frame_id and not self._frame:
                 self._frame = frame_id
+            others = [h.demo for h in self._held]
             self._held.append(Held(demo, full.positions, source, stored))
             count = len(self._held)
             self.version += 1
@@ -278,6 +295,11 @@ class DemonstrationBuffer:
         note = rest_note(demo, name)
         if note is not None:
             self._warn(note)
+        if others:
+            still = still_reasons(others + [demo])[-1]
+            if still is not None:
+                self._warn(f'{name} is kept but left out of the fits: {still}; drop it if it '
+                           'was not meant as a motion')
         return count, None
 
     def load_bag(self, path: str, topic: str) -> Optional[str]:
@@ -325,12 +347,31 @@ class DemonstrationBuffer:
         return f'reloaded {kept} demonstrations from {self.store.directory}'
 
     def snapshot(self) -> Snapshot:
-        """Return the demonstrations held and the rejections since the last snapshot."""
+        """
+        Return the demonstrations to fit and the rejections since the last snapshot.
+
+        The demonstrations are those held but the ones that do not move against the others
+        (:func:`~cvf_ros.learning.demonstrations.still_reasons`): those stay held, and each
+        time they are left out a note saying so and why joins the rejections (and the
+        warnings). Demonstrations ending at clearly different points are fitted, with a
+        warning (:func:`~cvf_ros.learning.demonstrations.end_spread_note`).
+        """
         with self._lock:
             rejected, self._rejected = self._rejected, []
             dropped, self._n_rejected = self._n_rejected, 0
-            return Snapshot([h.demo for h in self._held], self._frame, rejected,
-                            len(rejected) + dropped)
+            demos, frame = [h.demo for h in self._held], self._frame
+        try:
+            demos, notes = without_still(demos)
+        except ValueError as error:     # none moves: the fit refuses them, with its reason
+            notes = [one_line(error)]
+        for note in notes:
+            self._warn(note)
+        spread = end_spread_note(demos)
+        if spread is not None:
+            self._warn(spread)
+        count = len(rejected) + dropped + len(notes)
+        rejected = rejected + notes[:max(MAX_REASONS_HELD - len(rejected), 0)]
+        return Snapshot(demos, frame, rejected, count)
 
     def clear(self) -> Tuple[bool, str]:
         """Forget every demonstration (on disk too); return (success, message)."""

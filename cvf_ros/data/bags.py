@@ -105,7 +105,7 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
     Raises
     ------
         BagError: the path does not exist, the bag cannot be read, the topic is not in it (the
-            message lists the topics there) or has another message type.
+            message lists the topics there), has another message type or several.
         ValueError: ``dims`` or ``gap`` is invalid.
 
     """
@@ -125,6 +125,11 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
                                     for name, info in sorted(topics.items())) or 'none'
                 raise BagError(f'topic {topic!r} is not in bag {path}; topics there: {listing}')
             msgtype = topics[topic].msgtype
+            types = sorted({c.msgtype for c in reader.connections if c.topic == topic})
+            if len(types) > 1:      # rosbags then gives the topic no type (None)
+                raise BagError(f'topic {topic!r} in bag {path} has {len(types)} types '
+                               f'({", ".join(types)}): a demonstration topic carries one, '
+                               f'{" or ".join(SUPPORTED_TYPES)}')
             if msgtype not in SUPPORTED_TYPES:
                 raise BagError(f'topic {topic!r} in bag {path} has type {msgtype}; expected '
                                f'{" or ".join(SUPPORTED_TYPES)}')

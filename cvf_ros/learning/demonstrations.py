@@ -20,6 +20,17 @@ REST_RADIUS = 0.01     # of a path's extent: samples this close to a first one s
 LONG_REST = 1.0        # s: a rest on the way this long is reported (``rest_note``)
 REST_SMOOTHING = 0.1   # s: positions averaged over this long before rests are looked for
 REST_GOES_ON = 5.0     # a rest is on the way when the path moves this many radii beyond it
+# A demonstration whose reach (``reach``) is at most this fraction of the others' median is the
+# arm held still, not a motion: fitted with them it would pull the goal towards where it stood.
+# Small enough that a short motion among long ones (a start near the goal) is still a motion;
+# the benchmarks' and LASA's demonstrations stay far above it (test_demonstration_checks).
+STILL_FRACTION = 0.05
+# An end point farther than this fraction of the motion's size (the median reach) from the
+# demonstrations' mean end shows another goal, which one field cannot learn: it goes to the
+# mean. Far above the sensor's noise, so demonstrations of one goal (the benchmarks', LASA's)
+# stay far below it (test_demonstration_checks).
+END_SPREAD_FRACTION = 0.05
+MAX_NAMED = 5          # demonstrations named in one message
 
 
 @dataclass(frozen=True)
@@ -64,16 +75,19 @@ class Demonstration:
         return estimate_velocities(self.positions, self.times)
 
 
-def _label(index: int, name: str) -> str:
+def _label(index: Optional[int], name: str) -> str:
+    if index is None:       # one demonstration on its own: an index would say nothing
+        return name or 'the demonstration'
     return f'demonstration {index}' + (f' ({name})' if name else '')
 
 
-def validate_demonstration(demo, index: int = 0) -> Demonstration:
+def validate_demonstration(demo, index: Optional[int] = None) -> Demonstration:
     """
     Return ``demo`` as a checked :class:`Demonstration` with float arrays.
 
     Accepts a Demonstration or a ``(positions, times)`` / ``(positions, times, velocities)``
-    tuple. Raises ValueError naming the demonstration and the sample that is wrong.
+    tuple. Raises ValueError naming the demonstration and the sample that is wrong: by its
+    ``index`` in a list (and its name) when given, else by its name alone.
     """
     if isinstance(demo, Demonstration):
         positions, times, velocities, name = demo.positions, demo.times, demo.velocities, demo.name
@@ -267,3 +281,118 @@ def rest_note(demo: Demonstration, name: str = '') -> Optional[str]:
             f'(from {at} s): if it holds several demonstrations, with the arm moved back between '
             'them, it is learned as one motion; record them apart or cut it (a stop on the way '
             'is learned as a slowdown)')
+
+
+# -- demonstrations that do not move, and ends that do not meet ---------------------------------
+
+def reach(demo: Demonstration) -> float:
+    """Return the largest distance (position unit) of its positions from its first one."""
+    return float(np.max(np.linalg.norm(demo.positions - demo.positions[0], axis=1)))
+
+
+def turn_reach(demo: Demonstration) -> float:
+    """Return the largest angle (rad) of its orientations from its first one; 0 without them."""
+    if demo.orientations is None:
+        return 0.0
+    from cvf_ros.learning.rotations import angle_between
+    return float(np.max(angle_between(demo.orientations, demo.orientations[0])))
+
+
+def _others_median(values: np.ndarray, k: int) -> float:
+    others = np.delete(values, k)
+    return float(np.median(others)) if others.size else 0.0
+
+
+def still_reasons(demos: Sequence[Demonstration]) -> List[Optional[str]]:
+    """
+    Say, for each demonstration, why it is no motion to learn; None for each one that moves.
+
+    One does not move when its ``reach`` is at most ``STILL_FRACTION`` of the median reach of
+    the others and, when any of them turns, its ``turn_reach`` also at most that fraction of
+    the others' median turn (a wrist turning on the spot is a motion). Alone, or when most of
+    the others do not move either (their median is zero), only one that never moves at all is
+    still: without a motion to compare with, a small one cannot be told from the sensor's
+    noise.
+    """
+    demos = list(demos)
+    reaches = np.array([reach(d) for d in demos])
+    turns = np.array([turn_reach(d) for d in demos])
+    posed = bool(turns.size) and float(turns.max()) > 0.0     # orientations that change
+    reasons: List[Optional[str]] = []
+    for k, demo in enumerate(demos):
+        moved, others = reaches[k], _others_median(reaches, k)
+        turned, others_turn = turns[k], _others_median(turns, k)
+        if moved > STILL_FRACTION * others or (posed and turned > STILL_FRACTION * others_turn):
+            reasons.append(None)
+        elif moved == 0.0 and turned == 0.0:
+            reasons.append(f'it never moves: its {demo.n_samples} '
+                           f'{"poses" if posed else "positions"} are all the same')
+        else:
+            if posed:
+                text = (f'it moves at most {moved:.3g} from its first position and turns at most '
+                        f'{turned:.3g} rad, against medians of {others:.3g} and '
+                        f'{others_turn:.3g} rad for the others, each at most '
+                        f'{STILL_FRACTION:g} of theirs')
+            else:
+                text = (f'it moves at most {moved:.3g} from its first position, against a median '
+                        f'of {others:.3g} for the others, at most {STILL_FRACTION:g} of it')
+            reasons.append(f'{text}: the arm held still, not a motion')
+    return reasons
+
+
+def _names(demos: Sequence[Demonstration], names: Optional[Sequence[str]]) -> List[str]:
+    if names is not None:
+        return list(names)
+    return [d.name or f'demonstration {k}' for k, d in enumerate(demos)]
+
+
+def _listed(items: Sequence[str]) -> str:
+    more = len(items) - MAX_NAMED
+    return '; '.join(items[:MAX_NAMED]) + (f'; and {more} more' if more > 0 else '')
+
+
+def without_still(demos: Sequence[Demonstration], names: Optional[Sequence[str]] = None
+                  ) -> Tuple[List[Demonstration], List[str]]:
+    """
+    Leave out the demonstrations that do not move (:func:`still_reasons`).
+
+    :param names: how each is called in the notes (default: its name).
+    :returns: ``(the others, in order, one note per demonstration left out)``, each note
+        ``'<name> is left out: <why>'``.
+    :raises ValueError: none moves: nothing to learn (the message names each and why).
+    """
+    demos, names = list(demos), _names(demos, names)
+    reasons = still_reasons(demos)
+    kept = [d for d, reason in zip(demos, reasons) if reason is None]
+    still = [(name, reason) for name, reason in zip(names, reasons) if reason is not None]
+    if demos and not kept:
+        raise ValueError('no demonstration moves, there is nothing to learn: '
+                         + _listed([f'{name}: {reason}' for name, reason in still]))
+    return kept, [f'{name} is left out: {reason}' for name, reason in still]
+
+
+def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str]] = None
+                    ) -> Optional[str]:
+    """
+    Say that the demonstrations end at clearly different points; None when their ends meet.
+
+    They do when an end point is farther from their mean than ``END_SPREAD_FRACTION`` of the
+    motion's size, the median ``reach``. The field learns one goal, that mean, which such
+    demonstrations do not show: worth telling the user.
+    """
+    demos = list(demos)
+    if len(demos) < 2:
+        return None
+    ends = np.array([d.positions[-1] for d in demos])
+    goal = ends.mean(axis=0)
+    off = np.linalg.norm(ends - goal, axis=1)
+    far = int(np.argmax(off))
+    size = float(np.median([reach(d) for d in demos]))
+    if size == 0.0 or not off[far] > END_SPREAD_FRACTION * size:    # none moves: no scale
+        return None
+    at = ', '.join(f'{v:.3g}' for v in goal)
+    return (f'the {len(demos)} demonstrations end up to {off[far]:.3g} from their mean end '
+            f"point, {off[far] / size:.2g} of the motion's size {size:.3g} (the median largest "
+            f'distance from a start; {_names(demos, names)[far]} ends farthest): the field is '
+            f"learned to go to that mean, [{at}], not to each one's end; if they are motions to "
+            'different goals, train one model per goal')

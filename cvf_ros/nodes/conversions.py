@@ -21,7 +21,7 @@ from typing import Optional, Sequence, Tuple
 from builtin_interfaces.msg import Time
 from cvf_ros.control.admission import field_from_bytes
 from cvf_ros.data.axes import check_dims
-from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.learning.demonstrations import Demonstration, MIN_SAMPLES, validate_demonstration
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import quaternion_rejection
@@ -128,7 +128,9 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
 
     Times come from ``poses[i].header.stamp``. A pose with an empty frame inherits the path's
     frame; any other frame must equal it (and ``expected_frame`` if given). Time ordering and
-    sample counts are checked later by ``validate_demonstration``.
+    sample counts are checked later by ``validate_demonstration``, but for poses whose times
+    in seconds are all one, refused here with what is wrong: fewer than ``MIN_SAMPLES``
+    poses, one stamp for all, or stamps only nanoseconds apart.
 
     :param dims: the axes; positions are on its position axes (k of them).
     :param orientations: also return each pose's unit quaternion ``[x, y, z, w]``
@@ -155,9 +157,21 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
             quaternions[i] = _check_orientation(pose.pose, f'pose {i}')
         times[i] = stamp_to_seconds(pose.header.stamp)
     if not np.any(times != times[0]):
-        raise ValueError('path poses all carry the same timestamp: poses[i].header.stamp must '
-                         'give the timing of the demonstration')
+        raise ValueError(_timing_problem(msg.poses))
     return (positions, times, quaternions) if orientations else (positions, times)
+
+
+def _timing_problem(poses) -> str:
+    """Say why poses whose stamps, in seconds, are all one cannot time a demonstration."""
+    if len(poses) < MIN_SAMPLES:
+        return (f'path has {len(poses)} pose{"s" if len(poses) > 1 else ""}, at least '
+                f'{MIN_SAMPLES} are needed')
+    stamps = [int(p.header.stamp.sec) * 1_000_000_000 + int(p.header.stamp.nanosec)
+              for p in poses]
+    reason = ('path poses all carry the same timestamp' if min(stamps) == max(stamps) else
+              f'path poses span only {max(stamps) - min(stamps)} ns in all, too short to time '
+              'a demonstration (stamps that count samples, not time?)')
+    return f'{reason}: poses[i].header.stamp must give the timing of the demonstration'
 
 
 def path_to_demonstration(msg: Path, dims: Sequence[str], expected_frame: str = '',

@@ -262,3 +262,31 @@ def test_writer_errors(tmp_path, angle):
     with pytest.raises(ValueError, match='gap_s'):
         write_pose_bag(tmp_path / 'b6', '/p', angle[:1], gap_s=0.0)
     assert not any((tmp_path / name).exists() for name in ('b2', 'b3', 'b4', 'b5', 'b6'))
+
+
+def test_a_rejection_names_the_demonstration_by_its_place_on_the_topic(tmp_path):
+    stream = _line(20, 10) + _line(20, 20)
+    stream[25] = _pose(0.05, 0.5, 0.0, 20, 40_000_000)     # the stamp of the pose before it
+    bag = _raw_bag(tmp_path / 'poses', {'/pose': ('geometry_msgs/msg/PoseStamped', stream)})
+    demos, rejected = read_bag_demonstrations(bag, '/pose')
+    assert [d.name for d in demos] == ['/pose[0]']
+    assert rejected == ['/pose[1], sample 5: timestamps must be strictly increasing '
+                        '(t[5] = 0.04 <= t[4] = 0.04)']
+    paths = [_path(_line(10, 10)), _path(_line(10, 20)), _path(_line(2, 30))]
+    bag = _raw_bag(tmp_path / 'paths', {'/demos': ('nav_msgs/msg/Path', paths)})
+    _, rejected = read_bag_demonstrations(bag, '/demos')
+    assert rejected == ['/demos[2]: has 2 samples, at least 3 are needed']
+
+
+def test_a_topic_with_two_types_is_refused_naming_them(tmp_path):
+    with Writer(tmp_path / 'bag', version=9) as writer:
+        for msgtype, message in (('geometry_msgs/msg/PoseStamped', _line(1, 1)[0]),
+                                 ('nav_msgs/msg/Path', _path(_line(5, 2)))):
+            connection = writer.add_connection('/ee_pose', msgtype, typestore=TS)
+            writer.write(connection, T0 * 10**9, bytes(TS.serialize_cdr(message, msgtype)))
+    with pytest.raises(BagError) as info:
+        read_bag_demonstrations(tmp_path / 'bag', '/ee_pose')
+    assert str(info.value) == (
+        f"topic '/ee_pose' in bag {tmp_path / 'bag'} has 2 types (geometry_msgs/msg/PoseStamped, "
+        'nav_msgs/msg/Path): a demonstration topic carries one, nav_msgs/msg/Path or '
+        'geometry_msgs/msg/PoseStamped')

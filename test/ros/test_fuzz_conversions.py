@@ -149,7 +149,10 @@ def test_path_converters(msg, expected, dims):
         else:
             times = [stamp_to_seconds(p.header.stamp) for p in msg.poses]
             if all(t == times[0] for t in times):
-                problem = 'same timestamp'
+                stamps = {10 ** 9 * p.header.stamp.sec + p.header.stamp.nanosec
+                          for p in msg.poses}
+                problem = ('at least 3' if len(times) < 3 else
+                           'same timestamp' if len(stamps) == 1 else 'span only')
     if problem is not None:
         with pytest.raises(ValueError, match=problem):
             path_to_arrays(msg, dims, expected)
@@ -252,7 +255,7 @@ def test_demonstration_to_path_round_trip(data, dims):
         return
     if np.all(times == times[0]) or len({seconds_to_stamp(t).nanosec + 10 ** 9
                                          * seconds_to_stamp(t).sec for t in times}) == 1:
-        with pytest.raises(ValueError, match='same timestamp'):
+        with pytest.raises(ValueError, match='same timestamp' if n >= 3 else 'at least 3'):
             path_to_arrays(msg, dims, 'world')
         return
     back, back_times = path_to_arrays(msg, dims, 'world')

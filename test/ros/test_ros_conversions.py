@@ -88,7 +88,16 @@ def test_path_rejections_name_the_pose():
     with pytest.raises(ValueError, match="pose 4 is in frame 'map'"):
         path_to_arrays(msg, ['x', 'y'])
     msg = demonstration_to_path(np.zeros((5, 2)), np.zeros(5), ['x', 'y'], 'world')
-    with pytest.raises(ValueError, match='same timestamp'):
+    with pytest.raises(ValueError, match='path poses all carry the same timestamp'):
+        path_to_arrays(msg, ['x', 'y'])
+    msg = demonstration_to_path(np.zeros((1, 2)), times[:1], ['x', 'y'], 'world')
+    with pytest.raises(ValueError, match='^path has 1 pose, at least 3 are needed$'):
+        path_to_arrays(msg, ['x', 'y'])
+    # Stamps 1 ns apart at the epoch: distinct, but one time in seconds.
+    msg = demonstration_to_path(np.zeros((100, 2)), np.full(100, 1.7e9), ['x', 'y'], 'world')
+    for k, pose in enumerate(msg.poses):
+        pose.header.stamp.nanosec = k
+    with pytest.raises(ValueError, match='^path poses span only 99 ns in all, too short'):
         path_to_arrays(msg, ['x', 'y'])
     msg = demonstration_to_path(np.zeros((5, 2)), times[::-1], ['x', 'y'], 'world')
     with pytest.raises(ValueError, match='strictly increasing'):
