@@ -29,8 +29,7 @@ from cvf_ros.learning.displaced_copies import displaced_copies
 from cvf_ros.learning.features import KERNELS, RandomFeatureMap
 from cvf_ros.learning.fitting import fit_normalised, goal_ball_radius, NormalisedData
 from cvf_ros.learning.selection import (cancel_selection, CandidateFit, clearly_lower,
-                                        finish_selection, normalised_field, path_errors,
-                                        perturbed_starts, rollout_errors, start_selection)
+                                        finish_selection, rollout_errors, start_selection)
 from cvf_ros.learning.speed_profile import (path_tangents, retime, servable_timing,
                                             SpeedProfile, without_rest)
 import numpy as np
@@ -42,8 +41,6 @@ DEFAULT_TUBE_RADIUS = 0.05  # contraction points around the fitted curve, normal
 DEFAULT_GOAL_PULL = 2.0     # the field's own pull towards the goal, 1 / time_scale
 DEFAULT_COPY_WEIGHT = 0.1   # the displaced copies' weight against the fitted samples'
 CONTRACTION_MODES = ('auto', 'full', 'transverse')
-TRANSVERSE_SEARCH = 0.5     # a full fit's error above this: try transverse LMIs
-TRANSVERSE_GAIN = 0.5       # kept only if their fit error is at most this fraction of it
 
 
 class ContractingVectorField:
@@ -133,13 +130,12 @@ class ContractingVectorField:
         where the LMIs bound the path field's symmetric Jacobian: 'full' (``Sym J_g <= -tau
         I``, the paper's), 'transverse' (outside the goal's ball only across the demonstrated
         direction, ``P Sym J_g P``: neighbouring paths converge onto each other while the flow
-        may turn back along the path, as a motion that leaves the goal's side before it
-        returns must; the goal's ball kept clear of the paths that still leave the goal) or
-        'auto' (default): full, unless the full fit misses more than half the demonstrated
-        velocity (its fit error) and a transverse fit, settings chosen again, halves that miss,
-        follows the demonstrations' paths closer beyond the noise (``selection.path_errors``,
-        the rule of ``speed_profile``) and leaves no more starts short of the goal
-        (``fit_report_['contraction']``, None when not tried).
+        may speed up from rest along the path, or turn back along it, as a motion that leaves
+        the goal's side before it returns must; the goal's ball kept clear of the paths that
+        still leave the goal) or 'auto' (default): transverse, unless that field leaves some of
+        the away pull's check starts stalled (without contraction along the path the flow may
+        stop on it) and the full LMIs' field, fitted too, leaves no more
+        (``fit_report_['contraction']``).
     progress
         optional callable(str) told about long steps (selection, solve).
 
@@ -262,6 +258,8 @@ class ContractingVectorField:
 
         """
         self._check_settings()
+        if self.contraction == 'auto':
+            return self._fit_transverse_unless_stalled(demonstrations, goal, equilibria)
         start = time.perf_counter()
         # One seed for every random draw of this fit (features of each candidate, points).
         seed = (int(np.random.SeedSequence().generate_state(1)[0]) if self.seed is None
@@ -316,9 +314,6 @@ class ContractingVectorField:
         if len(tried) > 1 and tried[1]['score'] < tried[0]['score'] and clearly_lower(
                 tried[1]['per_demo'], tried[0]['per_demo']):
             best = tried[1]
-        contraction_choice = None
-        if self.contraction == 'auto':
-            best, contraction_choice = self._choose_contraction(best, eq, settings, timed)
         fit, selection, (data, profile, _, demo_starts) = (best['fit'], best['selection'],
                                                            best['variant'])
         kernel, bandwidth, reg = best['settings']
@@ -355,7 +350,7 @@ class ContractingVectorField:
                                 averaged=bool(averaged), spread=float(spread),
                                 training_time=time.perf_counter() - start,
                                 selection=selection, speed_profile=speed_choice,
-                                contraction=contraction_choice,
+                                contraction=None,
                                 displaced_copies=0 if data.copies is None
                                 else len(data.copies[0]),
                                 away_pull=None if check is None else dict(
@@ -363,6 +358,44 @@ class ContractingVectorField:
                                     near=self.away_pull_.near, far=self.away_pull_.far),
                                 region=dict(self.region_.summary(), **stats,
                                             seconds=time.perf_counter() - tic))
+        return self
+
+    def _fit_transverse_unless_stalled(self, demonstrations, goal,
+                                       equilibria) -> 'ContractingVectorField':
+        """
+        Fit with ``contraction='transverse'``; where that stalls, with 'full' too, keep one.
+
+        The transverse LMIs let the flow speed up from rest along the path (the full ones make
+        the speed decay along every rollout where they hold), but without contraction along
+        the path it may also stop on it. So when the transverse field leaves some of the away
+        pull's check starts stalled (``fit_report_['away_pull']``, after its stronger rate), the
+        full LMIs are fitted too, with the same seed, and kept if they leave no more. Both fits
+        are complete ones (selection included): the second doubles the time of the fits that
+        need it. ``fit_report_['contraction']`` says which was kept and the stalls of each.
+        """
+        params, start = self.get_params(), time.perf_counter()
+
+        def fitted(mode: str, seed):
+            field = type(self)(**dict(params, contraction=mode, seed=seed),
+                               progress=self.progress)
+            field.fit(demonstrations, goal, equilibria)
+            return field, (field.fit_report_.get('away_pull') or {}).get('stalled', 0)
+
+        chosen, stalled = fitted('transverse', self.seed)
+        stalled_full = None
+        if stalled:
+            self._say(f'{stalled} check starts stall with the LMIs across the path only: '
+                      'fitting with the full LMIs too')
+            full, stalled_full = fitted('full', chosen.seed_)
+            if stalled_full <= stalled:
+                chosen = full
+        for name, value in vars(chosen).items():      # the learned state, and what it compiled
+            if name not in params and name not in ('progress', 'annotations'):
+                setattr(self, name, value)
+        self.fit_report_ = dict(chosen.fit_report_, training_time=time.perf_counter() - start,
+                                contraction={'used': chosen.contraction,
+                                             'stalled_transverse': stalled,
+                                             'stalled_full': stalled_full})
         return self
 
     def _variant(self, demos, goal, data, timed, averaged: bool, seed: int,
@@ -404,93 +437,6 @@ class ContractingVectorField:
         return AwayPull.from_paths(
             data.paths() + timed.paths(),
             tube_radius=float(self.tube_radius), goal_radius=data.ball_radius)
-
-    def _cleared_variant(self, variant: tuple, timed, seed: int) -> tuple:
-        """
-        Return ``variant`` with its goal's ball clear of the paths that still leave the goal.
-
-        The ball's radius is ``fitting.goal_ball_radius``; the contraction points are drawn
-        again with the same seed (the same points but for the ball's), the away pull's ball
-        is the same.
-        """
-        data, profile, _, demo_starts = variant
-        data = copy.copy(data)
-        data.ball_radius = goal_ball_radius(data.paths())
-        if not data.away.is_identity:
-            data.away = self._away_pull(data, timed)
-        return data, profile, self._contraction_points(data, seed), demo_starts
-
-    def _choose_contraction(self, best: dict, eq, settings: dict, timed) -> tuple:
-        """
-        Keep the fit as it is unless it cannot follow the motion and a transverse one can.
-
-        Where the fit misses more than ``TRANSVERSE_SEARCH`` of the demonstrated velocity (its
-        fit error), the variant ``best`` kept is fitted again, settings chosen anew, with its
-        goal's ball clear of the paths that still leave the goal (``_cleared_variant``) and
-        the LMIs outside it only across the demonstrated direction
-        (``fitting.transverse_projectors``). That fit is kept only when its fit error is at
-        most ``TRANSVERSE_GAIN`` of the first's, its path rollouts from the demonstrated and
-        displaced starts of ``timed`` have per-demonstration errors (``selection.path_errors``:
-        the shape, not the timing, which the speed profile sets for both) lower beyond one
-        standard error of the paired difference (``clearly_lower``), and its path field
-        leaves no more of the demonstrated and displaced starts short of the goal
-        (``away_pull.unreached``; counted only when the first two hold). Returns ``(best, the
-        report's figures)``, None for the figures when nothing was tried.
-        """
-        data, _, points, _ = best['variant']
-        error = best['fit']['report']['fit_error']
-        if not len(points) or error <= TRANSVERSE_SEARCH:
-            return best, None
-        full = path_errors(best['fit'], best['settings'][0], timed)
-        variant = self._cleared_variant(best['variant'], timed, settings['seed'])
-        self._say(f'fit error {error:.2f}: fitting with the contraction constraints across the '
-                  f"path only, the goal's ball {variant[0].ball_radius:.3g}")
-        started = self._start_variant(variant, eq, dict(settings, transverse=True))
-        try:
-            other = self._finish_variant(started, timed)
-        except SolverError:
-            other = None                               # the full fit stands
-        except BaseException:
-            if started['selection'] is not None:
-                cancel_selection(started['selection'])
-            raise
-        across = (np.full(len(full), np.inf) if other is None
-                  else path_errors(other['fit'], other['settings'][0], timed))
-        error_across = np.inf if other is None else other['fit']['report']['fit_error']
-        # Noisy velocities miss by about as much whatever the LMIs: only a fit that the
-        # transverse LMIs let follow the motion is a different one (learning.md).
-        used = bool(error_across <= TRANSVERSE_GAIN * error and np.mean(across) < np.mean(full)
-                    and clearly_lower(across, full))
-        # Without contraction along the path the flow may stop on it: never trade arriving for
-        # shape (from the demonstrated and displaced starts, as the away pull's check does).
-        stalls = None
-        if used:
-            stalls = {'full': self._stalls(best['fit'], best['settings'][0], data.away, timed),
-                      'transverse': self._stalls(other['fit'], other['settings'][0],
-                                                 variant[0].away, timed)}
-            used = stalls['transverse'] <= stalls['full']
-        choice = {'used': 'transverse' if used else 'full',
-                  'fit_error_full': float(error), 'fit_error_transverse': float(error_across),
-                  'goal_ball_radius': float(variant[0].ball_radius),
-                  'stalled_starts': stalls,
-                  'path_error_full': float(np.mean(full)),
-                  'path_error_transverse': float(np.mean(across))}
-        self._say(f'contraction {choice["used"]}: path error {choice["path_error_full"]:.4f}'
-                  f' with the full constraints, {choice["path_error_transverse"]:.4f} across '
-                  f'the path only')
-        if used:
-            best = other
-        return best, choice
-
-    @staticmethod
-    def _stalls(fit: dict, kernel: str, away: AwayPull, scored) -> int:
-        """How many of the demonstrated and displaced starts the path field leaves unreached."""
-        starts = np.vstack([[scored.positions[piece.start] for piece in scored.demo_slices],
-                            perturbed_starts(scored)[0]])
-        # The features alone (no goal pull), faded by the away pull with its term added.
-        features, pull = normalised_field(dict(fit, pull=0.0), kernel), fit.get('pull', 0.0)
-        return int(np.sum(unreached(lambda z: away.modulate(z, features(z)) - pull * z,
-                                    starts)))
 
     def _choose_away_rate(self, rng: np.random.Generator) -> Optional[dict]:
         """

@@ -28,10 +28,6 @@ grids are the same for every shape and unit:
    benchmark (seeds 0-7), choosing by the rollout error alone gives a higher test error in
    geometric mean, the interval over resampled shapes above 1 (docs/protocols.md).
 
-Outside the stages, ``path_errors`` scores rollouts by their path alone, whatever the timing:
-``field.py`` compares two fits with it when it asks whether contraction across the path only
-lets a fit follow a motion that the full constraints cannot.
-
 Stage 1 scores unconstrained fits because they are closed-form; stage 2 judges what the user
 will see, constrained rollouts. Stage 2 scores rollouts from each demonstration's start against
 that demonstration: when the field is fitted to their average (``average``), the individual
@@ -69,7 +65,6 @@ MAX_WORKERS = None         # worker processes for stage 2; None = usable_cpus()
 PERTURBATIONS = (OFFSET,)   # the displaced copies' offset: the starts they teach the fit
 PERTURBED_HORIZON = 2.0    # the displaced and path rollouts run this many demo durations
 PERTURBED_STEPS = 100      # fixed RK4 steps over that horizon, all displaced starts at once
-PATH_STEPS = 400           # path_errors' steps: its rollouts must be dense beside the samples
 ARRIVED = 0.01             # normalised distance from the goal: a path rollout has arrived
 
 
@@ -314,46 +309,6 @@ def _path_rollouts(g, starts: np.ndarray, scored, steps: int) -> np.ndarray:
             x = rk4_step(g, x, h)
             path.append(x)
     return np.stack(path, axis=1)
-
-
-def path_errors(fit: dict, kernel: str, scored) -> np.ndarray:
-    """
-    (n_demos,) how far each demonstration's path is from the path field's, whatever the timing.
-
-    Per demonstration, ``path_error`` of the path field ``g``'s rollout from its start
-    (``_path_rollouts``): the mean distance from the demonstration's samples to it (a cut
-    corner counts), plus the mean distance from its states to the samples (a detour counts),
-    plus its final distance to the goal (a stall counts); then ``perturbed_errors`` added, as
-    in ``rollout_errors``. Positions are not compared at equal times: demonstrations of
-    different durations along one path leave every field a time-aligned error that can hide
-    whether it follows the path (the contraction choice of ``field.py`` asks that alone).
-    """
-    if not is_solved(fit['result'].status):
-        return np.full(scored.n_demos, np.inf)
-    starts = np.array([scored.positions[piece.start] for piece in scored.demo_slices])
-    path = _path_rollouts(normalised_field(fit, kernel), starts, scored, PATH_STEPS)
-    errors = np.array([path_error(path[k], scored.positions[piece])
-                       for k, piece in enumerate(scored.demo_slices)])
-    return errors + perturbed_errors(fit, kernel, scored)
-
-
-def path_error(states: np.ndarray, samples: np.ndarray) -> float:
-    """
-    Return how far a rollout's states (S, n) run from a demonstration's samples (T, n).
-
-    Normalised units, the goal at the origin. The states count up to the goal's arrival: the
-    first within ``ARRIVED`` after the last one outside it (a path that passes the goal on its
-    way elsewhere is scored on all of it). The mean distance from the samples to those states,
-    plus the mean distance from the states to the samples, plus the last state's distance to
-    the goal; inf if a state is not finite.
-    """
-    if not np.all(np.isfinite(states)):
-        return float('inf')
-    outside = np.flatnonzero(np.linalg.norm(states, axis=1) >= ARRIVED)
-    shown = states[:outside[-1] + 2] if len(outside) else states[:1]
-    return float(np.mean(cKDTree(shown).query(samples)[0])
-                 + np.mean(cKDTree(samples).query(shown)[0])
-                 + np.linalg.norm(states[-1]))
 
 
 def clearly_lower(lower: np.ndarray, higher: np.ndarray) -> bool:

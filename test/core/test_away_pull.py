@@ -256,9 +256,9 @@ def test_fitted_rate_is_the_one_the_check_picks(fitted):
 def test_snake_gets_a_stronger_pull_and_every_grid_start_reaches_the_goal():
     # Snake's fit cancels the weakest pull somewhere in the check's box (a spurious equilibrium
     # off the samples, where the pull is partial); the check finds it and the next rate removes
-    # it.
+    # it. (The full LMIs' fit: the default's, across the path only, needs no stronger pull.)
     demos = load_lasa('Snake')
-    field = ContractingVectorField().fit(demos[:4])
+    field = ContractingVectorField(contraction='full').fit(demos[:4])
     report = field.fit_report_['away_pull']
     assert report['stalled_by_rate'][f'{RATES[0]:g}'] > 0 and report['stalled'] == 0
     assert ContractingVectorField.from_bytes(field.to_bytes()).away_pull_.rate == RATES[1]

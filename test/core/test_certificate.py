@@ -165,10 +165,11 @@ def test_certify_rejects_bad_boxes(contracting):
 def test_tube_points_make_the_field_contract_near_the_demonstrations():
     # Contraction imposed on a tube around the demonstrations (all their samples fitted, so
     # the tube is around each of them): more of the tube contracts than with the LMIs at the
-    # samples only.
+    # samples only. The full LMIs: across the path only, Sym J is not bounded along it.
     demos = curved_demos()
     settings = {'kernel': 'gaussian_separable', 'bandwidth': 0.15, 'regularization': 1e-4,
-                'n_features': 80, 'n_contraction_points': 80, 'average': False}
+                'n_features': 80, 'n_contraction_points': 80, 'average': False,
+                'contraction': 'full'}
     rng = np.random.default_rng(5)
     positions = np.vstack([d.positions for d in demos])
     u = rng.standard_normal((3000, 2))

@@ -2,6 +2,7 @@
 
 from core_helpers import curved_demos, normalised_curves
 from cvf_ros import ContractingVectorField
+from cvf_ros.data.lasa import load_lasa
 from cvf_ros.evaluation import motion_families
 from cvf_ros.evaluation.metrics import FieldSystem
 from cvf_ros.learning import model_file
@@ -103,15 +104,16 @@ def test_a_motion_over_a_wall_beside_the_goal_is_followed():
     field = ContractingVectorField(seed=0).fit(demos)
     choice = field.fit_report_['contraction']
     assert choice['used'] == 'transverse' and 'LMIs across the path only' in field.summary()
-    assert choice['fit_error_transverse'] <= 0.5 * choice['fit_error_full']
-    assert choice['stalled_starts']['transverse'] <= choice['stalled_starts']['full']
-    assert choice['goal_ball_radius'] < GOAL_BALL_RADIUS    # the start is 0.2 from the goal
+    # Some check starts stall either way, more with the full LMIs (a tie would keep them).
+    assert choice['stalled_full'] > choice['stalled_transverse']
+    assert field.away_pull_.goal_radius < GOAL_BALL_RADIUS    # the start is 0.2 from the goal
     covered = _rollouts(field, demos)
     assert covered[:, 0].max() < 0.02 and covered[:, 1].min() > 0.9
     # With the paper's LMIs the field heads home under the wall's top instead.
     full = ContractingVectorField(seed=0, contraction='full').fit(demos)
     assert full.fit_report_['contraction'] is None and 'across' not in full.summary()
     assert _rollouts(full, demos)[:, 1].max() < 0.5
+    assert full.fit_report_['fit_error'] > 2 * field.fit_report_['fit_error']
 
 
 def test_contraction_setting_is_checked_kept_and_older_files_load_with_full():
@@ -132,14 +134,33 @@ def test_contraction_setting_is_checked_kept_and_older_files_load_with_full():
     assert older.get_params()['contraction'] == 'full'
 
 
-def test_a_fit_that_follows_its_motion_is_left_as_the_full_constraints_give_it():
+def test_auto_is_the_transverse_fit_where_that_does_not_stall():
     settings = {'n_features': 60, 'n_contraction_points': 60, 'seed': 0}
     demos = curved_demos()
     auto = ContractingVectorField(**settings).fit(demos)
-    full = ContractingVectorField(contraction='full', **settings).fit(demos)
-    assert auto.fit_report_['fit_error'] <= 0.5 and auto.fit_report_['contraction'] is None
-    np.testing.assert_array_equal(auto.theta_, full.theta_)
-    assert auto.away_pull_.goal_radius == full.away_pull_.goal_radius == GOAL_BALL_RADIUS
+    across = ContractingVectorField(contraction='transverse', **settings).fit(demos)
+    assert auto.fit_report_['contraction'] == {'used': 'transverse', 'stalled_transverse': 0,
+                                               'stalled_full': None}
+    np.testing.assert_array_equal(auto.theta_, across.theta_)
+    states = np.random.default_rng(0).uniform(-0.2, 1.0, (5, 2))
+    np.testing.assert_array_equal(auto(states), across(states))
+    again = ContractingVectorField.from_bytes(auto.to_bytes())
+    np.testing.assert_array_equal(again(states), auto(states))
+    assert again.get_params()['contraction'] == 'auto'
+
+
+@pytest.mark.slow
+def test_where_the_transverse_field_stalls_the_full_one_is_fitted_and_kept():
+    # LASA GShape: across the path only, some of the away pull's check starts stop short of
+    # the goal (a curl near the hook); the full LMIs leave none.
+    demos = load_lasa('GShape')[:4]
+    field = ContractingVectorField(seed=0).fit(demos, goal=np.zeros(2))
+    choice = field.fit_report_['contraction']
+    assert choice['stalled_transverse'] > 0 and choice['stalled_full'] == 0, choice
+    assert choice['used'] == 'full' and field.fit_report_['away_pull']['stalled'] == 0
+    full = ContractingVectorField(seed=0, contraction='full').fit(demos, goal=np.zeros(2))
+    np.testing.assert_array_equal(field.theta_, full.theta_)
+    assert field.seed_ == 0 and 'across' not in field.summary()
 
 
 @pytest.mark.slow
@@ -150,7 +171,5 @@ def test_a_back_swing_keeps_the_fit_that_follows_its_path():
     demos, _ = motion_families.make_motion('backswing', 0)
     goal = np.mean([demo.positions[-1] for demo in demos], axis=0)
     field = ContractingVectorField(seed=0).fit(demos, goal=goal)
-    choice = field.fit_report_['contraction']
-    assert choice['used'] == 'transverse'
-    assert choice['path_error_transverse'] < choice['path_error_full']
+    assert field.fit_report_['contraction']['used'] == 'transverse'
     assert _rollouts(field, demos)[:, 0].max() < 0.015            # m; the full fit's 33-43 mm
