@@ -369,14 +369,16 @@ class ContractingVectorField:
         the speed decay along every rollout where they hold), but without contraction along
         the path it may also stop on it. So when the transverse field leaves some of the away
         pull's check starts stalled (``fit_report_['away_pull']``, after its stronger rate), the
-        full LMIs are fitted too, with the same seed, and kept if they leave no more. Both fits
-        are complete ones (selection included): the second doubles the time of the fits that
-        need it. ``fit_report_['contraction']`` says which was kept and the stalls of each.
+        full LMIs are fitted too, with the same seed and the speed profile kept or dropped as
+        the first fit chose, and kept if they leave no more. Both fits choose their settings
+        (the full LMIs suit other bandwidths): the second adds about half the time of the first
+        to the fits that need it. ``fit_report_['contraction']`` says which was kept and the
+        stalls of each.
         """
         params, start = self.get_params(), time.perf_counter()
 
-        def fitted(mode: str, seed):
-            field = type(self)(**dict(params, contraction=mode, seed=seed),
+        def fitted(mode: str, seed, **settings):
+            field = type(self)(**dict(params, contraction=mode, seed=seed, **settings),
                                progress=self.progress)
             field.fit(demonstrations, goal, equilibria)
             return field, (field.fit_report_.get('away_pull') or {}).get('stalled', 0)
@@ -386,7 +388,8 @@ class ContractingVectorField:
         if stalled:
             self._say(f'{stalled} check starts stall with the LMIs across the path only: '
                       'fitting with the full LMIs too')
-            full, stalled_full = fitted('full', chosen.seed_)
+            full, stalled_full = fitted('full', chosen.seed_,
+                                        speed_profile=not chosen.speed_profile_.is_identity)
             if stalled_full <= stalled:
                 chosen = full
         for name, value in vars(chosen).items():      # the learned state, and what it compiled
