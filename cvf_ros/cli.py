@@ -40,6 +40,16 @@ import time
 DEFAULT_BAG_DIMS = 'x,y,z'
 
 
+def _bag_dims(args) -> list:
+    """Return the axes ``--dims`` takes from a bag (default x, y, z)."""
+    return _csv(args.dims or DEFAULT_BAG_DIMS)
+
+
+def _state_dims(demos) -> int:
+    """Return the dimension of the field's state: positions, and 3 for an orientation."""
+    return demos[0].n_dims + (3 if demos[0].orientations is not None else 0)
+
+
 def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
@@ -95,7 +105,7 @@ def _load_demos(args) -> list:
         from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
         if not args.topic:
             raise ValueError('--bag needs --topic')
-        dims = _csv(args.dims or DEFAULT_BAG_DIMS)
+        dims = _bag_dims(args)
         index, orientation = split_dims(dims)
         index = list(index)
         demos = []
@@ -178,8 +188,8 @@ def cmd_train(args) -> int:
     _check_writable(args.out)
     demos = _load_demos(args)
     frame = _frame_of(args)
-    dims = _csv(args.dims or DEFAULT_BAG_DIMS) if getattr(args, 'bag', None) else None
-    n_dims = demos[0].n_dims + (3 if demos[0].orientations is not None else 0)
+    dims = _bag_dims(args) if getattr(args, 'bag', None) else None
+    n_dims = _state_dims(demos)
     _say(f'[cvf] {len(demos)} demonstrations, {sum(d.n_samples for d in demos)} samples, '
          f'{n_dims}-D')
     field = ContractingVectorField(**estimator_settings(vars(args), source='flag'),
@@ -327,7 +337,7 @@ def cmd_plot(args) -> int:
     demos = _load_demos(args) if (args.lasa or args.bag) else []
     if not demos:
         raise ValueError('cvf plot needs the demonstrations: --lasa SHAPE or --bag BAG --topic T')
-    n_dims = demos[0].n_dims + (3 if demos[0].orientations is not None else 0)
+    n_dims = _state_dims(demos)
     if n_dims != field.n_dims_:
         raise ValueError(f'the model is {field.n_dims_}-D, the demonstrations {n_dims}-D')
     plot_field(field, demos, out, title=f'{os.path.basename(args.model)}: {field.summary()}')
