@@ -371,9 +371,9 @@ class ContractingVectorField:
         pull's check starts stalled (``fit_report_['away_pull']``, after its stronger rate), the
         full LMIs are fitted too, with the same seed and the speed profile kept or dropped as
         the first fit chose, and kept if they leave no more. Both fits choose their settings
-        (the full LMIs suit other bandwidths): the second adds about half the time of the first
-        to the fits that need it. ``fit_report_['contraction']`` says which was kept and the
-        stalls of each.
+        (the full LMIs suit other bandwidths); the second selects for one speed-profile variant
+        where the first selected for two. ``fit_report_['contraction']`` says which was kept
+        and the stalls of each.
         """
         params, start = self.get_params(), time.perf_counter()
 
