@@ -158,7 +158,9 @@ def test_a_push_on_the_way_is_recovered_and_the_goal_reached(bed, tmp_path):
     rejoined = np.flatnonzero(to_rest[jump:] <= pushes.REJOIN_RADIUS)
     print(f'pushed {to_rest[jump] * 1e3:.1f} mm off the rest of the motion, back within '
           f'{pushes.REJOIN_RADIUS * 1e3:g} mm after {len(track[jump:][:rejoined[0]])} poses '
-          f'(200 Hz), final distance {np.linalg.norm(track[-1] - goal) * 1e3:.2f} mm'
+          f'(200 Hz), {np.linalg.norm(track[jump + rejoined[0]] - goal) * 1e3:.0f} mm from the '
+          f'goal (pushed {np.linalg.norm(track[jump] - goal) * 1e3:.0f} mm from it), final '
+          f'distance {np.linalg.norm(track[-1] - goal) * 1e3:.2f} mm'
           if rejoined.size else 'never back on the motion')
     assert to_rest[jump] > 0.03                # the push moved it off the motion
     assert rejoined.size and np.linalg.norm(track[jump + rejoined[0]] - goal) > 0.05
