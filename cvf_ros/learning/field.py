@@ -261,6 +261,21 @@ class ContractingVectorField:
         if self.contraction == 'auto':
             return self._fit_transverse_unless_stalled(demonstrations, goal, equilibria)
         start = time.perf_counter()
+        self._certify_region(self._fit(demonstrations, goal, equilibria, {}))
+        self.fit_report_['training_time'] = time.perf_counter() - start
+        return self
+
+    def _fit(self, demonstrations, goal, equilibria, shared: dict) -> np.ndarray:
+        """
+        Fit as :meth:`fit` with ``contraction`` 'full' or 'transverse', all but the region.
+
+        ``shared``: what fits of the same demonstrations, goal and settings but
+        ``contraction`` and ``speed_profile`` have in common, filled by the first and read
+        by the others (the retimed demonstrations and each variant's stage 1 of the
+        selection): a fit is the same with it as without. Returns the (K, n) normalised
+        starts the region is certified from (:meth:`_certify_region`).
+        """
+        start = time.perf_counter()
         # One seed for every random draw of this fit (features of each candidate, points).
         seed = (int(np.random.SeedSequence().generate_state(1)[0]) if self.seed is None
                 else int(self.seed))
@@ -295,16 +310,18 @@ class ContractingVectorField:
                     'transverse': self.contraction == 'transverse'}
         modes = (True, False) if self.speed_profile == 'auto' else (bool(self.speed_profile),)
         # Each variant's candidates go to the workers as soon as its stage 1 is done, so the
-        # next variant is prepared (and its candidates queued) while they fit.
-        started = []
+        # next variant is prepared (and its candidates queued) while they fit; the one without
+        # the profile first, since it needs no retiming: the workers start sooner.
+        started = {}
         try:
-            for mode in modes:
-                started.append(self._start_variant(self._variant(
-                    demos, goal, data, timed, averaged, seed, mode, pull > 0), eq, settings))
-            tried = [self._finish_variant(s, timed if len(modes) > 1 else None)
-                     for s in started]
+            for mode in sorted(modes):
+                started[mode] = self._start_variant(self._variant(
+                    demos, goal, data, timed, averaged, seed, mode, pull > 0, shared), eq,
+                    settings, shared)
+            tried = [self._finish_variant(started[mode], timed if len(modes) > 1 else None)
+                     for mode in modes]
         except BaseException:
-            for s in started:
+            for s in started.values():
                 if s['selection'] is not None:
                     cancel_selection(s['selection'])
             raise
@@ -340,10 +357,6 @@ class ContractingVectorField:
         self.fit_report_ = fit['report']
         self._compile()
         check = self._choose_away_rate(np.random.default_rng([seed, 2]))
-        self._say('certifying the region where the field is kept as learned')
-        tic = time.perf_counter()
-        starts = region_starts(data.positions, demo_starts, np.random.default_rng([seed, 1]))
-        self.region_, stats = build_region(self, starts)
         self.fit_report_.update(n_demonstrations=len(demos),
                                 n_samples=int(sum(d.n_samples for d in demos)),
                                 n_fitted_samples=data.n_samples,
@@ -356,9 +369,16 @@ class ContractingVectorField:
                                 away_pull=None if check is None else dict(
                                     check, anchors=len(self.away_pull_.anchors),
                                     near=self.away_pull_.near, far=self.away_pull_.far),
-                                region=dict(self.region_.summary(), **stats,
-                                            seconds=time.perf_counter() - tic))
-        return self
+                                region=None)
+        return region_starts(data.positions, demo_starts, np.random.default_rng([seed, 1]))
+
+    def _certify_region(self, starts: np.ndarray) -> None:
+        """Certify ``region_`` from ``starts`` (:meth:`_fit`), reported in ``fit_report_``."""
+        self._say('certifying the region where the field is kept as learned')
+        tic = time.perf_counter()
+        self.region_, stats = build_region(self, starts)
+        self.fit_report_['region'] = dict(self.region_.summary(), **stats,
+                                          seconds=time.perf_counter() - tic)
 
     def _fit_transverse_unless_stalled(self, demonstrations, goal,
                                        equilibria) -> 'ContractingVectorField':
@@ -372,26 +392,34 @@ class ContractingVectorField:
         full LMIs are fitted too, with the same seed and the speed profile kept or dropped as
         the first fit chose, and kept if they leave no more. Both fits choose their settings
         (the full LMIs suit other bandwidths); the second selects for one speed-profile variant
-        where the first selected for two. ``fit_report_['contraction']`` says which was kept
-        and the stalls of each.
+        where the first selected for two, and (``kernel='auto'``) among the Gaussian separable
+        kernel's bandwidths only. It reuses the first fit's retiming and stage 1, and only the
+        field kept is certified. ``fit_report_['contraction']`` says which was kept and the
+        stalls of each.
         """
-        params, start = self.get_params(), time.perf_counter()
+        params, start, shared = self.get_params(), time.perf_counter(), {}
 
         def fitted(mode: str, seed, **settings):
             field = type(self)(**dict(params, contraction=mode, seed=seed, **settings),
                                progress=self.progress)
-            field.fit(demonstrations, goal, equilibria)
-            return field, (field.fit_report_.get('away_pull') or {}).get('stalled', 0)
+            starts = field._fit(demonstrations, goal, equilibria, shared)
+            return field, (field.fit_report_.get('away_pull') or {}).get('stalled', 0), starts
 
-        chosen, stalled = fitted('transverse', self.seed)
+        chosen, stalled, starts = fitted('transverse', self.seed)
         stalled_full = None
         if stalled:
             self._say(f'{stalled} check starts stall with the LMIs across the path only: '
                       'fitting with the full LMIs too')
-            full, stalled_full = fitted('full', chosen.seed_,
-                                        speed_profile=not chosen.speed_profile_.is_identity)
+            # Where the kernel is chosen, the separable one's candidates alone: with the full
+            # LMIs a curl-free field descends a potential that is convex where they hold, and
+            # the full fits measured on LASA and the 3-D motions never chose it (learning.md).
+            kernel = {'kernel': 'gaussian_separable'} if self.kernel == 'auto' else {}
+            full, stalled_full, full_starts = fitted(
+                'full', chosen.seed_, speed_profile=not chosen.speed_profile_.is_identity,
+                **kernel)
             if stalled_full <= stalled:
-                chosen = full
+                chosen, starts = full, full_starts
+        chosen._certify_region(starts)     # only the field kept: its region is its own
         for name, value in vars(chosen).items():      # the learned state, and what it compiled
             if name not in params and name not in ('progress', 'annotations'):
                 setattr(self, name, value)
@@ -402,7 +430,7 @@ class ContractingVectorField:
         return self
 
     def _variant(self, demos, goal, data, timed, averaged: bool, seed: int,
-                 retimed: bool, away: bool) -> tuple:
+                 retimed: bool, away: bool, shared: dict) -> tuple:
         """
         Return ``(data, profile, contraction points, demonstration starts)`` of one fit.
 
@@ -413,7 +441,10 @@ class ContractingVectorField:
         """
         profile = SpeedProfile.identity(data.positions.shape[1])
         if retimed:
-            demos, profile = self._retimed(demos, goal, data.length_scale, data.time_scale)
+            if 'retimed' not in shared:
+                shared['retimed'] = self._retimed(demos, goal, data.length_scale,
+                                                  data.time_scale)
+            demos, profile = shared['retimed']
             data = NormalisedData.from_demonstrations(demos, goal,
                                                       (data.length_scale, data.time_scale))
             data.speed = profile
@@ -476,11 +507,13 @@ class ContractingVectorField:
         return {'rate': rate, 'check_starts': len(starts), 'stalled': stalled[rate],
                 'stalled_by_rate': {f'{r:g}': k for r, k in stalled.items()}}
 
-    def _start_variant(self, variant: tuple, eq, settings: dict) -> dict:
+    def _start_variant(self, variant: tuple, eq, settings: dict, shared: dict) -> dict:
         """
         Start fitting one variant of ``_variant``: a selection's stage 1, its candidates queued.
 
-        Returns the state :meth:`_finish_variant` completes (the given settings: nothing yet).
+        Stage 1 (unconstrained fits) is the same whatever the contraction: taken from
+        ``shared`` when a fit before this one did it. Returns the state
+        :meth:`_finish_variant` completes (the given settings: nothing yet).
         """
         data, profile, points, _ = variant
         fit_with = CandidateFit(fit_normalised, data, eq, points, settings, say=self._say)
@@ -488,7 +521,9 @@ class ContractingVectorField:
         if self.kernel == 'auto' or self.bandwidth is None or self.regularization is None:
             self._say('choosing settings from the data (held-out validation)'
                       + ('' if profile.is_identity else ', speed learned apart'))
-            selection = start_selection(self, data, eq, fit_with)
+            key = ('stage1', profile.is_identity)
+            selection = start_selection(self, data, eq, fit_with, shared.get(key))
+            shared.setdefault(key, selection['stage1'])
         return {'variant': variant, 'fit_with': fit_with, 'selection': selection}
 
     def _finish_variant(self, started: dict, scored) -> dict:

@@ -372,24 +372,28 @@ def select_and_fit(estimator, data, equilibria, fit_fn) -> tuple:
     return finish_selection(start_selection(estimator, data, equilibria, fit_fn))
 
 
-def start_selection(estimator, data, equilibria, fit_fn) -> dict:
+def start_selection(estimator, data, equilibria, fit_fn, stage1=None) -> dict:
     """
     Stage 1 of :func:`select_and_fit`, and stage 2's candidates handed to the workers.
 
     Returns the state :func:`finish_selection` completes. Between the two this process is
     free (e.g. to start another selection, whose candidates queue behind these on the same
     workers); the fits and the choice are those of :func:`select_and_fit` either way.
+    ``stage1``: the rows of a selection on the same data, seed and grids (its
+    ``state['stage1']``), whose fits do not depend on ``fit_fn``; None computes them.
     """
     start = time.perf_counter()
     kernels = KERNELS if estimator.kernel == 'auto' else (estimator.kernel,)
     bandwidths = BANDWIDTHS if estimator.bandwidth is None else (estimator.bandwidth,)
     regs = REGULARIZATIONS if estimator.regularization is None else (estimator.regularization,)
     pull = float(estimator.goal_pull) if len(equilibria) == 1 else 0.0     # as field.fit
-    stage1 = []
-    for kernel in kernels:
-        stage1.extend(velocity_cv_scores(data, equilibria, kernel, estimator.n_features,
-                                         bandwidths, regs, estimator.seed_,
-                                         pull))
+    if stage1 is None:
+        stage1 = []
+        for kernel in kernels:
+            stage1.extend(velocity_cv_scores(data, equilibria, kernel, estimator.n_features,
+                                             bandwidths, regs, estimator.seed_, pull))
+    else:
+        stage1 = [row for row in stage1 if row['kernel'] in kernels]
     # Stage 2 candidates: per kernel and bandwidth, the lambda with the best held-out velocity.
     candidates = []
     for kernel in kernels:

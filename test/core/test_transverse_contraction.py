@@ -161,6 +161,16 @@ def test_where_the_transverse_field_stalls_the_full_one_is_fitted_and_kept():
     full = ContractingVectorField(seed=0, contraction='full').fit(demos, goal=np.zeros(2))
     np.testing.assert_array_equal(field.theta_, full.theta_)
     assert field.seed_ == 0 and 'across' not in field.summary()
+    # The fallback chooses among the separable kernel's bandwidths only (kernel='auto'), with
+    # the first fit's stage 1: the same fit as the full LMIs' own selection here.
+    selection = field.fit_report_['selection']
+    assert {r['kernel'] for r in selection['rollout_scores']} == {'gaussian_separable'}
+    assert {r['kernel'] for r in selection['velocity_cv']} == {'gaussian_separable'}
+    assert full.kernel_ == 'gaussian_separable'
+    # The region is certified for the field kept (the transverse one is not certified).
+    assert field.region_.summary() == full.region_.summary()
+    np.testing.assert_array_equal(field.region_.centres, full.region_.centres)
+    assert field.fit_report_['region']['balls'] == full.fit_report_['region']['balls']
 
 
 @pytest.mark.slow
