@@ -9,7 +9,7 @@ cvf_trainer:
     bag_paths: []
     # Topic read from those bags: nav_msgs/msg/Path (one demonstration per message, timed by
     # poses[i].header.stamp) or geometry_msgs/msg/PoseStamped (a stream split into
-    # demonstrations at time gaps). Read-only.
+    # demonstrations where its stamps jump forward or back). Read-only.
     bag_topic: '/demonstrations'
     # Axes of the poses the field is learned on, out of 'x', 'y', 'z', optionally followed by
     # 'rx', 'ry', 'rz' (all three: the orientation is learned too). Quote them: plain YAML

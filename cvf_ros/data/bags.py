@@ -90,8 +90,9 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         ``'rz'``: then every pose's quaternion must be a rotation.
     gap
         PoseStamped streams only: a jump between consecutive header stamps larger than
-        this many seconds starts a new demonstration. Default: the larger of 0.5 s and 20
-        times the median sampling period.
+        this many seconds, forward or back, starts a new demonstration. Default: the larger of
+        0.5 s and 20 times the median sampling period. A pose recorded twice in a row (the
+        same stamp and pose) counts once, in streams and paths alike.
 
     Returns
     -------
@@ -144,10 +145,11 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
     rejected: List[str] = []
     if msgtype == PATH_TYPE:
         for k, message in enumerate(messages):
-            points, stamps, quaternions = _poses_to_arrays(list(message.poses), axes)
+            points, stamps, quaternions = _without_repeats(
+                *_poses_to_arrays(list(message.poses), axes))
             _to_demo(points, stamps, quaternions, f'{topic}[{k}]', strict, rejected, demos)
         return demos, rejected
-    points, stamps, quaternions = _poses_to_arrays(messages, axes)
+    points, stamps, quaternions = _without_repeats(*_poses_to_arrays(messages, axes))
     for k, (start, stop) in enumerate(_split_at_gaps(stamps, gap)):
         _to_demo(points[start:stop], stamps[start:stop], quaternions[start:stop],
                  f'{topic}[{k}]', strict, rejected, demos)
@@ -194,8 +196,30 @@ def _poses_to_arrays(poses, axes: Tuple[int, ...]
     return points, stamps, quaternions
 
 
+def _without_repeats(points: np.ndarray, stamps_ns: np.ndarray,
+                     quaternions: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Return the poses of :func:`_poses_to_arrays` without exact repeats of the one before.
+
+    A message recorded twice (the same stamp and pose) tells nothing new; a pose that differs
+    at the same stamp is kept, and so refused with its demonstration (no timing tells which
+    is right).
+    """
+    if len(stamps_ns) < 2:
+        return points, stamps_ns, quaternions
+    same = ((stamps_ns[1:] == stamps_ns[:-1]) & np.all(points[1:] == points[:-1], axis=1)
+            & np.all(quaternions[1:] == quaternions[:-1], axis=1))
+    keep = np.concatenate([[True], ~same])
+    return points[keep], stamps_ns[keep], quaternions[keep]
+
+
 def _split_at_gaps(stamps_ns: np.ndarray, gap: Optional[float]) -> List[Tuple[int, int]]:
-    """[start, stop) index ranges of a pose stream, cut where a stamp jumps by more than gap."""
+    """
+    [start, stop) index ranges of a pose stream, cut where a stamp jumps by more than gap.
+
+    Forward (a pause between recordings) or back (a clock started again: simulated time, a
+    restarted driver). A smaller step back stays in its demonstration, which is then refused.
+    """
     if len(stamps_ns) == 0:
         return []
     steps = np.diff(stamps_ns).astype(float) * 1e-9
@@ -203,7 +227,7 @@ def _split_at_gaps(stamps_ns: np.ndarray, gap: Optional[float]) -> List[Tuple[in
         positive = steps[steps > 0]
         period = float(np.median(positive)) if positive.size else 0.0
         gap = max(MIN_DEFAULT_GAP, GAP_PERIODS * period)
-    cuts = np.flatnonzero(steps > gap) + 1
+    cuts = np.flatnonzero(np.abs(steps) > gap) + 1
     bounds = np.concatenate([[0], cuts, [len(stamps_ns)]])
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
 

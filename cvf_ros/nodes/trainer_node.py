@@ -54,7 +54,7 @@ from cvf_ros.control.fit_process import FitServer
 from cvf_ros.control.status import hertz, RateMeter, seconds, Status, WARN
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.axes import AXES, dims_rejection
-from cvf_ros.data.bags import DemonstrationStore
+from cvf_ros.data.bags import DemonstrationStore, GAP_PERIODS, MIN_DEFAULT_GAP
 from cvf_ros.learning.demonstrations import LONG_REST
 from cvf_ros.learning.settings import estimator_settings, SETTINGS
 from cvf_ros.nodes.conversions import (path_to_arrays, pose_to_position,
@@ -100,7 +100,9 @@ PARAMETERS = (
     Spec('bag_paths', [], 'rosbag2 bags (directories or .mcap/.db3 files) whose demonstrations '
          'are loaded at start-up.', item_type=str, read_only=True),
     Spec('bag_topic', '/demonstrations', 'Topic read from the bags: nav_msgs/msg/Path (one '
-         'demonstration per message) or geometry_msgs/msg/PoseStamped (split at time gaps; a '
+         'demonstration per message) or geometry_msgs/msg/PoseStamped (split where the stamps '
+         f'jump forward or back by more than {MIN_DEFAULT_GAP:g} s and {GAP_PERIODS:g} '
+         'sampling periods; a '
          f'demonstration that stands still on its way for {LONG_REST:g} s or more is logged '
          'as a warning: a stream recorded in one go is one motion).', read_only=True),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the poses the field is learned on (names out of x, '

@@ -130,6 +130,39 @@ def test_gap_splitting_default_and_explicit(tmp_path):
     assert [d.n_samples for d in demos] == [90]
 
 
+def test_a_clock_that_starts_again_splits_the_stream(tmp_path):
+    # A second recording whose clock restarted (simulated time): its stamps jump 100 s back.
+    poses = _line(30, 200) + _line(30, 100, start=0.5)
+    bag = _raw_bag(tmp_path / 'bag', {'/pose': ('geometry_msgs/msg/PoseStamped', poses)})
+    demos, rejected = read_bag_demonstrations(bag, '/pose')
+    assert rejected == []
+    assert [d.n_samples for d in demos] == [30, 30]
+    assert demos[1].positions[0, 0] == pytest.approx(0.5)
+    # A step back shorter than the gap is no new recording: that demonstration is refused.
+    poses = _line(30, 200)
+    poses[20] = _pose(0.2, 0.5, 0.0, 200, 150_000_000)     # 40 ms before the pose ahead of it
+    bag = _raw_bag(tmp_path / 'small', {'/pose': ('geometry_msgs/msg/PoseStamped', poses)})
+    demos, rejected = read_bag_demonstrations(bag, '/pose')
+    assert demos == [] and len(rejected) == 1 and 'strictly increasing' in rejected[0]
+
+
+def test_a_pose_recorded_twice_counts_once(tmp_path):
+    stream = _line(20, 10)
+    stream.insert(8, stream[7])        # the same message again, in a stream and in a path
+    bag = _raw_bag(tmp_path / 'poses', {'/pose': ('geometry_msgs/msg/PoseStamped', stream)})
+    demos, rejected = read_bag_demonstrations(bag, '/pose')
+    assert rejected == [] and [d.n_samples for d in demos] == [20]
+    np.testing.assert_array_equal(demos[0].positions[:, 0], 0.01 * np.arange(20))
+    bag = _raw_bag(tmp_path / 'paths', {'/demos': ('nav_msgs/msg/Path', [_path(stream)])})
+    demos, rejected = read_bag_demonstrations(bag, '/demos')
+    assert rejected == [] and [d.n_samples for d in demos] == [20]
+    # Another pose at the same stamp is not a repeat: no timing says which one is right.
+    stream[8] = _pose(0.5, 0.5, 0.0, 10, 70_000_000)
+    bag = _raw_bag(tmp_path / 'other', {'/demos': ('nav_msgs/msg/Path', [_path(stream)])})
+    demos, rejected = read_bag_demonstrations(bag, '/demos')
+    assert demos == [] and 'strictly increasing' in rejected[0]
+
+
 def test_default_gap_grows_with_the_sampling_period(tmp_path):
     # 10 Hz stream with a 1.5 s pause: 20 periods = 2 s > 1.5 s, so one demonstration.
     poses = _line(20, 200, step_ns=100_000_000) + _line(20, 203, step_ns=100_000_000)
