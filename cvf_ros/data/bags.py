@@ -25,7 +25,7 @@ import shutil
 from typing import List, Optional, Sequence, Tuple
 
 from cvf_ros.data.axes import check_dims
-from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
+from cvf_ros.learning.demonstrations import Demonstration, repeats, validate_demonstration
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import check_quaternions
 import numpy as np
@@ -198,18 +198,8 @@ def _poses_to_arrays(poses, axes: Tuple[int, ...]
 
 def _without_repeats(points: np.ndarray, stamps_ns: np.ndarray,
                      quaternions: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """
-    Return the poses of :func:`_poses_to_arrays` without exact repeats of the one before.
-
-    A message recorded twice (the same stamp and pose) tells nothing new; a pose that differs
-    at the same stamp is kept, and so refused with its demonstration (no timing tells which
-    is right).
-    """
-    if len(stamps_ns) < 2:
-        return points, stamps_ns, quaternions
-    same = ((stamps_ns[1:] == stamps_ns[:-1]) & np.all(points[1:] == points[:-1], axis=1)
-            & np.all(quaternions[1:] == quaternions[:-1], axis=1))
-    keep = np.concatenate([[True], ~same])
+    """Return the poses of :func:`_poses_to_arrays` without exact repeats (``repeats``)."""
+    keep = ~repeats(stamps_ns, points, quaternions)
     return points[keep], stamps_ns[keep], quaternions[keep]
 
 

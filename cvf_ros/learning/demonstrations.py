@@ -166,6 +166,27 @@ def _check_finite(values: np.ndarray, label: str, what: str) -> None:
                          'in magnitude (a wrong unit or a garbage value)')
 
 
+def repeats(times: np.ndarray, *arrays: Optional[np.ndarray]) -> np.ndarray:
+    """
+    Return (T,) bool: which samples repeat the one before exactly, its time and every array.
+
+    A message recorded or published twice tells nothing new and is left out by the readers
+    of recorded poses; another pose at the same time is no repeat, and its demonstration is
+    refused (``validate_demonstration``: no timing says which one is right). ``arrays``:
+    (T, ...) each, None skipped.
+    """
+    times = np.asarray(times)
+    same = np.zeros(len(times), dtype=bool)
+    if len(times) < 2:
+        return same
+    same[1:] = times[1:] == times[:-1]
+    for values in arrays:
+        if values is not None:
+            values = np.asarray(values).reshape(len(times), -1)
+            same[1:] &= np.all(values[1:] == values[:-1], axis=1)
+    return same
+
+
 def validate_demonstrations(demos: Sequence) -> list:
     """Validate a list of demonstrations of one common dimension; return Demonstration objects."""
     if isinstance(demos, (Demonstration, np.ndarray)):

@@ -21,7 +21,8 @@ from typing import Optional, Sequence, Tuple
 from builtin_interfaces.msg import Time
 from cvf_ros.control.admission import field_from_bytes
 from cvf_ros.data.axes import check_dims
-from cvf_ros.learning.demonstrations import Demonstration, MIN_SAMPLES, validate_demonstration
+from cvf_ros.learning.demonstrations import (Demonstration, MIN_SAMPLES, repeats,
+                                             validate_demonstration)
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import quaternion_rejection
@@ -130,7 +131,8 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
     frame; any other frame must equal it (and ``expected_frame`` if given). Time ordering and
     sample counts are checked later by ``validate_demonstration``, but for poses whose times
     in seconds are all one, refused here with what is wrong: fewer than ``MIN_SAMPLES``
-    poses, one stamp for all, or stamps only nanoseconds apart.
+    poses, one stamp for all, or stamps only nanoseconds apart. A pose that repeats the one
+    before (its stamp and values) is left out.
 
     :param dims: the axes; positions are on its position axes (k of them).
     :param orientations: also return each pose's unit quaternion ``[x, y, z, w]``
@@ -158,7 +160,11 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
         times[i] = stamp_to_seconds(pose.header.stamp)
     if not np.any(times != times[0]):
         raise ValueError(_timing_problem(msg.poses))
-    return (positions, times, quaternions) if orientations else (positions, times)
+    stamps = np.array([int(p.header.stamp.sec) * 1_000_000_000 + int(p.header.stamp.nanosec)
+                       for p in msg.poses], dtype=np.int64)
+    keep = ~repeats(stamps, positions, quaternions)     # a pose sent twice counts once
+    positions, times = positions[keep], times[keep]
+    return (positions, times, quaternions[keep]) if orientations else (positions, times)
 
 
 def _timing_problem(poses) -> str:

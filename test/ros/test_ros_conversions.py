@@ -77,6 +77,20 @@ def test_path_round_trip_keeps_positions_and_times():
     assert demo.n_samples == 50 and demo.n_dims == 2 and demo.name == 'd'
 
 
+def test_a_pose_sent_twice_in_a_path_counts_once():
+    times = np.arange(6) * 0.1 + 1.0
+    positions = np.c_[np.arange(6) * 0.01, np.zeros(6)]
+    msg = demonstration_to_path(positions, times, ['x', 'y'], 'world')
+    msg.poses.insert(3, msg.poses[2])
+    got_positions, got_times = path_to_arrays(msg, ['x', 'y'])
+    np.testing.assert_array_equal(got_positions, positions)
+    np.testing.assert_allclose(got_times, times)
+    msg.poses[3] = demonstration_to_path(positions[:1] + 1.0, times[2:3], ['x', 'y'],
+                                         'world').poses[0]      # another pose, the same stamp
+    with pytest.raises(ValueError, match='strictly increasing'):
+        path_to_demonstration(msg, ['x', 'y'])
+
+
 def test_path_rejections_name_the_pose():
     times = np.arange(5) * 0.1 + 1.0
     msg = demonstration_to_path(np.zeros((5, 2)), times, ['x', 'y'], 'world')
