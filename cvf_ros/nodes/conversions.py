@@ -21,8 +21,8 @@ from typing import Optional, Sequence, Tuple
 from builtin_interfaces.msg import Time
 from cvf_ros.control.admission import field_from_bytes
 from cvf_ros.data.axes import check_dims
-from cvf_ros.learning.demonstrations import (Demonstration, MIN_SAMPLES, repeats,
-                                             validate_demonstration)
+from cvf_ros.learning.demonstrations import (Demonstration, MAX_MAGNITUDE, MIN_SAMPLES,
+                                             repeats, validate_demonstration)
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import quaternion_rejection
@@ -70,6 +70,9 @@ def _check_pose(pose, what: str) -> np.ndarray:
     position = (p.x, p.y, p.z)
     if not all(map(math.isfinite, position)):
         raise ValueError(f'{what} has a non-finite position {list(position)}')
+    if max(map(abs, position)) > MAX_MAGNITUDE:     # as demonstrations: overflows on the way
+        raise ValueError(f'{what} has a position {list(position)} beyond {MAX_MAGNITUDE:g} in '
+                         'magnitude (a wrong unit or a garbage value)')
     quaternion = (q.x, q.y, q.z, q.w)
     if not all(map(math.isfinite, quaternion)):
         raise ValueError(f'{what} has a non-finite orientation {list(quaternion)}')

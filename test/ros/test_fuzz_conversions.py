@@ -59,6 +59,8 @@ def pose_problem(msg):
     quaternion = [q.x, q.y, q.z, q.w]
     if not all(math.isfinite(v) for v in values):
         return 'non-finite position'
+    if max(abs(v) for v in values) > MAX_MAGNITUDE:
+        return 'beyond'
     if not all(math.isfinite(v) for v in quaternion):
         return 'non-finite orientation'
     if math.hypot(*quaternion) < MIN_QUATERNION_NORM:
@@ -161,21 +163,29 @@ def test_path_converters(msg, expected, dims):
         return
     positions, times = path_to_arrays(msg, dims, expected)
     index = ['xyz'.index(d) for d in dims]
-    assert positions.shape == (len(msg.poses), len(dims))
+    # A pose with the stamp and the values (on dims) of the one before is a repeat, left out.
+    kept, last = [], None
+    for p in msg.poses:
+        key = (p.header.stamp.sec, p.header.stamp.nanosec,
+               point_to_array(p.pose.position)[index].tolist())
+        if key != last:
+            kept.append(p)
+        last = key
+    assert positions.shape == (len(kept), len(dims))
     assert np.isfinite(positions).all() and np.isfinite(times).all()
-    expected_positions = [point_to_array(p.pose.position)[index] for p in msg.poses]
-    assert positions.tolist() == np.array(expected_positions).tolist()
+    expected_positions = [point_to_array(p.pose.position)[index] for p in kept]
+    assert positions.tolist() == np.array(expected_positions).reshape(-1, len(dims)).tolist()
     try:
         demo = path_to_demonstration(msg, dims, expected, name='fuzz')
     except ValueError as error:
         with np.errstate(over='ignore', invalid='ignore'):
             speed = np.abs(np.diff(positions, axis=0)).max(axis=1) / np.diff(times)
-        assert (len(msg.poses) < 3 or np.any(np.diff(times) <= 0)
+        assert (len(kept) < 3 or np.any(np.diff(times) <= 0)
                 or np.abs(positions).max() > MAX_MAGNITUDE
                 or not np.all(speed <= MAX_MAGNITUDE)), error
         return
     assert demo.n_samples >= 3 and np.all(np.diff(demo.times) > 0)
-    assert demo.positions.shape == (len(msg.poses), len(dims))
+    assert demo.positions.shape == (len(kept), len(dims))
 
 
 vectors = np_arrays(np.float64, st.integers(0, 4), elements=any_float)
@@ -253,14 +263,22 @@ def test_demonstration_to_path_round_trip(data, dims):
     if n == 0:
         assert not msg.poses
         return
+    if np.abs(positions).max() > MAX_MAGNITUDE:
+        with pytest.raises(ValueError, match='in magnitude'):
+            path_to_arrays(msg, dims, 'world')
+        return
     if np.all(times == times[0]) or len({seconds_to_stamp(t).nanosec + 10 ** 9
                                          * seconds_to_stamp(t).sec for t in times}) == 1:
         with pytest.raises(ValueError, match='same timestamp' if n >= 3 else 'at least 3'):
             path_to_arrays(msg, dims, 'world')
         return
     back, back_times = path_to_arrays(msg, dims, 'world')
-    assert back.tolist() == positions.tolist()
-    np.testing.assert_allclose(back_times, times, rtol=1e-15, atol=1e-9)
+    # A sample with the stamp and position of the one before is a repeat, left out.
+    stamps = [(seconds_to_stamp(t).sec, seconds_to_stamp(t).nanosec) for t in times]
+    kept = [i for i in range(n) if i == 0 or stamps[i] != stamps[i - 1]
+            or positions[i].tolist() != positions[i - 1].tolist()]
+    assert back.tolist() == positions[kept].tolist()
+    np.testing.assert_allclose(back_times, times[kept], rtol=1e-15, atol=1e-9)
 
 
 @functools.lru_cache(maxsize=1)

@@ -51,6 +51,7 @@ def test_pose_to_vector_selects_dims():
 @pytest.mark.parametrize('pose, reason', [
     (make_pose(x=math.nan), 'non-finite position'),
     (make_pose(y=math.inf), 'non-finite position'),
+    (make_pose(z=-1e300), r'beyond 1e\+100 in magnitude'),
     (make_pose(w=0.0), 'zero-norm orientation'),
     (make_pose(w=math.nan), 'non-finite orientation'),
     (make_pose(frame='map'), "frame 'map', expected 'world'"),
