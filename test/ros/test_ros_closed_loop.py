@@ -122,7 +122,6 @@ def test_a_push_on_the_way_is_recovered_and_the_goal_reached(bed, tmp_path):
     field.save(path)
     _, average = average_demonstration(train)
     poses = bed.collect(PoseStamped, 'pose')
-    bed.start('policy_node', dims=['x', 'y', 'z'], model_path=path, max_linear_accel=10.0)
     bed.start('sim_node', initial_position=[float(v) for v in start], rate_hz=200.0,
               frame_id='world')
     pusher = bed.publisher(Vector3Stamped, 'push')
@@ -132,7 +131,12 @@ def test_a_push_on_the_way_is_recovered_and_the_goal_reached(bed, tmp_path):
         p = entry[1].pose.position
         return np.array([p.x, p.y, p.z])
 
-    bed.wait_for(lambda: poses and np.linalg.norm(position(poses[-1]) - start)
+    # The sim at rest is seen before the policy moves it: this test pushes when it sees the
+    # motion under way, which it would not if its subscription matched late (mid-motion).
+    bed.wait_for(lambda: poses, 30.0, 'the sim at its start')
+    assert np.linalg.norm(position(poses[0]) - start) < 1e-6
+    bed.start('policy_node', dims=['x', 'y', 'z'], model_path=path, max_linear_accel=10.0)
+    bed.wait_for(lambda: np.linalg.norm(position(poses[-1]) - start)
                  > 0.3 * np.linalg.norm(goal - start), 30.0, 'the motion under way')
     before = len(poses)
     # Sideways to the pick-to-place: across the lift, the traverse and the descent alike.
