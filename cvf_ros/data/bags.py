@@ -25,7 +25,8 @@ import shutil
 from typing import List, Optional, Sequence, Tuple
 
 from cvf_ros.data.axes import check_dims
-from cvf_ros.learning.demonstrations import Demonstration, repeats, validate_demonstration
+from cvf_ros.learning.demonstrations import (Demonstration, MIN_SAMPLES, repeats,
+                                             stamp_span_problem, validate_demonstration)
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import check_quaternions
 import numpy as np
@@ -54,6 +55,10 @@ def _stamp_ns(stamp) -> int:
 def _to_demo(points: np.ndarray, stamps_ns: np.ndarray, quaternions: np.ndarray, name: str,
              strict: bool, rejected: List[str], demos: List[Demonstration]) -> None:
     """Validate one candidate demonstration; keep it or record why it was skipped."""
+    problem = stamp_span_problem(stamps_ns) if len(stamps_ns) >= MIN_SAMPLES else None
+    if problem is not None:
+        rejected.append(f'{name}: {problem}: header.stamp must give the timing of the poses')
+        return
     if len(stamps_ns):
         times = (stamps_ns - stamps_ns[0]).astype(float) * 1e-9
     else:
@@ -101,7 +106,8 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         named ``f'{topic}[{k}]'``, with orientations ``(T, 4)`` (None when, without orientation
         axes, a quaternion is not a rotation); and one message per skipped demonstration
         explaining why (non-finite values, fewer than 3 poses, stamps that do not strictly
-        increase, with orientation axes a quaternion that is not finite, zero or not unit).
+        increase or span less than a millisecond, with orientation axes a quaternion that is
+        not finite, zero or not unit).
 
     Raises
     ------

@@ -31,6 +31,9 @@ STILL_FRACTION = 0.05
 # stay far below it (test_demonstration_checks).
 END_SPREAD_FRACTION = 0.05
 MAX_NAMED = 5          # demonstrations named in one message
+# Recorded poses (ROS stamps) that span less than this in all (s) are stamped with sample
+# counts or garbage: no arm moves through a motion that fast.
+MIN_RECORDED_SPAN = 1e-3
 
 
 @dataclass(frozen=True)
@@ -164,6 +167,25 @@ def _check_finite(values: np.ndarray, label: str, what: str) -> None:
         i = int(np.flatnonzero(huge.reshape(values.shape[0], -1).any(axis=1))[0])
         raise ValueError(f'{label}, sample {i}: {what} {values[i]} exceeds {MAX_MAGNITUDE:g} '
                          'in magnitude (a wrong unit or a garbage value)')
+
+
+def stamp_span_problem(stamps_ns) -> Optional[str]:
+    """
+    Say why recorded poses whose (T,) integer stamps (ns) cannot time a motion, or None.
+
+    One stamp for all, or all within ``MIN_RECORDED_SPAN``; the order is left to
+    ``validate_demonstration``.
+    """
+    stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+    if len(stamps_ns) == 0:
+        return None
+    span = int(stamps_ns.max() - stamps_ns.min())
+    if span == 0:
+        return 'poses all carry the same timestamp'
+    if span < MIN_RECORDED_SPAN * 1e9:
+        return (f'poses span only {span} ns in all, too short to time a demonstration (stamps '
+                'that count samples, not time?)')
+    return None
 
 
 def repeats(times: np.ndarray, *arrays: Optional[np.ndarray]) -> np.ndarray:

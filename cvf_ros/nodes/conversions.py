@@ -22,7 +22,8 @@ from builtin_interfaces.msg import Time
 from cvf_ros.control.admission import field_from_bytes
 from cvf_ros.data.axes import check_dims
 from cvf_ros.learning.demonstrations import (Demonstration, MAX_MAGNITUDE, MIN_SAMPLES,
-                                             repeats, validate_demonstration)
+                                             repeats, stamp_span_problem,
+                                             validate_demonstration)
 from cvf_ros.learning.field import ContractingVectorField
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import quaternion_rejection
@@ -132,10 +133,10 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
 
     Times come from ``poses[i].header.stamp``. A pose with an empty frame inherits the path's
     frame; any other frame must equal it (and ``expected_frame`` if given). Time ordering and
-    sample counts are checked later by ``validate_demonstration``, but for poses whose times
-    in seconds are all one, refused here with what is wrong: fewer than ``MIN_SAMPLES``
-    poses, one stamp for all, or stamps only nanoseconds apart. A pose that repeats the one
-    before (its stamp and values) is left out.
+    sample counts are checked later by ``validate_demonstration``, but for poses that span
+    no time to speak of (``stamp_span_problem``), refused here with what is wrong: fewer than
+    ``MIN_SAMPLES`` poses, one stamp for all, or stamps within a millisecond. A pose that
+    repeats the one before (its stamp and values) is left out.
 
     :param dims: the axes; positions are on its position axes (k of them).
     :param orientations: also return each pose's unit quaternion ``[x, y, z, w]``
@@ -161,26 +162,22 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
         if orientations:
             quaternions[i] = _check_orientation(pose.pose, f'pose {i}')
         times[i] = stamp_to_seconds(pose.header.stamp)
-    if not np.any(times != times[0]):
-        raise ValueError(_timing_problem(msg.poses))
     stamps = np.array([int(p.header.stamp.sec) * 1_000_000_000 + int(p.header.stamp.nanosec)
                        for p in msg.poses], dtype=np.int64)
+    problem = stamp_span_problem(stamps)
+    if problem is not None:
+        raise ValueError(_timing_problem(len(msg.poses), problem))
     keep = ~repeats(stamps, positions, quaternions)     # a pose sent twice counts once
     positions, times = positions[keep], times[keep]
     return (positions, times, quaternions[keep]) if orientations else (positions, times)
 
 
-def _timing_problem(poses) -> str:
-    """Say why poses whose stamps, in seconds, are all one cannot time a demonstration."""
-    if len(poses) < MIN_SAMPLES:
-        return (f'path has {len(poses)} pose{"s" if len(poses) > 1 else ""}, at least '
-                f'{MIN_SAMPLES} are needed')
-    stamps = [int(p.header.stamp.sec) * 1_000_000_000 + int(p.header.stamp.nanosec)
-              for p in poses]
-    reason = ('path poses all carry the same timestamp' if min(stamps) == max(stamps) else
-              f'path poses span only {max(stamps) - min(stamps)} ns in all, too short to time '
-              'a demonstration (stamps that count samples, not time?)')
-    return f'{reason}: poses[i].header.stamp must give the timing of the demonstration'
+def _timing_problem(count: int, problem: str) -> str:
+    """Say why ``count`` poses with ``stamp_span_problem``'s ``problem`` time no demonstration."""
+    if count < MIN_SAMPLES:
+        return (f'path has {count} pose{"s" if count > 1 else ""}, at least {MIN_SAMPLES} are '
+                'needed')
+    return f'path {problem}: poses[i].header.stamp must give the timing of the demonstration'
 
 
 def path_to_demonstration(msg: Path, dims: Sequence[str], expected_frame: str = '',

@@ -179,16 +179,20 @@ def test_bad_paths_are_rejected_with_reasons_and_good_ones_kept(tmp_path, storag
     short = _line(2, 30)
     frozen = [_pose(0.1 * i, 0.0, 0.0, 0, 0) for i in range(5)]      # unstamped poses
     backwards = _line(5, 40)[::-1]
-    messages = [_path(p) for p in (good, nan, short, [], frozen, backwards, good)]
+    counted = [_pose(0.1 * i, 0.0, 0.0, 50, i) for i in range(10)]   # stamps count samples
+    messages = [_path(p) for p in (good, nan, short, [], frozen, backwards, counted, good)]
     bag = _raw_bag(tmp_path / 'bag', {'/demos': ('nav_msgs/msg/Path', messages)}, storage)
     demos, rejected = read_bag_demonstrations(bag, '/demos', dims='x,y')
-    assert [d.name for d in demos] == ['/demos[0]', '/demos[6]']
-    assert len(rejected) == 5
+    assert [d.name for d in demos] == ['/demos[0]', '/demos[7]']
+    assert len(rejected) == 6
     assert '/demos[1]' in rejected[0] and 'not finite' in rejected[0]
     assert '/demos[2]' in rejected[1] and '2 samples' in rejected[1]
     assert '/demos[3]' in rejected[2] and '0 samples' in rejected[2]
-    assert '/demos[4]' in rejected[3] and 'strictly increasing' in rejected[3]
+    assert '/demos[4]' in rejected[3] and 'all carry the same timestamp' in rejected[3]
     assert '/demos[5]' in rejected[4] and 'strictly increasing' in rejected[4]
+    assert rejected[5] == ('/demos[6]: poses span only 9 ns in all, too short to time a '
+                           'demonstration (stamps that count samples, not time?): header.stamp '
+                           'must give the timing of the poses')
 
 
 def test_short_pose_segments_are_rejected(tmp_path):

@@ -149,11 +149,9 @@ def test_path_converters(msg, expected, dims):
                 problem = pose_problem(pose)
                 break
         else:
-            times = [stamp_to_seconds(p.header.stamp) for p in msg.poses]
-            if all(t == times[0] for t in times):
-                stamps = {10 ** 9 * p.header.stamp.sec + p.header.stamp.nanosec
-                          for p in msg.poses}
-                problem = ('at least 3' if len(times) < 3 else
+            stamps = {10 ** 9 * p.header.stamp.sec + p.header.stamp.nanosec for p in msg.poses}
+            if max(stamps) - min(stamps) < 10 ** 6:         # within a millisecond
+                problem = ('at least 3' if len(msg.poses) < 3 else
                            'same timestamp' if len(stamps) == 1 else 'span only')
     if problem is not None:
         with pytest.raises(ValueError, match=problem):
@@ -267,9 +265,10 @@ def test_demonstration_to_path_round_trip(data, dims):
         with pytest.raises(ValueError, match='in magnitude'):
             path_to_arrays(msg, dims, 'world')
         return
-    if np.all(times == times[0]) or len({seconds_to_stamp(t).nanosec + 10 ** 9
-                                         * seconds_to_stamp(t).sec for t in times}) == 1:
-        with pytest.raises(ValueError, match='same timestamp' if n >= 3 else 'at least 3'):
+    ns = [seconds_to_stamp(t).nanosec + 10 ** 9 * seconds_to_stamp(t).sec for t in times]
+    if max(ns) - min(ns) < 10 ** 6:         # within a millisecond
+        with pytest.raises(ValueError, match='at least 3' if n < 3 else 'same timestamp'
+                           if len(set(ns)) == 1 else 'span only'):
             path_to_arrays(msg, dims, 'world')
         return
     back, back_times = path_to_arrays(msg, dims, 'world')
