@@ -171,7 +171,7 @@ def _check_finite(values: np.ndarray, label: str, what: str) -> None:
 
 def stamp_span_problem(stamps_ns) -> Optional[str]:
     """
-    Say why recorded poses whose (T,) integer stamps (ns) cannot time a motion, or None.
+    Say why recorded poses with these (T,) integer stamps (ns) cannot time a motion, or None.
 
     One stamp for all, or all within ``MIN_RECORDED_SPAN``; the order is left to
     ``validate_demonstration``.
