@@ -114,21 +114,27 @@ class PolicyController:
     """
     The command of each tick from the latest pose; see the module docstring.
 
-    :meth:`command` is called by one thread (the command loop); :attr:`limits` and
-    :attr:`enabled` are single references other threads may replace at any time, and the
-    models are swapped through :attr:`models`.
+    :meth:`command` is called by one thread (the command loop); :attr:`limits` (with the
+    model they were fitted for, :meth:`set_limits`) and :attr:`enabled` are single references
+    other threads may replace at any time, and the models are swapped through :attr:`models`.
 
     :param models: the slot holding the admitted model.
     :param limits: the initial :class:`Limits`.
     :param report: called with a message when the field fails at a pose (the caller
         throttles it); the tick then ramps to zero.
     :param enabled: whether it commands from the start (else zero until enabled).
+    :param limits_for: callable(AdmittedModel) -> Limits (e.g. :func:`served_limits` of the
+        node's parameters): a model swapped in is commanded with its own limits (its time
+        scale) from its first tick, not with the last model's until the caller fits them.
+        None: the limits set are used with any model.
     """
 
     def __init__(self, models: ModelSlot, limits: Limits,
-                 report: Optional[Callable[[str], None]] = None, enabled: bool = True):
+                 report: Optional[Callable[[str], None]] = None, enabled: bool = True,
+                 limits_for: Optional[Callable[[object], Limits]] = None):
         self.models = models
-        self.limits = limits
+        self.limits_for = limits_for
+        self.set_limits(limits, models.current)
         self.enabled = bool(enabled)
         self.state = 'starting'    # what the last tick did, for diagnostics
         self._report = report or (lambda message: None)
@@ -136,6 +142,31 @@ class PolicyController:
         self._k = len(index)
         self._limiter = VelocityLimiter(self._k)
         self._turn = VelocityLimiter(3) if orientation else None
+
+    @property
+    def limits(self) -> Limits:
+        """Return the limits set last (fitted for the model :meth:`set_limits` was given)."""
+        return self._fitted[0]
+
+    @limits.setter
+    def limits(self, limits: Limits) -> None:
+        self.set_limits(limits, self.models.current)
+
+    def set_limits(self, limits: Limits, model) -> None:
+        """Use ``limits``, fitted for ``model`` (an AdmittedModel or None), from the next tick."""
+        self._fitted = (limits, model)     # one reference: the pair is replaced whole
+
+    def _limits_of(self, model) -> Limits:
+        """Return the limits for ``model``: fitted here (``limits_for``) if set for another."""
+        limits, fitted_for = self._fitted
+        if model is None or model is fitted_for or self.limits_for is None:
+            return limits
+        try:
+            limits = self.limits_for(model)
+        except Exception:   # keep those in use; the caller fits them and says why
+            return limits
+        self._fitted = (limits, model)
+        return limits
 
     @property
     def orientation(self) -> bool:
@@ -177,7 +208,8 @@ class PolicyController:
         :param now: the time of this tick, s (a monotonic clock).
         :param orientation: (4,) unit quaternion of that pose (needed with orientation).
         """
-        limits, model = self.limits, self.models.current
+        model = self.models.current
+        limits = self._limits_of(model)
         target = None
         if self.enabled and model is not None and x is not None and self.is_fresh(received, now):
             state = x if self._turn is None else self._state(model, x, orientation)
@@ -250,7 +282,7 @@ class PolicyController:
             return None
         space = model.space
         start = x if self._turn is None else space.states(x, orientation)
-        limits = self.limits
+        limits = self._limits_of(model)
         points = model.loop.rollout(start, now, horizon, steps, model.goal,
                                     limits.goal_tolerance, between, limits.time_scale)
         if self._turn is None:

@@ -204,7 +204,7 @@ class PolicyNode(Node):
         self._controller = PolicyController(
             self._models, limits,
             report=lambda message: self.get_logger().error(message, throttle_duration_sec=2.0),
-            enabled=self.params['start_enabled'])
+            enabled=self.params['start_enabled'], limits_for=self._limits_for)
         self._warned = {}                    # kind of bad input -> when last warned
         self._slices = TickSlices()
         self._ticks, self._poses = RateMeter(), RateMeter()
@@ -256,14 +256,20 @@ class PolicyNode(Node):
 
     # -- settings ------------------------------------------------------------------------------
 
+    def _limits_for(self, model):
+        """Return the limits of the parameters for ``model`` (the command loop's, on a swap)."""
+        return served_limits(getattr(model.base, 'annotations', None), self.params,
+                             self._orientation)[0]
+
     def _fit_limits(self, warn: bool) -> None:
         """Derive the limits from the parameters and the model in use; log them (warnings)."""
         model = self._models.current
         annotations = getattr(model.base, 'annotations', None) if model else None
         limits, self._fitted, self._turning = served_limits(annotations, self.params,
                                                             self._orientation)
-        # One reference: the command loop picks the new limits up on its next tick.
-        self._controller.limits = limits
+        # One reference: the command loop picks the new limits up on its next tick (a model
+        # swapped in since is given its own there).
+        self._controller.set_limits(limits, model)
         if warn:
             for fitted in (self._fitted, self._turning) if self._orientation else (
                     self._fitted,):

@@ -1,5 +1,6 @@
 """The control layer without DDS: limiter, hybrid closed loop, policy ticks, their threads."""
 
+import copy
 import math
 import sys
 import threading
@@ -10,7 +11,8 @@ from cvf_ros.control.admission import admit, ModelSlot
 from cvf_ros.control.closed_loop import HybridLoop, Mode
 from cvf_ros.control.limiter import clamp, ramp, VelocityLimiter
 from cvf_ros.control.pacing import TickSlices
-from cvf_ros.control.policy import Limits, PolicyController, simulate
+from cvf_ros.control.policy import (Limits, NODE_DEFAULTS, PolicyController,
+                                    served_limits, simulate)
 import numpy as np
 import pytest
 
@@ -257,6 +259,44 @@ def controller_for(field, **limits):
                 'pose_timeout': 0.2, 'goal_tolerance': 1e-3 * field.length_scale_}
     settings.update(limits)
     return PolicyController(models, Limits(**settings))
+
+
+def test_a_model_swapped_in_is_commanded_with_its_own_limits_from_its_first_tick(field):
+    # The node fits the limits to a new model after swapping it in; meanwhile the command loop
+    # ticks. Demonstrated faster than the arm may accelerate, the new model is served slower.
+    params = dict(NODE_DEFAULTS, rate_hz=100.0)
+    fitted = []
+
+    def limits_for(model):
+        fitted.append(model.source)
+        return served_limits(model.base.annotations, params)[0]
+
+    calm, brisk = copy.copy(field), copy.copy(field)
+    calm.annotations = {'peak_speed': 0.1, 'peak_accel': 0.1}
+    brisk.annotations = {'peak_speed': 0.1, 'peak_accel': 4.0 * params['max_linear_accel']}
+    models = ModelSlot(['x', 'y'])
+    models.install(calm, 'calm')
+    controller = PolicyController(models, served_limits(calm.annotations, params)[0],
+                                  limits_for=limits_for)
+    assert controller.limits.time_scale == 1.0
+    x = far_point(field)
+    controller.command(x, 0.0, 0.0)
+    assert fitted == []                  # the limits set were fitted for this model
+    models.install(brisk, 'brisk')       # not fitted by the caller yet
+    controller.command(x, 0.0, 0.01)
+    expected = served_limits(brisk.annotations, params)[0]
+    assert controller.limits == expected and expected.time_scale < 0.6
+    controller.command(x, 0.0, 0.02)
+    assert fitted == ['brisk']           # once per model
+    # The caller's own fit for the model in use is kept; without limits_for, any model
+    # is commanded with the limits set.
+    controller.set_limits(served_limits(calm.annotations, params)[0], models.current)
+    controller.command(x, 0.0, 0.03)
+    assert controller.limits.time_scale == 1.0 and fitted == ['brisk']
+    plain = PolicyController(models, served_limits(calm.annotations, params)[0])
+    models.install(brisk, 'brisk again')
+    plain.command(x, 0.0, 0.0)
+    assert plain.limits.time_scale == 1.0
 
 
 def test_no_model_no_pose_stale_pose_or_disabled_ramp_to_zero(field):
