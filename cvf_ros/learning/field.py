@@ -273,9 +273,9 @@ class ContractingVectorField:
         ``contraction`` and ``speed_profile`` have in common, filled by the first and read
         by the others (the retimed demonstrations and each variant's stage 1 of the
         selection): a fit is the same with it as without. Returns the (K, n) normalised
-        starts the region is certified from (:meth:`_certify_region`).
+        starts the region is certified from (:meth:`_certify_region`). The caller sets
+        ``fit_report_['training_time']``.
         """
-        start = time.perf_counter()
         # One seed for every random draw of this fit (features of each candidate, points).
         seed = (int(np.random.SeedSequence().generate_state(1)[0]) if self.seed is None
                 else int(self.seed))
@@ -361,7 +361,6 @@ class ContractingVectorField:
                                 n_samples=int(sum(d.n_samples for d in demos)),
                                 n_fitted_samples=data.n_samples,
                                 averaged=bool(averaged), spread=float(spread),
-                                training_time=time.perf_counter() - start,
                                 selection=selection, speed_profile=speed_choice,
                                 contraction=None,
                                 displaced_copies=0 if data.copies is None

@@ -154,6 +154,7 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
     positions = np.empty((len(msg.poses), len(index)))
     quaternions = np.empty((len(msg.poses), 4)) if orientations else None
     times = np.empty(len(msg.poses))
+    stamps = np.empty(len(msg.poses), dtype=np.int64)      # ns, for exact comparisons
     for i, pose in enumerate(msg.poses):
         pose_frame = pose.header.frame_id
         if pose_frame and pose_frame != frame:
@@ -162,8 +163,7 @@ def path_to_arrays(msg: Path, dims: Sequence[str], expected_frame: str = '',
         if orientations:
             quaternions[i] = _check_orientation(pose.pose, f'pose {i}')
         times[i] = stamp_to_seconds(pose.header.stamp)
-    stamps = np.array([int(p.header.stamp.sec) * 1_000_000_000 + int(p.header.stamp.nanosec)
-                       for p in msg.poses], dtype=np.int64)
+        stamps[i] = int(pose.header.stamp.sec) * 1_000_000_000 + int(pose.header.stamp.nanosec)
     problem = stamp_span_problem(stamps)
     if problem is not None:
         raise ValueError(_timing_problem(len(msg.poses), problem))
