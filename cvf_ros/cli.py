@@ -112,9 +112,13 @@ def _load_demos(args) -> list:
         for bag in args.bag:
             # All three axes, so motion along an axis left out of --dims is seen, not dropped.
             axes = AXES + ORIENTATION_AXES if orientation else AXES
-            found, rejected = read_bag_demonstrations(bag, args.topic, dims=axes)
+            ignored = []
+            found, rejected = read_bag_demonstrations(bag, args.topic, dims=axes,
+                                                      ignored=ignored)
             for reason in rejected:
                 _say(f'[cvf] {bag}: rejected {reason}')
+            for note in ignored:
+                _say(f'[cvf] {bag}: {note}')
             for demo in found:
                 reason = off_axis_rejection(demo.positions, [AXES[i] for i in index])
                 if reason is not None:

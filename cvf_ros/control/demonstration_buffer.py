@@ -312,7 +312,8 @@ class DemonstrationBuffer:
         try:
             # All three axes, so a motion outside dims can be told apart from one in them.
             axes = AXES + ORIENTATION_AXES if self.has_orientation else AXES
-            demos, rejected = read_bag_demonstrations(path, topic, dims=axes)
+            ignored = []
+            demos, rejected = read_bag_demonstrations(path, topic, dims=axes, ignored=ignored)
             frames = bag_frames(path, topic)
         except ValueError as error:   # BagError, bad dims
             self.reject(f'bag {path}', error)
@@ -324,6 +325,8 @@ class DemonstrationBuffer:
         frame = frames[0] if frames else ''
         for reason in rejected:
             self.reject(f'bag {path}', reason)
+        for note in ignored:
+            self._warn(f'bag {path}: {note}')
         kept = sum(self.accept(demo.positions, demo.times, frame, f'bag {path}: {demo.name}',
                                persist=False, source=f'bag {path}',
                                orientations=demo.orientations)[0] is not None

@@ -6,7 +6,10 @@ Two topic types carry demonstrations:
 - ``nav_msgs/msg/Path``: one message is one demonstration; its timing comes from
   ``poses[i].header.stamp``.
 - ``geometry_msgs/msg/PoseStamped``: a stream of poses, split into demonstrations wherever the
-  header stamps jump by more than a gap (a pause between two recordings).
+  header stamps jump by more than a gap (a pause between two recordings). A few poses whose
+  stamps break the order of the others (a late message, a stray stamp) are ignored and said,
+  as the trainer's live recording ignores them; a Path is authored whole, so there they
+  refuse the demonstration.
 
 Positions keep the bag's unit (metres for ROS data); times are seconds relative to the first pose
 of each demonstration, computed from integer nanoseconds so that epoch stamps lose no precision.
@@ -19,6 +22,7 @@ Both storage formats of rosbag2 are read and written: ``mcap`` and ``sqlite3``. 
 directory with ``metadata.yaml``; a bare ``.mcap`` or ``.db3`` file can be read too.
 """
 
+from bisect import bisect_left
 import os
 from pathlib import Path
 import shutil
@@ -40,6 +44,9 @@ STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 DEFAULT_START_TIME = 1_700_000_000.0     # s since the epoch, for written stamps
 MIN_DEFAULT_GAP = 0.5                    # s
 GAP_PERIODS = 20.0                       # default gap, in median sampling periods
+# At most this share of a stream's demonstration may be poses out of stamp order, ignored; more
+# is a stream whose stamps do not time it (unstamped, two clocks), which is refused.
+MAX_OUT_OF_ORDER_SHARE = 0.05
 
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -78,7 +85,7 @@ def _to_demo(points: np.ndarray, stamps_ns: np.ndarray, quaternions: np.ndarray,
 
 
 def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', 'z'),
-                            gap: Optional[float] = None
+                            gap: Optional[float] = None, ignored: Optional[List[str]] = None
                             ) -> Tuple[List[Demonstration], List[str]]:
     """
     Read the demonstrations recorded on one topic of a bag.
@@ -98,6 +105,11 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         this many seconds, forward or back, starts a new demonstration. Default: the larger of
         0.5 s and 20 times the median sampling period. A pose recorded twice in a row (the
         same stamp and pose) counts once, in streams and paths alike.
+    ignored
+        a list that gets one line per stream demonstration kept without some of its poses:
+        the fewest poses whose stamps break the order of the others (a late message, a stray
+        stamp, another pose at a stamp already taken) are ignored, up to
+        ``MAX_OUT_OF_ORDER_SHARE`` of the demonstration's poses (more refuse it).
 
     Returns
     -------
@@ -106,7 +118,8 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         named ``f'{topic}[{k}]'``, with orientations ``(T, 4)`` (None when, without orientation
         axes, a quaternion is not a rotation); and one message per skipped demonstration
         explaining why (non-finite values, fewer than 3 poses, stamps that do not strictly
-        increase or span less than a millisecond, with orientation axes a quaternion that is
+        increase (in a stream: out of order on more than ``MAX_OUT_OF_ORDER_SHARE`` of the
+        poses) or span less than a millisecond, with orientation axes a quaternion that is
         not finite, zero or not unit).
 
     Raises
@@ -157,8 +170,19 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         return demos, rejected
     points, stamps, quaternions = _without_repeats(*_poses_to_arrays(messages, axes))
     for k, (start, stop) in enumerate(_split_at_gaps(stamps, gap)):
-        _to_demo(points[start:stop], stamps[start:stop], quaternions[start:stop],
-                 f'{topic}[{k}]', strict, rejected, demos)
+        name = f'{topic}[{k}]'
+        keep = _in_stamp_order(stamps[start:stop])
+        stray = np.flatnonzero(~keep)
+        if stray.size and stray.size <= MAX_OUT_OF_ORDER_SHARE * keep.size:
+            if ignored is not None:
+                ignored.append(f'{name}: ignored {stray.size} of {keep.size} poses whose '
+                               f'stamps break the order of the others (the first is pose '
+                               f'{stray[0]})')
+        else:
+            keep[:] = True      # in order, or too many out of it: judged as recorded
+        span = slice(start, stop)
+        _to_demo(points[span][keep], stamps[span][keep], quaternions[span][keep], name, strict,
+                 rejected, demos)
     return demos, rejected
 
 
@@ -209,12 +233,44 @@ def _without_repeats(points: np.ndarray, stamps_ns: np.ndarray,
     return points[keep], stamps_ns[keep], quaternions[keep]
 
 
+def _in_stamp_order(stamps_ns: np.ndarray) -> np.ndarray:
+    """
+    Return (P,) bool: the most poses whose (P,) stamps strictly increase, in their order.
+
+    The longest strictly increasing subsequence (patience sorting), so a stray stamp costs its
+    own pose, not those after it; of poses at the same stamp the first is kept, as the live
+    recording keeps it.
+    """
+    keep = np.ones(len(stamps_ns), dtype=bool)
+    if np.all(np.diff(stamps_ns) > 0):
+        return keep
+    tails: List[int] = []         # tails[k]: least last stamp of an increasing run of k + 1
+    ends: List[int] = []          # the pose ending that run
+    before = [-1] * len(stamps_ns)
+    for i, stamp in enumerate(stamps_ns.tolist()):
+        k = bisect_left(tails, stamp)
+        if k < len(tails) and tails[k] == stamp:
+            continue              # a stamp already taken by an earlier pose
+        before[i] = ends[k - 1] if k else -1
+        if k == len(tails):
+            tails.append(stamp)
+            ends.append(i)
+        else:
+            tails[k], ends[k] = stamp, i
+    keep[:] = False
+    i = ends[-1]
+    while i >= 0:
+        keep[i] = True
+        i = before[i]
+    return keep
+
+
 def _split_at_gaps(stamps_ns: np.ndarray, gap: Optional[float]) -> List[Tuple[int, int]]:
     """
     [start, stop) index ranges of a pose stream, cut where a stamp jumps by more than gap.
 
     Forward (a pause between recordings) or back (a clock started again: simulated time, a
-    restarted driver). A smaller step back stays in its demonstration, which is then refused.
+    restarted driver). A smaller step back stays in its demonstration (:func:`_in_stamp_order`).
     """
     if len(stamps_ns) == 0:
         return []

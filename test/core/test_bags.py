@@ -138,12 +138,49 @@ def test_a_clock_that_starts_again_splits_the_stream(tmp_path):
     assert rejected == []
     assert [d.n_samples for d in demos] == [30, 30]
     assert demos[1].positions[0, 0] == pytest.approx(0.5)
-    # A step back shorter than the gap is no new recording: that demonstration is refused.
+    # A step back shorter than the gap is no new recording: the stray pose alone is ignored.
     poses = _line(30, 200)
     poses[20] = _pose(0.2, 0.5, 0.0, 200, 150_000_000)     # 40 ms before the pose ahead of it
     bag = _raw_bag(tmp_path / 'small', {'/pose': ('geometry_msgs/msg/PoseStamped', poses)})
-    demos, rejected = read_bag_demonstrations(bag, '/pose')
-    assert demos == [] and len(rejected) == 1 and 'strictly increasing' in rejected[0]
+    notes = []
+    demos, rejected = read_bag_demonstrations(bag, '/pose', ignored=notes)
+    assert rejected == [] and [d.n_samples for d in demos] == [29]
+    assert notes == ['/pose[0]: ignored 1 of 30 poses whose stamps break the order of the '
+                     'others (the first is pose 20)']
+
+
+def test_poses_out_of_stamp_order_in_a_stream_cost_only_themselves(tmp_path):
+    # Two messages delivered swapped, one stamped 0.4 s ahead (within the gap), one pose at a
+    # stamp already taken: the most poses in stamp order are kept, in their order.
+    poses = _line(100, 300)
+    poses[10], poses[11] = poses[11], poses[10]
+    poses[40] = _pose(9.0, 9.0, 9.0, 300, 800_000_000)
+    poses[70] = _pose(9.0, 9.0, 9.0, 300, 690_000_000)
+    bag = _raw_bag(tmp_path / 'bag', {'/pose': ('geometry_msgs/msg/PoseStamped', poses)})
+    notes = []
+    demos, rejected = read_bag_demonstrations(bag, '/pose', ignored=notes)
+    assert rejected == [] and len(demos) == 1
+    assert notes == ['/pose[0]: ignored 3 of 100 poses whose stamps break the order of the '
+                     'others (the first is pose 10)']
+    expected = np.delete(0.01 * np.arange(100), [11, 40, 70])     # 11 came first: pose 10
+    np.testing.assert_allclose(demos[0].positions[:, 0], expected)
+    np.testing.assert_allclose(demos[0].times, expected)
+    # Without an ignored list the same demonstration is kept.
+    assert read_bag_demonstrations(bag, '/pose')[0][0].n_samples == 97
+
+
+def test_a_stream_mostly_out_of_stamp_order_is_refused(tmp_path):
+    # Stamps that do not time the stream (here every other pose a step back) are no stray
+    # poses: more than MAX_OUT_OF_ORDER_SHARE of them refuse the demonstration, as before.
+    poses = _line(40, 400)
+    for i in range(1, 40, 2):
+        poses[i] = _pose(0.01 * i, 0.5, 0.0,
+                         *divmod(400 * 10**9 + i * 10_000_000 - 15_000_000, 10**9))
+    bag = _raw_bag(tmp_path / 'bag', {'/pose': ('geometry_msgs/msg/PoseStamped', poses)})
+    notes = []
+    demos, rejected = read_bag_demonstrations(bag, '/pose', ignored=notes)
+    assert demos == [] and notes == []
+    assert len(rejected) == 1 and 'strictly increasing' in rejected[0]
 
 
 def test_a_pose_recorded_twice_counts_once(tmp_path):
@@ -303,12 +340,11 @@ def test_writer_errors(tmp_path, angle):
 
 def test_a_rejection_names_the_demonstration_by_its_place_on_the_topic(tmp_path):
     stream = _line(20, 10) + _line(20, 20)
-    stream[25] = _pose(0.05, 0.5, 0.0, 20, 40_000_000)     # the stamp of the pose before it
+    stream[25] = _pose(float('inf'), 0.5, 0.0, 20, 50_000_000)
     bag = _raw_bag(tmp_path / 'poses', {'/pose': ('geometry_msgs/msg/PoseStamped', stream)})
     demos, rejected = read_bag_demonstrations(bag, '/pose')
     assert [d.name for d in demos] == ['/pose[0]']
-    assert rejected == ['/pose[1], sample 5: timestamps must be strictly increasing '
-                        '(t[5] = 0.04 <= t[4] = 0.04)']
+    assert rejected == ['/pose[1], sample 5: position is not finite ([inf 0.5 0. ])']
     paths = [_path(_line(10, 10)), _path(_line(10, 20)), _path(_line(2, 30))]
     bag = _raw_bag(tmp_path / 'paths', {'/demos': ('nav_msgs/msg/Path', paths)})
     _, rejected = read_bag_demonstrations(bag, '/demos')

@@ -47,7 +47,7 @@ def pose_bag(path, demos, topic='/ee_pose'):
     with Writer(path, version=9) as writer:
         connection = writer.add_connection(topic, 'geometry_msgs/msg/PoseStamped',
                                            typestore=TS)
-        offset = T0
+        offset = logged = T0
         for demo in demos:
             for (x, y, z), t in zip(demo.positions, demo.times):
                 ns = offset + int(round(t * 1e9))
@@ -60,7 +60,9 @@ def pose_bag(path, demos, topic='/ee_pose'):
                         position=types['geometry_msgs/msg/Point'](x=x, y=y, z=z),
                         orientation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0,
                                                                           w=1.0)))
-                writer.write(connection, ns, bytes(TS.serialize_cdr(
+                # Logged as received: in order, whatever the stamps say.
+                logged = max(ns, logged + 1)
+                writer.write(connection, logged, bytes(TS.serialize_cdr(
                     pose, 'geometry_msgs/msg/PoseStamped')))
             offset = ns + 3 * 10**9
     return path
@@ -223,3 +225,20 @@ def test_the_trainer_warns_at_a_retrain_when_the_demonstrations_end_apart():
     assert len(snapshot.demos) == 3 and not snapshot.rejected
     assert len(warnings) == 1 and warnings[0].startswith('the 3 demonstrations end up to 0.2 ')
     assert 'path[2] ends farthest' in warnings[0]
+
+
+def test_poses_out_of_stamp_order_in_a_bag_are_ignored_and_said(tmp_path, capsys):
+    demos = motions()
+    order = np.arange(demos[1].n_samples)
+    order[[50, 51]] = [51, 50]       # two messages delivered swapped
+    demos[1] = Demonstration(demos[1].positions[order], demos[1].times[order])
+    bag = pose_bag(tmp_path / 'swapped', demos)
+    note = f'bag {bag}: /ee_pose[1]: ignored 1 of 200 poses whose stamps break the order of ' \
+           'the others (the first is pose 50)'
+    warnings = []
+    buffer = DemonstrationBuffer(['x', 'y', 'z'], warn=warnings.append)
+    assert buffer.load_bag(str(bag), '/ee_pose') == (
+        f"loaded 3 demonstrations from {bag} in frame 'world' (0 rejected)")
+    assert note in warnings
+    assert train(bag, tmp_path / 'model.npz') == 0
+    assert f'[cvf] {note[4:]}' in capsys.readouterr().err
