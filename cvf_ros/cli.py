@@ -102,7 +102,7 @@ def _load_demos(args) -> list:
         from cvf_ros.data.bags import off_axis_rejection, read_bag_demonstrations
         from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note, rest_note,
                                                      without_still)
-        from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
+        from cvf_ros.learning.pose_space import learned_states, ORIENTATION_AXES, split_dims
         if not args.topic:
             raise ValueError('--bag needs --topic')
         dims = _bag_dims(args)
@@ -136,7 +136,7 @@ def _load_demos(args) -> list:
         demos, notes = without_still(demos)
         for note in notes:
             _say(f'[cvf] {note}')
-        note = end_spread_note(demos)
+        note = end_spread_note(demos, states=learned_states(dims, demos))
         if note is not None:
             _say(f'[cvf] warning: {note}')
         return demos

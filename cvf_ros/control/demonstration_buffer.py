@@ -37,7 +37,7 @@ from cvf_ros.learning.averaging import phase_aligned
 from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note, rest_note,
                                              still_reasons, validate_demonstration,
                                              without_still)
-from cvf_ros.learning.pose_space import ORIENTATION_AXES, split_dims
+from cvf_ros.learning.pose_space import learned_states, ORIENTATION_AXES, split_dims
 import numpy as np
 
 # Reasons held between two snapshots (a flood of bad paths must not grow memory without bound).
@@ -369,7 +369,11 @@ class DemonstrationBuffer:
             notes = [one_line(error)]
         for note in notes:
             self._warn(note)
-        spread = end_spread_note(demos)
+        try:
+            states = learned_states(self.dims, demos) if len(demos) > 1 else None
+            spread = end_spread_note(demos, states=states)
+        except ValueError:    # a turn the pose space refuses: the fit says why
+            spread = None
         if spread is not None:
             self._warn(spread)
         count = len(rejected) + dropped + len(notes)

@@ -414,14 +414,18 @@ def without_still(demos: Sequence[Demonstration], names: Optional[Sequence[str]]
     return kept, [f'{name} is left out: {reason}' for name, reason in still]
 
 
-def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str]] = None
-                    ) -> Optional[str]:
+def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str]] = None,
+                    states: Optional[Sequence[Demonstration]] = None) -> Optional[str]:
     """
     Say that the demonstrations end at clearly different points; None when their ends meet.
 
     They do when an end point is farther from their mean than ``END_SPREAD_FRACTION`` of the
     motion's size, the median ``reach``. The field learns one goal, that mean, which such
     demonstrations do not show: worth telling the user.
+
+    :param states: the same demonstrations as the states the field is learned on (a pose
+        with its orientation, ``PoseSpace.encode``), whose reach is then the motion's size: a
+        wrist turning on the spot is a motion, its positions' spread the sensor's noise.
     """
     demos = list(demos)
     if len(demos) < 2:
@@ -430,7 +434,7 @@ def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str
     goal = ends.mean(axis=0)
     off = np.linalg.norm(ends - goal, axis=1)
     far = int(np.argmax(off))
-    size = float(np.median([reach(d) for d in demos]))
+    size = float(np.median([reach(d) for d in (demos if states is None else states)]))
     if size == 0.0 or not off[far] > END_SPREAD_FRACTION * size:    # none moves: no scale
         return None
     at = ', '.join(f'{v:.3g}' for v in goal)

@@ -39,6 +39,10 @@ ORIENTATION_AXES = ('rx', 'ry', 'rz')
 # accuracy; the survey over seeds that chose it is in docs/orientation.md.
 ORIENTATION_WEIGHT = 1.0
 ANGLE_FLOOR = 0.1
+# And the scale floored at MIN_ORIENTATION_SCALE (m/rad, a point 5 cm from the tool's centre):
+# demonstrations that turn in place (a valve, a screw) must not have their turn shrunk to the
+# size of the position's sensor noise, which it would then have to be learned against.
+MIN_ORIENTATION_SCALE = 0.05
 # The rotation vector jumps at pi from the goal; demonstrations stay clear of that.
 MAX_DEMONSTRATED_ANGLE = 0.9 * math.pi
 
@@ -131,7 +135,8 @@ class PoseSpace:
 
         With orientation axes every demonstration must carry ``orientations`` (T, 4); the goal
         orientation is the mean of their final orientations and the scale the RMS distance to
-        the goal over the RMS angle to it (angle floored at :data:`ANGLE_FLOOR`).
+        the goal over the RMS angle to it (angle floored at :data:`ANGLE_FLOOR`, the scale at
+        :data:`MIN_ORIENTATION_SCALE`).
 
         :raises ValueError: a demonstration without orientations, or one that turns more than
             :data:`MAX_DEMONSTRATED_ANGLE` from the goal orientation.
@@ -161,8 +166,8 @@ class PoseSpace:
             distances.append(np.linalg.norm(demo.positions - goal_p, axis=1))
         rms_distance = float(np.sqrt(np.mean(np.concatenate(distances) ** 2)))
         rms_angle = float(np.sqrt(np.mean(np.concatenate(angles) ** 2)))
-        scale = (ORIENTATION_WEIGHT * rms_distance / max(rms_angle, ANGLE_FLOOR)
-                 if rms_distance > 0 else 1.0)
+        scale = max(ORIENTATION_WEIGHT * rms_distance / max(rms_angle, ANGLE_FLOOR),
+                    MIN_ORIENTATION_SCALE)
         return cls(dims, goal_q, scale)
 
     def with_goal_orientation(self, q) -> 'PoseSpace':
@@ -299,6 +304,17 @@ class PoseSpace:
             raise ValueError(f'the model names orientation dims but its orientation goal or '
                              f'scale is missing or bad ({error})') from None
         return cls(dims, goal, scale)
+
+
+def learned_states(dims, demos: Sequence[Demonstration]) -> Optional[list]:
+    """
+    Return the demonstrations as the states a field on ``dims`` learns, None without orientation.
+
+    :raises ValueError: as :meth:`PoseSpace.from_demonstrations`.
+    """
+    if not split_dims(dims)[1]:
+        return None
+    return PoseSpace.from_demonstrations(dims, demos).encode(demos)
 
 
 def fit_pose_field(field, demos, dims, goal=None):

@@ -3,8 +3,10 @@
 import math
 
 from cvf_ros.learning import rotations
-from cvf_ros.learning.demonstrations import Demonstration, validate_demonstration
-from cvf_ros.learning.pose_space import ORIENTATION_WEIGHT, PoseSpace, split_dims
+from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note,
+                                             validate_demonstration)
+from cvf_ros.learning.pose_space import (learned_states, MIN_ORIENTATION_SCALE,
+                                         ORIENTATION_WEIGHT, PoseSpace, split_dims)
 import numpy as np
 import pytest
 
@@ -141,6 +143,39 @@ def test_space_fits_goal_and_scale_and_round_trips_poses():
     again = PoseSpace.from_annotations(space.annotations(), 6)
     assert np.allclose(again.states(demos[1].positions, demos[1].orientations),
                        states[1].positions)
+
+
+def turns_in_place(rng, n=4, noise=2e-4):
+    """Return n demonstrations of a wrist turning 90 deg on the spot (a valve), 0.2 mm noise."""
+    demos = []
+    for k in range(n):
+        t = np.linspace(0.0, 3.0, 150)
+        s = 1.0 - (10 * (t / 3) ** 3 - 15 * (t / 3) ** 4 + 6 * (t / 3) ** 5)
+        start_r = np.array([0.0, 0.0, math.pi / 2]) + rng.normal(0, 0.1, 3)
+        q = rotations.exp(start_r * s[:, None])
+        p = np.array([0.4, 0.0, 0.3]) + rng.normal(0, noise, (t.size, 3))
+        demos.append(validate_demonstration(Demonstration(p, t, name=f'd{k}', orientations=q)))
+    return demos
+
+
+def test_a_turn_in_place_is_learned_as_the_motion_not_against_the_position_noise():
+    from cvf_ros.learning.field import ContractingVectorField
+
+    demos = turns_in_place(np.random.default_rng(0))
+    space = PoseSpace.from_demonstrations('x,y,z,rx,ry,rz', demos)
+    # Scaled to the positions' noise, the turn would be the noise's size; floored, it is a turn
+    # of a point 5 cm out.
+    assert space.orientation_scale == MIN_ORIENTATION_SCALE
+    states = space.encode(demos)
+    field = ContractingVectorField(n_features=100, kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-3, seed=0).fit(states)
+    # The noise is most of what is left to fit, not the turn (a field that learned only its
+    # pull home has a relative error of 1).
+    assert field.fit_report_['fit_error'] < 0.5
+    # Their positions end 0.2 mm apart, noise against the turn: no spread to warn of.
+    assert end_spread_note(demos) is not None
+    assert end_spread_note(demos, states=learned_states('x,y,z,rx,ry,rz', demos)) is None
+    assert learned_states('x,y,z', demos) is None
 
 
 def test_command_is_world_angular_velocity_of_the_state_velocity():
