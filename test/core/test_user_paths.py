@@ -112,6 +112,17 @@ def test_a_recording_with_two_publishers_or_a_fault_is_rejected_with_its_reason_
     assert not ok and 'gap in the pose stamps' in message
     assert buffer.snapshot().rejected[-1].startswith('recording[0]: a 1.25 s gap')
 
+    # Stamps a microsecond apart (counting samples, not time) time no motion, as in bags.
+    buffer.start_recording(1)
+    for k, position in enumerate(p):
+        buffer.recording.add(1000.0 + k * 1e-6, position, 'world')
+    ok, message = buffer.stop_recording()
+    span = (len(p) - 1) * 1000
+    assert not ok and message.startswith(f'recording[0] rejected: poses span only {span} ns')
+    assert message.endswith('(stamps that count samples, not time?): header.stamp must give '
+                            'the timing of the poses')
+    assert len(buffer) == 0
+
 
 def test_demonstrations_are_listed_with_source_and_spread_and_dropped_by_name_or_last(tmp_path):
     store = DemonstrationStore(tmp_path / 'data')
