@@ -34,15 +34,17 @@ import numpy as np
 POSITION_AXES = ('x', 'y', 'z')
 ORIENTATION_AXES = ('rx', 'ry', 'rz')
 # The orientation scale is ORIENTATION_WEIGHT x the RMS distance to the goal over the RMS angle
-# to it, with the angle floored at ANGLE_FLOOR (rad): demonstrations that hardly turn must not
-# have their sensor noise blown up. The weight trades position accuracy against orientation
-# accuracy; the survey over seeds that chose it is in docs/orientation.md.
+# to it, for turns of at least FULL_TURN (rad, RMS). The weight trades position accuracy against
+# orientation accuracy; the survey over seeds that chose it is in docs/orientation.md. A smaller
+# turn weighs less, (angle / FULL_TURN)^2 of the motion in position: a tool held pointing down
+# has a turn of its sensor's noise alone, which would be blown up to the motion's size.
 ORIENTATION_WEIGHT = 1.0
-ANGLE_FLOOR = 0.1
-# And the scale floored at MIN_ORIENTATION_SCALE (m/rad, a point 5 cm from the tool's centre):
-# demonstrations that turn in place (a valve, a screw) must not have their turn shrunk to the
-# size of the position's sensor noise, which it would then have to be learned against.
-MIN_ORIENTATION_SCALE = 0.05
+FULL_TURN = 0.5
+# And the scale is at least MIN_ORIENTATION_SCALE (m/rad: a turn counts as the motion of a point
+# 10 cm from the tool's centre): a wrist turning on the spot (a valve, a screw) must not have its
+# turn shrunk to the size of the positions' noise, nor a turn held still have the field's
+# errors on it multiplied into the angular command (which is the state's velocity / scale).
+MIN_ORIENTATION_SCALE = 0.1
 # The rotation vector jumps at pi from the goal; demonstrations stay clear of that.
 MAX_DEMONSTRATED_ANGLE = 0.9 * math.pi
 
@@ -135,8 +137,8 @@ class PoseSpace:
 
         With orientation axes every demonstration must carry ``orientations`` (T, 4); the goal
         orientation is the mean of their final orientations and the scale the RMS distance to
-        the goal over the RMS angle to it (angle floored at :data:`ANGLE_FLOOR`, the scale at
-        :data:`MIN_ORIENTATION_SCALE`).
+        the goal over the RMS angle to it (for turns of :data:`FULL_TURN` or more, less for
+        smaller ones, at least :data:`MIN_ORIENTATION_SCALE`).
 
         :raises ValueError: a demonstration without orientations, or one that turns more than
             :data:`MAX_DEMONSTRATED_ANGLE` from the goal orientation.
@@ -166,8 +168,11 @@ class PoseSpace:
             distances.append(np.linalg.norm(demo.positions - goal_p, axis=1))
         rms_distance = float(np.sqrt(np.mean(np.concatenate(distances) ** 2)))
         rms_angle = float(np.sqrt(np.mean(np.concatenate(angles) ** 2)))
-        scale = max(ORIENTATION_WEIGHT * rms_distance / max(rms_angle, ANGLE_FLOOR),
-                    MIN_ORIENTATION_SCALE)
+        if rms_angle >= FULL_TURN:
+            scale = ORIENTATION_WEIGHT * rms_distance / rms_angle
+        else:
+            scale = ORIENTATION_WEIGHT * rms_distance * rms_angle / FULL_TURN ** 2
+        scale = max(scale, MIN_ORIENTATION_SCALE)
         return cls(dims, goal_q, scale)
 
     def with_goal_orientation(self, q) -> 'PoseSpace':

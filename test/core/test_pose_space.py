@@ -2,6 +2,7 @@
 
 import math
 
+from core_helpers import curved_demos
 from cvf_ros.learning import rotations
 from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note,
                                              validate_demonstration)
@@ -176,6 +177,29 @@ def test_a_turn_in_place_is_learned_as_the_motion_not_against_the_position_noise
     assert end_spread_note(demos) is not None
     assert end_spread_note(demos, states=learned_states('x,y,z,rx,ry,rz', demos)) is None
     assert learned_states('x,y,z', demos) is None
+
+
+def test_a_tool_held_pointing_down_has_its_orientation_noise_kept_small():
+    from cvf_ros.learning.field import ContractingVectorField
+
+    rng = np.random.default_rng(2)
+    down = rotations.exp([math.pi, 0.0, 0.0])
+    demos = []
+    for k, demo in enumerate(curved_demos(n_dims=3, n_demos=3, scale=0.3)):
+        # 0.5 deg of orientation noise per axis and nothing else: the tool does not turn.
+        noise = rotations.exp(rng.normal(0.0, math.radians(0.5), (demo.n_samples, 3)))
+        demos.append(validate_demonstration(Demonstration(
+            demo.positions, demo.times, name=f'd{k}',
+            orientations=rotations.multiply(noise, down))))
+    space = PoseSpace.from_demonstrations('x,y,z,rx,ry,rz', demos)
+    # The RMS rule alone (the angle floored at 0.1 rad) made the scale 10 x the motion's RMS
+    # distance per rad, the noise then a tenth of the motion, sample to sample.
+    assert space.orientation_scale == MIN_ORIENTATION_SCALE
+    field = ContractingVectorField(n_features=100, kernel='gaussian_separable', bandwidth=0.3,
+                                   regularization=1e-3, seed=0).fit(space.encode(demos))
+    # The positions' motion is what is fitted, not the orientation's noise blown up (above 0.8
+    # at a scale of 1 m/rad or more; the positions alone 0.08).
+    assert field.fit_report_['fit_error'] < 0.4
 
 
 def test_command_is_world_angular_velocity_of_the_state_velocity():
