@@ -33,12 +33,16 @@ import numpy as np
 ACCEL_WINDOW_S = 0.25
 
 
+def _accel_half_window(times: np.ndarray) -> int:
+    """Return the samples on each side that span ``ACCEL_WINDOW_S`` at these (T,) times."""
+    rate = (len(times) - 1) / max(float(times[-1] - times[0]), 1e-12)   # samples per s
+    return max(2, int(round(0.5 * ACCEL_WINDOW_S * rate)))
+
+
 def _peak_norms(values: np.ndarray, times: np.ndarray) -> tuple:
     """Return the peak norms of (T, m) rates and of their time derivative."""
     from cvf_ros.learning.demonstrations import estimate_velocities
-    rate = (len(times) - 1) / max(float(times[-1] - times[0]), 1e-12)   # samples per s
-    half_window = max(2, int(round(0.5 * ACCEL_WINDOW_S * rate)))
-    derivative = estimate_velocities(values, times, half_window)
+    derivative = estimate_velocities(values, times, _accel_half_window(times))
     return (float(np.linalg.norm(values, axis=1).max()),
             float(np.linalg.norm(derivative, axis=1).max()))
 
@@ -66,7 +70,13 @@ def demonstrated_peaks(demos: Sequence, space=None) -> dict:
         peaks = _peak_norms(linear, times)
         speed, accel = max(speed, peaks[0]), max(accel, peaks[1])
         if orientation:
-            omega = space.angular_velocities(np.asarray(demo.positions, dtype=float), velocity)
+            # The angular rates over ACCEL_WINDOW_S too: a held orientation's sensor noise,
+            # differentiated over a few samples, reads as turning at a rad/s or more (0.5 deg of
+            # noise at 100 Hz), and would slow the whole motion down to it.
+            from cvf_ros.learning.demonstrations import estimate_velocities
+            positions = np.asarray(demo.positions, dtype=float)
+            smooth = estimate_velocities(positions, times, _accel_half_window(times))
+            omega = space.angular_velocities(positions, smooth)
             peaks = _peak_norms(omega, times)
             angular_speed = max(angular_speed, peaks[0])
             angular_accel = max(angular_accel, peaks[1])

@@ -201,6 +201,31 @@ def test_peaks_split_position_and_orientation():
     assert judge(field, None, states, 0.95, 1.5).accepted
 
 
+def test_a_held_orientation_s_sensor_noise_does_not_read_as_a_fast_turn():
+    # The tool held pointing down, 0.5 deg of noise per axis at 100 Hz: that is no turn the
+    # robot must keep up with, and it must not slow the position's motion down to it.
+    rng = np.random.default_rng(3)
+    down = rotations.exp([math.pi, 0.0, 0.0])
+    held = [Demonstration(d.positions, d.times, name=d.name, orientations=rotations.multiply(
+        rotations.exp(rng.normal(0.0, math.radians(0.5), (d.n_samples, 3))), down))
+            for d in turning_demos(n_samples=300, duration=3.0)]
+    space = PoseSpace.from_demonstrations(POSE, held)
+    peaks = demonstrated_peaks(space.encode(held), space)
+    # Differentiated over a few samples, the noise read as more than 1 rad/s.
+    assert peaks['peak_angular_speed'] < 0.5 and peaks['peak_angular_accel'] < 4.0
+    # The turn's own peaks stay what they are, noise or none.
+    turning = turning_demos(n_samples=300, duration=3.0)
+    noisy = [Demonstration(d.positions, d.times, name=d.name, orientations=rotations.multiply(
+        rotations.exp(rng.normal(0.0, math.radians(0.1), (d.n_samples, 3))), d.orientations))
+             for d in turning]
+    clean, peaks = (demonstrated_peaks(PoseSpace.from_demonstrations(POSE, demos).encode(demos),
+                                       PoseSpace.from_demonstrations(POSE, demos))
+                    for demos in (turning, noisy))
+    assert clean['peak_angular_speed'] == pytest.approx(1.875 * TURN / 3.0, rel=0.05)
+    assert peaks['peak_angular_speed'] == pytest.approx(clean['peak_angular_speed'], rel=0.05)
+    assert peaks['peak_angular_accel'] == pytest.approx(clean['peak_angular_accel'], rel=0.2)
+
+
 def test_a_retrain_on_poses_publishes_a_model_that_rebuilds_its_space(tmp_path):
     buffer = DemonstrationBuffer(list(POSE))
     trainer = ModelTrainer(buffer, str(tmp_path / 'model.npz'))
