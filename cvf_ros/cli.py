@@ -267,10 +267,11 @@ def cmd_benchmark(args) -> int:
         from cvf_ros.evaluation import pick_place, pick_place_pose
         variants = (_csv(args.shapes) if args.shapes else list(
             pick_place_pose.VARIANTS if args.orientation else pick_place.VARIANTS))
-        unknown = [v for v in variants if v not in pick_place.VARIANTS]
+        known = pick_place_pose.TURNED if args.orientation else pick_place.VARIANTS
+        unknown = [v for v in variants if v not in known]
         if unknown:
             raise ValueError(f'--shapes for --pick-place are variants out of '
-                             f'{", ".join(pick_place.VARIANTS)}, got {", ".join(unknown)}')
+                             f'{", ".join(known)}, got {", ".join(unknown)}')
         if args.orientation and args.seeds is not None:
             rows = pick_place_pose.weight_survey(variants, _seeds(args.seeds),
                                                  progress=lambda m: _say('[cvf] ' + m))

@@ -4,7 +4,8 @@ A 6-D pick-to-place benchmark: the 3-D pick-to-place with the wrist turning on t
 The positions are :mod:`cvf_ros.evaluation.pick_place`'s, unchanged (same variants, seed,
 starts, timing and noise). On top of them the tool, pointing down, turns 90 deg about the
 vertical from pick to place, on the same minimum-jerk timing as the position (it starts and
-ends at rest with the motion); every demonstration ends at the same orientation. The training
+ends at rest with the motion), or in ``held`` stays pointing down; every demonstration ends at
+the same orientation. The training
 starts' orientations are off by up to :data:`START_ANGLE_SPREAD` per axis, the held-out start's
 by :data:`HELD_OUT_ANGLE` (as much further out as the held-out position start is for the
 positions), and every sample carries :data:`ANGLE_NOISE` of orientation noise per axis.
@@ -44,8 +45,11 @@ FINAL_ANGLE = math.radians(1.0)                          # rad: target at the en
 ANGLE_DEVIATION = math.radians(5.0)                      # rad: target all along the path
 WEIGHTS = (0.25, 0.5, 1.0, 2.0)                          # orientation weights of the ablation
 HORIZON = 15.0                                           # s
+# Each 6-D variant's positions (a 3-D variant) and turn. 'held' is the lift with the tool held
+# pointing down: no turn, its orientations the starts' offsets and the noise alone.
+TURNED = dict({name: (name, TURN) for name in pick_place.VARIANTS}, held=('lift', np.zeros(3)))
 # The 6-D benchmark's variants: the 3-D ones but the stop on the way (measured in 3-D).
-VARIANTS = ('lift', 'swerve', 'pause')
+VARIANTS = ('lift', 'swerve', 'pause', 'held')
 
 
 def turned(tau: np.ndarray, offset: np.ndarray, rng, turn: np.ndarray = TURN) -> np.ndarray:
@@ -59,12 +63,16 @@ def make_pose_variant(variant: str, seed: int = 0) -> tuple:
     """
     Return ``(train (4 Demonstrations), held_out Demonstration)`` with orientations (T, 4).
 
-    The positions are :func:`pick_place.make_variant`'s for the same variant and seed.
+    The positions are :func:`pick_place.make_variant`'s for the same seed and the variant's
+    3-D variant (:data:`TURNED`).
     """
-    train, held_out, phases = pick_place.make_variant_phases(variant, seed)
+    if variant not in TURNED:
+        raise ValueError(f'variant must be one of {tuple(TURNED)}, got {variant!r}')
+    positions, turn = TURNED[variant]
+    train, held_out, phases = pick_place.make_variant_phases(positions, seed)
     # A generator of its own, so the positions stay those of the 3-D benchmark.
-    rng = np.random.default_rng([seed, pick_place.VARIANTS.index(variant), 6])
-    return with_turn(train, held_out, phases, rng)
+    rng = np.random.default_rng([seed, pick_place.VARIANTS.index(positions), 6])
+    return with_turn(train, held_out, phases, rng, turn)
 
 
 def with_turn(train: List[Demonstration], held_out: Demonstration, phases, rng,

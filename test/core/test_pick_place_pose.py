@@ -30,6 +30,18 @@ def test_generated_poses_keep_the_3d_positions_and_turn_a_quarter():
         assert math.degrees(rotations.angle_between(still, still[0]).max()) < 1.5
 
 
+def test_the_held_variant_is_the_lift_with_the_tool_held_pointing_down():
+    train, held_out = pick_place_pose.make_pose_variant('held', seed=0)
+    lift, lift_held_out = pick_place_pose.make_pose_variant('lift', seed=0)
+    for demo, other in zip(train + [held_out], lift + [lift_held_out]):
+        np.testing.assert_array_equal(demo.positions, other.positions)
+        # Its start's offset (up to 7.6 deg) and the noise: no turn.
+        down = rotations.angle_between(demo.orientations, pick_place_pose.DOWN)
+        assert math.degrees(down.max()) < 9.0 and math.degrees(down[-20:].max()) < 1.0
+    with pytest.raises(ValueError, match="variant must be one of .*'held'"):
+        pick_place_pose.make_pose_variant('carry')
+
+
 def test_the_held_out_demonstration_scores_itself_perfectly():
     train, held_out = pick_place_pose.make_pose_variant('lift', seed=0)
     task = pick_place_pose.make_task(train)
