@@ -8,7 +8,8 @@ rotation vector of the pose's orientation relative to the goal orientation, in t
     r = log(q * q_goal^-1)   (rad, angle in [0, pi], hemisphere w >= 0, so q and -q agree)
 
 times a fixed ``orientation_scale`` (length unit per rad), so that the motion in orientation
-weighs in the fit :data:`ORIENTATION_WEIGHT` times as much as the motion in position (RMS).
+weighs in the fit :data:`ORIENTATION_WEIGHT` times as much as the motion in position (RMS;
+less for turns smaller than :data:`FULL_TURN`, see :meth:`PoseSpace.from_demonstrations`).
 The goal orientation is the mean of the demonstrations' final orientations, so ``r = 0`` is the
 goal and the field's equilibrium is exactly there; a field contracting in these coordinates is
 contracting in ``(p, r)`` with the constant metric ``diag(1, scale^2)``.
