@@ -34,9 +34,10 @@ from cvf_ros.control.stream_checks import stream_rejection
 from cvf_ros.data.axes import AXES
 from cvf_ros.data.bags import bag_frames, BagError, off_axis_rejection, read_bag_demonstrations
 from cvf_ros.learning.averaging import phase_aligned
-from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note, MIN_SAMPLES,
-                                             rest_note, stamp_span_problem, still_reasons,
-                                             validate_demonstration, without_still)
+from cvf_ros.learning.demonstrations import (Demonstration, end_spread_note,
+                                             recorded_timing_rejection, rest_note,
+                                             still_reasons, validate_demonstration,
+                                             without_still)
 from cvf_ros.learning.pose_space import learned_states, ORIENTATION_AXES, split_dims
 import numpy as np
 
@@ -159,11 +160,9 @@ class Recording:
                     'again')
         times = np.array([t for t, _ in self.samples])
         positions = np.array([p for _, p in self.samples]).reshape(len(times), -1)
-        if len(times) >= MIN_SAMPLES:      # as bags and Paths are: stamps that time nothing
-            problem = stamp_span_problem(np.round((times - times[0]) * 1e9))
-            if problem is not None:
-                return f'{problem}: header.stamp must give the timing of the poses'
-        return stream_rejection(times, positions)
+        # As bags and Paths are: stamps that time nothing.
+        problem = recorded_timing_rejection(np.round((times - times[0]) * 1e9))
+        return problem if problem is not None else stream_rejection(times, positions)
 
 
 @dataclass(frozen=True)

@@ -71,8 +71,8 @@ def demonstrated_peaks(demos: Sequence, space=None) -> dict:
         speed, accel = max(speed, peaks[0]), max(accel, peaks[1])
         if orientation:
             # The angular rates over ACCEL_WINDOW_S too: a held orientation's sensor noise,
-            # differentiated over a few samples, reads as turning at a rad/s or more (0.5 deg of
-            # noise at 100 Hz), and would slow the whole motion down to it.
+            # differentiated over a few samples, reads as a fast turn, and would slow the whole
+            # motion down to it (docs/orientation.md).
             from cvf_ros.learning.demonstrations import estimate_velocities
             positions = np.asarray(demo.positions, dtype=float)
             smooth = estimate_velocities(positions, times, _accel_half_window(times))

@@ -29,8 +29,8 @@ import shutil
 from typing import List, Optional, Sequence, Tuple
 
 from cvf_ros.data.axes import check_dims
-from cvf_ros.learning.demonstrations import (Demonstration, MIN_SAMPLES, repeats,
-                                             stamp_span_problem, validate_demonstration)
+from cvf_ros.learning.demonstrations import (Demonstration, recorded_timing_rejection,
+                                             repeats, validate_demonstration)
 from cvf_ros.learning.pose_space import split_dims
 from cvf_ros.learning.rotations import check_quaternions
 import numpy as np
@@ -62,9 +62,9 @@ def _stamp_ns(stamp) -> int:
 def _to_demo(points: np.ndarray, stamps_ns: np.ndarray, quaternions: np.ndarray, name: str,
              strict: bool, rejected: List[str], demos: List[Demonstration]) -> None:
     """Validate one candidate demonstration; keep it or record why it was skipped."""
-    problem = stamp_span_problem(stamps_ns) if len(stamps_ns) >= MIN_SAMPLES else None
+    problem = recorded_timing_rejection(stamps_ns)
     if problem is not None:
-        rejected.append(f'{name}: {problem}: header.stamp must give the timing of the poses')
+        rejected.append(f'{name}: {problem}')
         return
     if len(stamps_ns):
         times = (stamps_ns - stamps_ns[0]).astype(float) * 1e-9

@@ -188,14 +188,29 @@ def stamp_span_problem(stamps_ns) -> Optional[str]:
     return None
 
 
+def recorded_timing_rejection(stamps_ns) -> Optional[str]:
+    """
+    Say why a recorded stream's poses at these (T,) stamps (ns) time no motion, or None.
+
+    :func:`stamp_span_problem`, for a stream of at least ``MIN_SAMPLES`` poses (fewer are
+    refused by ``validate_demonstration``, with their count), as its one-line reason.
+    """
+    if len(stamps_ns) < MIN_SAMPLES:
+        return None
+    problem = stamp_span_problem(stamps_ns)
+    if problem is None:
+        return None
+    return f'{problem}: header.stamp must give the timing of the poses'
+
+
 def repeats(times: np.ndarray, *arrays: Optional[np.ndarray]) -> np.ndarray:
     """
     Return (T,) bool: which samples repeat the one before exactly, its time and every array.
 
     A message recorded or published twice tells nothing new and is left out by the readers
-    of recorded poses; another pose at the same time is no repeat, and its demonstration is
-    refused (``validate_demonstration``: no timing says which one is right). ``arrays``:
-    (T, ...) each, None skipped.
+    of recorded poses; another pose at the same time is no repeat (no timing says which one is
+    right): a Path with one is refused (``validate_demonstration``), a stream keeps the first
+    (``bags._in_stamp_order``, the live recording). ``arrays``: (T, ...) each, None skipped.
     """
     times = np.asarray(times)
     same = np.zeros(len(times), dtype=bool)
