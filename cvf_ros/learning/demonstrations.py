@@ -8,8 +8,10 @@ measurement noise, unlike finite differences).
 """
 
 from dataclasses import dataclass
+import math
 from typing import List, Optional, Sequence, Tuple
 
+from cvf_ros.learning import rotations
 import numpy as np
 
 MIN_SAMPLES = 3
@@ -30,6 +32,11 @@ STILL_FRACTION = 0.05
 # mean. Far above the sensor's noise, so demonstrations of one goal (the benchmarks', LASA's)
 # stay far below it (test_demonstration_checks).
 END_SPREAD_FRACTION = 0.05
+# An end orientation turned more than this (rad) from the demonstrations' mean end orientation
+# shows another goal orientation: the field turns to the mean. An angle, not a fraction of the
+# motion: a place turned visibly (a part set down askew) is that many degrees however long the
+# motion, and a hand guiding a tool to one place keeps its end within a few degrees.
+END_TURN_SPREAD = math.radians(10.0)
 MAX_NAMED = 5          # demonstrations named in one message
 # Recorded poses (ROS stamps) that span less than this in all (s) are stamped with sample
 # counts or garbage: no arm moves through a motion that fast.
@@ -432,11 +439,12 @@ def without_still(demos: Sequence[Demonstration], names: Optional[Sequence[str]]
 def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str]] = None,
                     states: Optional[Sequence[Demonstration]] = None) -> Optional[str]:
     """
-    Say that the demonstrations end at clearly different points; None when their ends meet.
+    Say that the demonstrations end at clearly different poses; None when their ends meet.
 
     They do when an end point is farther from their mean than ``END_SPREAD_FRACTION`` of the
-    motion's size, the median ``reach``. The field learns one goal, that mean, which such
-    demonstrations do not show: worth telling the user.
+    motion's size, the median ``reach``, or, where every demonstration carries orientations,
+    an end orientation is turned more than ``END_TURN_SPREAD`` from their mean. The field
+    learns one goal, that mean, which such demonstrations do not show: worth telling the user.
 
     :param states: the same demonstrations as the states the field is learned on (a pose
         with its orientation, ``PoseSpace.encode``), whose reach is then the motion's size: a
@@ -445,6 +453,13 @@ def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str
     demos = list(demos)
     if len(demos) < 2:
         return None
+    notes = [_end_position_note(demos, _names(demos, names), states),
+             _end_turn_note(demos, _names(demos, names))]
+    return '; '.join(note for note in notes if note is not None) or None
+
+
+def _end_position_note(demos: List[Demonstration], names: List[str],
+                       states: Optional[Sequence[Demonstration]]) -> Optional[str]:
     ends = np.array([d.positions[-1] for d in demos])
     goal = ends.mean(axis=0)
     off = np.linalg.norm(ends - goal, axis=1)
@@ -455,6 +470,21 @@ def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str
     at = ', '.join(f'{v:.3g}' for v in goal)
     return (f'the {len(demos)} demonstrations end up to {off[far]:.3g} from their mean end '
             f"point, {off[far] / size:.2g} of the motion's size {size:.3g} (the median largest "
-            f'distance from a start; {_names(demos, names)[far]} ends farthest): the field is '
+            f'distance from a start; {names[far]} ends farthest): the field is '
             f"learned to go to that mean, [{at}], not to each one's end; if they are motions to "
             'different goals, train one model per goal')
+
+
+def _end_turn_note(demos: List[Demonstration], names: List[str]) -> Optional[str]:
+    if any(d.orientations is None for d in demos):
+        return None
+    ends = np.array([d.orientations[-1] for d in demos])
+    off = rotations.angle_between(ends, rotations.mean_orientation(ends))
+    far = int(np.argmax(off))
+    if not off[far] > END_TURN_SPREAD:
+        return None
+    return (f'the {len(demos)} demonstrations end turned up to '
+            f'{math.degrees(off[far]):.1f} deg from their mean end orientation ({names[far]} '
+            f'ends farthest, more than {math.degrees(END_TURN_SPREAD):.0f} deg): the field '
+            "turns to that mean, not to each one's end orientation; if the orientation at the "
+            'goal matters, show it alike each time, or train one model per goal orientation')

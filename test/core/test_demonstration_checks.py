@@ -13,10 +13,13 @@ from cvf_ros.control.demonstration_buffer import DemonstrationBuffer
 from cvf_ros.control.training import ModelTrainer
 from cvf_ros.data.lasa import lasa_shape_names, load_lasa
 from cvf_ros.evaluation.motion_families import FAMILIES, make_motion
+from cvf_ros.evaluation.motion_families_pose import CASES as POSE_CASES, make_pose_motion
 from cvf_ros.evaluation.pick_place import make_variant, VARIANTS
+from cvf_ros.evaluation.pick_place_pose import make_pose_variant, VARIANTS as POSE_VARIANTS
+from cvf_ros.learning import rotations
 from cvf_ros.learning.demonstrations import (Demonstration, END_SPREAD_FRACTION,
-                                             end_spread_note, reach, STILL_FRACTION,
-                                             still_reasons, without_still)
+                                             end_spread_note, END_TURN_SPREAD, reach,
+                                             STILL_FRACTION, still_reasons, without_still)
 import numpy as np
 import pytest
 from rosbags.rosbag2 import Writer
@@ -146,6 +149,44 @@ def test_demonstrations_ending_apart_are_warned_of_with_the_spread_and_the_mean(
     assert f'[{", ".join(f"{v:.3g}" for v in mean)}]' in note
 
 
+def test_the_benchmark_poses_end_in_one_orientation():
+    sets = [train + [held_out] for train, held_out in (make_pose_variant(v)
+                                                       for v in POSE_VARIANTS)]
+    sets += [train + [held_out] for train, held_out in (make_pose_motion(c)
+                                                        for c in POSE_CASES[::3])]
+    for demos in sets:
+        assert end_spread_note(demos) is None, demos[0].name
+
+
+def with_end_turn(demo, angle, axis=(0.0, 1.0, 0.0)):
+    """Return ``demo`` (3-D) with the tool pointing down, turning to ``angle`` (rad) at its end."""
+    phase = np.linspace(0.0, 1.0, len(demo.times))[:, None]
+    down = np.array([1.0, 0.0, 0.0, 0.0])
+    turn = rotations.exp(phase * angle * np.asarray(axis))
+    return Demonstration(demo.positions, demo.times, name=demo.name,
+                         orientations=rotations.multiply(turn, down))
+
+
+def test_poses_ending_turned_apart_are_warned_of_with_the_angle():
+    demos = [with_end_turn(d, 0.0) for d in motions()]
+    assert end_spread_note(demos) is None
+    # Ending half the threshold off the others is one goal orientation.
+    assert end_spread_note(demos + [with_end_turn(motions()[0], END_TURN_SPREAD)]) is None
+    apart = demos + [with_end_turn(motions()[0], 4 * END_TURN_SPREAD, (0.0, 0.0, 1.0))]
+    note = end_spread_note(apart, names=['a', 'b', 'c', 'd'])
+    ends = np.array([d.orientations[-1] for d in apart])
+    farthest = float(np.max(rotations.angle_between(ends, rotations.mean_orientation(ends))))
+    assert note.startswith(f'the 4 demonstrations end turned up to {np.degrees(farthest):.1f} '
+                           'deg from their mean end orientation (d ends farthest')
+    # Positions are what the spread in position is judged on, and they meet.
+    assert 'mean end point' not in note
+    # Both spreads at once: both said.
+    far = Demonstration(apart[-1].positions + [0.1, 0.0, 0.0], apart[-1].times,
+                        orientations=apart[-1].orientations)
+    both = end_spread_note(demos + [far])
+    assert 'mean end point' in both and 'mean end orientation' in both
+
+
 # -- cvf train --bag ------------------------------------------------------------------------------
 
 def test_cvf_train_leaves_a_still_demonstration_out_and_refuses_if_none_moves(tmp_path, capsys):
@@ -242,3 +283,17 @@ def test_poses_out_of_stamp_order_in_a_bag_are_ignored_and_said(tmp_path, capsys
     assert note in warnings
     assert train(bag, tmp_path / 'model.npz') == 0
     assert f'[cvf] {note[4:]}' in capsys.readouterr().err
+
+
+def test_the_trainer_warns_when_poses_end_turned_apart():
+    warnings = []
+    buffer = DemonstrationBuffer(['x', 'y', 'z', 'rx', 'ry', 'rz'], warn=warnings.append)
+    for k, angle in enumerate([0.0, 0.0, 3 * END_TURN_SPREAD]):
+        demo = with_end_turn(motions(1)[0], angle)
+        assert buffer.accept(demo.positions, demo.times, 'world', f'path[{k}]',
+                             orientations=demo.orientations)[0] == k + 1
+    snapshot = buffer.snapshot()
+    assert len(snapshot.demos) == 3 and not snapshot.rejected
+    assert len(warnings) == 1, warnings
+    assert warnings[0].startswith('the 3 demonstrations end turned up to ')
+    assert 'path[2] ends farthest' in warnings[0]
