@@ -9,7 +9,9 @@ Two topic types carry demonstrations:
   header stamps jump by more than a gap (a pause between two recordings). A few poses whose
   stamps break the order of the others (a late message, a stray stamp) are ignored and said,
   as the trainer's live recording ignores them; a Path is authored whole, so there they
-  refuse the demonstration.
+  refuse the demonstration. A stream whose poses all carry a zero stamp (a publisher that
+  never sets it) is timed by when the bag received them, as the live recording times
+  unstamped poses by their arrival.
 
 Positions keep the bag's unit (metres for ROS data); times are seconds relative to the first pose
 of each demonstration, computed from integer nanoseconds so that epoch stamps lose no precision.
@@ -109,7 +111,8 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
         a list that gets one line per stream demonstration kept without some of its poses:
         the fewest poses whose stamps break the order of the others (a late message, a stray
         stamp, another pose at a stamp already taken) are ignored, up to
-        ``MAX_OUT_OF_ORDER_SHARE`` of the demonstration's poses (more refuse it).
+        ``MAX_OUT_OF_ORDER_SHARE`` of the demonstration's poses (more refuse it); and one
+        line when a stream's header stamps are all zero and its receive times are used.
 
     Returns
     -------
@@ -154,8 +157,10 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
                 raise BagError(f'topic {topic!r} in bag {path} has type {msgtype}; expected '
                                f'{" or ".join(SUPPORTED_TYPES)}')
             connections = [c for c in reader.connections if c.topic == topic]
-            messages = [_TYPESTORE.deserialize_cdr(raw, c.msgtype)
-                        for c, _, raw in reader.messages(connections=connections)]
+            messages, received_ns = [], []
+            for c, received, raw in reader.messages(connections=connections):
+                messages.append(_TYPESTORE.deserialize_cdr(raw, c.msgtype))
+                received_ns.append(received)
     except BagError:
         raise
     except Exception as error:     # rosbags, sqlite3, mcap and yaml all raise their own types
@@ -168,7 +173,14 @@ def read_bag_demonstrations(path, topic: str, dims: Sequence[str] = ('x', 'y', '
                 *_poses_to_arrays(list(message.poses), axes))
             _to_demo(points, stamps, quaternions, f'{topic}[{k}]', strict, rejected, demos)
         return demos, rejected
-    points, stamps, quaternions = _without_repeats(*_poses_to_arrays(messages, axes))
+    points, stamps, quaternions = _poses_to_arrays(messages, axes)
+    if len(stamps) and not np.any(stamps):
+        # Unstamped: the receive times are the only timing, with the transport's jitter.
+        stamps = np.array(received_ns, dtype=np.int64)
+        if ignored is not None:
+            ignored.append(f'{topic}: its {len(stamps)} poses carry no header stamp (all '
+                           'zero): timed by when the bag received them')
+    points, stamps, quaternions = _without_repeats(points, stamps, quaternions)
     for k, (start, stop) in enumerate(_split_at_gaps(stamps, gap)):
         name = f'{topic}[{k}]'
         keep = _in_stamp_order(stamps[start:stop])

@@ -102,7 +102,8 @@ PARAMETERS = (
     Spec('bag_topic', '/demonstrations', 'Topic read from the bags: nav_msgs/msg/Path (one '
          'demonstration per message) or geometry_msgs/msg/PoseStamped (split where the stamps '
          f'jump forward or back by more than {MIN_DEFAULT_GAP:g} s and {GAP_PERIODS:g} '
-         'sampling periods; a few poses out of stamp order are ignored with a warning; a '
+         'sampling periods; a few poses out of stamp order are ignored with a warning, a '
+         'stream whose stamps are all zero is timed by when the bag received it; a '
          f'demonstration that stands still on its way for {LONG_REST:g} s or more is logged '
          'as a warning: a stream recorded in one go is one motion).', read_only=True),
     Spec('dims', ['x', 'y', 'z'], 'Axes of the poses the field is learned on (names out of x, '

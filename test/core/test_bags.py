@@ -183,6 +183,36 @@ def test_a_stream_mostly_out_of_stamp_order_is_refused(tmp_path):
     assert len(rejected) == 1 and 'strictly increasing' in rejected[0]
 
 
+@pytest.mark.parametrize('storage', STORAGES)
+def test_an_unstamped_stream_is_timed_by_when_the_bag_received_it(tmp_path, storage):
+    # A publisher that never sets header.stamp: two demonstrations of 50 poses received about
+    # 10 ms apart (jitter of the transport), 2 s between them.
+    jitter = np.random.default_rng(0).integers(-2_000_000, 2_000_000, 100)
+    received = np.concatenate([np.arange(50), 250 + np.arange(50)]) * 10_000_000 + jitter
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    with Writer(tmp_path / 'bag', version=9, storage_plugin=plugin) as writer:
+        connection = writer.add_connection('/pose', 'geometry_msgs/msg/PoseStamped',
+                                           typestore=TS)
+        for i, ns in enumerate(received):
+            pose = _pose(0.01 * (i % 50), 0.5, 0.0, 0)
+            writer.write(connection, T0 * 10**9 + int(ns), bytes(TS.serialize_cdr(
+                pose, 'geometry_msgs/msg/PoseStamped')))
+    notes = []
+    demos, rejected = read_bag_demonstrations(tmp_path / 'bag', '/pose', ignored=notes)
+    assert rejected == [] and len(demos) == 2
+    assert notes == ['/pose: its 100 poses carry no header stamp (all zero): timed by when the '
+                     'bag received them']
+    for k, demo in enumerate(demos):
+        arrival = received[50 * k:50 * (k + 1)]
+        np.testing.assert_allclose(demo.times, (arrival - arrival[0]) * 1e-9, atol=1e-12)
+        np.testing.assert_allclose(demo.positions[:, 0], 0.01 * np.arange(50))
+    # A Path carries no receive time per pose: unstamped, it still times nothing.
+    path = _path([_pose(0.01 * i, 0.5, 0.0, 0) for i in range(20)])
+    bag = _raw_bag(tmp_path / 'paths', {'/path': ('nav_msgs/msg/Path', [path])})
+    demos, rejected = read_bag_demonstrations(bag, '/path', ignored=notes)
+    assert demos == [] and len(rejected) == 1 and 'same timestamp' in rejected[0]
+
+
 def test_a_pose_recorded_twice_counts_once(tmp_path):
     stream = _line(20, 10)
     stream.insert(8, stream[7])        # the same message again, in a stream and in a path
