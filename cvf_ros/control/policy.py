@@ -148,10 +148,6 @@ class PolicyController:
         """Return the limits set last (fitted for the model :meth:`set_limits` was given)."""
         return self._fitted[0]
 
-    @limits.setter
-    def limits(self, limits: Limits) -> None:
-        self.set_limits(limits, self.models.current)
-
     def set_limits(self, limits: Limits, model) -> None:
         """Use ``limits``, fitted for ``model`` (an AdmittedModel or None), from the next tick."""
         self._fitted = (limits, model)     # one reference: the pair is replaced whole
