@@ -45,11 +45,14 @@ FINAL_ANGLE = math.radians(1.0)                          # rad: target at the en
 ANGLE_DEVIATION = math.radians(5.0)                      # rad: target all along the path
 WEIGHTS = (0.25, 0.5, 1.0, 2.0)                          # orientation weights of the ablation
 HORIZON = 15.0                                           # s
-# Each 6-D variant's positions (a 3-D variant) and turn. 'held' is the lift with the tool held
-# pointing down: no turn, its orientations the starts' offsets and the noise alone.
-TURNED = dict({name: (name, TURN) for name in pick_place.VARIANTS}, held=('lift', np.zeros(3)))
+# Each 6-D variant's positions (a 3-D variant), turn, and the phase of the motion at which the
+# turn starts (it ends with the motion). 'held' is the lift with the tool held pointing down: no
+# turn, its orientations the starts' offsets and the noise alone. 'late' is the lift with the
+# wrist turning on its own timing, in the last 40 % of the motion (the descent to the place).
+TURNED = dict({name: (name, TURN, 0.0) for name in pick_place.VARIANTS},
+              held=('lift', np.zeros(3), 0.0), late=('lift', TURN, 0.6))
 # The 6-D benchmark's variants: the 3-D ones but the stop on the way (measured in 3-D).
-VARIANTS = ('lift', 'swerve', 'pause', 'held')
+VARIANTS = ('lift', 'swerve', 'pause', 'held', 'late')
 
 
 def turned(tau: np.ndarray, offset: np.ndarray, rng, turn: np.ndarray = TURN) -> np.ndarray:
@@ -64,12 +67,14 @@ def make_pose_variant(variant: str, seed: int = 0) -> tuple:
     Return ``(train (4 Demonstrations), held_out Demonstration)`` with orientations (T, 4).
 
     The positions are :func:`pick_place.make_variant`'s for the same seed and the variant's
-    3-D variant (:data:`TURNED`).
+    3-D variant (:data:`TURNED`), and so are the orientations' offsets and noise: variants of
+    one 3-D variant differ in their turn alone.
     """
     if variant not in TURNED:
         raise ValueError(f'variant must be one of {tuple(TURNED)}, got {variant!r}')
-    positions, turn = TURNED[variant]
+    positions, turn, start = TURNED[variant]
     train, held_out, phases = pick_place.make_variant_phases(positions, seed)
+    phases = [np.clip((phase - start) / (1.0 - start), 0.0, 1.0) for phase in phases]
     # A generator of its own, so the positions stay those of the 3-D benchmark.
     rng = np.random.default_rng([seed, pick_place.VARIANTS.index(positions), 6])
     return with_turn(train, held_out, phases, rng, turn)

@@ -42,6 +42,24 @@ def test_the_held_variant_is_the_lift_with_the_tool_held_pointing_down():
         pick_place_pose.make_pose_variant('carry')
 
 
+def test_the_late_variant_is_the_lift_turning_only_in_its_last_part():
+    train, held_out = pick_place_pose.make_pose_variant('late', seed=0)
+    lift, lift_held_out = pick_place_pose.make_pose_variant('lift', seed=0)
+    for demo, other in zip(train + [held_out], lift + [lift_held_out]):
+        np.testing.assert_array_equal(demo.positions, other.positions)
+        # Both start and end alike (the same offsets and noise) ...
+        np.testing.assert_array_equal(demo.orientations[0], other.orientations[0])
+        assert math.degrees(rotations.angle_between(demo.orientations[-1],
+                                                    other.orientations[-1])) < 0.5
+        # ... but the late one still holds its start orientation past half of the motion,
+        # where the lift has turned most of the way.
+        middle = len(demo.times) // 2
+        assert math.degrees(rotations.angle_between(demo.orientations[middle],
+                                                    demo.orientations[0])) < 1.0
+        assert math.degrees(rotations.angle_between(other.orientations[middle],
+                                                    other.orientations[0])) > 20.0
+
+
 def test_the_held_out_demonstration_scores_itself_perfectly():
     train, held_out = pick_place_pose.make_pose_variant('lift', seed=0)
     task = pick_place_pose.make_task(train)
