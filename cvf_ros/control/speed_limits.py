@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import math
 from typing import List, Mapping, Optional, Sequence
 
+from cvf_ros.learning.demonstrations import estimate_velocities
 import numpy as np
 
 
@@ -41,7 +42,6 @@ def _accel_half_window(times: np.ndarray) -> int:
 
 def _peak_norms(values: np.ndarray, times: np.ndarray) -> tuple:
     """Return the peak norms of (T, m) rates and of their time derivative."""
-    from cvf_ros.learning.demonstrations import estimate_velocities
     derivative = estimate_velocities(values, times, _accel_half_window(times))
     return (float(np.linalg.norm(values, axis=1).max()),
             float(np.linalg.norm(derivative, axis=1).max()))
@@ -73,7 +73,6 @@ def demonstrated_peaks(demos: Sequence, space=None) -> dict:
             # The angular rates over ACCEL_WINDOW_S too: a held orientation's sensor noise,
             # differentiated over a few samples, reads as a fast turn, and would slow the whole
             # motion down to it (docs/orientation.md).
-            from cvf_ros.learning.demonstrations import estimate_velocities
             positions = np.asarray(demo.positions, dtype=float)
             smooth = estimate_velocities(positions, times, _accel_half_window(times))
             omega = space.angular_velocities(positions, smooth)

@@ -453,8 +453,8 @@ def end_spread_note(demos: Sequence[Demonstration], names: Optional[Sequence[str
     demos = list(demos)
     if len(demos) < 2:
         return None
-    notes = [_end_position_note(demos, _names(demos, names), states),
-             _end_turn_note(demos, _names(demos, names))]
+    names = _names(demos, names)
+    notes = [_end_position_note(demos, names, states), _end_turn_note(demos, names)]
     return '; '.join(note for note in notes if note is not None) or None
 
 
