@@ -48,6 +48,7 @@ DIRECTION = np.array([0.4, 0.8, -0.1]) / np.linalg.norm([0.4, 0.8, -0.1])
 SIZE = 0.6                                          # m, start to goal
 START_SPREAD_FRACTION = 0.025                       # of the size, per axis
 HELD_OUT_OFFSET_FRACTION = 0.063                    # of the size
+WIDE_SPREAD_FRACTION = 0.1                          # of the size: the '-wide' cases' starts
 NOISE_FRACTION = 0.0005 / SIZE                      # of the size, per axis
 DURATIONS = (2.0, 3.0)                              # s
 # name: (family, generator seed, settings of make_motion)
@@ -62,6 +63,10 @@ CASES = dict(
        ('arc-8-demos', ('arc', 0, {'n_train': 8})),
        ('arc-rest', ('arc', 0, {'rest': 1.0})),
        ('arc-unequal', ('arc', 3, {'durations': (1.5, 4.5)}))]
+    # Starts shown from further apart, the held-out one among them rather than beyond them.
+    + [(f'{family}-wide', (family, 0, {'start_spread': WIDE_SPREAD_FRACTION,
+                                       'held_out_offset': WIDE_SPREAD_FRACTION}))
+       for family in ('arc', 'helix', 'corner')]
     # Recording conditions of a real stream, on three families each.
     + [(f'{family}-{condition}', (family, 0, settings))
        for condition, settings in (('end-rest', {'end_rest': 1.0}), ('30hz', {'rate_hz': 30.0}),
@@ -186,9 +191,14 @@ def make_motion(family: str, seed: int = 0, **settings) -> tuple:
 
 
 def make_motion_phases(family: str, seed: int = 0, size: float = SIZE, durations=DURATIONS,
-                       n_train: int = 4, rest: float = 0.0, **recording) -> tuple:
+                       n_train: int = 4, rest: float = 0.0,
+                       start_spread: float = START_SPREAD_FRACTION,
+                       held_out_offset: float = HELD_OUT_OFFSET_FRACTION, **recording) -> tuple:
     """
     Return :func:`make_motion`'s demonstrations with their time phases.
+
+    ``start_spread``: the training starts lie within this fraction of ``size`` of START per
+    axis; ``held_out_offset``: the held-out start is this fraction of ``size`` from START.
 
     ``recording``: :func:`record`'s ``end_rest``, ``rate_hz`` and ``dropped``, the same for
     every demonstration.
@@ -203,12 +213,12 @@ def make_motion_phases(family: str, seed: int = 0, size: float = SIZE, durations
         raise ValueError(f'n_train must be >= 1, got {n_train}')
     rng = np.random.default_rng([seed, FAMILIES.index(family)])
     goal = START + size * DIRECTION
-    noise, spread = NOISE_FRACTION * size, START_SPREAD_FRACTION * size
+    noise, spread = NOISE_FRACTION * size, start_spread * size
     recorded = [record(family, START + rng.uniform(-1.0, 1.0, 3) * spread, goal,
                        rng.uniform(*durations), rng, noise, rest, f'{family}[{k}]', **recording)
                 for k in range(n_train)]
     offset = rng.normal(size=3)
-    start = START + HELD_OUT_OFFSET_FRACTION * size * offset / np.linalg.norm(offset)
+    start = START + held_out_offset * size * offset / np.linalg.norm(offset)
     recorded.append(record(family, start, goal, float(np.mean(durations)), rng, noise, rest,
                            f'{family}[held out]', **recording))
     demos, phases = zip(*recorded)

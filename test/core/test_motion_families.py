@@ -153,3 +153,17 @@ def test_cli_runs_one_motion_and_refuses_a_second_mode(tmp_path):
                               '--pick-place'], capture_output=True, text=True, timeout=60)
     assert refused.returncode == 2
     assert 'choose one of' in refused.stderr
+
+
+@pytest.mark.parametrize('case', ['arc-wide', 'helix-wide', 'corner-wide'])
+def test_the_wide_cases_start_further_apart_with_the_held_out_start_among_them(case):
+    size, noise = mf.SIZE, mf.NOISE_FRACTION * mf.SIZE
+    train, held_out = mf.make_motion(*mf.CASES[case][:2], **mf.CASES[case][2])
+    starts = np.array([d.positions[0] for d in train])
+    spread = np.abs(starts - mf.START).max()
+    assert 2.5 * mf.START_SPREAD_FRACTION * size < spread
+    assert spread <= mf.WIDE_SPREAD_FRACTION * size + 6 * noise
+    offset = np.linalg.norm(held_out.positions[0] - mf.START)
+    assert abs(offset - mf.WIDE_SPREAD_FRACTION * size) < 6 * noise
+    # Among the demonstrated starts, not beyond all of them as in the other cases.
+    assert offset < np.linalg.norm(starts - mf.START, axis=1).max()
