@@ -732,7 +732,13 @@ class ContractingVectorField:
         return moved
 
     def summary(self) -> str:
-        """Return one line: data, kernel, settings chosen, fit error, solve time, solver status."""
+        """
+        Return one line: data, kernel, settings chosen, fit error, solve time, solver status.
+
+        It ends with how many of the away pull's check starts the learned field alone leaves
+        short of the goal, when any: a user should know the robot will wait there for the
+        policy's correction (:meth:`global_field`) rather than follow the field home.
+        """
         self._require_fitted()
         r = self.fit_report_
         fitted = ' (fitted to their average)' if r.get('averaged') else ''
@@ -744,7 +750,15 @@ class ContractingVectorField:
                 f'fit error {r.get("fit_error", float("nan")):.3f}, '
                 f'solve {r.get("solve_time", float("nan")):.2f} s, '
                 f'status {r.get("solver_status", "?")}, max slack '
-                f'{r.get("max_slack", 0.0):.2g}, {self._region_summary()}')
+                f'{r.get("max_slack", 0.0):.2g}, {self._region_summary()}{self._stall_summary()}')
+
+    def _stall_summary(self) -> str:
+        check = self.fit_report_.get('away_pull') or {}
+        if not check.get('stalled'):
+            return ''
+        return (f'; the field alone stops {check["stalled"]} of {check["check_starts"]} starts '
+                "over the demonstrations' box short of the goal (the policy's correction takes "
+                'them there after trust_time; demonstrations from there would help)')
 
     def _region_summary(self) -> str:
         region = getattr(self, 'region_', None)

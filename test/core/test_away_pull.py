@@ -281,3 +281,17 @@ def test_no_spurious_equilibrium_where_the_pull_is_full_stops_an_unseen_start():
     reached = [system.simulate(d.positions[0], horizon, goal=field.goal_,
                                goal_radius=1.0).reached for d in demos]
     assert reached == [True] * 7
+
+
+def test_the_summary_says_when_the_field_alone_stops_check_starts(fitted):
+    # BendedLine at seed 0: no rate clears its check (a spurious equilibrium off the
+    # demonstrations), which cvf train and a retrain answer then say in their summary line.
+    field = ContractingVectorField(seed=0).fit(load_lasa('BendedLine')[:4])
+    report = field.fit_report_['away_pull']
+    assert report['stalled'] > 0
+    assert (f'the field alone stops {report["stalled"]} of {report["check_starts"]} starts'
+            in field.summary())
+    # Said again from the model file (the policy node and the trainer's status read it so).
+    assert ContractingVectorField.from_bytes(field.to_bytes()).summary() == field.summary()
+    assert fitted.fit_report_['away_pull']['stalled'] == 0
+    assert 'the field alone stops' not in fitted.summary()
