@@ -4,10 +4,10 @@ A 6-D pick-to-place benchmark: the 3-D pick-to-place with the wrist turning on t
 The positions are :mod:`cvf_ros.evaluation.pick_place`'s, unchanged (same variants, seed,
 starts, timing and noise). On top of them the tool, pointing down, turns 90 deg about the
 vertical from pick to place, on the same minimum-jerk timing as the position (it starts and
-ends at rest with the motion), or in ``held`` stays pointing down; every demonstration ends at
-the same orientation. The training
-starts' orientations are off by up to :data:`START_ANGLE_SPREAD` per axis, the held-out start's
-by :data:`HELD_OUT_ANGLE` (as much further out as the held-out position start is for the
+ends at rest with the motion; in ``late`` over its last 40 %), or in ``held`` stays pointing
+down (:data:`TURNED`); every demonstration ends at the same orientation. The training starts'
+orientations are off by up to :data:`START_ANGLE_SPREAD` per axis, the held-out start's by
+:data:`HELD_OUT_ANGLE` (as much further out as the held-out position start is for the
 positions), and every sample carries :data:`ANGLE_NOISE` of orientation noise per axis.
 
 Fields are learned on the pose state of :class:`~cvf_ros.learning.pose_space.PoseSpace`
